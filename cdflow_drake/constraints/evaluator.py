@@ -1,0 +1,207 @@
+"""One value-and-gradient entry point shared by the Drake and CasADi wrappers.
+
+``FieldEvaluator`` turns a field into ``(B, 7) float64 -> ((B,), (B, 7))`` with a one-entry cache (solvers
+ask for the value and then the Jacobian at the same point; the second call is free), cumulative timing,
+call counts and an optional deadline. It accepts:
+
+- any :class:`~cdflow_drake.fields.base.SceneField` (``evaluate`` is called; its input checks stay on);
+- a :class:`TorchField`, or any torch callable ``(q: Tensor (B, 7)) -> Tensor (B,)`` (e.g. an
+  ``nn.Module``): the fast path, autograd gradient, no ``FieldResult`` round trip.
+
+Batch independence is assumed for the torch path: value ``b`` depends on ``q[b]`` only, so one backward pass
+of ``values.sum()`` gives every row's gradient.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from ..fields.base import FieldResult, Scene, SceneField
+
+
+class FieldDeadlineError(TimeoutError):
+    """Raised by a ``FieldEvaluator`` called after its deadline (ends a solver run as a timeout)."""
+
+
+def default_torch_threads(batch: int) -> int:
+    """Threads for a torch field call of ``batch`` configurations.
+
+    Small batches (the reactive planner, one configuration per step) are dominated by thread start-up and
+    synchronisation, so they get one thread; large batches (trajectory knots against many points) get up
+    to 4 of the machine's cores.
+    """
+    if batch <= 16:
+        return 1
+    return max(1, min(4, os.cpu_count() or 1))
+
+
+class TorchField(SceneField):
+    """A torch callable ``(q: Tensor (B, 7)) -> Tensor (B,)`` as a ``SceneField`` (autograd gradient).
+
+    Args:
+        fn: the callable (an ``nn.Module`` or a function of torch tensors). Each output value must depend
+            on its own row of ``q`` only.
+        num_threads: torch intra-op threads inside each call; ``None``: ``default_torch_threads(B)``.
+            The previous setting is restored after the call.
+        dtype: torch dtype of the input; ``None``: the module's parameter dtype, else float64.
+        device: torch device of the input (``"cpu"`` by default).
+        name, units: reported name and units of the values (``"rad"`` for configuration-space fields).
+    """
+
+    def __init__(
+        self,
+        fn: Callable,
+        *,
+        num_threads: int | None = None,
+        dtype=None,
+        device: str = "cpu",
+        name: str = "torch",
+        units: str = "rad",
+    ) -> None:
+        import torch
+
+        super().__init__(Scene())
+        self.fn = fn
+        self.num_threads = num_threads
+        if dtype is None:
+            params = list(fn.parameters()) if isinstance(fn, torch.nn.Module) else []
+            dtype = params[0].dtype if params else torch.float64
+        self.dtype = dtype
+        self.device = torch.device(device)
+        self.name = name
+        self.units = units
+
+    def value_and_grad_fast(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``q`` (B, 7) float64 (unchecked) -> ((B,), (B, 7)) float64."""
+        import torch
+
+        want = self.num_threads or default_torch_threads(len(q))
+        prev = torch.get_num_threads()
+        if want != prev:
+            torch.set_num_threads(want)
+        try:
+            with torch.enable_grad():
+                qt = torch.as_tensor(q, dtype=self.dtype, device=self.device).requires_grad_(True)
+                v = self.fn(qt).reshape(-1)
+                if v.shape[0] != q.shape[0]:
+                    raise ValueError(f"torch field returned {tuple(v.shape)} values for {q.shape[0]} configurations")
+                if v.requires_grad:
+                    (g,) = torch.autograd.grad(v.sum(), qt)
+                else:
+                    g = torch.zeros_like(qt)
+            return (
+                v.detach().to("cpu", torch.float64).numpy(),
+                g.detach().to("cpu", torch.float64).numpy(),
+            )
+        finally:
+            if want != prev:
+                torch.set_num_threads(prev)
+
+    def _evaluate(self, q: np.ndarray, per_point: bool) -> FieldResult:
+        if per_point:
+            raise ValueError("a TorchField has no per-point values")
+        v, g = self.value_and_grad_fast(q)
+        return FieldResult(v, g)
+
+
+def _is_torch_callable(obj) -> bool:
+    try:
+        import torch
+    except ImportError:  # pragma: no cover - torch is a dependency
+        return False
+    return isinstance(obj, torch.nn.Module) or (callable(obj) and not isinstance(obj, SceneField))
+
+
+class FieldEvaluator:
+    """``(B, 7) -> (values (B,), grads (B, 7))`` for a field, with a one-entry cache and statistics.
+
+    Args:
+        field: a ``SceneField``, a ``TorchField``, or a torch callable (wrapped in a ``TorchField``).
+        cache: reuse the last result when called again with the same configurations.
+
+    Attributes:
+        time_s: cumulative wall time inside the field (cache hits cost nothing).
+        n_calls: field calls made (cache hits excluded); ``n_configs``: configurations evaluated;
+        n_hits: cache hits. ``deadline``: ``time.perf_counter()`` value after which a call raises
+        ``FieldDeadlineError`` (None: no deadline). ``error``: the last exception a call raised.
+    """
+
+    def __init__(self, field, cache: bool = True) -> None:
+        if isinstance(field, FieldEvaluator):
+            field = field.field
+        if not isinstance(field, SceneField):
+            if not _is_torch_callable(field):
+                raise TypeError(
+                    f"expected a SceneField, a TorchField or a torch callable (q (B, 7) -> (B,)), got {type(field).__name__}"
+                )
+            field = TorchField(field)
+        self.field = field
+        self.cache = cache
+        self._fast = field.value_and_grad_fast if isinstance(field, TorchField) else None
+        self._last_q: np.ndarray | None = None
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self.deadline: float | None = None
+        self.error: BaseException | None = None
+        self.reset_stats()
+
+    @property
+    def units(self) -> str:
+        return getattr(self.field, "units", "rad")
+
+    @property
+    def name(self) -> str:
+        return getattr(self.field, "name", type(self.field).__name__)
+
+    def reset_stats(self) -> None:
+        self.time_s = 0.0
+        self.n_calls = 0
+        self.n_configs = 0
+        self.n_hits = 0
+        self.error = None
+
+    def clear_cache(self) -> None:
+        self._last_q = None
+        self._last = None
+
+    def __call__(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Values (B,) and gradients (B, 7) of ``q`` (B, 7) float64. The returned arrays must not be modified."""
+        if (
+            self.cache
+            and self._last_q is not None
+            and q.shape == self._last_q.shape
+            and np.array_equal(q, self._last_q)
+        ):
+            self.n_hits += 1
+            return self._last
+        if self.deadline is not None and time.perf_counter() > self.deadline:
+            self.error = FieldDeadlineError("time limit reached")
+            raise self.error
+        t0 = time.perf_counter()
+        try:
+            if self._fast is not None:
+                v, g = self._fast(q)
+            else:
+                r = self.field.evaluate(q)
+                v, g = r.value, r.grad
+        except BaseException as exc:
+            self.error = exc
+            raise
+        finally:
+            self.time_s += time.perf_counter() - t0
+        self.n_calls += 1
+        self.n_configs += len(q)
+        v = np.asarray(v, dtype=np.float64).reshape(-1)
+        g = np.asarray(g, dtype=np.float64).reshape(len(q), 7)
+        if self.cache:
+            self._last_q = np.array(q, dtype=np.float64, copy=True)
+            self._last = (v, g)
+        return v, g
+
+
+def as_evaluator(field) -> FieldEvaluator:
+    """``field`` as a ``FieldEvaluator`` (an evaluator is returned as is, so statistics are shared)."""
+    return field if isinstance(field, FieldEvaluator) else FieldEvaluator(field)

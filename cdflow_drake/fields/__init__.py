@@ -1,0 +1,16 @@
+"""Scene fields by name: ``sdf``, ``sdf-ee``, ``cdf``, ``cdflow``, ``cdflow-mc``."""
+
+from .base import FieldResult, JointSpaceBallField, Scene, SceneField, check_points, check_q
+from .registry import FIELD_NAMES, check_field_name, make_field
+
+__all__ = [
+    "FIELD_NAMES",
+    "FieldResult",
+    "JointSpaceBallField",
+    "Scene",
+    "SceneField",
+    "check_field_name",
+    "check_points",
+    "check_q",
+    "make_field",
+]

@@ -1,0 +1,103 @@
+"""``plan(...)``: one planning run by name, never raising for a failure inside the run."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..fields.base import Scene, SceneField
+from ..fields.registry import check_field_name, make_field
+from ..limits import MBM
+from .reactive import ReactiveOptions, ReactivePlanner
+from .result import PlanResult
+from .solvers import check_planner_name, check_solver_name
+from .trajopt import TrajoptOptions, TrajoptPlanner
+
+_OPTIONS = {"reactive": ReactiveOptions, "trajopt": TrajoptOptions}
+_PLANNERS = {"reactive": ReactivePlanner, "trajopt": TrajoptPlanner}
+
+
+def _start_goal(problem_or_start_goal):
+    if hasattr(problem_or_start_goal, "start") and hasattr(problem_or_start_goal, "goal"):
+        p = problem_or_start_goal
+        return p, np.asarray(p.start, dtype=np.float64), np.asarray(p.goal, dtype=np.float64)
+    try:
+        start, goal = problem_or_start_goal
+    except (TypeError, ValueError):
+        raise ValueError("pass an MBM Problem or a (start, goal) pair of (7,) configurations") from None
+    start = np.asarray(start, dtype=np.float64).reshape(-1)
+    goal = np.asarray(goal, dtype=np.float64).reshape(-1)
+    if start.shape != (7,) or goal.shape != (7,):
+        raise ValueError(f"start and goal must be (7,), got {start.shape} and {goal.shape}")
+    return None, start, goal
+
+
+def _failed(planner, solver, start, goal, reason, t0, field_name="") -> PlanResult:
+    path = np.asarray(start, dtype=np.float64).reshape(1, 7)
+    return PlanResult(
+        success=False,
+        reached_goal=False,
+        collision_free=None,
+        path=path,
+        steps=0,
+        track_error_rad=float(np.linalg.norm(path[-1] - goal)),
+        plan_time_s=time.perf_counter() - t0,
+        other_time_s=time.perf_counter() - t0,
+        failure_reason=reason,
+        planner=planner,
+        solver=solver,
+        field_name=field_name,
+    )
+
+
+def plan(
+    problem_or_start_goal,
+    field: SceneField | str,
+    solver: str = "osqp",
+    planner: str = "reactive",
+    oracle=None,
+    **options,
+) -> PlanResult:
+    """Plan from start to goal with ``field`` as the collision constraint.
+
+    Args:
+        problem_or_start_goal: an MBM ``Problem`` or a ``(start, goal)`` pair of (7,) configurations (rad).
+        field: a ``SceneField`` (or torch callable), or a field name (``FIELD_NAMES``; needs a Problem, the
+            field is bound to ``Scene.from_problem(problem)``).
+        solver: ``ipopt``, ``qrqp``, ``osqp`` or ``qpoases``.
+        planner: ``reactive`` (step planner) or ``trajopt`` (knot trajectory optimisation).
+        oracle: what verifies the executed path: a ``DrakeOracle`` (or anything with its ``check_path``);
+            None: ``DrakeOracle.for_problem(problem, limits=MBM)`` when a Problem is given, else no check;
+            False: no check (``success`` is then False: nothing is collision-free without a check).
+        **options: ``ReactiveOptions`` / ``TrajoptOptions`` fields (e.g. ``dt``, ``margin``, ``n_knots``).
+
+    Returns:
+        A ``PlanResult``. Unknown solver, planner, field or option names raise ``ValueError`` (listing the
+        valid ones); anything that goes wrong inside the run (solver failure or exception, field error,
+        timeout) gives a ``PlanResult`` with ``failure_reason`` instead.
+    """
+    check_solver_name(solver)
+    check_planner_name(planner)
+    valid = _OPTIONS[planner].names()
+    bad = sorted(set(options) - set(valid))
+    if bad:
+        raise ValueError(f"unknown {planner} option(s) {bad}; valid: {', '.join(valid)}")
+    problem, start, goal = _start_goal(problem_or_start_goal)
+    if isinstance(field, str):
+        check_field_name(field)
+        if problem is None:
+            raise ValueError(f"field {field!r} by name needs an MBM Problem (its scene); pass a SceneField instead")
+    t0 = time.perf_counter()
+    field_name = field if isinstance(field, str) else getattr(field, "name", type(field).__name__)
+    try:
+        if isinstance(field, str):
+            field = make_field(field, Scene.from_problem(problem))
+        if oracle is None and problem is not None:
+            from ..oracle import DrakeOracle
+
+            oracle = DrakeOracle.for_problem(problem, limits=MBM)
+        runner = _PLANNERS[planner](field, solver, _OPTIONS[planner](**options))
+        return runner.plan(start, goal, oracle=oracle or None)
+    except Exception as exc:  # never end a benchmark run
+        return _failed(planner, solver, start, goal, f"{type(exc).__name__}: {exc}", t0, field_name)

@@ -1,0 +1,356 @@
+"""The reactive step planner (DESIGN.md section 4; the CDF authors' public QP planner).
+
+Single integrator ``q_{k+1} = q_k + u dt``. Each step solves
+
+    min_u  (q_{k+1} - q_goal)^T Q (q_{k+1} - q_goal) + u^T R u
+    s.t.   C(q_k) + grad C(q_k) . u dt >= m_k          (QP solvers: qrqp, osqp, qpoases; CasADi ``conic``)
+           C(q_k + u dt)             >= m_k          (IPOPT: the true nonlinear constraint, ``FieldCallback``)
+           -u_max <= u <= u_max,  lower <= q_k + u dt <= upper   (velocity bounds and joint limits)
+
+Choices (defaults in ``ReactiveOptions``):
+
+- The constraint is the **hard linear** one above (``gamma = 1``). ``gamma < 1`` gives the discrete
+  control-barrier form ``grad C . u dt >= -gamma (C(q_k) - m_k)`` (the field may shrink by at most a fraction
+  gamma of its excess over the margin per step).
+- **Margin near the goal**: ``m_k = margin * min(1, ||q_k - q_goal|| / goal_relax_radius)``: the full margin
+  away from the goal, shrinking linearly to 0 at the goal (MBM goals may be 0.3 mm from an obstacle).
+- **Feasibility**: when no admissible ``u`` can lift the linearised field to ``m_k`` in one step (deep
+  inside the margin), the requirement is lowered to 90 % of what the velocity/limit box can reach
+  (``n_relaxed`` counts such steps): the step then moves away as fast as possible instead of failing.
+- Stop: ``||q_k - q_goal|| <= goal_tol``, the step cap, no progress towards the goal in ``stuck_window``
+  steps (a local minimum), a solver failure, or the time limit.
+- Joint limits are ``MBM`` (the datasheet's, with joint 4's upper bound at +0.0175 rad, which holds every MBM
+  goal); a goal outside the limits is clipped into them (the track error then shows the difference).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, fields
+
+import casadi as ca
+import numpy as np
+
+from ..constraints.casadi import FieldCallback
+from ..constraints.evaluator import FieldDeadlineError, FieldEvaluator, as_evaluator
+from ..limits import MBM, JointLimits, get_limits
+from .result import PlanResult, verify
+from .solvers import QP_SOLVERS, check_solver_name, iteration_count, make_conic, make_nlpsol, solve_ok
+
+CDF_Q = (150.0, 190.0, 80.0, 70.0, 70.0, 90.0, 100.0)
+"""Goal weights of the CDF authors' QP planner (frankaemika/qp_mp.py)."""
+
+DEFAULT_MARGIN = {"m": 0.01, "rad": 0.02}
+"""Default constraint margin by field units: 1 cm for ``sdf``, 0.02 rad for configuration-space fields."""
+
+
+def default_margin(units: str) -> float:
+    return DEFAULT_MARGIN.get(units, DEFAULT_MARGIN["rad"])
+
+
+def _weight_matrix(w, name: str) -> np.ndarray:
+    a = np.asarray(w, dtype=np.float64)
+    if a.ndim == 0:
+        return float(a) * np.eye(7)
+    if a.shape == (7,):
+        return np.diag(a)
+    if a.shape == (7, 7):
+        return 0.5 * (a + a.T)
+    raise ValueError(f"{name} must be a scalar, (7,) diagonal or (7, 7), got shape {a.shape}")
+
+
+@dataclass
+class ReactiveOptions:
+    """Options of the reactive planner (units: rad, s).
+
+    Attributes:
+        dt: integration step, s.
+        u_max: joint velocity bound(s), rad/s (scalar or (7,)); Panda's datasheet allows 2.175-2.61 rad/s.
+        Q: goal weight (scalar, (7,) diagonal or (7, 7)); default the CDF authors' diagonal.
+        R: velocity weight (scalar, (7,) or (7, 7)).
+        margin: constraint margin in field units (None: 0.01 m for ``sdf``, 0.02 rad otherwise).
+        goal_relax_radius: the margin shrinks linearly to 0 within this joint distance of the goal, rad.
+        gamma: 1 = hard linear constraint (DESIGN.md); < 1 = discrete control-barrier form.
+        goal_tol: goal tolerance on ``||q - q_goal||``, rad.
+        max_steps: step cap.
+        stuck_window, stuck_tol: stop when the best distance to the goal has not improved by ``stuck_tol``
+            in ``stuck_window`` steps.
+        limits: joint limits (``JointLimits`` or a name, default ``MBM``).
+        time_limit_s: wall-time limit of one ``plan`` call (None: none).
+        ipopt_hessian: IPOPT's Hessian, ``limited-memory`` or ``exact`` (field curvature dropped).
+        lookahead: QP solvers only; 0 = DESIGN.md's single linearisation. k > 0: after solving, evaluate the
+            field at the tentative next configuration and, if it falls short of the margin (the minimum
+            switched to another obstacle or link), add that linearisation as a second row and re-solve, up
+            to k times (one extra field call per step, reused by the next step).
+        solver_options: extra CasADi options for the QP (``conic``) or NLP (``nlpsol``) solver.
+    """
+
+    dt: float = 0.02
+    u_max: float | tuple = 2.0
+    Q: float | tuple = CDF_Q
+    R: float | tuple = 0.01
+    margin: float | None = None
+    goal_relax_radius: float = 0.2
+    gamma: float = 1.0
+    goal_tol: float = 0.01
+    max_steps: int = 300
+    stuck_window: int = 40
+    stuck_tol: float = 1e-3
+    limits: JointLimits | str = MBM
+    time_limit_s: float | None = 60.0
+    ipopt_hessian: str = "limited-memory"
+    lookahead: int = 0
+    solver_options: dict = field(default_factory=dict)
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+
+class ReactivePlanner:
+    """The reactive step planner with one solver; the CasADi solver object is built once and reused.
+
+    Args:
+        field: a ``SceneField`` (or torch callable, or ``FieldEvaluator``).
+        solver: ``ipopt`` (NLP, true constraint) or ``qrqp``/``osqp``/``qpoases`` (QP, linearised).
+        options: ``ReactiveOptions`` (or keyword arguments with the same names).
+    """
+
+    planner_name = "reactive"
+    relax_fraction = 0.9
+    """When the margin cannot be reached in one step, ask for this fraction of the reachable increase."""
+
+    def __init__(self, field, solver: str = "osqp", options: ReactiveOptions | None = None, **kwargs) -> None:
+        self.solver = check_solver_name(solver)
+        if options is not None and kwargs:
+            raise ValueError("pass either options or keyword options, not both")
+        if options is None:
+            bad = set(kwargs) - set(ReactiveOptions.names())
+            if bad:
+                raise ValueError(
+                    f"unknown reactive option(s) {sorted(bad)}; valid: {', '.join(ReactiveOptions.names())}"
+                )
+            options = ReactiveOptions(**kwargs)
+        self.opt = options
+        self.evaluator: FieldEvaluator = as_evaluator(field)
+        self.limits = get_limits(options.limits)
+        o = options
+        if o.dt <= 0 or o.goal_tol <= 0 or o.goal_relax_radius <= 0 or not 0 < o.gamma <= 1:
+            raise ValueError("dt, goal_tol and goal_relax_radius must be > 0 and gamma in (0, 1]")
+        self.u_max = np.broadcast_to(np.asarray(o.u_max, dtype=np.float64), (7,)).copy()
+        if np.any(self.u_max <= 0):
+            raise ValueError("u_max must be > 0")
+        self.Q = _weight_matrix(o.Q, "Q")
+        self.R = _weight_matrix(o.R, "R")
+        self.margin = default_margin(self.evaluator.units) if o.margin is None else float(o.margin)
+        self._lam_prev = None
+        if o.lookahead < 0:
+            raise ValueError("lookahead must be >= 0")
+        self._H = 2.0 * (o.dt**2 * self.Q + self.R)
+        if self.solver in QP_SOLVERS:
+            self._n_rows = 1 + int(o.lookahead)
+            self._qp = make_conic(
+                self.solver, ca.Sparsity.dense(7, 7), ca.Sparsity.dense(self._n_rows, 7), o.solver_options
+            )
+        else:
+            self._build_nlp()
+
+    def _build_nlp(self) -> None:
+        dt = self.opt.dt
+        hess = "gauss-newton" if self.opt.ipopt_hessian == "exact" else "none"
+        self._callback = FieldCallback(self.evaluator, 1, hessian=hess, name="field_step")
+        u = ca.MX.sym("u", 7)
+        p = ca.MX.sym("p", 14)  # q_k, q_goal
+        qn = p[:7] + dt * u
+        e = qn - p[7:]
+        f = ca.bilin(ca.DM(self.Q), e, e) + ca.bilin(ca.DM(self.R), u, u)
+        nlp = {"x": u, "p": p, "f": f, "g": self._callback(qn)}
+        self._nlp = make_nlpsol("ipopt", nlp, self.opt.ipopt_hessian, self.opt.solver_options)
+
+    def set_field(self, field) -> None:
+        """Use another field (same solver objects; e.g. the next problem's scene)."""
+        new = as_evaluator(field)
+        self.evaluator.field = new.field
+        self.evaluator._fast = new._fast
+        self.evaluator.clear_cache()
+        if self.opt.margin is None:
+            self.margin = default_margin(self.evaluator.units)
+
+    def _bounds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        dt = self.opt.dt
+        lb = np.minimum(np.maximum(-self.u_max, (self.limits.lower - q) / dt), self.u_max)
+        ub = np.maximum(np.minimum(self.u_max, (self.limits.upper - q) / dt), -self.u_max)
+        return lb, np.maximum(ub, lb)
+
+    def _solve_qp(self, q, goal, A, b, lb, ub, u0) -> tuple[np.ndarray, bool, str, int]:
+        """One step QP with constraint rows ``A u >= b`` (A (k, 7), k <= 1 + lookahead) and the box.
+
+        The answer is checked against the constraints: QRQP can report success at a point that violates
+        them (CasADi issue #3141), so QRQP is warm-started with an active-set guess (the previous step's
+        multipliers, else: a row is active if the box-clipped unconstrained minimiser violates it) and, after
+        a bad answer, retried with other guesses (the bounds the bad answer crossed, the bounds active at the
+        box-clipped minimiser; every row active)."""
+        dt = self.opt.dt
+        k = len(b)
+        n_rows = self._n_rows
+        Af = np.zeros((n_rows, 7))
+        Af[:k] = A
+        lba = np.full(n_rows, -np.inf)
+        lba[:k] = b
+        g = 2.0 * dt * (self.Q @ (q - goal))
+        kw = {"h": self._H, "g": g, "a": Af, "lba": lba, "uba": np.inf, "lbx": lb, "ubx": ub, "x0": u0}
+        hints: list[dict | None] = [{}]
+        if self.solver == "qrqp":
+            u_free_raw = np.linalg.solve(self._H, -g)
+            u_free = np.clip(u_free_raw, lb, ub)
+            guess = {"lam_a0": np.where(Af @ u_free < lba, -1.0, 0.0), "lam_x0": np.zeros(7)}
+            active = np.where(np.isfinite(lba), -1.0, 0.0)
+            box = np.where(u_free_raw > ub, 1.0, np.where(u_free_raw < lb, -1.0, 0.0))
+            prev = [] if self._lam_prev is None or k > 1 else [self._lam_prev]
+            hints = [*prev, guess, None, None, {"lam_a0": active, "lam_x0": box}]
+        its = 0
+        status = ""
+        u = u0
+        tol = 1e-5 * (1.0 + float(np.max(np.abs(b))))
+        for hint in hints:
+            if hint is None:  # guess from the last bad answer
+                crossed = np.where(u >= ub - 1e-9, 1.0, np.where(u <= lb + 1e-9, -1.0, 0.0))
+                hint = {"lam_a0": np.where(np.isfinite(lba), -1.0, 0.0), "lam_x0": crossed}
+            sol = self._qp(**{**kw, **hint})
+            stats = self._qp.stats()
+            its += iteration_count(stats)
+            status = str(stats.get("return_status", ""))
+            u = np.asarray(sol["x"], dtype=np.float64).reshape(7)
+            viol = max(float(np.max(b - A @ u)), float(np.max(u - ub)), float(np.max(lb - u)))
+            if solve_ok(stats) and np.all(np.isfinite(u)) and viol <= tol:
+                if self.solver == "qrqp" and k == 1:
+                    self._lam_prev = {
+                        "lam_x0": np.sign(np.asarray(sol["lam_x"]).reshape(7)),
+                        "lam_a0": np.sign(np.asarray(sol["lam_a"]).reshape(n_rows)),
+                    }
+                return u, True, status, its
+            if solve_ok(stats):
+                status = f"{status} but constraints violated by {viol:.3g}"
+        return u, False, status, its
+
+    def plan(self, start: np.ndarray, goal: np.ndarray, oracle=None) -> PlanResult:
+        """Run from ``start`` to ``goal`` ((7,) rad); verify the executed path with ``oracle`` if given."""
+        o = self.opt
+        start = np.asarray(start, dtype=np.float64).reshape(7)
+        goal_in = np.asarray(goal, dtype=np.float64).reshape(7)
+        goal = self.limits.clip(goal_in)
+        ev = self.evaluator
+        ev.reset_stats()
+        ev.clear_cache()
+        self._lam_prev = None
+        t_start = time.perf_counter()
+        ev.deadline = None if o.time_limit_s is None else t_start + o.time_limit_s
+        solver_time = 0.0
+        field_in_solver = 0.0
+        iterations = 0
+        n_relaxed = 0
+        status = ""
+        failure = None
+        q = start.copy()
+        path = [q.copy()]
+        u_prev = np.zeros(7)
+        best, best_k = np.inf, 0
+        dt = o.dt
+        try:
+            for k in range(o.max_steps):
+                d = float(np.linalg.norm(q - goal))
+                if d <= o.goal_tol:
+                    break
+                if ev.deadline is not None and time.perf_counter() > ev.deadline:
+                    failure = f"timeout after {o.time_limit_s:g} s ({k} steps)"
+                    break
+                if d < best - o.stuck_tol:
+                    best, best_k = d, k
+                elif k - best_k >= o.stuck_window:
+                    failure = f"stuck: no progress towards the goal in {o.stuck_window} steps (local minimum), {d:.3g} rad away"
+                    break
+                v, g = ev(q[None])
+                c, grad = float(v[0]), g[0]
+                m_k = self.margin * min(1.0, d / o.goal_relax_radius)
+                lb, ub = self._bounds(q)
+                need = o.gamma * (m_k - c)  # grad . u dt >= need
+                reach = dt * float(np.sum(np.maximum(grad * lb, grad * ub)))
+                if need > self.relax_fraction * reach:
+                    need = self.relax_fraction * reach
+                    n_relaxed += 1
+                u0 = np.clip(u_prev, lb, ub)
+                t0 = time.perf_counter()
+                f0 = ev.time_s
+                if self.solver in QP_SOLVERS:
+                    u, ok, status, its = self._solve_qp(q, goal, (dt * grad)[None], np.array([need]), lb, ub, u0)
+                    A, b = [dt * grad], [need]
+                    for _ in range(o.lookahead if ok else 0):
+                        # Re-linearise at the tentative next configuration; add the row if it is short.
+                        qn = self.limits.clip(q + dt * u)
+                        vn, gn = ev(qn[None])
+                        m_n = self.margin * min(1.0, float(np.linalg.norm(qn - goal)) / o.goal_relax_radius)
+                        if vn[0] >= m_n - 1e-6:
+                            break
+                        A.append(dt * gn[0])
+                        b.append(m_n - vn[0] + float(dt * gn[0] @ u))
+                        u2, ok2, _, its2 = self._solve_qp(q, goal, np.asarray(A), np.asarray(b), lb, ub, u)
+                        its += its2
+                        if not ok2:  # the rows contradict each other: keep the last good step
+                            break
+                        u = u2
+                else:
+                    sol = self._nlp(x0=u0, p=np.concatenate([q, goal]), lbx=lb, ubx=ub, lbg=c + need, ubg=np.inf)
+                    stats = self._nlp.stats()
+                    u = np.asarray(sol["x"], dtype=np.float64).reshape(7)
+                    ok, status, its = solve_ok(stats), str(stats.get("return_status", "")), iteration_count(stats)
+                solver_time += time.perf_counter() - t0
+                field_in_solver += ev.time_s - f0
+                iterations += its
+                if isinstance(ev.error, FieldDeadlineError):
+                    failure = f"timeout after {o.time_limit_s:g} s ({k} steps)"
+                    break
+                if ev.error is not None:
+                    failure = f"field evaluation failed in step {k}: {type(ev.error).__name__}: {ev.error}"
+                    break
+                if not ok or not np.all(np.isfinite(u)):
+                    failure = f"{self.solver} failed in step {k}: {status}"
+                    break
+                q = self.limits.clip(q + dt * np.clip(u, lb, ub))
+                path.append(q.copy())
+                u_prev = u
+        except FieldDeadlineError:
+            failure = f"timeout after {o.time_limit_s:g} s"
+        except Exception as exc:  # a solver exception ends this run, never the benchmark
+            failure = f"{self.solver} raised {type(exc).__name__}: {exc}"
+        finally:
+            ev.deadline = None
+        plan_time = time.perf_counter() - t_start
+        path_arr = np.asarray(path)
+        track = float(np.linalg.norm(path_arr[-1] - goal_in))
+        reached = track <= o.goal_tol
+        if failure is None and not reached:
+            failure = f"step cap of {o.max_steps} reached, {track:.3g} rad from the goal"
+        field_time = ev.time_s
+        res = PlanResult(
+            success=False,
+            reached_goal=reached,
+            collision_free=None,
+            path=path_arr,
+            steps=len(path_arr) - 1,
+            track_error_rad=track,
+            iterations=iterations,
+            field_time_s=field_time,
+            solver_time_s=solver_time - field_in_solver,
+            other_time_s=plan_time - field_time - (solver_time - field_in_solver),
+            plan_time_s=plan_time,
+            failure_reason=None if reached else failure,
+            planner=self.planner_name,
+            solver=self.solver,
+            field_name=ev.name,
+            goal_tol=o.goal_tol,
+            n_field_calls=ev.n_calls,
+            n_field_configs=ev.n_configs,
+            solver_status=status,
+            n_relaxed=n_relaxed,
+        )
+        return verify(res, oracle, self.limits)

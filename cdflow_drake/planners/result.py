@@ -1,0 +1,141 @@
+"""What a planner returns, and how its path is verified (Drake dense check, DESIGN.md section 4)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from ..fields.base import SceneField
+from ..limits import JointLimits
+from ..oracle import PathCheck, densify
+
+DENSE_STEP_RAD = 0.01
+"""Joint step (rad, per joint) between the configurations of the dense path check (DESIGN.md section 4)."""
+
+
+@dataclass
+class PlanResult:
+    """One planning run.
+
+    Attributes:
+        success: ``reached_goal`` and ``collision_free`` (DESIGN.md's definition: final configuration within
+            the goal tolerance and the whole executed path collision-free under the dense check).
+        reached_goal: ``track_error_rad <= goal_tol``.
+        collision_free: the dense check of ``path`` found no collision; None if no check was run.
+        path: (K, 7) the executed path (reactive: every step's configuration; trajopt: the knots), rad.
+        steps: the paper's "Opt Steps": control steps (reactive) or solver iterations (trajopt).
+        track_error_rad: ``||path[-1] - goal||`` (the paper's "Track."), rad.
+        iterations: solver iterations, summed over all steps (QP solvers without a count, e.g. OSQP in
+            CasADi, contribute one per solve).
+        field_time_s / solver_time_s / other_time_s: planning wall time split into field evaluations,
+            solver calls (less the field time inside them) and the rest (Python, bookkeeping);
+            they add up to ``plan_time_s``.
+        plan_time_s: planning wall time (the verification is not included).
+        check_time_s: wall time of the dense check.
+        min_clearance_m: minimum robot-vs-scene distance along the checked path (m, capped at 5 cm by
+            ``DrakeOracle.check_path``); for a ``FieldOracle`` the minimum field value (field units).
+        failure_reason: why it is not a success (None on success).
+        planner, solver, field_name: what ran.
+        goal_tol: the tolerance used.
+        n_field_calls / n_field_configs: field calls made and configurations evaluated.
+        solver_status: the last solver return status.
+        within_limits: every waypoint lies inside the planner's joint limits.
+        first_collision: index of the first colliding path segment (None if free or unchecked).
+        verified_by: ``"drake"``, ``"field"`` (``FieldOracle``, analytic test fields) or None.
+        n_relaxed: reactive steps whose constraint was relaxed because one step could not reach the margin.
+    """
+
+    success: bool
+    reached_goal: bool
+    collision_free: bool | None
+    path: np.ndarray
+    steps: int
+    track_error_rad: float
+    iterations: int = 0
+    field_time_s: float = 0.0
+    solver_time_s: float = 0.0
+    other_time_s: float = 0.0
+    plan_time_s: float = 0.0
+    check_time_s: float = 0.0
+    min_clearance_m: float | None = None
+    failure_reason: str | None = None
+    planner: str = ""
+    solver: str = ""
+    field_name: str = ""
+    goal_tol: float = 0.0
+    n_field_calls: int = 0
+    n_field_configs: int = 0
+    solver_status: str = ""
+    within_limits: bool | None = None
+    first_collision: int | None = None
+    verified_by: str | None = None
+    n_relaxed: int = 0
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self, with_path: bool = False) -> dict:
+        """A JSON-friendly dict (the path as nested lists only when ``with_path``)."""
+        d = asdict(self)
+        d["path"] = self.path.tolist() if with_path else None
+        return d
+
+    def __repr__(self) -> str:
+        why = "" if self.success else f", failure_reason={self.failure_reason!r}"
+        return (
+            f"PlanResult({self.planner}/{self.solver}/{self.field_name}: success={self.success}, "
+            f"steps={self.steps}, track={self.track_error_rad:.4g} rad, plan={self.plan_time_s * 1e3:.1f} ms{why})"
+        )
+
+
+class FieldOracle:
+    """A stand-in for ``DrakeOracle`` for analytic test fields: "collision" means ``C(q) <= threshold``.
+
+    Only for fields with no Drake scene (e.g. ``JointSpaceBallField``); a real scene's paths are verified by
+    ``DrakeOracle``, nothing else (DESIGN.md section 3).
+    """
+
+    verified_by = "field"
+
+    def __init__(self, field: SceneField, threshold: float = 0.0) -> None:
+        self.field = field
+        self.threshold = float(threshold)
+
+    def check_path(self, path: np.ndarray, max_step: float = DENSE_STEP_RAD) -> PathCheck:
+        dense, owner = densify(path, max_step)
+        vals = self.field.evaluate(dense).value
+        bad = np.flatnonzero(vals <= self.threshold)
+        if len(bad):
+            k = int(bad[0])
+            return PathCheck(False, int(owner[k]), dense[k].copy(), float(vals.min()), k + 1, True)
+        return PathCheck(True, None, None, float(vals.min()), len(dense), True)
+
+
+def verify(result: PlanResult, oracle, limits: JointLimits, max_step: float = DENSE_STEP_RAD) -> PlanResult:
+    """Fill in the dense check of ``result.path`` with ``oracle`` (None: unchecked) and the success flag."""
+    t0 = time.perf_counter()
+    result.within_limits = bool(np.all(limits.contains(result.path, tol=1e-6)))
+    if oracle is not None:
+        try:
+            chk = oracle.check_path(result.path, max_step=max_step)
+            result.collision_free = bool(chk.free)
+            result.min_clearance_m = float(chk.min_clearance)
+            result.first_collision = chk.first_collision
+            result.verified_by = getattr(oracle, "verified_by", "drake")
+        except Exception as exc:  # a broken check must not end a benchmark run
+            result.collision_free = None
+            result.failure_reason = result.failure_reason or f"path check failed: {type(exc).__name__}: {exc}"
+    result.check_time_s = time.perf_counter() - t0
+    result.success = bool(result.reached_goal and result.collision_free is True and result.failure_reason is None)
+    if not result.success and result.failure_reason is None:
+        if not result.reached_goal:
+            result.failure_reason = (
+                f"goal not reached: track error {result.track_error_rad:.4g} rad > {result.goal_tol:g}"
+            )
+        elif result.collision_free is None:
+            result.failure_reason = "path not verified (no oracle)"
+        else:
+            result.failure_reason = f"path collides (segment {result.first_collision}, dense check)"
+        if result.solver_status and result.extra.get("solver_ok") is False:
+            result.failure_reason += f" [solver: {result.solver_status}]"
+    return result

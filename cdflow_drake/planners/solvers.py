@@ -1,0 +1,128 @@
+"""Solver names and CasADi solver construction (built once per planner, reused with new data each call)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+
+import casadi as ca
+
+SOLVERS: tuple[str, ...] = ("ipopt", "qrqp", "osqp", "qpoases")
+QP_SOLVERS: tuple[str, ...] = ("qrqp", "osqp", "qpoases")
+PLANNERS: tuple[str, ...] = ("reactive", "trajopt")
+
+
+def check_solver_name(name: str) -> str:
+    """``name`` if it is a known solver, else a ValueError listing the valid ones."""
+    if name not in SOLVERS:
+        raise ValueError(f"unknown solver {name!r}; valid solvers: {', '.join(SOLVERS)}")
+    return name
+
+
+def check_planner_name(name: str) -> str:
+    """``name`` if it is a known planner, else a ValueError listing the valid ones."""
+    if name not in PLANNERS:
+        raise ValueError(f"unknown planner {name!r}; valid planners: {', '.join(PLANNERS)}")
+    return name
+
+
+@contextlib.contextmanager
+def quiet_stdout():
+    """Silence C-level stdout (qpOASES prints a licence banner whenever an instance is created)."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # no real file descriptor (e.g. some notebook frontends)
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), fd)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, fd)
+        os.close(saved)
+
+
+def qp_options(solver: str, extra: dict | None = None) -> dict:
+    """Quiet, non-throwing ``conic``/``qpsol`` options for ``solver`` (qrqp, osqp, qpoases)."""
+    if solver == "qrqp":
+        opts = {"print_iter": False, "print_header": False, "print_info": False, "max_iter": 1000}
+    elif solver == "osqp":
+        opts = {
+            "osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 10000, "polish": False},
+            "warm_start_primal": True,
+            "warm_start_dual": False,
+        }
+    elif solver == "qpoases":
+        opts = {"printLevel": "none", "sparse": False}
+    else:
+        raise ValueError(f"unknown QP solver {solver!r}; valid QP solvers: {', '.join(QP_SOLVERS)}")
+    opts["error_on_fail"] = False
+    opts.update(extra or {})
+    return opts
+
+
+def make_conic(solver: str, h: ca.Sparsity, a: ca.Sparsity, extra: dict | None = None) -> ca.Function:
+    """A CasADi ``conic`` QP solver for the given Hessian and constraint sparsities."""
+    with quiet_stdout():
+        return ca.conic(f"qp_{solver}", solver, {"h": h, "a": a}, qp_options(solver, extra))
+
+
+def ipopt_options(hessian: str = "limited-memory", extra: dict | None = None) -> dict:
+    """Quiet IPOPT options; ``hessian``: ``limited-memory`` or ``exact`` (needs ``FieldCallback(hessian="gauss-newton")``)."""
+    opts = {
+        "print_time": False,
+        "error_on_fail": False,
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "ipopt.hessian_approximation": hessian,
+        "ipopt.tol": 1e-7,
+        "ipopt.acceptable_tol": 1e-5,
+    }
+    opts.update(extra or {})
+    return opts
+
+
+def sqp_options(qp_solver: str, hessian: str = "exact", extra: dict | None = None) -> dict:
+    """Quiet ``sqpmethod`` options with QP solver ``qp_solver``."""
+    opts = {
+        "qpsol": qp_solver,
+        "qpsol_options": qp_options(qp_solver),
+        "hessian_approximation": hessian,
+        "print_time": False,
+        "print_header": False,
+        "print_iteration": False,
+        "print_status": False,
+        "error_on_fail": False,
+        "max_iter": 100,
+        "tol_pr": 1e-6,
+        "tol_du": 1e-6,
+    }
+    opts.update(extra or {})
+    return opts
+
+
+def make_nlpsol(solver: str, nlp: dict, hessian: str, extra: dict | None = None) -> ca.Function:
+    """IPOPT (``solver="ipopt"``) or ``sqpmethod`` with QP solver ``solver``."""
+    with quiet_stdout():
+        if solver == "ipopt":
+            return ca.nlpsol("nlp_ipopt", "ipopt", nlp, ipopt_options(hessian, extra))
+        return ca.nlpsol(f"sqp_{solver}", "sqpmethod", nlp, sqp_options(solver, hessian, extra))
+
+
+def iteration_count(stats: dict) -> int:
+    """Iterations from a CasADi solver's stats (1 when the plugin does not report a count, e.g. OSQP)."""
+    it = stats.get("iter_count", -1)
+    return int(it) if it is not None and it >= 0 else 1
+
+
+def solve_ok(stats: dict) -> bool:
+    """The solve succeeded (or ended at an acceptable point)."""
+    if stats.get("success"):
+        return True
+    status = str(stats.get("return_status", ""))
+    return status in ("Solved_To_Acceptable_Level", "solved inaccurate")
