@@ -4,35 +4,49 @@ Drake registers a mesh obstacle as ``Convex`` shapes, i.e. as the convex hull of
 :func:`decompose_mesh`. The union of those hulls is the solid the mesh describes, built as follows:
 
 1. *Clean up.* Exactly equal vertices are merged; triangles with a repeated vertex or zero area are set aside
-   (they bound nothing); a triangle listed more than once (same three vertices) is kept once.
-2. *Closed shells.* The remaining triangles are grouped into shells: faces joined across edges shared by
-   exactly two faces. A shell whose every edge is shared by exactly two of its faces and whose volume is not
-   zero is a closed shell and bounds a solid (orientation is made consistent, its sign does not matter).
+   (they bound nothing); a triangle listed more than once (same three vertices) is kept once. A hole (a loop
+   of edges used by one triangle only) whose boundary is planar within ``CONVEX_TOL`` is capped with
+   triangles. MBM's kitchen has two such holes, on the inside back walls of the cupboard (an 0.83 x 0.36 m
+   rectangle) and of the counter's open cabinet (the whole inner back face): capping them gives the closed
+   cabinet, so near them the solid (and Drake's geometry) differs from the raw triangle soup, whose
+   distance is larger there (the wall's inside would be reachable through the hole).
+2. *Closed shells.* Triangles are grouped into shells across edges shared by exactly two triangles. A shell
+   whose every edge is shared by exactly two of its triangles, with non-zero volume, bounds a solid (its
+   orientation is made consistent; the sign does not matter).
 3. *Convex shells* become one piece, their hull. A shell counts as convex when no vertex lies deeper than
    ``CONVEX_TOL`` (1e-6 m) inside the hull, no edge is reflex by more than ``CONVEX_TOL`` (height of the
-   neighbour face's far vertex above a face's plane) and the hull's extra volume is at most
-   ``CONVEX_TOL`` times its area. The tolerance only absorbs floating-point noise: table_bars' two shelf
-   walls are subdivided boxes whose vertices wobble by up to 7.6e-7 m, so their hulls are up to that much
-   larger than the mesh; every other convex part of the MBM meshes is convex to rounding.
-4. *Non-convex shells* are split exactly by a BSP on the shell's own face planes: starting from the hull,
-   a cell that some face crosses is cut by that face's plane, until no face crosses a cell's interior; such
-   a cell lies wholly inside or wholly outside the solid, which the generalised winding number of its
-   centroid decides. The inside cells are then merged greedily while the union of two stays convex (its
-   hull's volume equals the sum of theirs). The result is exact up to rounding (1e-9 m tolerances).
+   neighbour triangle's far vertex above a triangle's plane) and the hull's extra volume is at most
+   ``CONVEX_TOL`` times its area. The tolerance absorbs the meshes' float noise only: table_bars' shelf walls
+   are subdivided boxes whose vertices wobble by up to 7.6e-7 m, the kitchen door handles have slightly
+   non-planar quads (~1e-7 m), so those hulls are that much larger than the triangles.
+4. *Non-convex shells* are split by a BSP on the shell's own triangle planes: starting from the hull, a cell
+   that a triangle crosses (by more than ``CONVEX_TOL``) is cut by that triangle's plane, until no triangle
+   crosses a cell; such a cell lies inside or outside the solid, which the generalised winding number of its
+   centroid decides. BSP cells can be thin wedges (the counter's sink has twisted quads whose two triangles
+   differ by ~1e-3 rad), which Drake rejects for point queries ("very pointy needle") and which would cost
+   geometries, so each inside cell not yet covered is grown by dropping its cut constraints, newest first,
+   while the polytope meets no outside cell in more than a ``MERGE_TOL`` (1e-7 m) sliver. Every inside cell
+   lies in a piece and every piece in the solid: the union is the solid, with thick, overlapping pieces.
+   Pieces contained in another are dropped; vertices closer than ``MERGE_TOL`` are merged.
 5. *Open pieces* (the triangles of non-closed or flat shells): a triangle lying inside one solid piece (all
    three vertices within 1e-9 m) adds nothing and is dropped; any other is thickened to a slab
-   ``SHEET_THICKNESS`` (1 mm) thick, centred on the triangle, so the distance to it is 0.5 mm short. In
-   MBM's meshes every open piece (the kitchen doors' duplicated front panels and degenerate triangles) lies
-   on a closed shell's face, so no slab is made and the decomposition is exact.
+   ``SHEET_THICKNESS`` (1 mm) thick, centred on the triangle, so the distance to it is 0.5 mm short (and
+   points within 0.5 mm of it are inside). In MBM's meshes the only such triangles (the kitchen doors'
+   duplicated front panels and zero-area triangles) lie on a closed shell's face: no slab is made.
+
+Accuracy on MBM (``verify_decomposition``, tests/test_mesh_decomposition.py): distances outside the solid
+match the triangle-exact distance to within 1.2e-7 m (kitchen) and 6e-7 m (table_bars' noisy shelf walls),
+with no point misclassified; differences to the raw triangles occur only at points nearest a capped hole.
 
 The result is deterministic and cached, in memory and on disk under ``cdflow_drake.assets.cache_dir()``,
-keyed by a hash of the arrays (the 80 scenes of a set share their meshes, only the poses differ).
-:func:`verify_decomposition` checks a decomposition against the triangle-exact distance to the mesh.
+keyed by a hash of the arrays and of this file (the 80 scenes of a set share their meshes; only the poses
+differ). Meant for meshes with at most a few hundred triangles per non-convex shell (the BSP is Python).
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -43,11 +57,12 @@ import numpy as np
 
 ALGORITHM_VERSION = 1
 CONVEX_TOL = 1e-6
-"""m: concavity (float noise) up to which a closed shell is taken as its own convex hull."""
+"""m: concavity (float noise) up to which a closed shell is its own hull; planarity of capped holes; how far a
+triangle must cross a BSP cell to cut it."""
 PLANE_TOL = 1e-9
-"""m: a point this close to a plane lies on it (BSP cuts, coverage of open pieces)."""
+"""m: a point this close to a convex piece lies in it (coverage of open triangles)."""
 MERGE_TOL = 1e-7
-"""m: two convex pieces merge when their union's hull is larger by at most this times its area."""
+"""m: how thin a sliver may be for a grown piece to poke into the outside, or a merge to add; vertex merging."""
 SHEET_THICKNESS = 1e-3
 """m: thickness of the slab an open (single-sided) triangle that no solid covers becomes."""
 
@@ -331,15 +346,14 @@ def _decompose_cached(vertices, triangles, disk_cache: bool) -> tuple[list[np.nd
     if hit is not None:
         _MEMORY_CACHE.move_to_end(key)
         return hit
-    pieces = _load_disk(key) if disk_cache else None
-    info: dict | None = None
-    if pieces is None:
+    hit = _load_disk(key) if disk_cache else None
+    if hit is None:
         pieces, info_obj = _decompose(V, T)
-        info = info_obj.__dict__
+        info = dict(info_obj.__dict__)
         if disk_cache:
-            _save_disk(key, pieces)
+            _save_disk(key, pieces, info)
     else:
-        info = {"pieces": len(pieces), "from_disk_cache": True}
+        pieces, info = hit
     for p in pieces:
         p.setflags(write=False)
     _MEMORY_CACHE[key] = (pieces, info)
@@ -354,26 +368,26 @@ def _cache_path(key: str):
     return cache_dir() / "mesh_decomposition" / f"{key}.npz"
 
 
-def _load_disk(key: str) -> list[np.ndarray] | None:
+def _load_disk(key: str) -> tuple[list[np.ndarray], dict] | None:
     try:
         path = _cache_path(key)
         if not path.is_file():
             return None
         with np.load(path, allow_pickle=False) as z:
             n = int(z["n"])
-            return [np.array(z[f"p{i}"], dtype=np.float64) for i in range(n)]
+            return [np.array(z[f"p{i}"], dtype=np.float64) for i in range(n)], json.loads(str(z["info"]))
     except Exception:  # a corrupt or unreadable cache entry is recomputed
         return None
 
 
-def _save_disk(key: str, pieces: list[np.ndarray]) -> None:
+def _save_disk(key: str, pieces: list[np.ndarray], info: dict) -> None:
     try:
         path = _cache_path(key)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
-        np.savez(tmp, n=len(pieces), **{f"p{i}": p for i, p in enumerate(pieces)})
+        np.savez(tmp, n=len(pieces), info=np.array(json.dumps(info)), **{f"p{i}": p for i, p in enumerate(pieces)})
         tmp.replace(path)
-    except OSError:  # the cache is an optimisation only
+    except (OSError, TypeError, ValueError):  # the cache is an optimisation only
         pass
 
 
@@ -548,10 +562,12 @@ def _closed_shells(V: np.ndarray, T: np.ndarray):
         fm = face_of[manifold][order].reshape(-1, 2)
         adj = coo_matrix((np.ones(len(fm)), (fm[:, 0], fm[:, 1])), shape=(nf, nf))
         n_comp, label = connected_components(adj, directed=False)
-        face_closed = manifold.reshape(nf, 3).all(axis=1)
+        einv3 = einv.reshape(nf, 3)
         for k in range(n_comp):
             faces = np.flatnonzero(label == k)
-            if face_closed[faces].all():
+            # closed: each edge used by exactly two of the shell's own triangles (an edge it shares with
+            # another shell, e.g. two boxes touching along an edge, is fine)
+            if (np.unique(einv3[faces], return_counts=True)[1] == 2).all():
                 oriented = _orient(F[faces])
                 shell = Vm[oriented]
                 vol = _signed_volume(shell)
@@ -613,8 +629,9 @@ def _hull_vertices(points: np.ndarray) -> np.ndarray:
 
 
 def _convexity_excess(shell: np.ndarray) -> float | None:
-    """None if the (outward-oriented, closed) shell is not convex within ``CONVEX_TOL``; else the largest
-    depth of a vertex inside the hull (how much larger than the shell its hull may be)."""
+    """None if the (outward-oriented, closed) shell is not convex within ``CONVEX_TOL``; else the larger of
+    the deepest vertex inside the hull and the highest reflex edge (how much larger than the shell its hull
+    is, roughly)."""
     from scipy.spatial import ConvexHull
 
     pts = shell.reshape(-1, 3)
@@ -643,7 +660,7 @@ def _convexity_excess(shell: np.ndarray) -> float | None:
     height = np.einsum("ij,ij->i", far_pts - shell[face, 0], n[face])
     if height.max() > CONVEX_TOL:
         return None
-    return max_depth
+    return max(max_depth, float(height.max()))
 
 
 def _covered(t: np.ndarray, eqs: list[np.ndarray]) -> bool:
@@ -673,6 +690,8 @@ def _cell_vertices(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     from itertools import combinations
 
     m = len(A)
+    if m > 40:
+        return _cell_vertices_qhull(A, b)
     idx = np.array(list(combinations(range(m), 3)))
     M = A[idx]
     det = np.linalg.det(M)
@@ -682,6 +701,18 @@ def _cell_vertices(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     x = np.linalg.solve(M[ok], b[idx[ok]][..., None])[..., 0]
     feasible = (x @ A.T - b).max(axis=1) <= 1e-10
     return _unique_close(x[feasible])
+
+
+def _cell_vertices_qhull(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    from scipy.optimize import linprog
+    from scipy.spatial import HalfspaceIntersection
+
+    res = linprog(np.array([0.0, 0.0, 0.0, -1.0]), A_ub=np.hstack([A, np.ones((len(A), 1))]), b_ub=b,
+                  bounds=[(None, None)] * 3 + [(0.0, 1.0)], method="highs")
+    if res.status != 0 or res.x[3] <= 1e-12:
+        return np.zeros((0, 3))
+    hs = HalfspaceIntersection(np.hstack([A, -b[:, None]]), res.x[:3])
+    return _unique_close(hs.intersections)
 
 
 def _unique_close(pts: np.ndarray, tol: float = 1e-10) -> np.ndarray:
@@ -818,13 +849,27 @@ def _grow_cells(cells, outside, n_hull: int) -> list[np.ndarray]:
     the pieces are thick where the solid is (thin BSP wedges along nearly flat folds disappear). Pieces
     contained in another are dropped.
     """
-    out_centroids = [_cell_vertices(A, b).mean(axis=0) for A, b in outside]
+    out_vertices = [_cell_vertices(A, b) for A, b in outside]
 
     def fits(A: np.ndarray, b: np.ndarray) -> bool:
-        for c in out_centroids:
-            if (A @ c - b).max() < -MERGE_TOL:  # the outside cell's centroid is inside
+        candidates = []
+        for (Ao, bo), vo in zip(outside, out_vertices):
+            off = vo @ A.T - b  # (vertices of the outside cell, rows of the polytope)
+            if (off.min(axis=0) >= -MERGE_TOL).any():  # a facet plane of the polytope separates them
+                continue
+            if (off.max(axis=1) < -MERGE_TOL).any():  # a vertex of the outside cell lies inside
                 return False
-        return all(_inradius(np.vstack([A, Ao]), np.concatenate([b, bo])) <= MERGE_TOL for Ao, bo in outside)
+            candidates.append((Ao, bo))
+        if not candidates:
+            return True
+        v = _cell_vertices(A, b)
+        for Ao, bo in candidates:
+            off = v @ Ao.T - bo
+            if (off.min(axis=0) >= -MERGE_TOL).any():  # a facet plane of the outside cell separates them
+                continue
+            if _inradius(np.vstack([A, Ao]), np.concatenate([b, bo])) > MERGE_TOL:
+                return False
+        return True
 
     pieces: list[np.ndarray] = []
     for A, b, pts in sorted(cells, key=lambda c: -_volume(c[2])):

@@ -5,8 +5,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from pydrake.geometry import Box as DrakeBox
 from pydrake.common import MemoryFile
+from pydrake.geometry import Box as DrakeBox
 from pydrake.geometry import Convex, GeometryId, InMemoryMesh, ProximityProperties
 from pydrake.geometry import Cylinder as DrakeCylinder
 from pydrake.geometry import Sphere as DrakeSphere
@@ -114,7 +114,7 @@ def sample_surface_points(
     chunks = []
     for obstacle in obstacles:
         mesh = obstacle_trimesh(obstacle)
-        n = max(1, int(round(density * mesh.area)))
+        n = max(1, round(density * mesh.area))
         pts, _ = trimesh.sample.sample_surface(mesh, n, seed=int(rng.integers(2**31)))
         chunks.append(np.asarray(pts, dtype=np.float64))
     points = np.concatenate(chunks) if chunks else np.zeros((0, 3))

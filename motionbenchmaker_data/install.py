@@ -65,7 +65,7 @@ def install(source: str | Path, dest: Path | None = None, force: bool = False) -
         tmp_path = Path(tmp)
         if src.startswith(("http://", "https://")):
             archive = tmp_path / "download"
-            urllib.request.urlretrieve(src, archive)  # noqa: S310 (the user asked for this URL)
+            urllib.request.urlretrieve(src, archive)
             _extract(archive, tmp_path / "x")
             folder = tmp_path / "x"
         else:

@@ -12,7 +12,6 @@ import yaml
 from .errors import MalformedFileError
 from .problem import FINGER_NAMES, JOINT_NAMES, Box, Cylinder, MeshObstacle, Obstacle, Pose, Sphere
 
-
 _LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 _ROW = re.compile(r"^(\s*)- \[([-+0-9.eE, ]*)\]\s*$")
 _MIN_BLOCK = 16
@@ -62,7 +61,7 @@ def read_yaml(path: Path) -> Any:
     """Load a YAML file; a syntax error names the file and the line."""
     try:
         text, blocks = _extract_blocks(Path(path).read_text())
-        doc = yaml.load(text, Loader=_LOADER)  # noqa: S506 (a safe loader)
+        doc = yaml.load(text, Loader=_LOADER)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" (line {mark.line + 1})" if mark is not None else ""

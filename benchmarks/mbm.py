@@ -1,0 +1,521 @@
+"""MotionBenchMaker benchmark: the paper's Table II (planners x solvers x fields), resumable and parallel.
+
+    python -m benchmarks.mbm --solver ipopt --field cdflow
+    python -m benchmarks.mbm --solver all --field sdf cdf cdflow --planner reactive trajopt drake-kto \\
+        --sets box table_pick --problems 1-20 --workers 2 --out results/mbm --resume
+
+One line of ``results.jsonl`` per (set, index, solver, field, planner) with exactly the keys ``RESULT_KEYS``;
+each line is flushed and fsync'ed as soon as its problem finishes, so a killed run loses only the problems in
+flight, and ``--resume`` runs only the missing lines (a truncated last line is cut off). ``run.json`` records
+versions, git commit, machine, command line and start/end time (earlier invocations under ``history``).
+At the end Table II (rows: solvers; for each field: Succ. %, Track. rad, Opt Steps) and a per-set breakdown
+are printed and saved as ``table2.csv``, ``per_set.csv`` and ``summary.csv`` (every aggregate, incl. times).
+
+Work unit: one problem with one (planner, field): the worker loads the problem, builds its Drake oracle (the
+judge), its surface points (``--density`` points/m^2, ``--seed``) and the field once, and runs every requested
+solver on it. ``--planner drake-kto`` (Drake's KinematicTrajectoryOptimization on the exact geometry,
+``cdflow_drake.planners.kto``) has no field and one solver: its lines have ``field="exact"``,
+``solver="ipopt"``, whatever ``--field``/``--solver`` say.
+
+Failures never end the run: an exception inside a problem becomes a line whose ``failure_reason`` starts with
+``error:``; a field that cannot be built at all (e.g. ``cdflow`` before its weights exist) is found before
+any work starts and reported as a clean error (exit code 2, nothing written). ``--report`` prints and saves
+the tables of an existing ``results.jsonl`` without running anything.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import datetime as _dt
+import signal
+import sys
+import time
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+import motionbenchmaker_data as mbm
+from benchmarks import tables
+from benchmarks.common import parse_indices
+from benchmarks.runner import (
+    EXECUTORS,
+    ResultLog,
+    SerialExecutor,
+    check_config,
+    execute,
+    make_executor,
+    progress_bar,
+    run_metadata,
+    update_run_json,
+)
+
+RESULT_KEYS: tuple[str, ...] = (
+    "set",
+    "index",
+    "solver",
+    "field",
+    "planner",
+    "success",
+    "collision_free",
+    "reached_goal",
+    "track_error_rad",
+    "opt_steps",
+    "plan_time_s",
+    "field_time_s",
+    "min_clearance_m",
+    "failure_reason",
+)
+KEY_FIELDS: tuple[str, ...] = ("set", "index", "solver", "field", "planner")
+SOLVERS: tuple[str, ...] = ("ipopt", "qrqp", "osqp", "qpoases")
+FIELD_PLANNERS: tuple[str, ...] = ("reactive", "trajopt")
+PLANNERS: tuple[str, ...] = (*FIELD_PLANNERS, "drake-kto")
+KTO = "drake-kto"
+KTO_FIELD, KTO_SOLVER = "exact", "ipopt"
+DEFAULT_FIELDS: tuple[str, ...] = ("sdf", "cdf", "cdflow")
+
+
+class UsageError(ValueError):
+    """A bad command line (reported with the valid choices, exit code 2)."""
+
+
+# ----------------------------------------------------------------------------------------------- names
+def field_names() -> tuple[str, ...]:
+    from cdflow_drake.fields import FIELD_NAMES
+
+    return tuple(FIELD_NAMES)
+
+
+def _choose(values: list[str] | None, valid: tuple[str, ...], what: str, default: tuple[str, ...]) -> list[str]:
+    if not values:
+        return list(default)
+    out: list[str] = []
+    for v in values:
+        for part in v.split(","):
+            part = part.strip()
+            if not part:
+                continue
+            if part == "all":
+                out.extend(valid)
+            elif part in valid:
+                out.append(part)
+            else:
+                raise UsageError(f"unknown {what} {part!r}; valid {what}s: {', '.join(valid)} (or all)")
+    return list(dict.fromkeys(out))
+
+
+def resolve_sets(values: list[str] | None, available: list[str]) -> list[str]:
+    """Set names; ``box`` is accepted for ``box_panda``. Unknown names: a ``UsageError`` listing the valid ones."""
+    if not values:
+        return list(available)
+    out = []
+    for v in values:
+        for part in v.split(","):
+            part = part.strip()
+            if not part:
+                continue
+            if part == "all":
+                out.extend(available)
+            elif part in available:
+                out.append(part)
+            elif f"{part}_panda" in available:
+                out.append(f"{part}_panda")
+            else:
+                raise UsageError(f"unknown set {part!r}; valid sets: {', '.join(available)} (or all)")
+    return list(dict.fromkeys(out))
+
+
+def planner_option_names(planner: str) -> tuple[str, ...]:
+    if planner == KTO:
+        from cdflow_drake.planners.kto import KtoOptions
+
+        return KtoOptions.names()
+    from cdflow_drake.planners import ReactiveOptions, TrajoptOptions
+
+    return {"reactive": ReactiveOptions, "trajopt": TrajoptOptions}[planner].names()
+
+
+def parse_options(items: list[str] | None, planners: list[str]) -> dict[str, dict]:
+    """``--opt KEY=VALUE`` (repeatable; ``PLANNER.KEY=VALUE`` for one planner) -> planner -> options."""
+    out: dict[str, dict] = {p: {} for p in planners}
+    for item in items or []:
+        if "=" not in item:
+            raise UsageError(f"bad --opt {item!r}: use KEY=VALUE, e.g. --opt dt=0.02 or --opt reactive.margin=0.03")
+        key, raw = item.split("=", 1)
+        key = key.strip()
+        try:
+            value = ast.literal_eval(raw)
+        except (ValueError, SyntaxError):
+            value = raw
+        only = None
+        if "." in key:
+            only, key = key.split(".", 1)
+            if only not in planners:
+                raise UsageError(f"--opt {item!r}: planner {only!r} is not selected ({', '.join(planners)})")
+        targets = [p for p in planners if (only is None or p == only) and key in planner_option_names(p)]
+        if key in ("time_limit_s",):
+            raise UsageError("use --limit-time for the per-problem time limit")
+        if not targets:
+            valid = sorted({n for p in planners for n in planner_option_names(p)} - {"time_limit_s"})
+            raise UsageError(f"unknown option {key!r} for planner(s) {', '.join(planners)}; valid: {', '.join(valid)}")
+        for p in targets:
+            out[p][key] = value
+    return out
+
+
+# ----------------------------------------------------------------------------------------------- worker
+@lru_cache(maxsize=2)
+def _problem_and_oracle(set_name: str, index: int):
+    from cdflow_drake.limits import MBM
+    from cdflow_drake.oracle import DrakeOracle
+
+    problem = mbm.load_problem(set_name, index)
+    return problem, DrakeOracle.for_problem(problem, limits=MBM)
+
+
+@lru_cache(maxsize=2)
+def _scene(set_name: str, index: int, density: float, seed: int):
+    from cdflow_drake.fields import Scene
+
+    return Scene.from_problem(mbm.load_problem(set_name, index), density=density, seed=seed)
+
+
+def _row(unit: dict, solver: str, **values) -> dict:
+    row = {
+        "set": unit["set"],
+        "index": int(unit["index"]),
+        "solver": solver,
+        "field": unit["field"],
+        "planner": unit["planner"],
+        "success": False,
+        "collision_free": None,
+        "reached_goal": False,
+        "track_error_rad": None,
+        "opt_steps": 0,
+        "plan_time_s": 0.0,
+        "field_time_s": 0.0,
+        "min_clearance_m": None,
+        "failure_reason": None,
+    }
+    row.update(values)
+    return {k: row[k] for k in RESULT_KEYS}
+
+
+def result_row(unit: dict, solver: str, res) -> dict:
+    """A ``results.jsonl`` line from a ``PlanResult``."""
+    def num(x):
+        return None if x is None or not np.isfinite(x) else float(x)
+
+    return _row(
+        unit,
+        solver,
+        success=bool(res.success),
+        collision_free=None if res.collision_free is None else bool(res.collision_free),
+        reached_goal=bool(res.reached_goal),
+        track_error_rad=num(res.track_error_rad),
+        opt_steps=int(res.steps),
+        plan_time_s=num(res.plan_time_s),
+        field_time_s=num(res.field_time_s),
+        min_clearance_m=num(res.min_clearance_m),
+        failure_reason=None if res.success else (res.failure_reason or "failed (no reason given)"),
+    )
+
+
+def failure_rows(unit: dict, reason: str, track: float | None = None) -> list[dict]:
+    """One failed line per solver of ``unit``."""
+    if track is None:
+        try:
+            p = mbm.load_problem(unit["set"], unit["index"])
+            track = float(np.linalg.norm(np.asarray(p.start) - np.asarray(p.goal)))
+        except Exception:
+            track = None
+    return [_row(unit, s, track_error_rad=track, failure_reason=reason) for s in unit["solvers"]]
+
+
+def run_unit(unit: dict) -> list[dict]:
+    """Run one problem with one (planner, field) and every solver of ``unit``; never raises."""
+    try:
+        problem, oracle = _problem_and_oracle(unit["set"], unit["index"])
+    except Exception as exc:
+        return failure_rows(unit, f"error: loading the problem or its Drake scene: {type(exc).__name__}: {exc}")
+    track0 = float(np.linalg.norm(np.asarray(problem.start) - np.asarray(problem.goal)))
+    opts = dict(unit.get("options") or {})
+    if unit.get("limit_time") is not None:
+        opts["time_limit_s"] = float(unit["limit_time"])
+    rows = []
+    if unit["planner"] == KTO:
+        from cdflow_drake.planners.kto import KtoOptions, KtoPlanner
+
+        try:
+            res = KtoPlanner(oracle, KtoOptions(**opts)).plan(problem.start, problem.goal)
+            rows.append(result_row(unit, KTO_SOLVER, res))
+        except Exception as exc:
+            rows.extend(failure_rows(unit, f"error: drake-kto: {type(exc).__name__}: {exc}", track0))
+        return rows
+    try:
+        from cdflow_drake.fields import make_field
+
+        field = make_field(unit["field"], _scene(unit["set"], unit["index"], unit["density"], unit["seed"]))
+    except Exception as exc:
+        return failure_rows(unit, f"error: field {unit['field']!r} could not be built: {type(exc).__name__}: {exc}", track0)
+    from cdflow_drake.planners import plan
+
+    for solver in unit["solvers"]:
+        try:
+            res = plan(problem, field, solver=solver, planner=unit["planner"], oracle=oracle, **opts)
+            rows.append(result_row(unit, solver, res))
+        except Exception as exc:
+            rows.append(_row(unit, solver, track_error_rad=track0, failure_reason=f"error: {type(exc).__name__}: {exc}"))
+    return rows
+
+
+# ----------------------------------------------------------------------------------------------- main
+def build_units(
+    problems: list[tuple[str, int]],
+    planners: list[str],
+    fields: list[str],
+    solvers: list[str],
+    done,
+    density: float,
+    seed: int,
+    limit_time: float | None,
+    options: dict[str, dict],
+) -> list[dict]:
+    """The work still to do: one unit per (problem, planner, field) with its missing solvers."""
+    units = []
+    for set_name, index in problems:
+        for planner in planners:
+            combos = [(KTO_FIELD, [KTO_SOLVER])] if planner == KTO else [(f, solvers) for f in fields]
+            for field, sols in combos:
+                missing = [s for s in sols if (set_name, index, s, field, planner) not in done]
+                if missing:
+                    units.append({
+                        "set": set_name,
+                        "index": index,
+                        "planner": planner,
+                        "field": field,
+                        "solvers": missing,
+                        "density": density,
+                        "seed": seed,
+                        "limit_time": limit_time,
+                        "options": options.get(planner, {}),
+                    })
+    return units
+
+
+def preflight_fields(fields: list[str], problem, density: float, seed: int) -> None:
+    """Build each field once on ``problem``'s scene; a field that cannot be built raises ``UsageError``."""
+    from cdflow_drake.fields import Scene, make_field
+
+    scene = Scene.from_problem(problem, density=density, seed=seed)
+    for name in fields:
+        try:
+            make_field(name, scene)
+        except Exception as exc:
+            raise UsageError(f"field {name!r} is not available: {type(exc).__name__}: {exc}") from None
+
+
+def selected_rows(rows, problems, planners, fields, solvers) -> list[dict]:
+    ps = set(problems)
+    out = []
+    for r in rows:
+        if (r["set"], r["index"]) not in ps or r["planner"] not in planners:
+            continue
+        if r["planner"] == KTO or (r["field"] in fields and r["solver"] in solvers):
+            out.append(r)
+    return out
+
+
+def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
+    """Print Table II and the per-set breakdown; save table2.csv, per_set.csv, summary.csv in ``out``."""
+    text, t2 = tables.table2(rows)
+    ptext, ps = tables.per_set(rows)
+    tables.write_csv(out / "table2.csv", t2)
+    tables.write_csv(out / "per_set.csv", ps)
+    tables.write_csv(out / "summary.csv", tables.summary(rows))
+    if not quiet:
+        print(text)
+        print()
+        print(ptext)
+        print(f"\nCSV: {out / 'table2.csv'}, {out / 'per_set.csv'}, {out / 'summary.csv'}")
+
+
+def make_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks.mbm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--solver", "--solvers", nargs="+", default=None, help=f"{' '.join(SOLVERS)} or all (default: all)")
+    ap.add_argument("--field", "--fields", nargs="+", default=None, help=f"field names (default: {' '.join(DEFAULT_FIELDS)})")
+    ap.add_argument("--planner", "--planners", nargs="+", default=None, help=f"{' '.join(PLANNERS)} or all (default: reactive)")
+    ap.add_argument("--sets", nargs="+", default=None, help="MBM sets (default: all 10; 'box' means box_panda)")
+    ap.add_argument("--problems", default=None, help="problem indices per set, e.g. 1-20 or 1,5,7 (default: all)")
+    ap.add_argument("--density", type=float, default=300.0, help="surface points per m^2 (default 300, the paper's)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the surface point sampling (default 0)")
+    ap.add_argument("--limit-time", type=float, default=60.0, help="wall-time limit per planning run, s (default 60; 0: none)")
+    ap.add_argument("--workers", type=int, default=None, help="parallel workers (default: CPU count; 0: in this process)")
+    ap.add_argument("--executor", default="process", help=f"{' | '.join(EXECUTORS)} (default process)")
+    ap.add_argument("--ray-address", default=None, help="Ray cluster address for --executor ray (default: a local instance)")
+    ap.add_argument("--threads", type=int, default=1, help="torch/BLAS threads per worker (default 1)")
+    ap.add_argument("--opt", action="append", default=None, metavar="KEY=VALUE",
+                    help="planner option (ReactiveOptions/TrajoptOptions/KtoOptions field), e.g. dt=0.02, reactive.margin=0.03")
+    ap.add_argument("--out", type=Path, default=Path("results/mbm"), help="output folder (default results/mbm)")
+    ap.add_argument("--resume", action="store_true", help="continue the run in --out: only the missing lines run")
+    ap.add_argument("--overwrite", action="store_true", help="delete an existing results.jsonl in --out first")
+    ap.add_argument("--report", action="store_true", help="only print/save the tables of the existing results")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--quiet", action="store_true", help="print no tables")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = make_parser()
+    args = ap.parse_args(argv)
+    try:
+        return _main(args, argv)
+    except UsageError as exc:
+        ap.print_usage(sys.stderr)
+        print(f"{ap.prog}: error: {exc}", file=sys.stderr)
+        return 2
+    except mbm.DataNotFoundError as exc:
+        print(f"{ap.prog}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _main(args, argv) -> int:
+    t_run = time.perf_counter()
+    solvers = _choose(args.solver, SOLVERS, "solver", SOLVERS)
+    fields = _choose(args.field, field_names(), "field", DEFAULT_FIELDS)
+    planners = _choose(args.planner, PLANNERS, "planner", ("reactive",))
+    if args.executor not in EXECUTORS:
+        raise UsageError(f"unknown executor {args.executor!r}; valid executors: {', '.join(EXECUTORS)}")
+    sets = resolve_sets(args.sets, mbm.list_sets())
+    problems: list[tuple[str, int]] = []
+    for s in sets:
+        try:
+            problems.extend((s, i) for i in parse_indices(args.problems, mbm.list_indices(s)))
+        except ValueError as exc:
+            raise UsageError(f"{s}: {exc}") from None
+    if args.density <= 0 or not np.isfinite(args.density):
+        raise UsageError(f"--density must be a positive number of points per m^2, got {args.density}")
+    if args.workers is not None and args.workers < 0:
+        raise UsageError("--workers must be >= 0")
+    options = parse_options(args.opt, planners)
+    limit_time = None if args.limit_time is None or args.limit_time <= 0 else float(args.limit_time)
+    out: Path = args.out
+    results = out / "results.jsonl"
+    log = ResultLog(results, KEY_FIELDS, RESULT_KEYS)
+
+    if args.report:
+        if not results.exists():
+            raise UsageError(f"no results at {results}")
+        log.load()
+        report(selected_rows(list(log.rows.values()), problems, planners, fields, solvers), out, args.quiet)
+        return 0
+
+    config = {"density": args.density, "seed": args.seed, "limit_time": limit_time, "options": options}
+    if results.exists() and not args.resume:
+        if not args.overwrite:
+            raise UsageError(f"{results} exists: pass --resume to continue that run or --overwrite to start over")
+        results.unlink()
+    if args.resume and results.exists():
+        diffs = check_config(out, config, ("density", "seed"))
+        diffs += [d for d in check_config(out, config, ("options",)) if any(options.values())]
+        if diffs:
+            raise UsageError("--resume with settings that differ from the run in " f"{out}: " + "; ".join(diffs))
+        warn = check_config(out, config, ("limit_time",))
+        if warn:
+            print(f"warning: {warn[0]} (lines already written keep their limit)", file=sys.stderr)
+    out.mkdir(parents=True, exist_ok=True)
+    done = log.load()
+    if log.truncated_bytes or log.n_bad or log.n_duplicates:
+        print(
+            f"{results}: cut off a truncated last line ({log.truncated_bytes} bytes), skipped {log.n_bad} unreadable "
+            f"and {log.n_duplicates} duplicate line(s)",
+            file=sys.stderr,
+        )
+    units = build_units(problems, planners, fields, solvers, done, args.density, args.seed, limit_time, options)
+    n_lines = sum(len(u["solvers"]) for u in units)
+    if units:
+        field_units = [u for u in units if u["planner"] != KTO]
+        if field_units:
+            preflight_fields(sorted({u["field"] for u in field_units}), mbm.load_problem(field_units[0]["set"], field_units[0]["index"]), args.density, args.seed)
+        if any(u["planner"] == KTO for u in units):
+            try:
+                import cdflow_drake.planners.kto  # noqa: F401
+            except Exception as exc:
+                raise UsageError(f"planner drake-kto is not available: {type(exc).__name__}: {exc}") from None
+
+    meta = run_metadata(["benchmarks.mbm", *(sys.argv[1:] if argv is None else argv)])
+    meta.update({
+        "benchmark": "mbm",
+        "selection": {"sets": sets, "problems": args.problems, "planners": planners, "fields": fields, "solvers": solvers},
+        "executor": args.executor,
+        "workers": args.workers,
+        "lines_before": len(done),
+        "lines_to_run": n_lines,
+    })
+    update_run_json(out, meta, config)
+    print(
+        f"{len(problems)} problems x ({', '.join(planners)}) x ({', '.join(fields)}) x ({', '.join(solvers)}): "
+        f"{len(done)} lines done, {n_lines} to run in {len(units)} units -> {results}",
+        file=sys.stderr,
+    )
+
+    status = "complete"
+    if units:
+        if args.workers == 0 and args.executor == "process":
+            executor = SerialExecutor()
+        else:
+            executor = make_executor(args.executor, args.workers or None, args.ray_address, args.threads)
+        bar = progress_bar(n_lines, "mbm", enabled=not args.no_progress)
+        counts = {"ok": 0, "n": 0}
+
+        def on_rows(unit, rows):
+            for r in rows:
+                log.write(r)
+            counts["n"] += len(rows)
+            counts["ok"] += sum(bool(r["success"]) for r in rows)
+            bar.update(len(rows))
+            bar.set_postfix_str(f"success {counts['ok']}/{counts['n']}", refresh=False)
+
+        def on_term(signum, frame):
+            raise KeyboardInterrupt
+
+        old = signal.signal(signal.SIGTERM, on_term)
+        log.open()
+        try:
+            execute(units, run_unit, executor, on_rows, failure_rows)
+        except KeyboardInterrupt:
+            status = "interrupted"
+            print(f"\ninterrupted: {counts['n']} lines written; rerun with --resume to finish", file=sys.stderr)
+        finally:
+            signal.signal(signal.SIGTERM, old)
+            log.close()
+            bar.close()
+            executor.shutdown(kill=status != "complete")
+    rows = selected_rows(list(log.rows.values()), problems, planners, fields, solvers)
+    meta["end_time"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    meta["wall_s"] = round(time.perf_counter() - t_run, 3)
+    meta["status"] = status
+    meta["summary"] = {"lines": len(rows), "successes": sum(bool(r["success"]) for r in rows)}
+    _rewrite_run_json(out, meta, config)
+    report(rows, out, args.quiet)
+    return 0 if status == "complete" else 130
+
+
+def _rewrite_run_json(out: Path, meta: dict, config: dict) -> None:
+    import json
+
+    from benchmarks.runner import write_json_atomic
+
+    path = out / "run.json"
+    try:
+        history = json.loads(path.read_text()).get("history", [])
+    except (OSError, ValueError):
+        history = []
+    write_json_atomic(path, {**meta, "config": config, "history": history})
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

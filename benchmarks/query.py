@@ -1,0 +1,83 @@
+"""Query time of each field: value + gradient of one configuration against a full MBM scene point cloud.
+
+    python -m benchmarks.query [--fields sdf cdf cdflow cdflow-mc] [--set bookshelf_tall_panda] [--index 1]
+                               [--density 300] [--repeats 200] [--batch 64]
+
+One torch thread, median over ``--repeats`` queries at random configurations, for a single configuration
+and for a batch of ``--batch`` configurations. Prints one line per field and, last, the cdflow
+single-query median in ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+import torch
+
+import motionbenchmaker_data as mbm
+from cdflow_drake.fields import FIELD_NAMES, Scene, check_field_name, make_field
+from cdflow_drake.limits import MBM
+
+
+def time_field(field, qs: np.ndarray, batch: int, repeats: int) -> tuple[float, float]:
+    """(single-query median s, batch-query median s) over ``repeats`` evaluations."""
+    field.evaluate(qs[:batch])  # warm-up
+    single, batched = [], []
+    for r in range(repeats):
+        q = qs[r % len(qs)]
+        t0 = time.perf_counter()
+        field.evaluate(q)
+        single.append(time.perf_counter() - t0)
+    for r in range(max(1, repeats // 10)):
+        qb = np.roll(qs, r, axis=0)[:batch]
+        t0 = time.perf_counter()
+        field.evaluate(qb)
+        batched.append(time.perf_counter() - t0)
+    return float(np.median(single)), float(np.median(batched))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.query", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--fields", nargs="+", default=list(FIELD_NAMES))
+    ap.add_argument("--set", default="bookshelf_tall_panda")
+    ap.add_argument("--index", type=int, default=1)
+    ap.add_argument("--density", type=float, default=300.0)
+    ap.add_argument("--repeats", type=int, default=200)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    try:
+        for f in args.fields:
+            check_field_name(f)
+        problem = mbm.load_problem(args.set, args.index)
+    except (ValueError, mbm.MBMDataError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    scene = Scene.from_problem(problem, density=args.density, seed=args.seed)
+    rng = np.random.default_rng(args.seed)
+    qs = MBM.sample(max(args.repeats, args.batch), rng)
+    print(f"scene {problem.name}: {len(scene.points)} points ({args.density:g}/m^2), 1 thread, "
+          f"median of {args.repeats} single queries and {max(1, args.repeats // 10)} batches of {args.batch}")
+    print(f"{'field':10s} {'single ms':>10s} {f'batch{args.batch} ms':>12s} {'per-config us':>14s}")
+    medians = {}
+    for f in args.fields:
+        try:
+            field = make_field(f, scene)
+        except (FileNotFoundError, RuntimeError, ValueError) as e:
+            print(f"{f:10s} unavailable: {e}")
+            continue
+        s, b = time_field(field, qs, args.batch, args.repeats)
+        medians[f] = s
+        print(f"{f:10s} {1e3 * s:10.3f} {1e3 * b:12.3f} {1e6 * b / args.batch:14.1f}")
+    if "cdflow" in medians:
+        print(f"cdflow single-query median: {1e3 * medians['cdflow']:.3f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

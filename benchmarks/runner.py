@@ -1,0 +1,556 @@
+"""The benchmark runner shared by ``benchmarks.mbm`` and ``benchmarks.button``.
+
+- ``ResultLog``: an append-only JSON-lines file of results, one line per key. Every line is written with one
+  ``write``, then flushed and fsync'ed, so a SIGKILL loses at most the work in flight. ``load`` tolerates a
+  truncated last line (it is cut off before appending) and skips (and counts) unreadable or duplicate lines.
+- Executors: ``process`` (a local ``ProcessPoolExecutor``, spawn start method) and ``ray`` (``ray.remote``
+  tasks on a local or existing Ray cluster). ``execute`` keeps at most ``max_in_flight`` tasks outstanding and
+  hands each task's rows to a callback as soon as that task ends, so finished work is written at once.
+- Robustness: a task that raises gives failure rows (``on_error``), never an end of the run. A worker process
+  that dies (segfault, OOM kill) breaks a process pool; the pool is rebuilt and the tasks that were in flight are
+  retried once; a task in flight during two such crashes is recorded as failed. Workers exit by themselves when
+  the main process dies (a watchdog thread polls the parent pid), so a SIGKILL of the run leaves no orphans.
+- ``run_metadata``: versions, git commit, machine, command line, start time (``run.json``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import json
+import math
+import os
+import platform
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+EXECUTORS = ("process", "ray")
+
+
+# ----------------------------------------------------------------------------------------------- JSON lines
+def clean_json(value: Any) -> Any:
+    """``value`` with non-finite floats as None and numpy scalars/arrays as Python types (strict JSON)."""
+    if isinstance(value, dict):
+        return {str(k): clean_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [clean_json(v) for v in value]
+    if hasattr(value, "tolist") and not isinstance(value, str | bytes):  # numpy scalar or array
+        return clean_json(value.tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+class ResultLog:
+    """An append-only results file keyed by ``key_fields``.
+
+    Args:
+        path: the ``.jsonl`` file.
+        key_fields: the fields that identify a line (e.g. set, index, solver, field, planner).
+        required: fields a line must have to count (default ``key_fields``).
+    """
+
+    def __init__(self, path: Path, key_fields: Sequence[str], required: Sequence[str] | None = None) -> None:
+        self.path = Path(path)
+        self.key_fields = tuple(key_fields)
+        self.required = tuple(required or key_fields)
+        self.rows: dict[tuple, dict] = {}
+        self.n_bad = 0
+        self.n_duplicates = 0
+        self.truncated_bytes = 0
+        self._fh = None
+
+    def key(self, row: dict) -> tuple:
+        return tuple(row[k] for k in self.key_fields)
+
+    def _valid(self, row) -> bool:
+        return isinstance(row, dict) and all(k in row for k in self.required)
+
+    def load(self) -> dict[tuple, dict]:
+        """Read the existing lines (if any); cut off a truncated last line. Returns key -> row."""
+        self.rows = {}
+        if not self.path.exists():
+            return self.rows
+        data = self.path.read_bytes()
+        end = data.rfind(b"\n") + 1  # bytes up to and including the last newline
+        tail = data[end:]
+        lines = data[:end].split(b"\n")[:-1]
+        if tail.strip():
+            # A last line without its newline: a write cut short (or, rarely, complete but for the newline).
+            try:
+                row = json.loads(tail)
+            except ValueError:
+                row = None
+            if self._valid(row):
+                lines.append(tail)
+                with open(self.path, "ab") as f:
+                    f.write(b"\n")
+                    f.flush()
+                    os.fsync(f.fileno())
+            else:
+                self.truncated_bytes = len(tail)
+                with open(self.path, "r+b") as f:
+                    f.truncate(end)
+                    f.flush()
+                    os.fsync(f.fileno())
+        elif tail:
+            with open(self.path, "r+b") as f:  # stray whitespace after the last newline
+                f.truncate(end)
+        for raw in lines:
+            if not raw.strip():
+                continue
+            try:
+                row = json.loads(raw)
+            except ValueError:
+                self.n_bad += 1
+                continue
+            if not self._valid(row):
+                self.n_bad += 1
+                continue
+            k = self.key(row)
+            if k in self.rows:
+                self.n_duplicates += 1
+                continue
+            self.rows[k] = row
+        return self.rows
+
+    def __contains__(self, key: tuple) -> bool:
+        return key in self.rows
+
+    def open(self) -> ResultLog:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.path, "a", encoding="utf-8")
+        return self
+
+    def write(self, row: dict) -> bool:
+        """Append ``row`` (durably). A key already present is not written again (returns False)."""
+        k = self.key(row)
+        if k in self.rows:
+            self.n_duplicates += 1
+            return False
+        line = json.dumps(clean_json(row), allow_nan=False, separators=(", ", ": ")) + "\n"
+        if self._fh is None:
+            self.open()
+        self._fh.write(line)
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+        self.rows[k] = row
+        return True
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+    def __enter__(self) -> ResultLog:
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    """Write ``obj`` as JSON to ``path`` via a temporary file and a rename (never a half-written file)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(clean_json(obj), f, indent=2)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------------------------- run.json
+def _version(dist: str) -> str | None:
+    from importlib import metadata
+
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def _git(*args: str) -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", *args], cwd=Path(__file__).resolve().parent, capture_output=True, text=True, timeout=10
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def run_metadata(argv: Sequence[str] | None = None) -> dict:
+    """Versions, git commit, machine, command line and start time of this invocation."""
+    argv = list(sys.argv if argv is None else argv)
+    status = _git("status", "--porcelain")
+    return {
+        "start_time": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "command": " ".join([Path(sys.executable).name, "-m", *argv[:1], *argv[1:]]) if argv else "",
+        "argv": argv,
+        "cwd": os.getcwd(),
+        "versions": {
+            "python": platform.python_version(),
+            **{k: _version(k) for k in ("drake", "torch", "casadi", "numpy", "scipy", "osqp", "ray", "cdflow-drake")},
+        },
+        "git": {"commit": _git("rev-parse", "HEAD"), "dirty": bool(status) if status is not None else None},
+        "machine": {
+            "hostname": socket.gethostname(),
+            "platform": platform.platform(),
+            "cpu_model": cpu_model(),
+            "cores": os.cpu_count(),
+            "affinity_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+            "memory_gb": _memory_gb(),
+        },
+    }
+
+
+def _memory_gb() -> float | None:
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal:"):
+                return round(int(line.split()[1]) / 2**20, 1)
+    except (OSError, ValueError):
+        pass
+    return None
+
+
+def update_run_json(out: Path, meta: dict, config: dict) -> dict:
+    """Write ``run.json``: this invocation's metadata on top, the config, and the earlier invocations."""
+    path = Path(out) / "run.json"
+    history: list = []
+    if path.exists():
+        try:
+            old = json.loads(path.read_text())
+            history = [*old.get("history", []), {k: old.get(k) for k in ("start_time", "end_time", "command", "git", "machine", "versions", "summary")}]
+        except (ValueError, OSError):
+            history = []
+    doc = {**meta, "config": config, "history": history}
+    write_json_atomic(path, doc)
+    return doc
+
+
+def check_config(out: Path, config: dict, strict_keys: Iterable[str]) -> list[str]:
+    """Differences between ``config`` and the one in ``out/run.json`` for ``strict_keys`` (resume safety)."""
+    path = Path(out) / "run.json"
+    if not path.exists():
+        return []
+    try:
+        old = json.loads(path.read_text()).get("config", {})
+    except (ValueError, OSError):
+        return []
+    diffs = []
+    for k in strict_keys:
+        if k in old and clean_json(old[k]) != clean_json(config.get(k)):
+            diffs.append(f"{k}: {old[k]!r} in {path}, now {config.get(k)!r}")
+    return diffs
+
+
+# ----------------------------------------------------------------------------------------------- workers
+_SETUP_DONE = False
+
+
+def _watch_parent(parent_pid: int) -> None:
+    while True:
+        time.sleep(1.0)
+        if os.getppid() != parent_pid:
+            os._exit(1)  # the main process died (e.g. SIGKILL): do not outlive it
+
+
+def worker_setup(threads: int = 1, parent_pid: int | None = None) -> None:
+    """Per-process set-up of a worker: thread counts, Ctrl-C left to the main process, parent watchdog."""
+    global _SETUP_DONE
+    if _SETUP_DONE:
+        return
+    _SETUP_DONE = True
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, str(threads))
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(threads)
+    if parent_pid is not None:
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
+
+
+def _set_torch_threads(threads: int) -> None:
+    with contextlib.suppress(Exception):
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+def _process_init(threads: int, parent_pid: int) -> None:
+    worker_setup(threads, parent_pid)
+
+
+def _ray_call(fn: Callable, task: Any, threads: int) -> Any:
+    worker_setup(threads)
+    _set_torch_threads(threads)
+    return fn(task)
+
+
+class WorkerDied(RuntimeError):
+    """A worker process died while running a task (not an exception raised by the task)."""
+
+
+class ProcessExecutor:
+    """A local process pool (spawn), rebuilt after a worker crash."""
+
+    name = "process"
+
+    def __init__(self, workers: int, threads: int = 1) -> None:
+        self.workers = max(1, int(workers))
+        self.threads = threads
+        self.generation = 0
+        self._pool = None
+        self._start()
+
+    def _start(self) -> None:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        self._pool = ProcessPoolExecutor(
+            max_workers=self.workers,
+            mp_context=mp.get_context("spawn"),
+            initializer=_process_init,
+            initargs=(self.threads, os.getpid()),
+        )
+        self.generation += 1
+
+    @property
+    def max_in_flight(self) -> int:
+        return self.workers
+
+    def submit(self, fn: Callable, task: Any):
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            return (self.generation, self._pool.submit(fn, task))
+        except BrokenProcessPool:
+            self.restart(self.generation)
+            return (self.generation, self._pool.submit(fn, task))
+
+    def wait(self, handles: list, timeout: float | None = None) -> list:
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        by_future = {h[1]: h for h in handles}
+        done, _ = wait(list(by_future), timeout=timeout, return_when=FIRST_COMPLETED)
+        return [by_future[f] for f in done]
+
+    def result(self, handle) -> Any:
+        from concurrent.futures.process import BrokenProcessPool
+
+        gen, fut = handle
+        try:
+            return fut.result()
+        except BrokenProcessPool as exc:
+            self.restart(gen)
+            raise WorkerDied(f"a worker process died ({exc})") from None
+
+    def restart(self, generation: int) -> None:
+        """Rebuild the pool if it is still the one of ``generation`` (once per breakage)."""
+        if generation != self.generation:
+            return
+        with contextlib.suppress(Exception):
+            self._pool.shutdown(wait=False, cancel_futures=True)
+        self._start()
+
+    def shutdown(self, kill: bool = False) -> None:
+        if self._pool is None:
+            return
+        procs = list(getattr(self._pool, "_processes", {}).values()) if kill else []
+        self._pool.shutdown(wait=not kill, cancel_futures=True)
+        for p in procs:
+            with contextlib.suppress(Exception):
+                p.kill()
+        self._pool = None
+
+
+class RayExecutor:
+    """``ray.remote`` tasks (one CPU each) on the Ray instance already initialised, or a new one.
+
+    Args:
+        workers: tasks kept in flight (None: the cluster's CPU count); a new local instance gets this many CPUs.
+        address: a cluster address (``auto``, ``ray://host:10001``); None: the initialised instance, else a new
+            local one.
+        threads: intra-op threads per task.
+    """
+
+    name = "ray"
+
+    def __init__(self, workers: int | None = None, address: str | None = None, threads: int = 1) -> None:
+        try:
+            import ray
+        except ImportError as exc:
+            raise RuntimeError(f"--executor ray needs ray: pip install 'ray>=2.40' ({exc})") from None
+        self.ray = ray
+        self.threads = threads
+        self._owns = False
+        if not ray.is_initialized():
+            kw = {"include_dashboard": False, "log_to_driver": True, "configure_logging": False}
+            env = {"env_vars": {"OMP_NUM_THREADS": str(threads)}}
+            if address is None:
+                ray.init(num_cpus=workers, runtime_env=env, **kw)
+            else:
+                ray.init(address=address, runtime_env=env, **kw)
+            self._owns = True
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        self._max = int(workers) if workers else cpus
+        self._remote = ray.remote(num_cpus=1, max_retries=1)(_ray_call)
+
+    @property
+    def max_in_flight(self) -> int:
+        return max(1, self._max)
+
+    def submit(self, fn: Callable, task: Any):
+        return self._remote.remote(fn, task, self.threads)
+
+    def wait(self, handles: list, timeout: float | None = None) -> list:
+        done, _ = self.ray.wait(list(handles), num_returns=1, timeout=timeout)
+        return done
+
+    def result(self, handle) -> Any:
+        from ray.exceptions import RayTaskError, WorkerCrashedError
+
+        try:
+            return self.ray.get(handle)
+        except WorkerCrashedError as exc:
+            raise WorkerDied(f"a Ray worker died ({exc})") from None
+        except RayTaskError as exc:  # the task's own exception, re-raised as itself when possible
+            cause = exc.as_instanceof_cause() if hasattr(exc, "as_instanceof_cause") else exc
+            raise cause from None
+
+    def shutdown(self, kill: bool = False) -> None:
+        if self._owns:
+            self.ray.shutdown()
+            self._owns = False
+
+
+def make_executor(name: str, workers: int | None, address: str | None = None, threads: int = 1):
+    """``process`` or ``ray`` (see the classes)."""
+    if name == "process":
+        return ProcessExecutor(workers or os.cpu_count() or 1, threads)
+    if name == "ray":
+        return RayExecutor(workers, address, threads)
+    raise ValueError(f"unknown executor {name!r}; valid executors: {', '.join(EXECUTORS)}")
+
+
+class SerialExecutor:
+    """Runs each task in this process (``--workers 0``; debugging)."""
+
+    name = "serial"
+    max_in_flight = 1
+
+    def submit(self, fn: Callable, task: Any):
+        try:
+            return ("ok", fn(task))
+        except Exception as exc:
+            return ("err", exc)
+
+    def wait(self, handles: list, timeout: float | None = None) -> list:
+        return list(handles[:1])
+
+    def result(self, handle) -> Any:
+        kind, value = handle
+        if kind == "err":
+            raise value
+        return value
+
+    def shutdown(self, kill: bool = False) -> None:
+        pass
+
+
+# ----------------------------------------------------------------------------------------------- execute
+def execute(
+    tasks: Sequence[Any],
+    fn: Callable[[Any], list[dict]],
+    executor,
+    on_rows: Callable[[Any, list[dict]], None],
+    on_error: Callable[[Any, str], list[dict]],
+    max_crashes: int = 2,
+) -> None:
+    """Run ``fn(task)`` for every task on ``executor``; ``on_rows(task, rows)`` as each one finishes.
+
+    An exception in a task gives ``on_error(task, reason)``'s rows instead; a worker crash retries the tasks that
+    were in flight, up to ``max_crashes`` crashes per task (then ``on_error``). Ctrl-C stops the workers and
+    re-raises ``KeyboardInterrupt`` (what is written stays written).
+    """
+    pending = deque(enumerate(tasks))
+    inflight: dict = {}
+    crashes: dict[int, int] = {}
+    hkey = _handle_key
+    try:
+        while pending or inflight:
+            while pending and len(inflight) < executor.max_in_flight:
+                i, task = pending.popleft()
+                h = executor.submit(fn, task)
+                inflight[hkey(h)] = (h, i, task)
+            done = executor.wait([v[0] for v in inflight.values()], timeout=5.0)
+            retry = []
+            for h in done:
+                entry = inflight.pop(hkey(h), None)
+                if entry is None:
+                    continue
+                _, i, task = entry
+                try:
+                    rows = executor.result(h)
+                except WorkerDied as exc:
+                    crashes[i] = crashes.get(i, 0) + 1
+                    if crashes[i] < max_crashes:
+                        retry.append((i, task))
+                        continue
+                    rows = on_error(task, f"error: worker died {crashes[i]} times while running this task ({exc})")
+                except Exception as exc:
+                    rows = on_error(task, f"error: {type(exc).__name__}: {exc}")
+                on_rows(task, rows)
+            if retry:
+                # every task still in flight on a broken pool is lost too: retry those as well
+                if getattr(executor, "name", "") == "process":
+                    for k in list(inflight):
+                        h, i, task = inflight[k]
+                        if h[0] != executor.generation:
+                            inflight.pop(k)
+                            crashes[i] = crashes.get(i, 0) + 1
+                            if crashes[i] < max_crashes:
+                                retry.append((i, task))
+                            else:
+                                on_rows(task, on_error(task, f"error: worker died {crashes[i]} times while running this task"))
+                pending.extendleft(reversed(retry))
+    except KeyboardInterrupt:
+        executor.shutdown(kill=True)
+        raise
+
+
+def _handle_key(h) -> Any:
+    if isinstance(h, tuple) and len(h) == 2 and not isinstance(h[0], str):
+        return id(h[1])
+    if isinstance(h, tuple):
+        return id(h)
+    return h  # Ray ObjectRefs are hashable
+
+
+def progress_bar(total: int, desc: str, enabled: bool = True):
+    """A tqdm bar (or a no-op stand-in when ``enabled`` is False)."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="run", disable=not enabled, dynamic_ncols=True, smoothing=0.05)

@@ -1,0 +1,262 @@
+"""The paper's tables from result rows: Table II (MBM) with a per-set breakdown, and Table I (button task).
+
+Metric definitions (the paper does not say over which runs it averages; here, all runs of a cell):
+
+- ``Succ. %``: 100 * mean(success) (success: goal reached and the dense Drake check free).
+- ``Track. rad``: mean ``||q_final - q_goal||`` over all runs of the cell (the paper's note: "average L2 norm of
+  the joint-space error"); ``track_success_rad`` in the CSVs averages the successful runs only.
+- ``Opt Steps``: mean ``opt_steps`` over all runs (reactive: control steps; trajopt and drake-kto: solver
+  iterations); ``steps_success`` in the CSVs averages the successful runs only.
+
+Table I (button): success rate over all trials, average steps over the successful trials (the paper: "upon
+successful contact, the number of steps is recorded"), query time = mean wall time of one field evaluation.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+SOLVER_ORDER = ("ipopt", "qrqp", "osqp", "qpoases")
+SOLVER_LABEL = {"ipopt": "IPOPT", "qrqp": "QRQP", "osqp": "OSQP", "qpoases": "qpOASES"}
+FIELD_ORDER = ("sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "exact")
+FIELD_LABEL = {
+    "sdf": "SDF",
+    "sdf-ee": "SDF-EE",
+    "cdf": "CDF",
+    "cdflow": "CDFlow",
+    "cdflow-mc": "CDFlow-MC",
+    "exact": "Exact (Drake)",
+}
+PLANNER_ORDER = ("reactive", "trajopt", "drake-kto")
+BUTTON_FIELD_LABEL = {"sdf-ee": "SDF-based (EE only)", "sdf": "SDF (whole body)", "cdf": "CDF (Li et al.)",
+                      "cdflow": "CDFlow", "cdflow-mc": "CDFlow (MC gradient)"}
+
+
+def _order(values: Iterable[str], order: Sequence[str]) -> list[str]:
+    vals = set(values)
+    return [v for v in order if v in vals] + sorted(vals - set(order))
+
+
+def _mean(xs) -> float | None:
+    xs = [float(x) for x in xs if x is not None and np.isfinite(x)]
+    return float(np.mean(xs)) if xs else None
+
+
+def _median(xs) -> float | None:
+    xs = [float(x) for x in xs if x is not None and np.isfinite(x)]
+    return float(np.median(xs)) if xs else None
+
+
+def cell_stats(rows: Sequence[dict]) -> dict:
+    """Aggregates of MBM result rows (one cell of Table II)."""
+    n = len(rows)
+    ok = [r for r in rows if r.get("success")]
+    return {
+        "n": n,
+        "success_pct": 100.0 * len(ok) / n if n else None,
+        "track_rad": _mean(r.get("track_error_rad") for r in rows),
+        "opt_steps": _mean(r.get("opt_steps") for r in rows),
+        "track_success_rad": _mean(r.get("track_error_rad") for r in ok),
+        "steps_success": _mean(r.get("opt_steps") for r in ok),
+        "reached_pct": 100.0 * sum(bool(r.get("reached_goal")) for r in rows) / n if n else None,
+        "collision_free_pct": 100.0 * sum(r.get("collision_free") is True for r in rows) / n if n else None,
+        "plan_time_median_s": _median(r.get("plan_time_s") for r in rows),
+        "plan_time_mean_s": _mean(r.get("plan_time_s") for r in rows),
+        "field_time_mean_s": _mean(r.get("field_time_s") for r in rows),
+        "errors": sum(str(r.get("failure_reason") or "").startswith("error:") for r in rows),
+    }
+
+
+def _fmt(x, spec: str, width: int) -> str:
+    return f"{'-':>{width}s}" if x is None else f"{x:{width}{spec}}"
+
+
+def _group(rows: Sequence[dict], keys: Sequence[str]) -> dict[tuple, list[dict]]:
+    out: dict[tuple, list[dict]] = {}
+    for r in rows:
+        out.setdefault(tuple(r[k] for k in keys), []).append(r)
+    return out
+
+
+def table2(rows: Sequence[dict]) -> tuple[str, list[dict]]:
+    """The paper's Table II: rows = (planner,) solver; for each field: Succ. %, Track. rad, Opt Steps.
+
+    Returns (printable text, CSV rows: one per table row, wide, ``<field>_succ_pct`` etc. plus ``<field>_n``).
+    """
+    if not rows:
+        return "(no results)", []
+    fields = _order({r["field"] for r in rows}, FIELD_ORDER)
+    planners = _order({r["planner"] for r in rows}, PLANNER_ORDER)
+    groups = _group(rows, ("planner", "solver", "field"))
+    problems = {(r["set"], r["index"]) for r in rows}
+    one_planner = len(planners) == 1
+    method_w = 18 if one_planner else 28
+    cw = 22
+    head1 = f"{'':{method_w}s}" + "".join(f"| {FIELD_LABEL.get(f, f):^{cw - 2}s}" for f in fields)
+    head2 = f"{'Method':{method_w}s}" + "".join(f"| {'Succ.%':>6s} {'Track.':>6s} {'Steps':>6s} " for _ in fields)
+    lines = [
+        f"Table II: MotionBenchMaker ({len(problems)} problems; Succ. % | Track. = mean ||q_final - q_goal|| rad | "
+        "Opt Steps = mean steps, all runs)",
+        head1,
+        head2,
+        "-" * len(head2),
+    ]
+    csv_rows = []
+    ns = set()
+    for planner in planners:
+        solvers = _order({r["solver"] for r in rows if r["planner"] == planner}, SOLVER_ORDER)
+        for solver in solvers:
+            label = SOLVER_LABEL.get(solver, solver)
+            method = label if one_planner else f"{planner} / {label}"
+            line = f"{method:{method_w}s}"
+            crow: dict = {"method": method, "planner": planner, "solver": solver}
+            for f in fields:
+                cell = groups.get((planner, solver, f))
+                if not cell:
+                    line += f"| {'':{cw - 2}s}"
+                    for k in ("succ_pct", "track_rad", "opt_steps", "n"):
+                        crow[f"{f}_{k}"] = None
+                    continue
+                s = cell_stats(cell)
+                ns.add(s["n"])
+                line += f"| {_fmt(s['success_pct'], '.0f', 6)} {_fmt(s['track_rad'], '.2f', 6)} {_fmt(s['opt_steps'], '.0f', 6)} "
+                crow.update({
+                    f"{f}_succ_pct": s["success_pct"],
+                    f"{f}_track_rad": s["track_rad"],
+                    f"{f}_opt_steps": s["opt_steps"],
+                    f"{f}_n": s["n"],
+                })
+            lines.append(line)
+            csv_rows.append(crow)
+    if len(ns) > 1:
+        lines.append(f"(cells have different numbers of runs: {min(ns)}..{max(ns)}; the run is incomplete)")
+    return "\n".join(lines), csv_rows
+
+
+def summary(rows: Sequence[dict]) -> list[dict]:
+    """Long form: one row per (planner, solver, field) with every aggregate of ``cell_stats``."""
+    out = []
+    groups = _group(rows, ("planner", "solver", "field"))
+    for planner in _order({k[0] for k in groups}, PLANNER_ORDER):
+        for solver in _order({k[1] for k in groups if k[0] == planner}, SOLVER_ORDER):
+            for f in _order({k[2] for k in groups if k[:2] == (planner, solver)}, FIELD_ORDER):
+                out.append({"planner": planner, "solver": solver, "field": f, **cell_stats(groups[(planner, solver, f)])})
+    return out
+
+
+def per_set(rows: Sequence[dict]) -> tuple[str, list[dict]]:
+    """Per-set breakdown: for each (planner, field), rows = sets, columns = solvers, cell = Succ. %.
+
+    Returns (printable text, long CSV rows: set, planner, solver, field and the ``cell_stats`` aggregates).
+    """
+    if not rows:
+        return "(no results)", []
+    groups = _group(rows, ("set", "planner", "solver", "field"))
+    sets = sorted({r["set"] for r in rows})
+    csv_rows = []
+    blocks = []
+    for planner in _order({r["planner"] for r in rows}, PLANNER_ORDER):
+        for f in _order({r["field"] for r in rows if r["planner"] == planner}, FIELD_ORDER):
+            solvers = _order({r["solver"] for r in rows if r["planner"] == planner and r["field"] == f}, SOLVER_ORDER)
+            head = f"{'set':26s} {'n':>4s}" + "".join(f" {SOLVER_LABEL.get(s, s):>8s}" for s in solvers)
+            lines = [f"Per set, success % ({planner}, field {FIELD_LABEL.get(f, f)}):", head, "-" * len(head)]
+            for st in [*sets, None]:
+                line = f"{st or 'all':26s}"
+                n_shown = False
+                cells = ""
+                for s in solvers:
+                    cell = (
+                        groups.get((st, planner, s, f), [])
+                        if st is not None
+                        else [r for r in rows if (r["planner"], r["solver"], r["field"]) == (planner, s, f)]
+                    )
+                    if not cell:
+                        cells += f" {'-':>8s}"
+                        continue
+                    stt = cell_stats(cell)
+                    if not n_shown:
+                        line += f" {stt['n']:4d}"
+                        n_shown = True
+                    cells += f" {stt['success_pct']:8.1f}"
+                    if st is not None:
+                        csv_rows.append({"set": st, "planner": planner, "solver": s, "field": f, **stt})
+                if not n_shown:
+                    line += f" {'-':>4s}"
+                lines.append(line + cells)
+            blocks.append("\n".join(lines))
+    return "\n\n".join(blocks), csv_rows
+
+
+def write_csv(path: Path, rows: Sequence[dict]) -> None:
+    """Rows (dicts) as CSV; the header is the union of the keys in first-seen order."""
+    keys: list[str] = []
+    for r in rows:
+        for k in r:
+            if k not in keys:
+                keys.append(k)
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in keys})
+
+
+# ----------------------------------------------------------------------------------------------- Table I
+def button_stats(rows: Sequence[dict]) -> dict:
+    n = len(rows)
+    ok = [r for r in rows if r.get("success")]
+    return {
+        "n": n,
+        "success_pct": 100.0 * len(ok) / n if n else None,
+        "avg_steps": _mean(r.get("steps") for r in ok),
+        "avg_steps_all": _mean(r.get("steps") for r in rows),
+        "query_time_ms": _mean(r.get("query_time_ms") for r in rows),
+        "trial_time_mean_s": _mean(r.get("time_s") for r in rows),
+        "timeouts": sum(str(r.get("failure_reason") or "").startswith("timeout") for r in rows),
+        "errors": sum(str(r.get("failure_reason") or "").startswith("error:") for r in rows),
+    }
+
+
+def table1(rows: Sequence[dict]) -> tuple[str, list[dict], str, list[dict]]:
+    """Table I: rows = fields: Success Rate, Avg. Steps (successful trials), Query Time (ms).
+
+    Returns (text, CSV rows, per-category text, per-category CSV rows).
+    """
+    if not rows:
+        return "(no results)", [], "", []
+    fields = _order({r["field"] for r in rows}, ("sdf-ee", "sdf", "cdf", "cdflow", "cdflow-mc"))
+    n_trials = len({r["trial"] for r in rows})
+    head = f"{'Method':24s} {'Success Rate':>12s} {'Avg. Steps':>10s} {'Query Time (ms)':>15s} {'n':>5s}"
+    lines = [f"Table I: whole-body button task ({n_trials} placements)", head, "-" * len(head)]
+    out = []
+    by_field = _group(rows, ("field",))
+    for f in fields:
+        s = button_stats(by_field[(f,)])
+        out.append({"field": f, "method": BUTTON_FIELD_LABEL.get(f, f), **s})
+        lines.append(
+            f"{BUTTON_FIELD_LABEL.get(f, f):24s} {_fmt(s['success_pct'], '.1f', 11)}% {_fmt(s['avg_steps'], '.2f', 10)} "
+            f"{_fmt(s['query_time_ms'], '.3f', 15)} {s['n']:5d}"
+        )
+    cats = sorted({r.get("category", "") for r in rows})
+    chead = f"{'Method':24s}" + "".join(f" {c:>22s}" for c in cats)
+    clines = ["By placement category: success % (avg. steps)", chead, "-" * len(chead)]
+    cout = []
+    by_fc = _group(rows, ("field", "category"))
+    for f in fields:
+        line = f"{BUTTON_FIELD_LABEL.get(f, f):24s}"
+        for c in cats:
+            cell = by_fc.get((f, c), [])
+            if not cell:
+                line += f" {'-':>22s}"
+                continue
+            s = button_stats(cell)
+            cout.append({"field": f, "category": c, **s})
+            steps = "-" if s["avg_steps"] is None else f"{s['avg_steps']:.2f}"
+            text = f"{s['success_pct']:.1f} ({steps}) n={s['n']}"
+            line += f" {text:>22s}"
+        clines.append(line)
+    return "\n".join(lines), out, "\n".join(clines), cout

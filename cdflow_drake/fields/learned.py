@@ -1,0 +1,142 @@
+"""Learned configuration-space fields (``cdf``, ``cdflow``, ``cdflow-mc``) over a scene point cloud.
+
+C(q) = min_{p in P} c±(q, p). Points that cannot be the minimum are culled first: for each configuration
+only the ``k_nearest`` points closest to the robot's link bounding spheres are evaluated by the network
+(the network's value grows with the task-space distance, so a far point is never the minimum in practice;
+``k_nearest=None`` evaluates every point). Points on or inside the fixed base (panda_link0, plus 1 cm)
+are dropped: the field is undefined there (every q collides).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .base import FieldResult, Scene, SceneField, check_points
+
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+BASE_MARGIN = 0.01  # m
+
+
+@lru_cache(maxsize=2)
+def _torch_panda(dtype: torch.dtype):
+    from ..torch_robot import TorchPanda
+
+    return TorchPanda(dtype=dtype)
+
+
+def weights_path(field: str) -> Path:
+    """Path of the shipped weights of ``cdf`` or ``cdflow``."""
+    return WEIGHTS_DIR / f"{field}.pt"
+
+
+@lru_cache(maxsize=4)
+def load_network(field: str, path: str | None = None):
+    """The trained network of ``cdf`` / ``cdflow`` (shipped weights unless ``path``), in eval mode."""
+    from ..models import CDFlowNet, CDFNet
+    from ..weights import check_compatible
+
+    cls = {"cdf": CDFNet, "cdflow": CDFlowNet}[field]
+    p = Path(path) if path else weights_path(field)
+    if not p.is_file():
+        raise FileNotFoundError(
+            f"no weights for field {field!r} at {p}; train them with "
+            f"`python -m cdflow_drake.train --field {field} --preset default` (or pass weights=PATH)"
+        )
+    net, extra = cls.load_with_extra(p)
+    check_compatible(extra, p)
+    return net.eval()
+
+
+def drop_base_points(points: np.ndarray, margin: float = BASE_MARGIN) -> np.ndarray:
+    """``points`` without those within ``margin`` m of (or inside) panda_link0."""
+    if len(points) == 0:
+        return points
+    tp = _torch_panda(torch.float64)
+    link0 = [i for i, n in enumerate(tp.link_names) if n == "panda_link0"]
+    with torch.no_grad():
+        d = tp.link_distances(torch.zeros(1, 7, dtype=torch.float64), torch.as_tensor(points), links=link0)
+    return points[d[0, :, 0].numpy() > margin]
+
+
+class LearnedField(SceneField):
+    """A trained network as a scene field.
+
+    Args:
+        scene: needs ``points`` (M, 3).
+        net: a ``DistanceNet`` (``CDFNet`` or ``CDFlowNet``).
+        name: the field name reported.
+        mc_samples: if set (``cdflow-mc``), the gradient and value are the flow's Monte-Carlo expectations
+            with this many samples at the minimising point.
+        k_nearest: points per configuration evaluated after culling (None: all).
+        threads: torch intra-op threads used during evaluation.
+        seed: seed of the Monte-Carlo samples.
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        net,
+        name: str,
+        mc_samples: int | None = None,
+        k_nearest: int | None = 64,
+        threads: int = 1,
+        seed: int = 0,
+    ) -> None:
+        super().__init__(scene)
+        self.name = name
+        pts = drop_base_points(check_points(scene.points))
+        if len(pts) == 0:
+            raise ValueError(f"field {name!r} needs obstacle surface points outside the robot base (Scene.points)")
+        self.net = net
+        self.dtype = next(net.parameters()).dtype
+        self.points = torch.as_tensor(pts, dtype=self.dtype)
+        self.mc_samples = mc_samples
+        self.k_nearest = k_nearest
+        self.threads = threads
+        self._gen = torch.Generator().manual_seed(seed)
+        self._robot = _torch_panda(self.dtype)
+
+    def _candidates(self, q: torch.Tensor) -> torch.Tensor:
+        """(B, K) indices of the points nearest to the robot's bounding spheres."""
+        M = len(self.points)
+        if self.k_nearest is None or self.k_nearest >= M:
+            return torch.arange(M).expand(len(q), M)
+        c, r = self._robot.bounding_spheres(q)  # (B, L, 3), (L,)
+        d = (torch.cdist(self.points[None].expand(len(q), -1, -1), c) - r).amin(dim=2)  # (B, M)
+        return d.topk(self.k_nearest, dim=1, largest=False).indices
+
+    def _evaluate(self, q: np.ndarray, per_point: bool) -> FieldResult:
+        prev = torch.get_num_threads()
+        torch.set_num_threads(self.threads)
+        try:
+            qt = torch.as_tensor(q, dtype=self.dtype)
+            with torch.no_grad():
+                idx = self._candidates(qt)  # (B, K)
+                cand = self.points[idx]  # (B, K, 3)
+                d_all = self.net.distance(qt[:, None, :].expand(-1, cand.shape[1], -1), cand)
+                best = cand[torch.arange(len(qt)), d_all.argmin(dim=1)]  # (B, 3)
+            if self.mc_samples:
+                d, g = self.net.mc_distance_and_grad(qt, best, n_samples=self.mc_samples, generator=self._gen)
+            else:
+                d, g = self.net.distance_and_grad(qt, best)
+            pp = None
+            if per_point:
+                with torch.no_grad():
+                    P = self.points
+                    pp = self.net.distance(qt[:, None, :].expand(-1, len(P), -1), P[None].expand(len(qt), -1, -1))
+                    pp = pp.double().numpy()
+            return FieldResult(d.detach().double().numpy(), g.detach().double().numpy(), pp)
+        finally:
+            torch.set_num_threads(prev)
+
+
+def make_learned_field(name: str, scene: Scene, weights: str | None = None, **kwargs) -> LearnedField:
+    """``cdf``, ``cdflow`` (head gradient) or ``cdflow-mc`` (Monte-Carlo gradient) bound to ``scene``."""
+    base = "cdf" if name == "cdf" else "cdflow"
+    if name == "cdflow-mc":
+        kwargs.setdefault("mc_samples", 32)
+    return LearnedField(scene, load_network(base, weights), name, **kwargs)

@@ -1,0 +1,269 @@
+"""Train the CDF baseline or CDFlow on a sampled dataset.
+
+    python -m cdflow_drake.train --field cdflow --preset default [--data data/default] [--out runs/cdflow]
+                                 [--resume] [--seed 0] [--install]
+
+Presets: ``tiny`` (tests, seconds), ``default`` (2 CPU cores, well under 45 minutes), ``paper`` (the paper's
+sizes and 50k steps, for a GPU). Checkpoints every ``checkpoint_every`` steps to ``OUT/checkpoint.pt``
+(``--resume`` continues from it, bit-identically for the same seed), a progress bar, ``OUT/losses.csv``
+and ``OUT/losses.png``; at the end ``OUT/<field>.pt`` and its model card. ``--install`` copies the weights
+and card into the package (``cdflow_drake/weights``), as shipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .models import CDFConfig, CDFlowBatch, CDFlowConfig, CDFlowNet, CDFNet, LossWeights, cdf_loss
+from .weights import WEIGHTS_FORMAT, robot_geometry_hash
+
+TRAINABLE = ("cdf", "cdflow")
+
+
+@dataclass(frozen=True)
+class TrainPreset:
+    """Training hyper-parameters (Adam, learning rate halved at each milestone)."""
+
+    steps: int
+    batch_size: int
+    lr: float = 1e-3
+    milestones: tuple[float, ...] = (0.5, 0.75, 0.9)  # fractions of ``steps``
+    checkpoint_every: int = 500
+    flow_objective: str = "nll"
+    max_samples: int = 4
+    sample_noise: float = 0.01
+    threads: int = 2
+    model: str = "fast"  # architecture preset of the model config: fast | default | paper
+
+
+PRESETS: dict[str, TrainPreset] = {
+    "tiny": TrainPreset(steps=30, batch_size=64, checkpoint_every=10, model="fast"),
+    "default": TrainPreset(steps=6000, batch_size=512, checkpoint_every=500, model="fast"),
+    "paper": TrainPreset(steps=50000, batch_size=4000, checkpoint_every=1000, model="paper", threads=8),
+}
+
+
+def get_preset(name: str) -> TrainPreset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}") from None
+
+
+def build_model(field: str, preset: TrainPreset, dtype: torch.dtype = torch.float32):
+    """A fresh network for ``field`` with the preset's architecture."""
+    if field not in TRAINABLE:
+        raise ValueError(f"field {field!r} is not trained; trainable fields: {', '.join(TRAINABLE)}")
+    cfg_cls = CDFConfig if field == "cdf" else CDFlowConfig
+    cfg = {"fast": cfg_cls.fast, "paper": cfg_cls.paper, "default": cfg_cls}[preset.model]()
+    net = (CDFNet if field == "cdf" else CDFlowNet)(cfg)
+    return net.to(dtype)
+
+
+def _loss(field: str, net, batch: CDFlowBatch, preset: TrainPreset, gen: torch.Generator) -> dict:
+    if field == "cdf":
+        return cdf_loss(net, batch, generator=gen)
+    return net.losses(
+        batch, LossWeights(), flow_objective=preset.flow_objective, max_samples=preset.max_samples,
+        sample_noise=preset.sample_noise, generator=gen,
+    )
+
+
+def _lr_at(step: int, preset: TrainPreset) -> float:
+    return preset.lr * 0.5 ** sum(step >= m * preset.steps for m in preset.milestones)
+
+
+def _plot(rows: list[dict], path: Path) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # matplotlib is an optional extra
+        return
+    keys = [k for k in rows[0] if k not in ("step", "lr", "time_s")]
+    fig, axes = plt.subplots(1, len(keys), figsize=(3.2 * len(keys), 3))
+    steps = [r["step"] for r in rows]
+    for ax, k in zip(np.atleast_1d(axes), keys, strict=True):
+        ax.plot(steps, [r[k] for r in rows])
+        ax.set_title(k)
+        ax.set_xlabel("step")
+        if k != "nll" and min(r[k] for r in rows) > 0:
+            ax.set_yscale("log")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def train(
+    field: str,
+    data_dir: Path,
+    out: Path,
+    preset: TrainPreset,
+    seed: int = 0,
+    resume: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Train ``field`` on the dataset in ``data_dir``; returns the path of the final weights."""
+    from .sampling.dataset import load_split
+
+    torch.set_num_threads(preset.threads)
+    out.mkdir(parents=True, exist_ok=True)
+    data = load_split(data_dir, "train")
+    held = load_split(data_dir, "test")
+    n = len(data)
+    torch.manual_seed(seed)
+    net = build_model(field, preset)
+    opt = torch.optim.Adam(net.parameters(), lr=preset.lr)
+    gen = torch.Generator().manual_seed(seed + 1)
+    step, rows, elapsed = 0, [], 0.0
+    ckpt = out / "checkpoint.pt"
+    if resume and ckpt.is_file():
+        state = torch.load(ckpt, weights_only=False)
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        gen.set_state(state["generator"])
+        step, rows, elapsed = state["step"], state["rows"], state["elapsed_s"]
+    elif ckpt.is_file():
+        raise FileExistsError(f"{ckpt} exists: pass --resume to continue it, or choose another --out")
+    t_start = time.perf_counter() - elapsed
+    bar = tqdm(total=preset.steps, initial=step, desc=f"train {field}", unit="step", disable=not progress)
+    net.train()
+    while step < preset.steps:
+        for g in opt.param_groups:
+            g["lr"] = _lr_at(step, preset)
+        idx = torch.randint(n, (preset.batch_size,), generator=gen)
+        terms = _loss(field, net, data[idx], preset, gen)
+        opt.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+        opt.step()
+        step += 1
+        if step % 25 == 0 or step == preset.steps:
+            row = {"step": step, "lr": _lr_at(step - 1, preset), "time_s": time.perf_counter() - t_start}
+            row.update({k: float(v.detach()) for k, v in terms.items()})
+            rows.append(row)
+            bar.set_postfix(loss=f"{row['total']:.4f}")
+        bar.update(1)
+        if step % preset.checkpoint_every == 0 or step == preset.steps:
+            tmp = ckpt.with_suffix(".tmp")
+            torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
+                        "step": step, "rows": rows, "elapsed_s": time.perf_counter() - t_start}, tmp)
+            tmp.replace(ckpt)
+    bar.close()
+    wall = time.perf_counter() - t_start
+    if rows:
+        with open(out / "losses.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=sorted({k for r in rows for k in r}, key=lambda k: (k != "step", k)))
+            w.writeheader()
+            w.writerows(rows)
+        _plot(rows, out / "losses.png")
+    net.eval()
+    from .evaluate import evaluate_network
+
+    metrics = evaluate_network(net, held, field)
+    manifest = json.loads((Path(data_dir) / "manifest.json").read_text())
+    card = {
+        "field": field,
+        "weights_format": WEIGHTS_FORMAT,
+        "geometry_hash": robot_geometry_hash(),
+        "command": " ".join(["python -m cdflow_drake.train", *sys.argv[1:]]) if sys.argv[0].endswith("train.py") else None,
+        "seed": seed,
+        "preset": asdict(preset),
+        "model_config": asdict(net.config),
+        "n_parameters": net.n_parameters(),
+        "train_wall_s": wall,
+        "train_threads": preset.threads,
+        "data_dir": str(data_dir),
+        "data_manifest": {k: manifest.get(k) for k in ("preset", "seed", "config", "statistics", "versions")},
+        "torch": torch.__version__,
+        "final_losses": rows[-1] if rows else None,
+        "heldout_metrics": metrics,
+    }
+    weights = out / f"{field}.pt"
+    net.save(weights, extra=card)
+    (out / f"{field}.json").write_text(json.dumps(card, indent=2, default=str))
+    (out / f"{field}.md").write_text(model_card_markdown(card))
+    return weights
+
+
+def model_card_markdown(card: dict) -> str:
+    """A human-readable model card."""
+    m = card.get("heldout_metrics") or {}
+    lines = [
+        f"# Model card: `{card['field']}`",
+        "",
+        f"- Command: `{card.get('command')}` (seed {card['seed']}, preset `{card['preset']}`)",
+        f"- Parameters: {card['n_parameters']:,}; architecture: `{card['model_config']}`",
+        f"- Training wall time: {card['train_wall_s'] / 60:.1f} min on {card['train_threads']} CPU threads, torch {card['torch']}",
+        f"- Data: `{card['data_dir']}`, manifest {json.dumps(card['data_manifest'], default=str)[:600]}",
+        f"- Robot geometry hash: `{card['geometry_hash']}` (checked when loading)",
+        "",
+        "## Held-out metrics",
+        "",
+        "| metric | value |",
+        "| --- | --- |",
+        *[f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in m.items()],
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def install_weights(out: Path, field: str) -> None:
+    """Copy ``OUT/<field>.{pt,json,md}`` into the package's weights folder."""
+    from .fields.learned import WEIGHTS_DIR
+
+    for ext in ("pt", "json", "md"):
+        shutil.copy(out / f"{field}.{ext}", WEIGHTS_DIR / f"{field}.{ext}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m cdflow_drake.train", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--field", required=True, help=f"one of {', '.join(TRAINABLE)}")
+    ap.add_argument("--preset", default="default", help=f"one of {', '.join(PRESETS)}")
+    ap.add_argument("--data", type=Path, default=Path("data/default"))
+    ap.add_argument("--out", type=Path, default=None, help="default runs/<field>-<preset>")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--steps", type=int, default=None, help="override the preset's step count")
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--install", action="store_true", help="copy the result into cdflow_drake/weights")
+    args = ap.parse_args(argv)
+    try:
+        if args.field not in TRAINABLE:
+            raise ValueError(f"field {args.field!r} is not trained; trainable fields: {', '.join(TRAINABLE)}")
+        preset = get_preset(args.preset)
+        if args.steps:
+            preset = replace(preset, steps=args.steps)
+        if args.threads:
+            preset = replace(preset, threads=args.threads)
+        if not (args.data / "manifest.json").is_file():
+            raise FileNotFoundError(
+                f"no dataset at {args.data}; make one with `python -m cdflow_drake.sampling --preset default --out {args.data}`"
+            )
+        out = args.out or Path("runs") / f"{args.field}-{args.preset}"
+        weights = train(args.field, args.data, out, preset, seed=args.seed, resume=args.resume)
+    except (ValueError, FileNotFoundError, FileExistsError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {weights}")
+    if args.install:
+        install_weights(weights.parent, args.field)
+        print(f"installed into {weights.parent}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
