@@ -67,7 +67,7 @@ def evaluate_network(net, data, field: str, n: int = 2000, robot=None) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     from .fields.learned import load_network
-    from .sampling.dataset import load_split
+    from .train import load_batch
 
     ap = argparse.ArgumentParser(prog="python -m cdflow_drake.evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         bad = [f for f in args.fields if f not in valid]
         if bad:
             raise ValueError(f"unknown field(s) {bad}; valid: {', '.join(valid)}")
-        held = load_split(args.data, "test")
+        held = load_batch(args.data, "test")
         rows = {}
         for f in args.fields:
             net = None if f == "sdf" else load_network("cdf" if f == "cdf" else "cdflow")

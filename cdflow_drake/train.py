@@ -43,13 +43,18 @@ class TrainPreset:
     flow_objective: str = "nll"
     max_samples: int = 4
     sample_noise: float = 0.01
-    threads: int = 2
+    trace: str = "hutchinson"  # trace estimator of the NLL's change of variables
+    threads: int = 1
     model: str = "fast"  # architecture preset of the model config: fast | default | paper
 
 
 PRESETS: dict[str, TrainPreset] = {
-    "tiny": TrainPreset(steps=30, batch_size=64, checkpoint_every=10, model="fast"),
-    "default": TrainPreset(steps=6000, batch_size=512, checkpoint_every=500, model="fast"),
+    # tests: seconds; the paper's NLL objective (change of variables, Hutchinson trace) end to end
+    "tiny": TrainPreset(steps=20, batch_size=32, checkpoint_every=10, model="fast", flow_objective="nll", max_samples=2),
+    # 2 CPU cores: the fast architecture (sub-millisecond queries), flow trained by flow matching (the NLL costs
+    # ~15x more per step on a CPU); the NLL is still computed for the model card on held-out data
+    "default": TrainPreset(steps=8000, batch_size=512, checkpoint_every=500, model="fast", flow_objective="fm"),
+    # GPU: the paper's sizes and objective
     "paper": TrainPreset(steps=50000, batch_size=4000, checkpoint_every=1000, model="paper", threads=8),
 }
 
@@ -59,6 +64,19 @@ def get_preset(name: str) -> TrainPreset:
         return PRESETS[name]
     except KeyError:
         raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}") from None
+
+
+def load_batch(data_dir: Path, split: str) -> CDFlowBatch:
+    """A dataset split (``cdflow_drake.sampling`` shards) as one float32 ``CDFlowBatch``."""
+    from .sampling.dataset import load_split
+
+    d = load_split(data_dir, split)
+    if not d:
+        raise FileNotFoundError(f"{data_dir} has no {split!r} shards; run `python -m cdflow_drake.sampling`")
+    t = {k: torch.as_tensor(v) for k, v in d.items() if k in ("q", "p", "y_d", "y_g", "qp", "mask")}
+    keep = torch.isfinite(t["y_d"]) & torch.isfinite(t["y_g"]).all(1) & t["mask"].any(1)
+    return CDFlowBatch(t["q"][keep].float(), t["p"][keep].float(), t["y_d"][keep].float(), t["y_g"][keep].float(),
+                       t["qp"][keep].float(), t["mask"][keep].bool())
 
 
 def build_model(field: str, preset: TrainPreset, dtype: torch.dtype = torch.float32):
@@ -76,7 +94,7 @@ def _loss(field: str, net, batch: CDFlowBatch, preset: TrainPreset, gen: torch.G
         return cdf_loss(net, batch, generator=gen)
     return net.losses(
         batch, LossWeights(), flow_objective=preset.flow_objective, max_samples=preset.max_samples,
-        sample_noise=preset.sample_noise, generator=gen,
+        sample_noise=preset.sample_noise, trace=preset.trace, generator=gen,
     )
 
 
@@ -116,12 +134,10 @@ def train(
     progress: bool = True,
 ) -> Path:
     """Train ``field`` on the dataset in ``data_dir``; returns the path of the final weights."""
-    from .sampling.dataset import load_split
-
     torch.set_num_threads(preset.threads)
     out.mkdir(parents=True, exist_ok=True)
-    data = load_split(data_dir, "train")
-    held = load_split(data_dir, "test")
+    data = load_batch(data_dir, "train")
+    held = load_batch(data_dir, "test")
     n = len(data)
     torch.manual_seed(seed)
     net = build_model(field, preset)

@@ -154,6 +154,23 @@ class CDFlowNet(DistanceNet):
         qs = self.sample(q, p, n_samples, generator)
         return expected_distance_and_grad(q, qs, None, sign)
 
+    @torch.no_grad()
+    def mc_min_distance_and_grad(
+        self, q: Tensor, points: Tensor, n_samples: int = 64, generator: torch.Generator | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Scene field in Monte-Carlo mode: the head picks the minimising point, the flow answers there.
+
+        Args:
+            q: (B, 7) rad. points: (M, 3) m.
+
+        Returns:
+            C (B,) rad, dC/dq (B, 7), index of the point used (B,).
+        """
+        d_head, _, idx = self.min_distance_and_grad(q, points)
+        sign = torch.where(d_head < 0, -1.0, 1.0).to(q.dtype)
+        d, g = self.mc_distance_and_grad(q, points[idx].to(q.dtype), n_samples, generator, sign)
+        return d, g, idx
+
     # -- training --------------------------------------------------------------------------------------------------
     def losses(
         self,

@@ -55,7 +55,8 @@ class DistanceNet(Savable):
     def min_distance_and_grad(self, q: Tensor, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Scene field ``C(q) = min_p c±(q, p)`` and its gradient (that of the minimising point).
 
-        Values for all pairs, then one gradient per configuration: much cheaper than all gradients.
+        One forward pass over all pairs keeps the pre-activations; the reverse pass runs only on the minimising
+        pair of each configuration, so the cost is about that of the values alone.
 
         Args:
             q: (B, 7) rad. points: (M, 3) m, M >= 1.
@@ -63,7 +64,21 @@ class DistanceNet(Savable):
         Returns:
             C (B,) rad, dC/dq (B, 7), index of the minimising point (B,) long.
         """
-        d_all = self.distance(q[:, None, :], points[None].to(q.dtype))  # (B, M)
+        steps = self.distance_steps()
+        x = encode_inputs(q[:, None, :], points[None].to(q.dtype))  # (B, M, 9)
+        h = self.encoding.pe(x)
+        pre = []
+        for lin, act in steps:
+            a = lin(h)
+            pre.append(a)
+            h = a if act is None else act(a)
+        d_all = h.squeeze(-1)  # (B, M)
         idx = d_all.argmin(dim=1)
-        d, g = self.distance_and_grad(q, points[idx].to(q.dtype))
-        return d, g, idx
+        rows = torch.arange(q.shape[0], device=q.device)
+        g = torch.ones(q.shape[0], 1, dtype=q.dtype, device=q.device)
+        for (lin, act), a in zip(reversed(steps), reversed(pre)):
+            if act is not None:
+                g = g * act.value_and_derivative(a[rows, idx])[1]
+            g = g @ lin.weight
+        grad = self.encoding.pe.vjp(x[rows, idx], g)[:, :7]
+        return d_all[rows, idx], grad, idx

@@ -55,11 +55,13 @@ def hessian_frobenius_sq(
     Returns:
         (B,), differentiable w.r.t. the parameters.
     """
+    if not grad.requires_grad:  # the gradient does not depend on q (e.g. a linear field): H = 0
+        return grad.new_zeros(grad.shape[0])
     if method == "exact":
         eye = torch.eye(grad.shape[-1], dtype=grad.dtype, device=grad.device)
         total = torch.zeros(grad.shape[0], dtype=grad.dtype, device=grad.device)
         for i in range(grad.shape[-1]):
-            (hv,) = torch.autograd.grad(grad, q, eye[i].expand_as(grad), create_graph=True)
+            (hv,) = torch.autograd.grad(grad, q, eye[i].expand_as(grad), create_graph=True, materialize_grads=True)
             total = total + hv.square().sum(-1)
         return total
     if method == "hutchinson":
@@ -68,7 +70,7 @@ def hessian_frobenius_sq(
         v = torch.ones_like(grad)
     else:
         raise ValueError(f"unknown tension estimator {method!r}; choose one of {TENSION_ESTIMATORS}")
-    (hv,) = torch.autograd.grad(grad, q, v, create_graph=True)
+    (hv,) = torch.autograd.grad(grad, q, v, create_graph=True, materialize_grads=True)
     return hv.square().sum(-1)
 
 

@@ -1,0 +1,122 @@
+"""The field interface: names, input checks, sdf/sdf-ee on Drake geometry, learned fields over point clouds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cdflow_drake.fields import FIELD_NAMES, JointSpaceBallField, Scene, make_field
+from cdflow_drake.fields.learned import LearnedField, drop_base_points, load_network
+from cdflow_drake.models import CDFlowConfig, CDFlowNet, CDFNet, CDFConfig
+
+
+@pytest.fixture(scope="module")
+def box_scene(box_problem):
+    return Scene.from_problem(box_problem, density=100, seed=0)
+
+
+def _fd_grad(field, q, h=1e-6):
+    return np.array([(field(q + h * e)[0] - field(q - h * e)[0]) / (2 * h) for e in np.eye(7)])
+
+
+def test_unknown_field_lists_valid_names(box_scene):
+    with pytest.raises(ValueError, match="valid fields: sdf, sdf-ee, cdf, cdflow, cdflow-mc"):
+        make_field("cdf2", box_scene)
+    assert FIELD_NAMES == ("sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc")
+
+
+def test_bad_q_errors():
+    f = JointSpaceBallField(np.zeros((1, 7)), [0.5])
+    with pytest.raises(ValueError, match=r"shape \(7,\) or \(B, 7\)"):
+        f.evaluate(np.zeros((2, 6)))
+    with pytest.raises(ValueError, match="NaN"):
+        f.evaluate(np.array([np.nan] * 7))
+
+
+def test_ball_field_known_values():
+    f = JointSpaceBallField(np.zeros((1, 7)), [0.5])
+    q = np.zeros(7)
+    q[2] = 2.0
+    r = f.evaluate(q)
+    assert r.value[0] == pytest.approx(1.5)
+    np.testing.assert_allclose(r.grad[0], np.eye(7)[2])
+
+
+def test_sdf_gradient_matches_fd(box_problem, box_scene):
+    f = make_field("sdf", box_scene)
+    q = box_problem.start
+    np.testing.assert_allclose(f.evaluate(q).grad[0], _fd_grad(f, q), atol=1e-5)
+    assert f.units == "m"
+
+
+def test_sdf_ee_only_uses_the_hand(box_problem, box_scene):
+    whole, ee = make_field("sdf", box_scene), make_field("sdf-ee", box_scene)
+    qs = np.stack([box_problem.start, box_problem.goal])
+    assert np.all(ee(qs) >= whole(qs) - 1e-9)
+    r = ee.oracle.min_distance(qs, bodies=ee.bodies)
+    assert set(r.robot_body) <= {"panda_hand", "panda_leftfinger", "panda_rightfinger"}
+
+
+def test_sdf_needs_obstacles():
+    with pytest.raises(ValueError, match="needs the scene's obstacles"):
+        make_field("sdf", Scene(points=np.zeros((3, 3))))
+
+
+def test_base_points_are_dropped():
+    pts = np.array([[0.0, 0.0, 0.05], [0.6, 0.0, 0.4]])  # inside panda_link0, and free space
+    np.testing.assert_allclose(drop_base_points(pts), pts[1:])
+
+
+@pytest.fixture(scope="module", params=["cdf", "cdflow"])
+def learned(request, box_scene):
+    torch.manual_seed(0)
+    net = (CDFNet(CDFConfig.fast()) if request.param == "cdf" else CDFlowNet(CDFlowConfig.fast())).double().eval()
+    return net, LearnedField(box_scene, net, request.param, k_nearest=None)
+
+
+def test_learned_field_is_min_over_points(learned, box_problem):
+    net, field = learned
+    qs = np.stack([box_problem.start, box_problem.goal])
+    r = field.evaluate(qs, per_point=True)
+    assert r.value.shape == (2,) and r.grad.shape == (2, 7) and r.per_point.shape == (2, len(field.points))
+    np.testing.assert_allclose(r.value, r.per_point.min(axis=1), atol=1e-10)
+
+
+def test_learned_field_gradient_matches_fd(learned, box_problem):
+    _, field = learned
+    q = box_problem.start
+    np.testing.assert_allclose(field.evaluate(q).grad[0], _fd_grad(field, q), atol=1e-5)
+
+
+def test_culling_keeps_the_minimum(box_problem, box_scene):
+    torch.manual_seed(0)
+    net = CDFNet(CDFConfig.fast()).double().eval()
+    full = LearnedField(box_scene, net, "cdf", k_nearest=None)
+    culled = LearnedField(box_scene, net, "cdf", k_nearest=len(full.points) - 1)
+    qs = np.stack([box_problem.start, box_problem.goal])
+    assert np.all(culled(qs) >= full(qs) - 1e-12)
+
+
+def test_mc_field_is_seeded(box_problem, box_scene):
+    torch.manual_seed(0)
+    net = CDFlowNet(CDFlowConfig.fast()).double().eval()
+    a = LearnedField(box_scene, net, "cdflow-mc", mc_samples=8, seed=3).evaluate(box_problem.start)
+    b = LearnedField(box_scene, net, "cdflow-mc", mc_samples=8, seed=3).evaluate(box_problem.start)
+    np.testing.assert_array_equal(a.grad, b.grad)
+
+
+def test_missing_weights_name_the_train_command(tmp_path):
+    with pytest.raises(FileNotFoundError, match="python -m cdflow_drake.train --field cdf"):
+        load_network("cdf", str(tmp_path / "none.pt"))
+
+
+def test_incompatible_weights_are_refused(tmp_path):
+    from cdflow_drake.weights import IncompatibleWeightsError
+
+    net = CDFNet(CDFConfig.fast())
+    path = tmp_path / "w.pt"
+    net.save(path, extra={"weights_format": 1, "geometry_hash": "another-robot"})
+    load_network.cache_clear()
+    with pytest.raises(IncompatibleWeightsError, match="different meshes or finger opening"):
+        load_network("cdf", str(path))
