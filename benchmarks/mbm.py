@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import ast
 import datetime as _dt
+import importlib
 import signal
 import sys
 import time
@@ -204,6 +205,7 @@ def _row(unit: dict, solver: str, **values) -> dict:
 
 def result_row(unit: dict, solver: str, res) -> dict:
     """A ``results.jsonl`` line from a ``PlanResult``."""
+
     def num(x):
         return None if x is None or not np.isfinite(x) else float(x)
 
@@ -258,7 +260,9 @@ def run_unit(unit: dict) -> list[dict]:
 
         field = make_field(unit["field"], _scene(unit["set"], unit["index"], unit["density"], unit["seed"]))
     except Exception as exc:
-        return failure_rows(unit, f"error: field {unit['field']!r} could not be built: {type(exc).__name__}: {exc}", track0)
+        return failure_rows(
+            unit, f"error: field {unit['field']!r} could not be built: {type(exc).__name__}: {exc}", track0
+        )
     from cdflow_drake.planners import plan
 
     for solver in unit["solvers"]:
@@ -266,7 +270,9 @@ def run_unit(unit: dict) -> list[dict]:
             res = plan(problem, field, solver=solver, planner=unit["planner"], oracle=oracle, **opts)
             rows.append(result_row(unit, solver, res))
         except Exception as exc:
-            rows.append(_row(unit, solver, track_error_rad=track0, failure_reason=f"error: {type(exc).__name__}: {exc}"))
+            rows.append(
+                _row(unit, solver, track_error_rad=track0, failure_reason=f"error: {type(exc).__name__}: {exc}")
+            )
     return rows
 
 
@@ -290,17 +296,19 @@ def build_units(
             for field, sols in combos:
                 missing = [s for s in sols if (set_name, index, s, field, planner) not in done]
                 if missing:
-                    units.append({
-                        "set": set_name,
-                        "index": index,
-                        "planner": planner,
-                        "field": field,
-                        "solvers": missing,
-                        "density": density,
-                        "seed": seed,
-                        "limit_time": limit_time,
-                        "options": options.get(planner, {}),
-                    })
+                    units.append(
+                        {
+                            "set": set_name,
+                            "index": index,
+                            "planner": planner,
+                            "field": field,
+                            "solvers": missing,
+                            "density": density,
+                            "seed": seed,
+                            "limit_time": limit_time,
+                            "options": options.get(planner, {}),
+                        }
+                    )
     return units
 
 
@@ -346,19 +354,34 @@ def make_parser() -> argparse.ArgumentParser:
         prog="python -m benchmarks.mbm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--solver", "--solvers", nargs="+", default=None, help=f"{' '.join(SOLVERS)} or all (default: all)")
-    ap.add_argument("--field", "--fields", nargs="+", default=None, help=f"field names (default: {' '.join(DEFAULT_FIELDS)})")
-    ap.add_argument("--planner", "--planners", nargs="+", default=None, help=f"{' '.join(PLANNERS)} or all (default: reactive)")
+    ap.add_argument(
+        "--field", "--fields", nargs="+", default=None, help=f"field names (default: {' '.join(DEFAULT_FIELDS)})"
+    )
+    ap.add_argument(
+        "--planner", "--planners", nargs="+", default=None, help=f"{' '.join(PLANNERS)} or all (default: reactive)"
+    )
     ap.add_argument("--sets", nargs="+", default=None, help="MBM sets (default: all 10; 'box' means box_panda)")
     ap.add_argument("--problems", default=None, help="problem indices per set, e.g. 1-20 or 1,5,7 (default: all)")
     ap.add_argument("--density", type=float, default=300.0, help="surface points per m^2 (default 300, the paper's)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the surface point sampling (default 0)")
-    ap.add_argument("--limit-time", type=float, default=60.0, help="wall-time limit per planning run, s (default 60; 0: none)")
-    ap.add_argument("--workers", type=int, default=None, help="parallel workers (default: CPU count; 0: in this process)")
+    ap.add_argument(
+        "--limit-time", type=float, default=60.0, help="wall-time limit per planning run, s (default 60; 0: none)"
+    )
+    ap.add_argument(
+        "--workers", type=int, default=None, help="parallel workers (default: CPU count; 0: in this process)"
+    )
     ap.add_argument("--executor", default="process", help=f"{' | '.join(EXECUTORS)} (default process)")
-    ap.add_argument("--ray-address", default=None, help="Ray cluster address for --executor ray (default: a local instance)")
+    ap.add_argument(
+        "--ray-address", default=None, help="Ray cluster address for --executor ray (default: a local instance)"
+    )
     ap.add_argument("--threads", type=int, default=1, help="torch/BLAS threads per worker (default 1)")
-    ap.add_argument("--opt", action="append", default=None, metavar="KEY=VALUE",
-                    help="planner option (ReactiveOptions/TrajoptOptions/KtoOptions field), e.g. dt=0.02, reactive.margin=0.03")
+    ap.add_argument(
+        "--opt",
+        action="append",
+        default=None,
+        metavar="KEY=VALUE",
+        help="planner option (ReactiveOptions/TrajoptOptions/KtoOptions field), e.g. dt=0.02, reactive.margin=0.03",
+    )
     ap.add_argument("--out", type=Path, default=Path("results/mbm"), help="output folder (default results/mbm)")
     ap.add_argument("--resume", action="store_true", help="continue the run in --out: only the missing lines run")
     ap.add_argument("--overwrite", action="store_true", help="delete an existing results.jsonl in --out first")
@@ -413,20 +436,23 @@ def _main(args, argv) -> int:
         report(selected_rows(list(log.rows.values()), problems, planners, fields, solvers), out, args.quiet)
         return 0
 
-    config = {"density": args.density, "seed": args.seed, "limit_time": limit_time, "options": options}
+    config = {
+        "density": args.density,
+        "seed": args.seed,
+        "limit_time": limit_time,
+        "options": {p: o for p, o in options.items() if o},
+    }
     if results.exists() and not args.resume:
         if not args.overwrite:
             raise UsageError(f"{results} exists: pass --resume to continue that run or --overwrite to start over")
         results.unlink()
     if args.resume and results.exists():
-        diffs = check_config(out, config, ("density", "seed"))
-        diffs += [d for d in check_config(out, config, ("options",)) if any(options.values())]
+        diffs = check_config(out, config, ("density", "seed", "options"))
         if diffs:
-            raise UsageError("--resume with settings that differ from the run in " f"{out}: " + "; ".join(diffs))
+            raise UsageError(f"--resume with settings that differ from the run in {out}: " + "; ".join(diffs))
         warn = check_config(out, config, ("limit_time",))
         if warn:
             print(f"warning: {warn[0]} (lines already written keep their limit)", file=sys.stderr)
-    out.mkdir(parents=True, exist_ok=True)
     done = log.load()
     if log.truncated_bytes or log.n_bad or log.n_duplicates:
         print(
@@ -439,25 +465,42 @@ def _main(args, argv) -> int:
     if units:
         field_units = [u for u in units if u["planner"] != KTO]
         if field_units:
-            preflight_fields(sorted({u["field"] for u in field_units}), mbm.load_problem(field_units[0]["set"], field_units[0]["index"]), args.density, args.seed)
+            preflight_fields(
+                sorted({u["field"] for u in field_units}),
+                mbm.load_problem(field_units[0]["set"], field_units[0]["index"]),
+                args.density,
+                args.seed,
+            )
         if any(u["planner"] == KTO for u in units):
             try:
                 import cdflow_drake.planners.kto  # noqa: F401
             except Exception as exc:
                 raise UsageError(f"planner drake-kto is not available: {type(exc).__name__}: {exc}") from None
 
+    out.mkdir(parents=True, exist_ok=True)
     meta = run_metadata(["benchmarks.mbm", *(sys.argv[1:] if argv is None else argv)])
-    meta.update({
-        "benchmark": "mbm",
-        "selection": {"sets": sets, "problems": args.problems, "planners": planners, "fields": fields, "solvers": solvers},
-        "executor": args.executor,
-        "workers": args.workers,
-        "lines_before": len(done),
-        "lines_to_run": n_lines,
-    })
+    meta.update(
+        {
+            "benchmark": "mbm",
+            "selection": {
+                "sets": sets,
+                "problems": args.problems,
+                "planners": planners,
+                "fields": fields,
+                "solvers": solvers,
+            },
+            "executor": args.executor,
+            "workers": args.workers,
+            "lines_before": len(done),
+            "lines_to_run": n_lines,
+        }
+    )
     update_run_json(out, meta, config)
+    combos = [
+        f"{p}/exact/ipopt" if p == KTO else f"{p} x ({', '.join(fields)}) x ({', '.join(solvers)})" for p in planners
+    ]
     print(
-        f"{len(problems)} problems x ({', '.join(planners)}) x ({', '.join(fields)}) x ({', '.join(solvers)}): "
+        f"{len(problems)} problems x {' + '.join(combos)}: "
         f"{len(done)} lines done, {n_lines} to run in {len(units)} units -> {results}",
         file=sys.stderr,
     )
@@ -485,7 +528,9 @@ def _main(args, argv) -> int:
         old = signal.signal(signal.SIGTERM, on_term)
         log.open()
         try:
-            execute(units, run_unit, executor, on_rows, failure_rows)
+            # the importable function (not __main__'s): Ray pickles __main__ functions by value
+            worker = importlib.import_module("benchmarks.mbm").run_unit
+            execute(units, worker, executor, on_rows, failure_rows)
         except KeyboardInterrupt:
             status = "interrupted"
             print(f"\ninterrupted: {counts['n']} lines written; rerun with --resume to finish", file=sys.stderr)

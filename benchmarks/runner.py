@@ -240,7 +240,10 @@ def update_run_json(out: Path, meta: dict, config: dict) -> dict:
     if path.exists():
         try:
             old = json.loads(path.read_text())
-            history = [*old.get("history", []), {k: old.get(k) for k in ("start_time", "end_time", "command", "git", "machine", "versions", "summary")}]
+            history = [
+                *old.get("history", []),
+                {k: old.get(k) for k in ("start_time", "end_time", "command", "git", "machine", "versions", "summary")},
+            ]
         except (ValueError, OSError):
             history = []
     doc = {**meta, "config": config, "history": history}
@@ -534,7 +537,10 @@ def execute(
                             if crashes[i] < max_crashes:
                                 retry.append((i, task))
                             else:
-                                on_rows(task, on_error(task, f"error: worker died {crashes[i]} times while running this task"))
+                                on_rows(
+                                    task,
+                                    on_error(task, f"error: worker died {crashes[i]} times while running this task"),
+                                )
                 pending.extendleft(reversed(retry))
     except KeyboardInterrupt:
         executor.shutdown(kill=True)
@@ -554,3 +560,12 @@ def progress_bar(total: int, desc: str, enabled: bool = True):
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit="run", disable=not enabled, dynamic_ncols=True, smoothing=0.05)
+
+
+def probe_task(task: Any) -> list[dict]:
+    """A task for testing executors: ``"crash"`` kills its worker, ``"raise"`` raises, anything else is echoed."""
+    if task == "crash":
+        os._exit(3)
+    if task == "raise":
+        raise RuntimeError("probe task raised")
+    return [{"task": task, "pid": os.getpid()}]

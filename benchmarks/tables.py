@@ -32,8 +32,13 @@ FIELD_LABEL = {
     "exact": "Exact (Drake)",
 }
 PLANNER_ORDER = ("reactive", "trajopt", "drake-kto")
-BUTTON_FIELD_LABEL = {"sdf-ee": "SDF-based (EE only)", "sdf": "SDF (whole body)", "cdf": "CDF (Li et al.)",
-                      "cdflow": "CDFlow", "cdflow-mc": "CDFlow (MC gradient)"}
+BUTTON_FIELD_LABEL = {
+    "sdf-ee": "SDF-based (EE only)",
+    "sdf": "SDF (whole body)",
+    "cdf": "CDF (Li et al.)",
+    "cdflow": "CDFlow",
+    "cdflow-mc": "CDFlow (MC gradient)",
+}
 
 
 def _order(values: Iterable[str], order: Sequence[str]) -> list[str]:
@@ -124,12 +129,14 @@ def table2(rows: Sequence[dict]) -> tuple[str, list[dict]]:
                 s = cell_stats(cell)
                 ns.add(s["n"])
                 line += f"| {_fmt(s['success_pct'], '.0f', 6)} {_fmt(s['track_rad'], '.2f', 6)} {_fmt(s['opt_steps'], '.0f', 6)} "
-                crow.update({
-                    f"{f}_succ_pct": s["success_pct"],
-                    f"{f}_track_rad": s["track_rad"],
-                    f"{f}_opt_steps": s["opt_steps"],
-                    f"{f}_n": s["n"],
-                })
+                crow.update(
+                    {
+                        f"{f}_succ_pct": s["success_pct"],
+                        f"{f}_track_rad": s["track_rad"],
+                        f"{f}_opt_steps": s["opt_steps"],
+                        f"{f}_n": s["n"],
+                    }
+                )
             lines.append(line)
             csv_rows.append(crow)
     if len(ns) > 1:
@@ -144,7 +151,9 @@ def summary(rows: Sequence[dict]) -> list[dict]:
     for planner in _order({k[0] for k in groups}, PLANNER_ORDER):
         for solver in _order({k[1] for k in groups if k[0] == planner}, SOLVER_ORDER):
             for f in _order({k[2] for k in groups if k[:2] == (planner, solver)}, FIELD_ORDER):
-                out.append({"planner": planner, "solver": solver, "field": f, **cell_stats(groups[(planner, solver, f)])})
+                out.append(
+                    {"planner": planner, "solver": solver, "field": f, **cell_stats(groups[(planner, solver, f)])}
+                )
     return out
 
 

@@ -1,0 +1,605 @@
+"""The paper's Table I: whole-body button pressing by kinematic projection, in Drake.
+
+    python -m benchmarks.button                       # 1000 placements, fields sdf-ee cdf cdflow
+    python -m benchmarks.button --fields sdf-ee --trials 50 --out results/button_small
+
+Setup (the paper's, with the choices it leaves open made explicit):
+
+- **Button**: a sphere of radius 0.01 m. ``--trials`` placements (default 1000), generated from ``--seed`` and
+  saved to ``placements.csv``. Every placement is touchable by construction: a self-collision-free target
+  configuration ``q*`` is drawn, then a point ``N`` on a chosen part of the robot's Drake collision geometry at
+  ``q*`` (the witness of a Drake point query) and its outward normal ``n`` give the centre ``c = N + r n``
+  (the sphere touches the robot at ``q*``, and no other robot geometry overlaps it there). Categories:
+
+  - ``regular`` (60 %): contact on the hand or fingers, the centre in front of the robot
+    (x in [0.2, 0.85] m, |y| <= 0.6 m, z in [0.05, 1.1] m), less than 0.88 m from the shoulder.
+  - ``close`` (20 %), the paper's close-proximity/occlusion cases: contact on the upper arm, elbow or forearm
+    (panda_link2..panda_link5), the centre near the base/torso: x >= 0, horizontal distance to the base axis
+    <= 0.35 m, z in [0.03, 0.6] m. The hand does not easily get there; whole-body contact is the natural solution.
+  - ``singular`` (20 %), near-singularity cases: ``q*`` with the elbow almost straight (joint 4 in
+    [-0.5, -0.0698] rad) and the wrist extended (joint 6 in [1.9, 3.4] rad), contact on the hand or fingers, the
+    centre at least 0.88 m from the shoulder (0, 0, 0.333) (the fingertips reach about 1.0 m): the arm must be
+    (almost) fully extended.
+
+  Every centre is more than 2 cm from the robot at the start configuration.
+- **Trial**: independent, from the Panda's ready pose ``HOME_Q`` (the paper moves the sphere "to the next
+  location"; independent trials from one pose are reproducible, order-free and parallel). Each step
+  evaluates the field ``C`` (built with ``make_field(name, Scene(obstacles=(button,), points=...))``, the points
+  being ``--button-points`` points on the sphere's surface, default 32, a Fibonacci lattice) and projects
+  ``q <- clip(q - C(q) grad C(q) / ||grad C(q)||^2)`` (``--step newton``, default: the step onto the zero level
+  set of the linearised field; for a unit-gradient CDF it is the paper's "one step along the gradient")
+  or ``q <- q - C(q) grad C(q)`` (``--step gradient``). Each step is capped at ``--max-step`` rad (norm,
+  default 1.5) and clipped into the datasheet joint limits.
+- **Contact** (verified by Drake, a ``DrakeOracle`` with the button as its only obstacle): the minimum signed
+  distance between the robot's collision geometry (any link) and the sphere is <= ``--contact-tol``
+  (default 5 mm; touching or penetrating, like a contact report in a simulator), checked before every step.
+  The contact configuration must be free of self-collision (SRDF-filtered pairs, Drake); a contact in
+  self-collision ends the trial as a failure.
+- **Failure**: no contact within ``--time-limit`` s of wall time (default 3 s, the paper's; the time counts the
+  field evaluations, the steps and the Drake checks, not the per-trial set-up) or ``--max-steps`` steps
+  (default 100), or a field error.
+- **Metrics** (Table I): success rate; average steps over the successful trials; query time = mean wall time of
+  one field evaluation (ms). ``trials.jsonl`` has one line per (field, trial), resumable like the MBM benchmark.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import importlib
+import math
+import signal
+import sys
+import time
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks import tables
+from benchmarks.runner import (
+    EXECUTORS,
+    ResultLog,
+    SerialExecutor,
+    check_config,
+    execute,
+    make_executor,
+    progress_bar,
+    run_metadata,
+    update_run_json,
+    write_json_atomic,
+)
+
+BUTTON_RADIUS = 0.01
+HOME_Q = np.array([0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4])
+"""The Panda's ready pose: the start of every trial."""
+SHOULDER = np.array([0.0, 0.0, 0.333])
+CATEGORIES = ("regular", "close", "singular")
+PROPORTIONS = (0.6, 0.2, 0.2)
+EE_BODIES = ("panda_hand", "panda_leftfinger", "panda_rightfinger")
+ARM_BODIES = ("panda_link2", "panda_link3", "panda_link4", "panda_link5")
+SINGULAR_REACH = 0.88
+CLOSE_RHO, CLOSE_Z = 0.25, 0.5
+DEFAULT_FIELDS = ("sdf-ee", "cdf", "cdflow")
+STEP_RULES = ("newton", "gradient")
+TRIAL_KEYS = (
+    "field",
+    "trial",
+    "category",
+    "success",
+    "steps",
+    "contact_distance_m",
+    "contact_body",
+    "self_collision",
+    "query_time_ms",
+    "time_s",
+    "final_field_value",
+    "failure_reason",
+)
+
+
+class UsageError(ValueError):
+    """A bad command line (exit code 2)."""
+
+
+# ----------------------------------------------------------------------------------------------- placements
+def _in_region(c: np.ndarray, category: str) -> bool:
+    x, y, z = c
+    reach = float(np.linalg.norm(c - SHOULDER))
+    if category == "regular":
+        return 0.2 <= x <= 0.85 and abs(y) <= 0.6 and 0.05 <= z <= 1.1 and reach < SINGULAR_REACH
+    if category == "close":
+        return x >= 0.0 and math.hypot(x, y) <= CLOSE_RHO and 0.03 <= z <= CLOSE_Z
+    if category == "singular":
+        return x >= 0.1 and z >= 0.05 and reach >= SINGULAR_REACH
+    raise ValueError(category)
+
+
+def _sample_q(category: str, rng: np.random.Generator, limits) -> np.ndarray:
+    q = rng.uniform(limits.lower, limits.upper)
+    if category == "singular":
+        q[3] = rng.uniform(-0.5, limits.upper[3])
+        q[5] = rng.uniform(1.9, 3.4)
+        q[1] = rng.uniform(-0.3, 1.6)
+    return q
+
+
+class _Witness:
+    """Drake point queries on the robot alone: nearest point of a set of bodies, its normal, the distance."""
+
+    def __init__(self, oracle) -> None:
+        self.o = oracle
+        self.system = oracle.system
+        inspector = self.system.scene_graph.model_inspector()
+        plant = self.system.plant
+        self.body_of = {
+            g: plant.GetBodyFromFrameId(inspector.GetFrameId(g)).name() for g in self.system.robot_geometries
+        }
+
+    def hand_tip(self, q: np.ndarray) -> np.ndarray:
+        """World position of the point between the fingertips (hand frame z = 0.1034 + 0.05 m)."""
+        plant = self.system.plant
+        plant.SetPositions(self.o._plant_context, self.system.model, q)
+        X = plant.EvalBodyPoseInWorld(self.o._plant_context, plant.GetBodyByName("panda_hand"))
+        return X.multiply(np.array([0.0, 0.0, 0.1534]))
+
+    def nearest(self, q: np.ndarray, p: np.ndarray, bodies: tuple[str, ...] | None):
+        """(distance, witness point (3,), unit normal (3,), body) of the nearest allowed robot geometry."""
+        plant_context = self.o._plant_context
+        self.system.plant.SetPositions(plant_context, self.system.model, q)
+        qo = self.system.scene_graph.get_query_output_port().Eval(self.o._sg_context)
+        best = None
+        for r in qo.ComputeSignedDistanceToPoint(np.asarray(p, dtype=np.float64), np.inf):
+            body = self.body_of.get(r.id_G)
+            if body is None or (bodies is not None and body not in bodies):
+                continue
+            if best is None or r.distance < best[0]:
+                X = qo.GetPoseInWorld(r.id_G)
+                best = (float(r.distance), X.multiply(r.p_GN), np.asarray(r.grad_W, dtype=np.float64), body)
+        return best
+
+
+def generate_placements(n: int, seed: int = 0, proportions=PROPORTIONS, max_tries: int = 200_000) -> list[dict]:
+    """``n`` button placements (see the module doc), deterministic for a seed.
+
+    Returns dicts: trial (0-based), category, center (3,), target_q (7,) (a configuration touching the button),
+    target_body (the link touching it there).
+    """
+    from cdflow_drake.limits import DATASHEET
+    from cdflow_drake.oracle import DrakeOracle
+
+    if n < 0:
+        raise ValueError("n must be >= 0")
+    props = np.asarray(proportions, dtype=np.float64)
+    counts = np.floor(props / props.sum() * n).astype(int)
+    counts[0] += n - counts.sum()
+    rng = np.random.default_rng(seed)
+    alone = DrakeOracle(())
+    w = _Witness(alone)
+    out: list[dict] = []
+    for category, count in zip(CATEGORIES, counts):
+        made = tries = 0
+        while made < count:
+            # close: one arm link at random (contact spread over the upper arm, elbow and forearm)
+            bodies = (ARM_BODIES[int(rng.integers(len(ARM_BODIES)))],) if category == "close" else EE_BODIES
+            tries += 1
+            if tries > max_tries:
+                raise RuntimeError(f"could not place {count} {category} buttons in {max_tries} tries")
+            q = _sample_q(category, rng, DATASHEET)
+            if alone.in_collision(q)[0]:
+                continue
+            if category == "close":
+                rho, phi = rng.uniform(0.08, CLOSE_RHO), rng.uniform(-math.pi / 2, math.pi / 2)
+                z = rng.uniform(0.03, CLOSE_Z)
+                probe = np.array([rho * math.cos(phi), rho * math.sin(phi), z])
+            else:
+                tip = w.hand_tip(q)
+                out_dir = (tip - SHOULDER) / max(np.linalg.norm(tip - SHOULDER), 1e-9)
+                probe = tip + 0.1 * (out_dir + 0.5 * rng.standard_normal(3))
+            hit = w.nearest(q, probe, bodies)
+            if hit is None or hit[0] <= 1e-4:  # probe inside the link: no usable outward normal
+                continue
+            _, point, normal, body = hit
+            c = point + BUTTON_RADIUS * normal / max(np.linalg.norm(normal), 1e-12)
+            if not _in_region(c, category):
+                continue
+            # the chosen link touches the sphere at q; no other geometry may overlap it there
+            if w.nearest(q, c, None)[0] < BUTTON_RADIUS - 1e-4:
+                continue
+            if w.nearest(HOME_Q, c, None)[0] - BUTTON_RADIUS <= 0.02:
+                continue
+            out.append({"category": category, "center": c, "target_q": q, "target_body": body})
+            made += 1
+    order = rng.permutation(len(out))  # categories interleaved, so a partial run samples all of them
+    return [{"trial": k, **out[i]} for k, i in enumerate(order)]
+
+
+def fibonacci_sphere(center: np.ndarray, radius: float, n: int) -> np.ndarray:
+    """(n, 3) evenly spread points on a sphere (n = 0: the centre alone)."""
+    if n <= 0:
+        return np.asarray(center, dtype=np.float64).reshape(1, 3)
+    k = np.arange(n) + 0.5
+    z = 1 - 2 * k / n
+    phi = math.pi * (1 + 5**0.5) * k
+    rr = np.sqrt(1 - z * z)
+    return np.asarray(center) + radius * np.stack([rr * np.cos(phi), rr * np.sin(phi), z], axis=1)
+
+
+def button_scene(center: np.ndarray, n_points: int = 32):
+    """``Scene`` with the button as its obstacle and its surface points (``n_points``; 0: the centre)."""
+    from cdflow_drake.fields import Scene
+    from motionbenchmaker_data import Pose, Sphere
+
+    c = np.asarray(center, dtype=np.float64)
+    sphere = Sphere("button", Pose(c, np.array([0.0, 0.0, 0.0, 1.0])), BUTTON_RADIUS)
+    return Scene(obstacles=(sphere,), points=fibonacci_sphere(c, BUTTON_RADIUS, n_points))
+
+
+# ----------------------------------------------------------------------------------------------- trial
+@lru_cache(maxsize=1)
+def _robot_alone():
+    from cdflow_drake.oracle import DrakeOracle
+
+    return DrakeOracle(())
+
+
+def run_trial(
+    field,
+    oracle,
+    self_oracle,
+    q0: np.ndarray = HOME_Q,
+    *,
+    contact_tol: float = 0.005,
+    time_limit: float = 3.0,
+    max_steps: int = 100,
+    step_rule: str = "newton",
+    max_step: float = 1.5,
+    limits=None,
+) -> dict:
+    """Project ``q0`` onto the button with ``field`` until Drake's ``oracle`` reports contact.
+
+    Args:
+        field: a ``SceneField`` of the button scene.
+        oracle: a ``DrakeOracle`` whose only obstacle is the button (the judge of contact).
+        self_oracle: a ``DrakeOracle`` of the robot alone (self-collision of the contact configuration).
+    Returns the trial's metrics (``TRIAL_KEYS`` less field/trial/category) and ``q`` (the last configuration).
+    """
+    from cdflow_drake.limits import DATASHEET
+
+    limits = limits or DATASHEET
+    q = limits.clip(np.asarray(q0, dtype=np.float64).reshape(7))
+    steps = 0
+    times: list[float] = []
+    reason = None
+    success = False
+    self_coll = None
+    value = None
+    t0 = time.perf_counter()
+    while True:
+        d = oracle.min_distance(q, max_distance=1.0)
+        dist, body = float(d.distance[0]), d.robot_body[0]
+        if dist <= contact_tol:
+            self_coll = bool(self_oracle.in_collision(q)[0])
+            if self_coll:
+                reason = f"contact on {body} in self-collision"
+            else:
+                success = True
+            break
+        if time.perf_counter() - t0 > time_limit:
+            reason = f"timeout: no contact within {time_limit:g} s ({steps} steps, {1000 * dist:.1f} mm away)"
+            break
+        if steps >= max_steps:
+            reason = f"step cap: no contact in {max_steps} steps ({1000 * dist:.1f} mm away)"
+            break
+        try:
+            r = field.evaluate(q)
+        except Exception as exc:
+            reason = f"error: field evaluation failed: {type(exc).__name__}: {exc}"
+            break
+        times.append(r.time_s)
+        value = float(r.value[0])
+        g = np.asarray(r.grad[0], dtype=np.float64)
+        if not (np.isfinite(value) and np.all(np.isfinite(g))):
+            reason = "field returned a non-finite value or gradient"
+            break
+        gg = float(g @ g)
+        if gg < 1e-12:
+            reason = f"zero field gradient ({1000 * dist:.1f} mm away)"
+            break
+        dq = -value * g / gg if step_rule == "newton" else -value * g
+        norm = float(np.linalg.norm(dq))
+        if norm > max_step:
+            dq *= max_step / norm
+        q = limits.clip(q + dq)
+        steps += 1
+    return {
+        "success": success,
+        "steps": steps,
+        "contact_distance_m": dist,
+        "contact_body": body,
+        "self_collision": self_coll,
+        "query_time_ms": 1000.0 * float(np.mean(times)) if times else None,
+        "time_s": time.perf_counter() - t0,
+        "final_field_value": value,
+        "failure_reason": reason,
+        "q": q,
+    }
+
+
+def _trial_row(unit: dict, placement: dict, **values) -> dict:
+    row = {k: None for k in TRIAL_KEYS}
+    row.update({"field": unit["field"], "trial": int(placement["trial"]), "category": placement["category"]})
+    row.update({"success": False, "steps": 0})
+    row.update({k: v for k, v in values.items() if k in TRIAL_KEYS})
+    return row
+
+
+def failure_rows(unit: dict, reason: str) -> list[dict]:
+    return [_trial_row(unit, p, failure_reason=reason) for p in unit["placements"]]
+
+
+def run_unit(unit: dict) -> list[dict]:
+    """Trials of one field on a chunk of placements; never raises."""
+    from cdflow_drake.fields import make_field
+    from cdflow_drake.oracle import DrakeOracle
+
+    o = unit["options"]
+    rows = []
+    try:
+        alone = _robot_alone()
+    except Exception as exc:
+        return failure_rows(unit, f"error: building the robot: {type(exc).__name__}: {exc}")
+    for p in unit["placements"]:
+        try:
+            scene = button_scene(np.asarray(p["center"]), o["button_points"])
+            oracle = DrakeOracle(scene.obstacles)
+            field = make_field(unit["field"], scene)
+        except Exception as exc:
+            rows.append(_trial_row(unit, p, failure_reason=f"error: set-up: {type(exc).__name__}: {exc}"))
+            continue
+        try:
+            res = run_trial(
+                field,
+                oracle,
+                alone,
+                contact_tol=o["contact_tol"],
+                time_limit=o["time_limit"],
+                max_steps=o["max_steps"],
+                step_rule=o["step"],
+                max_step=o["max_step"],
+            )
+            rows.append(_trial_row(unit, p, **res))
+        except Exception as exc:
+            rows.append(_trial_row(unit, p, failure_reason=f"error: {type(exc).__name__}: {exc}"))
+    return rows
+
+
+# ----------------------------------------------------------------------------------------------- main
+def _choose_fields(values: list[str] | None) -> list[str]:
+    from cdflow_drake.fields import FIELD_NAMES
+
+    if not values:
+        return list(DEFAULT_FIELDS)
+    out = []
+    for v in values:
+        for part in v.split(","):
+            part = part.strip()
+            if part == "all":
+                out.extend(FIELD_NAMES)
+            elif part in FIELD_NAMES:
+                out.append(part)
+            elif part:
+                raise UsageError(f"unknown field {part!r}; valid fields: {', '.join(FIELD_NAMES)} (or all)")
+    return list(dict.fromkeys(out))
+
+
+def write_placements(path: Path, placements: list[dict]) -> None:
+    rows = []
+    for p in placements:
+        c, q = p["center"], p["target_q"]
+        rows.append(
+            {
+                "trial": p["trial"],
+                "category": p["category"],
+                "x": c[0],
+                "y": c[1],
+                "z": c[2],
+                "target_body": p["target_body"],
+                **{f"target_q{j + 1}": q[j] for j in range(7)},
+            }
+        )
+    tables.write_csv(path, rows)
+
+
+def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
+    text, t1, ctext, cat = tables.table1(rows)
+    tables.write_csv(out / "table1.csv", t1)
+    tables.write_csv(out / "table1_by_category.csv", cat)
+    if not quiet:
+        print(text)
+        print()
+        print(ctext)
+        print(f"\nCSV: {out / 'table1.csv'}, {out / 'table1_by_category.csv'}")
+
+
+def make_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks.button", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--fields", "--field", nargs="+", default=None, help=f"default: {' '.join(DEFAULT_FIELDS)}")
+    ap.add_argument("--trials", type=int, default=1000, help="button placements (default 1000)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the placements (default 0)")
+    ap.add_argument("--time-limit", type=float, default=3.0, help="per trial, s (default 3, the paper's)")
+    ap.add_argument("--max-steps", type=int, default=100, help="per trial (default 100)")
+    ap.add_argument(
+        "--contact-tol", type=float, default=0.005, help="contact: Drake distance <= this, m (default 0.005)"
+    )
+    ap.add_argument("--step", default="newton", help=f"{' | '.join(STEP_RULES)} (default newton)")
+    ap.add_argument("--max-step", type=float, default=1.5, help="cap on ||dq|| per step, rad (default 1.5)")
+    ap.add_argument("--button-points", type=int, default=32, help="surface points of the button (0: the centre)")
+    ap.add_argument("--chunk", type=int, default=10, help="trials per work unit (default 10)")
+    ap.add_argument(
+        "--workers", type=int, default=None, help="parallel workers (default: CPU count; 0: in this process)"
+    )
+    ap.add_argument("--executor", default="process", help=f"{' | '.join(EXECUTORS)} (default process)")
+    ap.add_argument("--ray-address", default=None, help="Ray cluster address for --executor ray")
+    ap.add_argument("--threads", type=int, default=1, help="torch/BLAS threads per worker (default 1)")
+    ap.add_argument("--out", type=Path, default=Path("results/button"), help="output folder (default results/button)")
+    ap.add_argument("--resume", action="store_true", help="continue the run in --out")
+    ap.add_argument("--overwrite", action="store_true", help="delete an existing trials.jsonl in --out first")
+    ap.add_argument("--report", action="store_true", help="only print/save the tables of the existing results")
+    ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--quiet", action="store_true", help="print no tables")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = make_parser()
+    args = ap.parse_args(argv)
+    try:
+        return _main(args, argv)
+    except UsageError as exc:
+        ap.print_usage(sys.stderr)
+        print(f"{ap.prog}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _main(args, argv) -> int:
+    t_run = time.perf_counter()
+    fields = _choose_fields(args.fields)
+    if args.step not in STEP_RULES:
+        raise UsageError(f"unknown step rule {args.step!r}; valid: {', '.join(STEP_RULES)}")
+    if args.executor not in EXECUTORS:
+        raise UsageError(f"unknown executor {args.executor!r}; valid executors: {', '.join(EXECUTORS)}")
+    for name, v in (("--trials", args.trials), ("--max-steps", args.max_steps), ("--chunk", args.chunk - 1)):
+        if v < 0:
+            raise UsageError(f"{name} must be >= {1 if name == '--chunk' else 0}")
+    if args.time_limit <= 0 or args.contact_tol < 0 or args.max_step <= 0:
+        raise UsageError("--time-limit and --max-step must be > 0, --contact-tol >= 0")
+    out: Path = args.out
+    results = out / "trials.jsonl"
+    log = ResultLog(results, ("field", "trial"), TRIAL_KEYS)
+    if args.report:
+        if not results.exists():
+            raise UsageError(f"no results at {results}")
+        log.load()
+        report([r for r in log.rows.values() if r["field"] in fields and r["trial"] < args.trials], out, args.quiet)
+        return 0
+    options = {
+        "contact_tol": args.contact_tol,
+        "time_limit": args.time_limit,
+        "max_steps": args.max_steps,
+        "step": args.step,
+        "max_step": args.max_step,
+        "button_points": args.button_points,
+    }
+    config = {"seed": args.seed, "proportions": list(PROPORTIONS), "trials": args.trials, **options}
+    if results.exists() and not args.resume:
+        if not args.overwrite:
+            raise UsageError(f"{results} exists: pass --resume to continue that run or --overwrite to start over")
+        results.unlink()
+    if args.resume and results.exists():
+        diffs = check_config(out, config, ("seed", "trials", "proportions", *options))
+        if diffs:
+            raise UsageError(f"--resume with settings that differ from the run in {out}: " + "; ".join(diffs))
+    done = log.load()
+    if any((f, t) not in done for f in fields for t in range(args.trials)):
+        from cdflow_drake.fields import make_field
+
+        for f in fields:
+            try:
+                make_field(f, button_scene(np.array([0.5, 0.0, 0.4]), args.button_points))
+            except Exception as exc:
+                raise UsageError(f"field {f!r} is not available: {type(exc).__name__}: {exc}") from None
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    placements = generate_placements(args.trials, args.seed)
+    t_place = time.perf_counter() - t0
+    write_placements(out / "placements.csv", placements)
+    chunk = max(1, args.chunk)
+    units = []
+    for f in fields:
+        todo = [p for p in placements if (f, p["trial"]) not in done]
+        for k in range(0, len(todo), chunk):
+            units.append(
+                {
+                    "field": f,
+                    "placements": [
+                        {"trial": p["trial"], "category": p["category"], "center": [float(x) for x in p["center"]]}
+                        for p in todo[k : k + chunk]
+                    ],
+                    "options": options,
+                }
+            )
+    n_lines = sum(len(u["placements"]) for u in units)
+    meta = run_metadata(["benchmarks.button", *(sys.argv[1:] if argv is None else argv)])
+    meta.update(
+        {
+            "benchmark": "button",
+            "fields": fields,
+            "executor": args.executor,
+            "workers": args.workers,
+            "placement_time_s": round(t_place, 3),
+            "lines_before": len(done),
+            "lines_to_run": n_lines,
+        }
+    )
+    update_run_json(out, meta, config)
+    print(
+        f"{args.trials} placements ({t_place:.1f} s) x ({', '.join(fields)}): {len(done)} trials done, "
+        f"{n_lines} to run -> {results}",
+        file=sys.stderr,
+    )
+    status = "complete"
+    if units:
+        if args.workers == 0 and args.executor == "process":
+            executor = SerialExecutor()
+        else:
+            executor = make_executor(args.executor, args.workers or None, args.ray_address, args.threads)
+        bar = progress_bar(n_lines, "button", enabled=not args.no_progress)
+        counts = {"ok": 0, "n": 0}
+
+        def on_rows(unit, rows):
+            for r in rows:
+                log.write(r)
+            counts["n"] += len(rows)
+            counts["ok"] += sum(bool(r["success"]) for r in rows)
+            bar.update(len(rows))
+            bar.set_postfix_str(f"success {counts['ok']}/{counts['n']}", refresh=False)
+
+        def on_term(signum, frame):
+            raise KeyboardInterrupt
+
+        old = signal.signal(signal.SIGTERM, on_term)
+        log.open()
+        try:
+            # the importable function (not __main__'s): Ray pickles __main__ functions by value
+            worker = importlib.import_module("benchmarks.button").run_unit
+            execute(units, worker, executor, on_rows, failure_rows)
+        except KeyboardInterrupt:
+            status = "interrupted"
+            print(f"\ninterrupted: {counts['n']} trials written; rerun with --resume to finish", file=sys.stderr)
+        finally:
+            signal.signal(signal.SIGTERM, old)
+            log.close()
+            bar.close()
+            executor.shutdown(kill=status != "complete")
+    rows = [r for r in log.rows.values() if r["field"] in fields and r["trial"] < args.trials]
+    meta["end_time"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    meta["wall_s"] = round(time.perf_counter() - t_run, 3)
+    meta["status"] = status
+    meta["summary"] = {"trials": len(rows), "successes": sum(bool(r["success"]) for r in rows)}
+    history = []
+    try:
+        import json
+
+        history = json.loads((out / "run.json").read_text()).get("history", [])
+    except (OSError, ValueError):
+        pass
+    write_json_atomic(out / "run.json", {**meta, "config": config, "history": history})
+    report(rows, out, args.quiet)
+    return 0 if status == "complete" else 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

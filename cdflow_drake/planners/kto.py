@@ -1,0 +1,327 @@
+"""The exact-geometry peer: Drake's ``KinematicTrajectoryOptimization`` (the ``drake-kto`` benchmark row).
+
+A B-spline path ``q(s)``, ``s`` in [0, 1], scaled to a duration ``T``:
+
+    min   T + path length
+    s.t.  q(0) = start, q(1) = goal, dq/ds(0) = dq/ds(1) = 0
+          joint position bounds (``MBM``), joint velocity bounds, T in [t_min, t_max]
+          MinimumDistanceLowerBoundConstraint(plant, b(s_i)) at ``n_collision_samples`` interior s_i
+
+on the ``DrakeOracle``'s own plant and scene graph (the exact scene geometry, robot self pairs with the
+SRDF filters included). Initial guess: the straight line from start to goal (control points evenly spaced on
+it). Solver: IPOPT (Drake's ``IpoptSolver``). Refinement (``refine_rounds``, default 3): Drake's constraint only
+sees its samples, and a spline that is free there often collides between them (DESIGN.md section 6: ~40 % of
+the solver's successes); so while time is left, the constraint is added where the sampled spline collides and
+the problem re-solved from the last solution. The result is judged like every other planner: the spline is
+sampled so that no joint moves more than ``DENSE_STEP_RAD`` between samples and that path goes through the
+same dense Drake check (``DrakeOracle.check_path``); ``success`` = end within ``goal_tol`` of the goal and
+that check free (the solver's own claim is not needed and not sufficient: it only sees its samples).
+
+Bound near the ends: MBM goals can be 0.3 mm from an obstacle, so a fixed lower bound ``margin_m`` would make
+the last samples infeasible. ``b(s) = e + (margin_m - e) * min(1, d_s / relax_s)``, where ``d_s`` is the
+distance (in s) to the nearer end and ``e`` half that end's clearance (capped at ``margin_m``).
+
+Benchmark columns: ``field = "exact"`` (no learned or sampled field; Drake's geometry) and
+``solver = "ipopt"``. ``steps`` are IPOPT iterations, summed over the solves (read from IPOPT's output file), ``field_time_s``
+is 0 (the distance queries run inside the solver and are not separated), ``plan_time_s`` the solve.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import tempfile
+import time
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from ..limits import MBM, JointLimits, get_limits
+from .result import DENSE_STEP_RAD, PlanResult, verify
+
+KTO_FIELD = "exact"
+"""The ``field`` column of drake-kto rows: Drake's exact geometry, no field."""
+KTO_SOLVER = "ipopt"
+"""The ``solver`` column of drake-kto rows."""
+KTO_PLANNER = "drake-kto"
+
+
+@dataclass
+class KtoOptions:
+    """Options of the drake-kto planner (units: m, rad, s).
+
+    Attributes:
+        num_control_points: B-spline control points (start and goal included).
+        spline_order: B-spline order (4: cubic).
+        n_collision_samples: interior values of s where the minimum-distance constraint is imposed (evenly
+            spaced; the dense check afterwards looks between them too).
+        margin_m: lower bound on the minimum signed distance (robot vs scene and robot vs itself), m.
+        influence_distance_offset: Drake's influence distance above the bound, m.
+        relax_s: the bound ramps down towards half the endpoint clearance within this s of each end.
+        max_velocity: joint velocity bound (rad/s; the path is scaled to its duration).
+        min_duration, max_duration: duration bounds, s.
+        goal_tol: goal tolerance on ``||q(1) - goal||``, rad.
+        limits: joint limits (``JointLimits`` or a name; default ``MBM``). A goal outside them is clipped.
+        time_limit_s: IPOPT's ``max_wall_time`` (None: none).
+        max_iter: IPOPT's ``max_iter`` (per solve).
+        refine_rounds: after a solve whose sampled spline collides (Drake, samples <= 0.01 rad apart), add
+            constraints where it collides (``refine_samples`` at most: the ends and middle of each colliding run)
+            and re-solve from that solution, up to this many times within the time limit (0: one solve, the plain
+            straight-line-guess KTO).
+        refine_samples: the most constraints one refinement round adds.
+        solver_options: extra IPOPT options (name -> value).
+    """
+
+    num_control_points: int = 10
+    spline_order: int = 4
+    n_collision_samples: int = 25
+    margin_m: float = 0.002
+    influence_distance_offset: float = 0.01
+    relax_s: float = 0.1
+    max_velocity: float = 2.0
+    min_duration: float = 0.1
+    max_duration: float = 20.0
+    goal_tol: float = 0.01
+    limits: JointLimits | str = MBM
+    time_limit_s: float | None = 60.0
+    max_iter: int = 1000
+    refine_rounds: int = 3
+    refine_samples: int = 12
+    solver_options: dict = field(default_factory=dict)
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+
+_ITER_RE = re.compile(r"Number of Iterations\.*:\s*(\d+)")
+
+
+def _refine_points(bad: np.ndarray, n: int, limit: int) -> list[float]:
+    """s values to constrain for colliding sample indices ``bad`` of ``n`` evenly spaced samples: the ends and
+    the middle of each run of consecutive colliding samples, at most ``limit`` in all (runs spread evenly)."""
+    runs = np.split(bad, np.flatnonzero(np.diff(bad) > 1) + 1)
+    pts: list[float] = []
+    for run in runs:
+        idx = sorted({int(run[0]), int(run[len(run) // 2]), int(run[-1])})
+        pts.extend(i / (n - 1) for i in idx)
+    pts = [p for p in pts if 0.0 < p < 1.0]
+    if len(pts) > limit:
+        pts = [pts[i] for i in np.linspace(0, len(pts) - 1, limit).round().astype(int)]
+    return sorted(set(pts))
+
+
+def sample_spline(traj, max_step: float = DENSE_STEP_RAD, n0: int = 100) -> np.ndarray:
+    """(K, 7) samples of a Drake trajectory, evenly spaced in time, no joint moving more than ``max_step``."""
+    t0, t1 = traj.start_time(), traj.end_time()
+    pts = np.array([traj.value(t).ravel() for t in np.linspace(t0, t1, n0)])
+    step = float(np.abs(np.diff(pts, axis=0)).max()) if len(pts) > 1 else 0.0
+    if step > max_step:
+        n = math.ceil((n0 - 1) * step / max_step * 1.2) + 1
+        pts = np.array([traj.value(t).ravel() for t in np.linspace(t0, t1, n)])
+    return pts
+
+
+class KtoPlanner:
+    """Drake ``KinematicTrajectoryOptimization`` on an oracle's exact geometry.
+
+    Args:
+        oracle: the problem's ``DrakeOracle`` (its plant and scene graph are used by the constraint, and its
+            ``check_path`` judges the result).
+        options: ``KtoOptions`` (or keyword arguments with the same names).
+    """
+
+    planner_name = KTO_PLANNER
+
+    def __init__(self, oracle, options: KtoOptions | None = None, **kwargs) -> None:
+        if options is not None and kwargs:
+            raise ValueError("pass either options or keyword options, not both")
+        if options is None:
+            bad = sorted(set(kwargs) - set(KtoOptions.names()))
+            if bad:
+                raise ValueError(f"unknown drake-kto option(s) {bad}; valid: {', '.join(KtoOptions.names())}")
+            options = KtoOptions(**kwargs)
+        o = self.opt = options
+        if o.num_control_points < o.spline_order or o.n_collision_samples < 0 or o.margin_m < 0:
+            raise ValueError("num_control_points must be >= spline_order, n_collision_samples and margin_m >= 0")
+        if o.influence_distance_offset <= 0 or o.relax_s <= 0:
+            raise ValueError("influence_distance_offset and relax_s must be > 0")
+        self.oracle = oracle
+        self.limits = get_limits(o.limits)
+        self.system = oracle.system
+        # The constraint evaluates on its own context (the oracle's is used by check_path).
+        self._context = self.system.create_context()
+        self._plant_context = self.system.plant.GetMyMutableContextFromRoot(self._context)
+        self._constraints: dict[float, object] = {}
+
+    def _constraint(self, bound: float):
+        from pydrake.multibody.inverse_kinematics import MinimumDistanceLowerBoundConstraint
+
+        key = round(float(bound), 6)
+        if key not in self._constraints:
+            self._constraints[key] = MinimumDistanceLowerBoundConstraint(
+                self.system.plant, key, self._plant_context, None, self.opt.influence_distance_offset
+            )
+        return self._constraints[key]
+
+    def _end_relief(self, start: np.ndarray, goal: np.ndarray) -> tuple[float, float]:
+        """Half the clearance (capped at the margin) of start and goal: the bound at the two ends."""
+        o = self.opt
+        cap = o.margin_m + o.influence_distance_offset
+        d = self.oracle.min_distance(np.stack([start, goal]), max_distance=cap, include_self=True).distance
+        e = 0.5 * np.clip(d, 0.0, o.margin_m)
+        return float(e[0]), float(e[1])
+
+    def _bound_at(self, s: float, e0: float, e1: float) -> float:
+        o = self.opt
+        e = e0 if s <= 0.5 else e1
+        return e + (o.margin_m - e) * min(1.0, min(s, 1.0 - s) / o.relax_s)
+
+    def bounds(self, start: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(s_i, b_i): the interior collision samples and their distance lower bounds (m)."""
+        s = np.linspace(0.0, 1.0, self.opt.n_collision_samples + 2)[1:-1]
+        e0, e1 = self._end_relief(start, goal)
+        return s, np.array([self._bound_at(float(x), e0, e1) for x in s])
+
+    def _solve(self, prog, time_limit: float | None):
+        """One IPOPT solve: (result, iterations, wall time)."""
+        from pydrake.solvers import IpoptSolver, SolverOptions
+
+        o = self.opt
+        opts = SolverOptions()
+        sid = IpoptSolver.id()
+        opts.SetOption(sid, "print_level", 0)
+        opts.SetOption(sid, "max_iter", int(o.max_iter))
+        if time_limit is not None:
+            opts.SetOption(sid, "max_wall_time", max(0.1, float(time_limit)))
+        for k, v in o.solver_options.items():
+            opts.SetOption(sid, str(k), v)
+        fd, log = tempfile.mkstemp(prefix="kto_ipopt_", suffix=".txt")
+        os.close(fd)
+        try:
+            opts.SetOption(sid, "output_file", log)
+            opts.SetOption(sid, "file_print_level", 3)
+            t0 = time.perf_counter()
+            result = IpoptSolver().Solve(prog, None, opts)
+            dt = time.perf_counter() - t0
+            with open(log, errors="replace") as fh:
+                m = _ITER_RE.search(fh.read())
+        finally:
+            os.unlink(log)
+        return result, int(m.group(1)) if m else 0, dt
+
+    def plan(self, start: np.ndarray, goal: np.ndarray) -> PlanResult:
+        """Optimise a path from ``start`` to ``goal`` ((7,) rad) and judge it with the oracle's dense check."""
+        from pydrake.planning import KinematicTrajectoryOptimization
+        from pydrake.trajectories import BsplineTrajectory
+
+        o = self.opt
+        start = np.asarray(start, dtype=np.float64).reshape(7)
+        goal_in = np.asarray(goal, dtype=np.float64).reshape(7)
+        goal = self.limits.clip(goal_in)
+        t_start = time.perf_counter()
+        failure = None
+        status = ""
+        iterations = 0
+        solver_ok = False
+        path = np.stack([start, start])
+        solve_time = 0.0
+        n_refined = 0
+        try:
+            kto = KinematicTrajectoryOptimization(7, o.num_control_points, o.spline_order, 1.0)
+            prog = kto.get_mutable_prog()
+            kto.AddDurationCost(1.0)
+            kto.AddPathLengthCost(1.0)
+            kto.AddPositionBounds(self.limits.lower, self.limits.upper)
+            kto.AddVelocityBounds(-o.max_velocity * np.ones(7), o.max_velocity * np.ones(7))
+            kto.AddDurationConstraint(o.min_duration, o.max_duration)
+            kto.AddPathPositionConstraint(start, start, 0.0)
+            kto.AddPathPositionConstraint(goal, goal, 1.0)
+            kto.AddPathVelocityConstraint(np.zeros(7), np.zeros(7), 0.0)
+            kto.AddPathVelocityConstraint(np.zeros(7), np.zeros(7), 1.0)
+            for s, b in zip(*self.bounds(start, goal)):
+                kto.AddPathPositionConstraint(self._constraint(b), float(s))
+            cps = np.linspace(start, goal, kto.num_control_points()).T  # (7, N) straight line
+            kto.SetInitialGuess(BsplineTrajectory(kto.basis(), cps))
+            e_ends = self._end_relief(start, goal)
+            rounds = 0
+            while True:
+                remaining = None if o.time_limit_s is None else o.time_limit_s - (time.perf_counter() - t_start)
+                result, its, dt = self._solve(prog, remaining)
+                iterations += its
+                solve_time += dt
+                solver_ok = bool(result.is_success())
+                status = result.get_solver_details().ConvertStatusToString()
+                traj = kto.ReconstructTrajectory(result)
+                path = sample_spline(traj)
+                if not np.all(np.isfinite(path)):
+                    failure = f"ipopt returned a non-finite trajectory ({status})"
+                    path = np.stack([start, start])
+                    break
+                if rounds >= o.refine_rounds or "wall time" in status.lower():
+                    break
+                remaining = None if o.time_limit_s is None else o.time_limit_s - (time.perf_counter() - t_start)
+                if remaining is not None and remaining < 0.5:
+                    break
+                bad = np.flatnonzero(self.oracle.in_collision(path))
+                if len(bad) == 0:
+                    break
+                # Refinement: constrain the spline where its samples collide, re-solve from the last solution.
+                rounds += 1
+                for s_new in _refine_points(bad, len(path), o.refine_samples):
+                    kto.AddPathPositionConstraint(self._constraint(self._bound_at(s_new, *e_ends)), float(s_new))
+                kto.SetInitialGuess(traj)
+            n_refined = rounds
+        except Exception as exc:  # never end a benchmark run
+            failure = f"drake-kto raised {type(exc).__name__}: {exc}"
+        plan_time = time.perf_counter() - t_start
+        track = float(np.linalg.norm(path[-1] - goal_in))
+        reached = track <= o.goal_tol
+        res = PlanResult(
+            success=False,
+            reached_goal=reached,
+            collision_free=None,
+            path=path,
+            steps=iterations,
+            track_error_rad=track,
+            iterations=iterations,
+            field_time_s=0.0,
+            solver_time_s=solve_time,
+            other_time_s=plan_time - solve_time,
+            plan_time_s=plan_time,
+            failure_reason=failure,
+            planner=KTO_PLANNER,
+            solver=KTO_SOLVER,
+            field_name=KTO_FIELD,
+            goal_tol=o.goal_tol,
+            solver_status=status,
+            extra={"solver_ok": solver_ok, "refine_rounds": n_refined},
+        )
+        if failure is not None:
+            return res
+        res = verify(res, self.oracle, self.limits)
+        if not res.success and "wall time" in status.lower():
+            res.failure_reason = f"timeout after {o.time_limit_s:g} s (ipopt: {status}); {res.failure_reason}"
+        return res
+
+
+def plan_kto(problem_or_start_goal, oracle=None, **options) -> PlanResult:
+    """One drake-kto run: an MBM ``Problem`` (its oracle is built, ``limits=MBM``), or ``(start, goal)`` with
+    an ``oracle``. Options: ``KtoOptions`` fields. Unknown option names raise; failures inside the run give a
+    ``PlanResult`` with ``failure_reason``."""
+    bad = sorted(set(options) - set(KtoOptions.names()))
+    if bad:
+        raise ValueError(f"unknown drake-kto option(s) {bad}; valid: {', '.join(KtoOptions.names())}")
+    if hasattr(problem_or_start_goal, "start") and hasattr(problem_or_start_goal, "goal"):
+        p = problem_or_start_goal
+        start, goal = np.asarray(p.start, dtype=np.float64), np.asarray(p.goal, dtype=np.float64)
+        if oracle is None:
+            from ..oracle import DrakeOracle
+
+            oracle = DrakeOracle.for_problem(p, limits=MBM)
+    else:
+        start, goal = (np.asarray(x, dtype=np.float64).reshape(7) for x in problem_or_start_goal)
+        if oracle is None:
+            raise ValueError("drake-kto needs a DrakeOracle (the exact geometry) when given a (start, goal) pair")
+    return KtoPlanner(oracle, KtoOptions(**options)).plan(start, goal)

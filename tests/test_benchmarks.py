@@ -1,0 +1,422 @@
+"""benchmarks.mbm / runner / tables: CLI errors, result lines, tables, resume after SIGKILL, Ray, drake-kto."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import motionbenchmaker_data as mbm_data
+from benchmarks import mbm, tables
+from benchmarks.runner import ProcessExecutor, ResultLog, SerialExecutor, execute, probe_task
+
+ROOT = Path(__file__).resolve().parent.parent
+EASY = ("table_pick_panda", 1)  # the reactive planner with sdf/osqp and drake-kto both solve it quickly
+
+
+def _run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "benchmarks.mbm", *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+    )
+
+
+def _lines(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+# ----------------------------------------------------------------------------------------------- CLI errors
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--solver", "gurobi"], "valid solvers: ipopt, qrqp, osqp, qpoases"),
+        (["--field", "nerf"], "valid fields: sdf, sdf-ee, cdf, cdflow, cdflow-mc"),
+        (["--planner", "rrt"], "valid planners: reactive, trajopt, drake-kto"),
+        (["--sets", "attic"], "valid sets: bookshelf_small_panda"),
+        (["--executor", "dask"], "valid executors: process, ray"),
+        (["--problems", "1-x"], "bad --problems"),
+        (["--problems", "79-200"], "not installed"),
+        (["--opt", "warp=9"], "unknown option 'warp'"),
+    ],
+)
+def test_cli_rejects_unknown_names(args, needle, tmp_path, capsys):
+    rc = mbm.main([*args, "--out", str(tmp_path / "r")])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert needle in err
+    assert "Traceback" not in err
+    assert not (tmp_path / "r" / "results.jsonl").exists()
+
+
+def test_cli_error_has_no_traceback_in_a_subprocess(tmp_path):
+    p = _run_cli("--solver", "ipopt", "bogus", "--out", str(tmp_path), timeout=60)
+    assert p.returncode == 2
+    assert "unknown solver 'bogus'" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_unavailable_field_is_a_clean_error(tmp_path, capsys, monkeypatch):
+    import cdflow_drake.fields as fields
+
+    real = fields.make_field
+
+    def fake(name, scene, **kw):
+        if name == "cdflow":
+            raise FileNotFoundError("no weights for field 'cdflow'")
+        return real(name, scene, **kw)
+
+    monkeypatch.setattr(fields, "make_field", fake)
+    args = ["--field", "sdf", "cdflow", "--solver", "osqp", "--sets", EASY[0], "--problems", "1"]
+    rc = mbm.main([*args, "--out", str(tmp_path), "--workers", "0", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "field 'cdflow' is not available: FileNotFoundError: no weights" in err
+    assert not (tmp_path / "results.jsonl").exists()
+
+
+def test_existing_results_need_resume_or_overwrite(tmp_path, capsys):
+    (tmp_path / "results.jsonl").write_text("")
+    rc = mbm.main(["--field", "sdf", "--solver", "osqp", "--sets", "box", "--problems", "1", "--out", str(tmp_path)])
+    assert rc == 2 and "--resume" in capsys.readouterr().err
+
+
+def test_set_shorthand_and_all():
+    avail = mbm_data.list_sets()
+    assert mbm.resolve_sets(["box", "cage_panda"], avail) == ["box_panda", "cage_panda"]
+    assert mbm.resolve_sets(None, avail) == avail and len(avail) == 10
+    assert mbm._choose(["all"], mbm.SOLVERS, "solver", ()) == list(mbm.SOLVERS)
+    assert mbm._choose(["ipopt,osqp", "ipopt"], mbm.SOLVERS, "solver", ()) == ["ipopt", "osqp"]
+
+
+def test_units_group_solvers_per_problem_and_skip_done():
+    problems = [("box_panda", 1), ("box_panda", 2)]
+    done = {("box_panda", 1, "ipopt", "sdf", "reactive")}
+    units = mbm.build_units(
+        problems, ["reactive", "drake-kto"], ["sdf", "cdf"], ["ipopt", "osqp"], done, 300.0, 0, 60.0, {}
+    )
+    keyed = {(u["set"], u["index"], u["planner"], u["field"]): u["solvers"] for u in units}
+    assert keyed[("box_panda", 1, "reactive", "sdf")] == ["osqp"]
+    assert keyed[("box_panda", 1, "reactive", "cdf")] == ["ipopt", "osqp"]
+    assert keyed[("box_panda", 2, "drake-kto", "exact")] == ["ipopt"]  # one row per problem, whatever --solver says
+    assert len(units) == 6
+
+
+# ----------------------------------------------------------------------------------------------- result lines
+def test_results_jsonl_keys_and_run_json(tmp_path, capsys):
+    args = ["--field", "sdf", "--solver", "osqp", "--sets", EASY[0], "--problems", "1", "--limit-time", "30"]
+    rc = mbm.main([*args, "--out", str(tmp_path), "--workers", "0", "--no-progress"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    (row,) = _lines(tmp_path / "results.jsonl")
+    assert tuple(row) == mbm.RESULT_KEYS
+    assert (row["set"], row["index"], row["solver"], row["field"], row["planner"]) == (*EASY, "osqp", "sdf", "reactive")
+    assert isinstance(row["success"], bool) and isinstance(row["opt_steps"], int) and row["opt_steps"] > 0
+    assert row["success"] == (row["reached_goal"] and row["collision_free"] is True)
+    assert (row["failure_reason"] is None) == row["success"]
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert {"drake", "torch", "casadi", "numpy"} <= set(run["versions"])
+    assert run["machine"]["cores"] >= 1 and run["machine"]["cpu_model"]
+    assert "git" in run and "commit" in run["git"]
+    assert run["command"].startswith("python") and "benchmarks.mbm" in run["command"]
+    assert run["start_time"] and run["end_time"] and run["config"]["density"] == 300.0
+    assert "Table II" in out and "OSQP" in out
+    for name in ("table2.csv", "per_set.csv", "summary.csv"):
+        assert (tmp_path / name).is_file()
+
+
+def test_failures_inside_a_problem_become_lines(monkeypatch):
+    import cdflow_drake.fields as fields
+    import cdflow_drake.planners as planners
+
+    unit = {
+        "set": EASY[0],
+        "index": EASY[1],
+        "planner": "reactive",
+        "field": "sdf",
+        "solvers": ["osqp", "qrqp"],
+        "density": 50.0,
+        "seed": 0,
+        "limit_time": 5.0,
+        "options": {},
+    }
+
+    def boom(*a, **k):
+        raise RuntimeError("solver exploded")
+
+    monkeypatch.setattr(planners, "plan", boom)
+    rows = mbm.run_unit(unit)
+    assert [r["solver"] for r in rows] == ["osqp", "qrqp"]
+    assert all(r["failure_reason"] == "error: RuntimeError: solver exploded" and not r["success"] for r in rows)
+    assert all(tuple(r) == mbm.RESULT_KEYS and r["track_error_rad"] > 0 for r in rows)
+
+    monkeypatch.setattr(fields, "make_field", boom)
+    rows = mbm.run_unit(unit)
+    assert all("field 'sdf' could not be built" in r["failure_reason"] for r in rows)
+
+
+# ----------------------------------------------------------------------------------------------- tables
+def _synthetic_rows() -> list[dict]:
+    rng = np.random.default_rng(0)
+    rows = []
+    for s in ("box_panda", "cage_panda"):
+        for i in (1, 2, 3, 4):
+            for f, p_ok in (("sdf", 0.25), ("cdf", 0.5), ("cdflow", 1.0)):
+                for solver in mbm.SOLVERS:
+                    ok = i <= 4 * p_ok
+                    rows.append(
+                        mbm._row(
+                            {"set": s, "index": i, "field": f, "planner": "reactive"},
+                            solver,
+                            success=ok,
+                            collision_free=ok,
+                            reached_goal=True,
+                            track_error_rad=0.01 if ok else 0.3,
+                            opt_steps=80 if ok else 200,
+                            plan_time_s=float(rng.uniform(0.1, 1)),
+                            field_time_s=0.05,
+                            min_clearance_m=0.01,
+                            failure_reason=None if ok else "path collides",
+                        )
+                    )
+            rows.append(
+                mbm._row(
+                    {"set": s, "index": i, "field": "exact", "planner": "drake-kto"},
+                    "ipopt",
+                    success=i == 1,
+                    track_error_rad=0.0,
+                    opt_steps=50,
+                )
+            )
+    return rows
+
+
+def test_table2_layout_from_synthetic_rows():
+    text, csv_rows = tables.table2(_synthetic_rows())
+    lines = text.splitlines()
+    assert "8 problems" in lines[0]
+    assert lines[1].index("SDF") < lines[1].index("CDF ") < lines[1].index("CDFlow") < lines[1].index("Exact")
+    assert lines[2].count("Succ.%") == 4 and lines[2].count("Track.") == 4 and lines[2].count("Steps") == 4
+    body = lines[4:]
+    labels = [ln.split("|")[0].strip() for ln in body]
+    assert labels == [
+        "reactive / IPOPT",
+        "reactive / QRQP",
+        "reactive / OSQP",
+        "reactive / qpOASES",
+        "drake-kto / IPOPT",
+    ]
+    cells = body[0].split("|")
+    assert cells[1].split() == ["25", "0.23", "170"]  # sdf: 2 of 8 succeed; track (2*0.01+6*0.3)/8, steps (2*80+6*200)/8
+    assert cells[2].split() == ["50", "0.15", "140"]
+    assert cells[3].split() == ["100", "0.01", "80"]
+    assert cells[4].strip() == ""  # reactive rows have no exact-geometry cell
+    assert body[4].split("|")[4].split() == ["25", "0.00", "50"]
+    row = csv_rows[0]
+    assert row["sdf_succ_pct"] == 25 and row["cdflow_opt_steps"] == 80 and row["sdf_n"] == 8
+    assert csv_rows[4]["exact_succ_pct"] == 25 and csv_rows[4]["sdf_succ_pct"] is None
+
+
+def test_per_set_breakdown_and_report(tmp_path, capsys):
+    rows = _synthetic_rows()
+    text, csv_rows = tables.per_set(rows)
+    assert "Per set, success % (reactive, field CDFlow)" in text
+    block = text.split("\n\n")[0].splitlines()  # reactive / SDF
+    assert block[1].split() == ["set", "n", "IPOPT", "QRQP", "OSQP", "qpOASES"]
+    assert block[3].split() == ["box_panda", "4", "25.0", "25.0", "25.0", "25.0"]
+    assert block[-1].split()[0] == "all"
+    assert {r["set"] for r in csv_rows} == {"box_panda", "cage_panda"}
+    # --report on a synthetic results file
+    log = ResultLog(tmp_path / "results.jsonl", mbm.KEY_FIELDS, mbm.RESULT_KEYS)
+    with log:
+        for r in rows:
+            log.write(r)
+    args = ["--report", "--sets", "box", "cage", "--problems", "1-4", "--field", "sdf", "cdf", "cdflow"]
+    rc = mbm.main([*args, "--planner", "reactive", "drake-kto", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert rc == 0 and "Table II" in out and "drake-kto / IPOPT" in out
+    header = (tmp_path / "table2.csv").read_text().splitlines()[0].split(",")
+    assert header[:3] == ["method", "planner", "solver"] and "cdflow_succ_pct" in header
+
+
+# ----------------------------------------------------------------------------------------------- result log
+def test_result_log_truncated_tail_and_duplicates(tmp_path):
+    keys = ("a", "b")
+    path = tmp_path / "r.jsonl"
+    good = [{"a": 1, "b": "x", "v": 1}, {"a": 2, "b": "x", "v": 2}]
+    path.write_text("\n".join(json.dumps(r) for r in good) + "\n" + json.dumps(good[0]) + "\n" + '{"a": 3, "b"')
+    log = ResultLog(path, keys)
+    rows = log.load()
+    assert set(rows) == {(1, "x"), (2, "x")} and log.n_duplicates == 1 and log.truncated_bytes > 0
+    assert path.read_text().endswith("\n")
+    with log:
+        assert log.write({"a": 3, "b": "x", "v": float("nan")})
+        assert not log.write({"a": 1, "b": "x", "v": 9})  # present already
+    again = ResultLog(path, keys)
+    again.load()
+    assert set(again.rows) == {(1, "x"), (2, "x"), (3, "x")} and again.rows[(3, "x")]["v"] is None
+    # a complete last line that only lacks its newline is kept
+    path.write_text(json.dumps(good[0]) + "\n" + json.dumps(good[1]))
+    log = ResultLog(path, keys)
+    assert set(log.load()) == {(1, "x"), (2, "x")} and path.read_text().endswith("}\n")
+
+
+# ----------------------------------------------------------------------------------------------- executors
+def test_process_executor_survives_exceptions_and_crashes():
+    ex = ProcessExecutor(2)
+    got: dict = {}
+    try:
+        execute(
+            ["a", "raise", "crash", "b", "c"],
+            probe_task,
+            ex,
+            on_rows=lambda t, rows: got.setdefault(t, rows),
+            on_error=lambda t, why: [{"task": t, "error": why}],
+        )
+    finally:
+        ex.shutdown()
+    assert set(got) == {"a", "raise", "crash", "b", "c"}
+    assert got["raise"][0]["error"] == "error: RuntimeError: probe task raised"
+    assert "worker died 2 times" in got["crash"][0]["error"]
+    assert got["c"][0]["task"] == "c" and "error" not in got["c"][0]
+
+
+def test_serial_executor():
+    got = []
+    execute(["x", "raise"], probe_task, SerialExecutor(), lambda t, r: got.extend(r), lambda t, w: [{"err": w}])
+    assert got[0]["task"] == "x" and got[1]["err"].startswith("error: RuntimeError")
+
+
+def test_ray_executor_runs_the_benchmark(tmp_path, capsys):
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install -e '.[dev]')")
+    ray.init(num_cpus=1, include_dashboard=False, configure_logging=False, log_to_driver=False)
+    try:
+        args = ["--field", "sdf", "--solver", "osqp", "qrqp", "--sets", EASY[0], "--problems", "1"]
+        rc = mbm.main([*args, "--executor", "ray", "--out", str(tmp_path), "--no-progress", "--quiet"])
+    finally:
+        ray.shutdown()
+    assert rc == 0
+    rows = _lines(tmp_path / "results.jsonl")
+    assert sorted((r["index"], r["solver"]) for r in rows) == [(1, "osqp"), (1, "qrqp")]
+    assert all(tuple(r) == mbm.RESULT_KEYS for r in rows)
+    assert json.loads((tmp_path / "run.json").read_text())["executor"] == "ray"
+
+
+@pytest.mark.slow
+def test_ray_executor_from_the_command_line(tmp_path):
+    """``python -m benchmarks.mbm --executor ray`` starts its own local Ray and ships an importable task."""
+    pytest.importorskip("ray", reason="ray is not installed (pip install -e '.[dev]')")
+    args = ["--field", "sdf", "--solver", "osqp", "--sets", EASY[0], "--problems", "1", "--executor", "ray"]
+    p = _run_cli(*args, "--workers", "1", "--out", str(tmp_path), "--no-progress", "--quiet", timeout=180)
+    assert p.returncode == 0, p.stderr[-3000:]
+    (row,) = _lines(tmp_path / "results.jsonl")
+    assert row["success"] and row["failure_reason"] is None, row
+
+
+# ----------------------------------------------------------------------------------------------- SIGKILL
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie is dead for our purpose
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    out.append(int(d.name))
+            except (OSError, IndexError, ValueError):
+                pass
+    return out
+
+
+def test_sigkill_then_resume_loses_and_duplicates_nothing(tmp_path):
+    out = tmp_path / "run"
+    args = [
+        sys.executable, "-m", "benchmarks.mbm", "--field", "sdf", "--solver", "osqp", "--planner", "reactive",
+        "--sets", "table_pick", "--problems", "1-6", "--density", "50", "--workers", "1", "--limit-time", "30",
+        "--out", str(out), "--no-progress", "--quiet",
+    ]  # fmt: skip
+    results = out / "results.jsonl"
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and proc.poll() is None:
+            workers = workers or [c for c in _children(proc.pid) if c != proc.pid]
+            if results.exists() and len(results.read_text().splitlines()) >= 2:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, f"the run ended before it could be killed: {proc.stderr.read().decode()[-2000:]}"
+        workers = _children(proc.pid)
+        os.kill(proc.pid, signal.SIGKILL)  # the main process only, as a scheduler or OOM killer would
+        proc.wait(10)
+        first = _lines(results)
+        assert 2 <= len(first) < 6
+        # the orphaned workers notice and exit by themselves
+        t_end = time.monotonic() + 15
+        while time.monotonic() < t_end and any(_pid_alive(w) for w in workers):
+            time.sleep(0.2)
+        assert not any(_pid_alive(w) for w in workers), "worker processes outlived the killed run"
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.stderr.close()
+    with open(results, "a") as f:  # a write cut short by the kill
+        f.write('{"set": "table_pick_panda", "index": 6, "sol')
+    p2 = subprocess.run([*args, "--resume"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p2.returncode == 0, p2.stderr[-3000:]
+    assert "truncated last line" in p2.stderr
+    rows = _lines(results)  # every line parses
+    keys = [(r["set"], r["index"], r["solver"], r["field"], r["planner"]) for r in rows]
+    assert len(keys) == len(set(keys)), "duplicate lines"
+    assert sorted(keys) == [("table_pick_panda", i, "osqp", "sdf", "reactive") for i in range(1, 7)]
+    assert rows[: len(first)] == first  # what was written before the kill is kept as it was
+    run = json.loads((out / "run.json").read_text())
+    assert run["lines_before"] == len(first) and len(run["history"]) == 1
+
+
+# ----------------------------------------------------------------------------------------------- drake-kto
+def test_drake_kto_on_an_easy_problem():
+    from cdflow_drake.planners import PlanResult
+    from cdflow_drake.planners.kto import KtoPlanner, plan_kto
+
+    problem = mbm_data.load_problem(*EASY)
+    res = plan_kto(problem, time_limit_s=60)
+    assert isinstance(res, PlanResult)
+    assert (res.planner, res.solver, res.field_name) == ("drake-kto", "ipopt", "exact")
+    assert res.success and res.collision_free and res.reached_goal, res
+    assert res.verified_by == "drake" and res.steps > 0 and res.track_error_rad < 1e-6
+    assert np.allclose(res.path[0], problem.start) and np.abs(np.diff(res.path, axis=0)).max() <= 0.0101
+    with pytest.raises(ValueError, match="unknown drake-kto option"):
+        plan_kto(problem, warp=1)
+    assert KtoPlanner.planner_name == "drake-kto"
+
+
+def test_drake_kto_row_in_the_benchmark():
+    unit = {
+        "set": EASY[0],
+        "index": EASY[1],
+        "planner": "drake-kto",
+        "field": "exact",
+        "solvers": ["ipopt"],
+        "density": 300.0,
+        "seed": 0,
+        "limit_time": 0.05,  # too short to converge: still a line, with a reason
+        "options": {},
+    }
+    (row,) = mbm.run_unit(unit)
+    assert (row["planner"], row["field"], row["solver"]) == ("drake-kto", "exact", "ipopt")
+    assert tuple(row) == mbm.RESULT_KEYS
+    assert row["success"] or row["failure_reason"]

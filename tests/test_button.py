@@ -1,0 +1,186 @@
+"""benchmarks.button: placements, the projection rule, Drake contact, the CLI on a handful of trials."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from benchmarks import button, tables
+from cdflow_drake.fields import JointSpaceBallField, make_field
+from cdflow_drake.oracle import DrakeOracle
+
+
+@pytest.fixture(scope="module")
+def placements():
+    return button.generate_placements(20, seed=3)
+
+
+@pytest.fixture(scope="module")
+def alone():
+    return DrakeOracle(())
+
+
+def test_placements_are_seeded_proportioned_and_touchable(placements, alone):
+    again = button.generate_placements(20, seed=3)
+    assert [p["center"].tolist() for p in placements] == [p["center"].tolist() for p in again]
+    assert Counter(p["category"] for p in placements) == {"regular": 12, "close": 4, "singular": 4}
+    assert sorted(p["trial"] for p in placements) == list(range(20))
+    for p in placements:
+        c = p["center"]
+        assert button._in_region(c, p["category"])
+        # Drake, the button as obstacle: touching at the target configuration, > 2 cm away at the start
+        oracle = DrakeOracle(button.button_scene(c, 0).obstacles)
+        at_target = oracle.min_distance(p["target_q"], max_distance=1.0)
+        assert abs(at_target.distance[0]) < 1e-3
+        assert at_target.robot_body[0] == p["target_body"]
+        assert oracle.min_distance(button.HOME_Q, max_distance=1.0).distance[0] > 0.02
+        if p["category"] == "close":
+            assert p["target_body"] in button.ARM_BODIES
+        else:
+            assert p["target_body"] in button.EE_BODIES
+        if p["category"] == "singular":
+            assert np.linalg.norm(c - button.SHOULDER) >= button.SINGULAR_REACH
+    # the sphere-obstacle distance equals the point distance to the robot less the radius (panda_link0 aside:
+    # it is welded to the world, so Drake never pairs it with an anchored obstacle; it never moves either)
+    w = button._Witness(alone)
+    moving = tuple(b for b in set(w.body_of.values()) if b != "panda_link0")
+    for p in placements[:5]:
+        oracle = DrakeOracle(button.button_scene(p["center"], 0).obstacles)
+        d_sphere = oracle.min_distance(button.HOME_Q, max_distance=2.0).distance[0]
+        d_point = w.nearest(button.HOME_Q, p["center"], moving)[0] - button.BUTTON_RADIUS
+        assert d_sphere == pytest.approx(d_point, abs=1e-5)
+
+
+def test_button_scene_points_on_the_sphere():
+    c = np.array([0.5, 0.1, 0.4])
+    scene = button.button_scene(c, 32)
+    assert scene.points.shape == (32, 3)
+    assert np.allclose(np.linalg.norm(scene.points - c, axis=1), button.BUTTON_RADIUS)
+    assert np.allclose(scene.points.mean(axis=0), c, atol=2e-3)
+    assert np.allclose(button.button_scene(c, 0).points, c[None])
+    (sphere,) = scene.obstacles
+    assert sphere.radius == button.BUTTON_RADIUS
+
+
+class _BallOracle:
+    """Contact judged by an analytic field instead of Drake: distance = field value (for the projection tests)."""
+
+    def __init__(self, field):
+        self.field = field
+
+    def min_distance(self, q, max_distance=1.0):
+        v = float(self.field.evaluate(q).value[0])
+        return SimpleNamespace(distance=np.array([min(v, max_distance)]), robot_body=["ball"])
+
+    def in_collision(self, q):
+        return np.array([False])
+
+
+class _Scaled(JointSpaceBallField):
+    """``k * (||q - c|| - r)``: the same zero set, gradient norm ``k``."""
+
+    def __init__(self, centers, radii, k):
+        super().__init__(centers, radii)
+        self.k = k
+
+    def _evaluate(self, q, per_point):
+        r = super()._evaluate(q, per_point)
+        r.value, r.grad = self.k * r.value, self.k * r.grad
+        return r
+
+
+def test_projection_rules_on_analytic_fields():
+    center = button.HOME_Q + np.array([0.5, -0.3, 0.2, 0.1, 0.0, 0.2, -0.4])
+    ball = JointSpaceBallField([center], [0.2])
+    judge = _BallOracle(ball)
+    kw = {"contact_tol": 1e-6, "time_limit": 3.0, "max_steps": 50, "max_step": 10.0}
+    # a true distance field (unit gradient): one Newton step = one gradient step = exactly onto the zero set
+    for rule in ("newton", "gradient"):
+        res = button.run_trial(ball, judge, judge, step_rule=rule, **kw)
+        assert res["success"] and res["steps"] == 1, (rule, res)
+        assert abs(np.linalg.norm(res["q"] - center) - 0.2) < 1e-9
+    # gradient norm 0.5: Newton still lands in one step; the plain gradient step contracts by 1 - k^2 per step
+    scaled = _Scaled([center], [0.2], 0.5)
+    assert button.run_trial(scaled, judge, judge, step_rule="newton", **kw)["steps"] == 1
+    slow = button.run_trial(scaled, judge, judge, step_rule="gradient", **kw)
+    d0 = np.linalg.norm(button.HOME_Q - center) - 0.2
+    expected = int(np.ceil(np.log(1e-6 / d0) / np.log(0.75)))
+    assert slow["success"] and abs(slow["steps"] - expected) <= 1
+    # the step cap: a 0.1 rad cap needs ceil(d0 / 0.1) steps
+    capped = button.run_trial(ball, judge, judge, **{**kw, "max_step": 0.1})
+    assert capped["success"] and capped["steps"] == int(np.ceil(d0 / 0.1 - 1e-9))
+    # a field that never reaches the set: the step cap ends the trial with a reason
+    flat = button.run_trial(ball, judge, judge, **{**kw, "max_step": 1e-3, "max_steps": 5})
+    assert not flat["success"] and flat["failure_reason"].startswith("step cap") and flat["steps"] == 5
+
+
+def test_sdf_ee_trials_make_contact_verified_by_drake(placements, alone):
+    chosen = [p for p in placements if p["category"] == "regular"][:4]
+    n_ok = 0
+    for p in chosen:
+        scene = button.button_scene(p["center"])
+        oracle = DrakeOracle(scene.obstacles)
+        res = button.run_trial(make_field("sdf-ee", scene), oracle, alone)
+        if res["success"]:
+            n_ok += 1
+            d = oracle.min_distance(res["q"], max_distance=1.0).distance[0]
+            assert d <= 0.005 and d == pytest.approx(res["contact_distance_m"])
+            assert res["steps"] >= 1 and res["query_time_ms"] > 0 and not res["self_collision"]
+        else:
+            assert res["failure_reason"]
+    assert n_ok >= 3  # regular placements are easy for the end effector
+    # a 1 ms time limit stops a trial before contact
+    p = chosen[0]
+    scene = button.button_scene(p["center"])
+    res = button.run_trial(make_field("sdf-ee", scene), DrakeOracle(scene.obstacles), alone, time_limit=1e-9)
+    assert not res["success"] and res["failure_reason"].startswith("timeout")
+
+
+def test_button_cli_small_run_and_resume(tmp_path, capsys):
+    out = tmp_path / "b"
+    args = ["--fields", "sdf-ee", "--trials", "6", "--seed", "3", "--out", str(out), "--workers", "0", "--no-progress"]
+    assert button.main(args) == 0
+    printed = capsys.readouterr().out
+    rows = [json.loads(x) for x in (out / "trials.jsonl").read_text().splitlines()]
+    assert sorted(r["trial"] for r in rows) == list(range(6))
+    assert all(tuple(r) == button.TRIAL_KEYS and r["field"] == "sdf-ee" for r in rows)
+    assert "Table I" in printed and "SDF-based (EE only)" in printed and "Query Time (ms)" in printed
+    for name in ("table1.csv", "table1_by_category.csv", "placements.csv", "run.json"):
+        assert (out / name).is_file()
+    assert len((out / "placements.csv").read_text().splitlines()) == 7
+    # resume: nothing left to run, no new lines
+    assert button.main([*args, "--resume", "--quiet"]) == 0
+    assert len((out / "trials.jsonl").read_text().splitlines()) == 6
+    err = capsys.readouterr().err
+    assert "6 trials done, 0 to run" in err
+    # a different placement seed cannot resume this run
+    assert button.main([*args[:-5], "--seed", "4", "--out", str(out), "--resume", "--workers", "0"]) == 2
+    assert "differ" in capsys.readouterr().err
+
+
+def test_button_cli_errors(tmp_path, capsys):
+    assert button.main(["--fields", "nerf", "--out", str(tmp_path)]) == 2
+    assert "valid fields: sdf, sdf-ee, cdf, cdflow, cdflow-mc" in capsys.readouterr().err
+    assert button.main(["--step", "leap", "--out", str(tmp_path)]) == 2
+    assert "valid: newton, gradient" in capsys.readouterr().err
+
+
+def test_table1_from_synthetic_rows():
+    rows = []
+    for t in range(10):
+        for f, ok in (("sdf-ee", t < 4), ("cdflow", t < 9)):
+            rows.append({"field": f, "trial": t, "category": "close" if t < 5 else "regular", "success": ok,
+                         "steps": 2 if ok else 0, "query_time_ms": 1.0 if f == "cdflow" else 2.0, "time_s": 0.1,
+                         "failure_reason": None if ok else "timeout: no contact"})  # fmt: skip
+    text, out, ctext, cat = tables.table1(rows)
+    lines = text.splitlines()
+    assert "10 placements" in lines[0]
+    assert lines[3].split()[-4:] == ["40.0%", "2.00", "2.000", "10"]
+    assert lines[4].startswith("CDFlow") and lines[4].split()[-4:] == ["90.0%", "2.00", "1.000", "10"]
+    assert out[0]["field"] == "sdf-ee" and out[0]["timeouts"] == 6
+    assert {(c["field"], c["category"]) for c in cat} == {(f, c) for f in ("sdf-ee", "cdflow") for c in ("close", "regular")}
+    assert "close" in ctext
