@@ -8,7 +8,7 @@ import torch
 
 from cdflow_drake.fields import FIELD_NAMES, JointSpaceBallField, Scene, make_field
 from cdflow_drake.fields.learned import LearnedField, drop_base_points, load_network
-from cdflow_drake.models import CDFlowConfig, CDFlowNet, CDFNet, CDFConfig
+from cdflow_drake.models import CDFConfig, CDFlowConfig, CDFlowNet, CDFNet
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +76,7 @@ def learned(request, box_scene):
 
 
 def test_learned_field_is_min_over_points(learned, box_problem):
-    net, field = learned
+    _, field = learned
     qs = np.stack([box_problem.start, box_problem.goal])
     r = field.evaluate(qs, per_point=True)
     assert r.value.shape == (2,) and r.grad.shape == (2, 7) and r.per_point.shape == (2, len(field.points))
@@ -107,7 +107,7 @@ def test_mc_field_is_seeded(box_problem, box_scene):
 
 
 def test_missing_weights_name_the_train_command(tmp_path):
-    with pytest.raises(FileNotFoundError, match="python -m cdflow_drake.train --field cdf"):
+    with pytest.raises(FileNotFoundError, match=r"python -m cdflow_drake\.train --field cdf"):
         load_network("cdf", str(tmp_path / "none.pt"))
 
 

@@ -153,6 +153,13 @@ class FieldCallback(ca.Callback):
         v, _ = self.evaluator(_as_configs(arg[0], self.n))
         return [ca.DM(v)]
 
+    def has_jac_sparsity(self, oind: int, iind: int) -> bool:
+        return True
+
+    def get_jac_sparsity(self, oind: int, iind: int, symmetric: bool) -> ca.Sparsity:
+        # Row j depends on configuration j only: CasADi keeps the block-diagonal structure through MX graphs.
+        return _block_diag_sparsity(self.n)
+
     def has_jacobian(self) -> bool:
         return True
 

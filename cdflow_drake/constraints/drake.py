@@ -33,19 +33,26 @@ Example (paste into a Python session with the project installed)::
     Q = prog.NewContinuousVariables(10, 7, "Q")
     add_field_constraint(prog, field, Q, margin=0.01)
 
-    # 3. A path constraint in KinematicTrajectoryOptimization (C >= margin at 25 values of s,
-    #    one batched field call on the control points).
+    # 3. A path constraint in KinematicTrajectoryOptimization: C >= margin at 25 values of s, one batched
+    #    field call on the control points; the margin shrinks to 0 at the goal (MBM goals can be 0.3 mm
+    #    from an obstacle).
+    from pydrake.trajectories import BsplineTrajectory
+
     trajopt = KinematicTrajectoryOptimization(7, 12)
     trajopt.AddPositionBounds(MBM.lower, MBM.upper)
     trajopt.AddPathPositionConstraint(problem.start, problem.start, 0)
     trajopt.AddPathPositionConstraint(problem.goal, problem.goal, 1)
     trajopt.AddPathLengthCost(1.0)
-    add_path_field_constraint(trajopt, field, margin=0.005, s=np.linspace(0.02, 0.98, 25))
+    trajopt.AddDurationConstraint(0.5, 5.0)
+    s = np.linspace(0.02, 0.98, 25)
+    add_path_field_constraint(trajopt, field, margin=0.005 * np.minimum(1.0, (1 - s) / 0.1), s=s)
+    line = np.linspace(problem.start, problem.goal, 12)
+    trajopt.SetInitialGuess(BsplineTrajectory(trajopt.basis(), [c.reshape(7, 1) for c in line]))
     result = Solve(trajopt.prog())
-    path = trajopt.ReconstructTrajectory(result)
+    path = trajopt.ReconstructTrajectory(result)  # verify it: DrakeOracle.check_path on dense samples
 
-The goal of an MBM problem may be within 0.3 mm of an obstacle: a margin that is not relaxed near the goal
-(``s`` close to 1) makes such problems infeasible; ``add_path_field_constraint`` takes per-sample margins.
+A solver's success is not a collision-free path: the constraint holds at its samples only (and for a
+learned field only as well as the field is right); check the path densely with Drake.
 """
 
 from __future__ import annotations

@@ -30,11 +30,12 @@ class FieldDeadlineError(TimeoutError):
 def default_torch_threads(batch: int) -> int:
     """Threads for a torch field call of ``batch`` configurations.
 
-    Small batches (the reactive planner, one configuration per step) are dominated by thread start-up and
-    synchronisation, so they get one thread; large batches (trajectory knots against many points) get up
-    to 4 of the machine's cores.
+    Up to 64 configurations (the reactive planner's one per step, trajectory knots) the call is dominated by
+    thread start-up and synchronisation, and on a loaded machine extra threads make it erratic (measured
+    here: a 32-configuration MLP call went from 0.2 ms to 20 ms with 2 threads on 2 busy cores), so one
+    thread; larger batches get up to 4 of the machine's cores.
     """
-    if batch <= 16:
+    if batch <= 64:
         return 1
     return max(1, min(4, os.cpu_count() or 1))
 
@@ -126,8 +127,13 @@ class FieldEvaluator:
     Attributes:
         time_s: cumulative wall time inside the field (cache hits cost nothing).
         n_calls: field calls made (cache hits excluded); ``n_configs``: configurations evaluated;
-        n_hits: cache hits. ``deadline``: ``time.perf_counter()`` value after which a call raises
-        ``FieldDeadlineError`` (None: no deadline). ``error``: the last exception a call raised.
+        n_hits: cache hits. ``deadline``: ``time.perf_counter()`` value after which a call does not
+        evaluate the field (None: no deadline); ``timed_out`` records that it happened. ``error``: the
+        exception a field call raised (or ``FieldDeadlineError``).
+        ``soft_fail``: False (default): a field exception or the deadline raises. True (set by the planners
+        during a run): they return NaN values and gradients instead, and every later call returns NaN at
+        once, so a solver stops quickly (without the long traceback CasADi prints for each failing
+        callback) and the planner reports ``error`` / ``timed_out``.
     """
 
     def __init__(self, field, cache: bool = True) -> None:
@@ -145,6 +151,8 @@ class FieldEvaluator:
         self._last_q: np.ndarray | None = None
         self._last: tuple[np.ndarray, np.ndarray] | None = None
         self.deadline: float | None = None
+        self.soft_fail = False
+        self.timed_out = False
         self.error: BaseException | None = None
         self.reset_stats()
 
@@ -156,12 +164,20 @@ class FieldEvaluator:
     def name(self) -> str:
         return getattr(self.field, "name", type(self.field).__name__)
 
+    def rebind(self, field) -> None:
+        """Evaluate another field from now on (solver objects built on this evaluator keep working)."""
+        other = FieldEvaluator(field, cache=self.cache)
+        self.field = other.field
+        self._fast = other._fast
+        self.clear_cache()
+
     def reset_stats(self) -> None:
         self.time_s = 0.0
         self.n_calls = 0
         self.n_configs = 0
         self.n_hits = 0
         self.error = None
+        self.timed_out = False
 
     def clear_cache(self) -> None:
         self._last_q = None
@@ -177,8 +193,13 @@ class FieldEvaluator:
         ):
             self.n_hits += 1
             return self._last
+        if self.soft_fail and self.error is not None:
+            return np.full(len(q), np.nan), np.full((len(q), 7), np.nan)
         if self.deadline is not None and time.perf_counter() > self.deadline:
+            self.timed_out = True
             self.error = FieldDeadlineError("time limit reached")
+            if self.soft_fail:
+                return np.full(len(q), np.nan), np.full((len(q), 7), np.nan)
             raise self.error
         t0 = time.perf_counter()
         try:
@@ -187,8 +208,10 @@ class FieldEvaluator:
             else:
                 r = self.field.evaluate(q)
                 v, g = r.value, r.grad
-        except BaseException as exc:
+        except Exception as exc:
             self.error = exc
+            if self.soft_fail:
+                return np.full(len(q), np.nan), np.full((len(q), 7), np.nan)
             raise
         finally:
             self.time_s += time.perf_counter() - t0

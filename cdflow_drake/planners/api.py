@@ -97,7 +97,11 @@ def plan(
             from ..oracle import DrakeOracle
 
             oracle = DrakeOracle.for_problem(problem, limits=MBM)
+        t_build = time.perf_counter()
         runner = _PLANNERS[planner](field, solver, _OPTIONS[planner](**options))
-        return runner.plan(start, goal, oracle=oracle or None)
+        build = time.perf_counter() - t_build
+        result = runner.plan(start, goal, oracle=oracle or None)
+        result.extra["build_time_s"] = build  # solver construction, not in plan_time_s (reuse a planner to skip it)
+        return result
     except Exception as exc:  # never end a benchmark run
         return _failed(planner, solver, start, goal, f"{type(exc).__name__}: {exc}", t0, field_name)

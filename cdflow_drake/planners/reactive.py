@@ -17,8 +17,18 @@ Choices (defaults in ``ReactiveOptions``):
 - **Feasibility**: when no admissible ``u`` can lift the linearised field to ``m_k`` in one step (deep
   inside the margin), the requirement is lowered to 90 % of what the velocity/limit box can reach
   (``n_relaxed`` counts such steps): the step then moves away as fast as possible instead of failing.
+- ``lookahead = k > 0`` (QP solvers, off by default): re-linearise at the tentative next configuration and
+  add that row when it falls short of the margin. The scene minimum switches between obstacles/links, and
+  with one row the robot can enter another obstacle within one step (seen on MBM with ``sdf``).
 - Stop: ``||q_k - q_goal|| <= goal_tol``, the step cap, no progress towards the goal in ``stuck_window``
   steps (a local minimum), a solver failure, or the time limit.
+- Solver handling: each QP answer is checked against its constraints (QRQP can report success at an
+  infeasible point, CasADi issue #3141; it gets active-set warm starts and retries); qpOASES is rebuilt
+  after a failed solve (its hot start needs a solved previous QP); IPOPT starts each step from ``u = 0`` and
+  an unconverged IPOPT step is used if it is feasible to 1 % of the margin (the ``sdf`` is non-smooth).
+- Defaults: dt = 0.02 s, u_max = 2 rad/s per joint (0.04 rad per step), Q = the CDF authors' diagonal
+  (150, 190, 80, 70, 70, 90, 100), R = 0.01 I, margin 0.01 m (``sdf``) / 0.02 rad (CDF fields),
+  goal_relax_radius 0.2 rad, goal_tol 0.01 rad, 300 steps, stuck after 40 steps without 1 mrad of progress.
 - Joint limits are ``MBM`` (the datasheet's, with joint 4's upper bound at +0.0175 rad, which holds every MBM
   goal); a goal outside the limits is clipped into them (the track error then shows the difference).
 """
@@ -35,13 +45,28 @@ from ..constraints.casadi import FieldCallback
 from ..constraints.evaluator import FieldDeadlineError, FieldEvaluator, as_evaluator
 from ..limits import MBM, JointLimits, get_limits
 from .result import PlanResult, verify
-from .solvers import QP_SOLVERS, check_solver_name, iteration_count, make_conic, make_nlpsol, solve_ok
+from .solvers import (
+    QP_SOLVERS,
+    AbortCallback,
+    check_solver_name,
+    iteration_count,
+    make_conic,
+    make_nlpsol,
+    quiet_stdout,
+    solve_ok,
+)
 
 CDF_Q = (150.0, 190.0, 80.0, 70.0, 70.0, 90.0, 100.0)
 """Goal weights of the CDF authors' QP planner (frankaemika/qp_mp.py)."""
 
 DEFAULT_MARGIN = {"m": 0.01, "rad": 0.02}
 """Default constraint margin by field units: 1 cm for ``sdf``, 0.02 rad for configuration-space fields."""
+
+
+def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> str:
+    if ev.timed_out or isinstance(ev.error, FieldDeadlineError):
+        return f"timeout after {limit:g} s ({step} steps)"
+    return f"field evaluation failed in step {step}: {type(ev.error).__name__}: {ev.error}"
 
 
 def default_margin(units: str) -> float:
@@ -149,11 +174,14 @@ class ReactivePlanner:
         self._H = 2.0 * (o.dt**2 * self.Q + self.R)
         if self.solver in QP_SOLVERS:
             self._n_rows = 1 + int(o.lookahead)
-            self._qp = make_conic(
-                self.solver, ca.Sparsity.dense(7, 7), ca.Sparsity.dense(self._n_rows, 7), o.solver_options
-            )
+            self._qp = self._make_qp()
         else:
             self._build_nlp()
+
+    def _make_qp(self):
+        return make_conic(
+            self.solver, ca.Sparsity.dense(7, 7), ca.Sparsity.dense(self._n_rows, 7), self.opt.solver_options
+        )
 
     def _build_nlp(self) -> None:
         dt = self.opt.dt
@@ -165,14 +193,17 @@ class ReactivePlanner:
         e = qn - p[7:]
         f = ca.bilin(ca.DM(self.Q), e, e) + ca.bilin(ca.DM(self.R), u, u)
         nlp = {"x": u, "p": p, "f": f, "g": self._callback(qn)}
-        self._nlp = make_nlpsol("ipopt", nlp, self.opt.ipopt_hessian, self.opt.solver_options)
+        extra = {"ipopt.max_iter": 50, "ipopt.tol": 1e-6, **self.opt.solver_options}
+        self._abort = AbortCallback(7, 1, 14, self._should_stop)
+        self._nlp = make_nlpsol("ipopt", nlp, self.opt.ipopt_hessian, extra, abort=self._abort)
+
+    def _should_stop(self) -> bool:
+        ev = self.evaluator
+        return ev.error is not None or (ev.deadline is not None and time.perf_counter() > ev.deadline)
 
     def set_field(self, field) -> None:
         """Use another field (same solver objects; e.g. the next problem's scene)."""
-        new = as_evaluator(field)
-        self.evaluator.field = new.field
-        self.evaluator._fast = new._fast
-        self.evaluator.clear_cache()
+        self.evaluator.rebind(field)
         if self.opt.margin is None:
             self.margin = default_margin(self.evaluator.units)
 
@@ -200,6 +231,8 @@ class ReactivePlanner:
         g = 2.0 * dt * (self.Q @ (q - goal))
         kw = {"h": self._H, "g": g, "a": Af, "lba": lba, "uba": np.inf, "lbx": lb, "ubx": ub, "x0": u0}
         hints: list[dict | None] = [{}]
+        if self.solver == "qpoases":
+            hints = [{}, {}]  # qpOASES hot-starts from its last QP; after a failed one it needs a fresh instance
         if self.solver == "qrqp":
             u_free_raw = np.linalg.solve(self._H, -g)
             u_free = np.clip(u_free_raw, lb, ub)
@@ -216,7 +249,11 @@ class ReactivePlanner:
             if hint is None:  # guess from the last bad answer
                 crossed = np.where(u >= ub - 1e-9, 1.0, np.where(u <= lb + 1e-9, -1.0, 0.0))
                 hint = {"lam_a0": np.where(np.isfinite(lba), -1.0, 0.0), "lam_x0": crossed}
-            sol = self._qp(**{**kw, **hint})
+            if self.solver == "qpoases":
+                with quiet_stdout():  # qpOASES prints some errors whatever its printLevel
+                    sol = self._qp(**{**kw, **hint})
+            else:
+                sol = self._qp(**{**kw, **hint})
             stats = self._qp.stats()
             its += iteration_count(stats)
             status = str(stats.get("return_status", ""))
@@ -231,6 +268,8 @@ class ReactivePlanner:
                 return u, True, status, its
             if solve_ok(stats):
                 status = f"{status} but constraints violated by {viol:.3g}"
+            elif self.solver == "qpoases":
+                self._qp = self._make_qp()
         return u, False, status, its
 
     def plan(self, start: np.ndarray, goal: np.ndarray, oracle=None) -> PlanResult:
@@ -245,6 +284,7 @@ class ReactivePlanner:
         self._lam_prev = None
         t_start = time.perf_counter()
         ev.deadline = None if o.time_limit_s is None else t_start + o.time_limit_s
+        ev.soft_fail = True
         solver_time = 0.0
         field_in_solver = 0.0
         iterations = 0
@@ -270,6 +310,9 @@ class ReactivePlanner:
                     failure = f"stuck: no progress towards the goal in {o.stuck_window} steps (local minimum), {d:.3g} rad away"
                     break
                 v, g = ev(q[None])
+                if ev.error is not None:
+                    failure = _field_failure(ev, k, o.time_limit_s)
+                    break
                 c, grad = float(v[0]), g[0]
                 m_k = self.margin * min(1.0, d / o.goal_relax_radius)
                 lb, ub = self._bounds(q)
@@ -288,6 +331,8 @@ class ReactivePlanner:
                         # Re-linearise at the tentative next configuration; add the row if it is short.
                         qn = self.limits.clip(q + dt * u)
                         vn, gn = ev(qn[None])
+                        if ev.error is not None:
+                            break
                         m_n = self.margin * min(1.0, float(np.linalg.norm(qn - goal)) / o.goal_relax_radius)
                         if vn[0] >= m_n - 1e-6:
                             break
@@ -299,20 +344,29 @@ class ReactivePlanner:
                             break
                         u = u2
                 else:
-                    sol = self._nlp(x0=u0, p=np.concatenate([q, goal]), lbx=lb, ubx=ub, lbg=c + need, ubg=np.inf)
+                    sol = self._nlp(
+                        x0=np.zeros(7), p=np.concatenate([q, goal]), lbx=lb, ubx=ub, lbg=c + need, ubg=np.inf
+                    )
                     stats = self._nlp.stats()
                     u = np.asarray(sol["x"], dtype=np.float64).reshape(7)
                     ok, status, its = solve_ok(stats), str(stats.get("return_status", "")), iteration_count(stats)
+                    if not ok and np.all(np.isfinite(u)):
+                        # An unconverged but feasible step (e.g. the iteration cap on the non-smooth sdf) is used;
+                        # feasible = within 1 % of the margin (0.1 mm for sdf's 1 cm).
+                        gv = float(np.asarray(sol["g"]).reshape(-1)[0])
+                        ok = gv >= c + need - (1e-2 * self.margin + 1e-6) and bool(
+                            np.all(u >= lb - 1e-9) and np.all(u <= ub + 1e-9)
+                        )
                 solver_time += time.perf_counter() - t0
                 field_in_solver += ev.time_s - f0
                 iterations += its
-                if isinstance(ev.error, FieldDeadlineError):
-                    failure = f"timeout after {o.time_limit_s:g} s ({k} steps)"
-                    break
                 if ev.error is not None:
-                    failure = f"field evaluation failed in step {k}: {type(ev.error).__name__}: {ev.error}"
+                    failure = _field_failure(ev, k, o.time_limit_s)
                     break
                 if not ok or not np.all(np.isfinite(u)):
+                    if ev.deadline is not None and time.perf_counter() > ev.deadline:
+                        failure = f"timeout after {o.time_limit_s:g} s ({k} steps; {self.solver}: {status})"
+                        break
                     failure = f"{self.solver} failed in step {k}: {status}"
                     break
                 q = self.limits.clip(q + dt * np.clip(u, lb, ub))
@@ -324,6 +378,7 @@ class ReactivePlanner:
             failure = f"{self.solver} raised {type(exc).__name__}: {exc}"
         finally:
             ev.deadline = None
+            ev.soft_fail = False
         plan_time = time.perf_counter() - t_start
         path_arr = np.asarray(path)
         track = float(np.linalg.norm(path_arr[-1] - goal_in))

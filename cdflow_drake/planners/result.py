@@ -28,7 +28,8 @@ class PlanResult:
         steps: the paper's "Opt Steps": control steps (reactive) or solver iterations (trajopt).
         track_error_rad: ``||path[-1] - goal||`` (the paper's "Track."), rad.
         iterations: solver iterations, summed over all steps (QP solvers without a count, e.g. OSQP in
-            CasADi, contribute one per solve).
+            CasADi, contribute one per solve; qpOASES counts working-set changes, 0 when its hot start is
+            already optimal).
         field_time_s / solver_time_s / other_time_s: planning wall time split into field evaluations,
             solver calls (less the field time inside them) and the rest (Python, bookkeeping);
             they add up to ``plan_time_s``.

@@ -106,8 +106,46 @@ def sqp_options(qp_solver: str, hessian: str = "exact", extra: dict | None = Non
     return opts
 
 
-def make_nlpsol(solver: str, nlp: dict, hessian: str, extra: dict | None = None) -> ca.Function:
-    """IPOPT (``solver="ipopt"``) or ``sqpmethod`` with QP solver ``solver``."""
+class AbortCallback(ca.Callback):
+    """An ``nlpsol`` ``iteration_callback`` that stops the solver (``User_Requested_Stop``) when ``should_stop()``.
+
+    Used for time limits (``sqpmethod`` has none of its own) and to stop at once after a field error.
+    """
+
+    def __init__(self, nx: int, ng: int, np_: int, should_stop) -> None:
+        ca.Callback.__init__(self)
+        self._dims = {"x": nx, "lam_x": nx, "g": ng, "lam_g": ng, "f": 1, "lam_p": np_}
+        self.should_stop = should_stop
+        self.construct("abort_check", {})
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "ret"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        n = self._dims.get(ca.nlpsol_out(i), 0)
+        return ca.Sparsity.dense(n, 1) if n else ca.Sparsity(0, 0)
+
+    def eval(self, arg):
+        return [1 if self.should_stop() else 0]
+
+
+def make_nlpsol(solver: str, nlp: dict, hessian: str, extra: dict | None = None, abort=None) -> ca.Function:
+    """IPOPT (``solver="ipopt"``) or ``sqpmethod`` with QP solver ``solver``.
+
+    ``abort``: an ``AbortCallback`` checked once per iteration (keep a reference to it while the solver lives).
+    """
+    extra = dict(extra or {})
+    if abort is not None:
+        extra["iteration_callback"] = abort
     with quiet_stdout():
         if solver == "ipopt":
             return ca.nlpsol("nlp_ipopt", "ipopt", nlp, ipopt_options(hessian, extra))

@@ -5,8 +5,9 @@ Decision variables: the N-2 interior knots (start and goal are fixed). Cost:
 also spaces the knots evenly, plus optional smoothness). Constraint: ``C >= m`` at the interior knots and at
 ``between`` evenly spaced points inside each segment (midpoints by default), all in one batched
 ``FieldCallback`` call; joint limits as bounds. Solved by IPOPT (``nlpsol``, limited-memory Hessian) or by
-``sqpmethod`` with qrqp/osqp/qpoases (exact Hessian of the cost; the field's curvature is dropped, so each QP
-is convex).
+``sqpmethod`` with qrqp/osqp/qpoases; by default both use the exact Hessian of the cost with the field's
+curvature dropped (``FieldCallback(hessian="gauss-newton")``), so each SQP subproblem is a convex QP;
+``limited-memory`` (L-BFGS) is an option.
 
 Margins: ``m * min(1, d_start / r, d_goal / r)``, with d the joint distance of the sample's position on the
 initial straight line to the start/goal and ``r = goal_relax_radius``: the full margin along the path,
@@ -26,7 +27,7 @@ from ..constraints.evaluator import FieldDeadlineError, FieldEvaluator, as_evalu
 from ..limits import MBM, JointLimits, get_limits
 from .reactive import default_margin
 from .result import PlanResult, verify
-from .solvers import check_solver_name, iteration_count, make_nlpsol, solve_ok
+from .solvers import AbortCallback, check_solver_name, iteration_count, make_nlpsol, solve_ok
 
 
 @dataclass
@@ -43,7 +44,8 @@ class TrajoptOptions:
         max_iter: solver iteration cap (IPOPT iterations or SQP iterations).
         limits: joint limits (default ``MBM``).
         time_limit_s: wall-time limit (None: none).
-        ipopt_hessian: IPOPT's Hessian (``limited-memory`` or ``exact`` with the field's curvature dropped).
+        ipopt_hessian: IPOPT's Hessian: ``exact`` (default; the cost's exact Hessian, the field's curvature
+            dropped: Gauss-Newton-like, 4x fewer iterations than L-BFGS here) or ``limited-memory``.
         sqp_hessian: ``exact`` (cost curvature only; convex QPs) or ``limited-memory`` (BFGS).
         init: (N, 7) initial knots (None: the straight line).
         solver_options: extra CasADi ``nlpsol`` options.
@@ -59,7 +61,7 @@ class TrajoptOptions:
     max_iter: int = 200
     limits: JointLimits | str = MBM
     time_limit_s: float | None = 60.0
-    ipopt_hessian: str = "limited-memory"
+    ipopt_hessian: str = "exact"
     sqp_hessian: str = "exact"
     init: np.ndarray | None = None
     solver_options: dict = field(default_factory=dict)
@@ -143,14 +145,16 @@ class TrajoptPlanner:
         else:
             extra.setdefault("max_iter", o.max_iter)
             h = o.sqp_hessian
-        self._nlp = make_nlpsol(self.solver, nlp, h, extra)
+        self._abort = AbortCallback(7 * self.n_int, self.n_samples, 14, self._should_stop)
+        self._nlp = make_nlpsol(self.solver, nlp, h, extra, abort=self._abort)
+
+    def _should_stop(self) -> bool:
+        ev = self.evaluator
+        return ev.error is not None or (ev.deadline is not None and time.perf_counter() > ev.deadline)
 
     def set_field(self, field) -> None:
         """Use another field with the same solver object."""
-        new = as_evaluator(field)
-        self.evaluator.field = new.field
-        self.evaluator._fast = new._fast
-        self.evaluator.clear_cache()
+        self.evaluator.rebind(field)
         if self.opt.margin is None:
             self.margin = default_margin(self.evaluator.units)
 
@@ -172,6 +176,7 @@ class TrajoptPlanner:
         ev.clear_cache()
         t_start = time.perf_counter()
         ev.deadline = None if o.time_limit_s is None else t_start + o.time_limit_s
+        ev.soft_fail = True
         if o.init is None:
             init = np.linspace(start, goal, o.n_knots)
         else:
@@ -207,7 +212,8 @@ class TrajoptPlanner:
                 X = Xs
             else:
                 failure = f"{self.solver} returned non-finite knots ({status})"
-            if isinstance(ev.error, FieldDeadlineError) or "Maximum_WallTime_Exceeded" in status:
+            past = ev.deadline is not None and time.perf_counter() > ev.deadline
+            if ev.timed_out or "Maximum_WallTime_Exceeded" in status or (past and "User_Requested_Stop" in status):
                 failure = f"timeout after {o.time_limit_s:g} s ({status})"
             elif ev.error is not None:
                 failure = f"field evaluation failed: {type(ev.error).__name__}: {ev.error}"
@@ -217,6 +223,7 @@ class TrajoptPlanner:
             failure = f"{self.solver} raised {type(exc).__name__}: {exc}"
         finally:
             ev.deadline = None
+            ev.soft_fail = False
             if solver_time == 0.0:
                 solver_time = time.perf_counter() - t_start
                 field_in_solver = ev.time_s

@@ -1,0 +1,261 @@
+"""Planners with the field as the collision constraint: reactive step planner and trajectory optimisation,
+each solver (ipopt, qrqp, osqp, qpoases), on a joint-space ball with a known answer and on a real MBM problem
+(Drake-verified)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from cdflow_drake.fields import FIELD_NAMES, JointSpaceBallField
+from cdflow_drake.planners import (
+    PLANNERS,
+    SOLVERS,
+    FieldOracle,
+    PlanResult,
+    ReactivePlanner,
+    TrajoptPlanner,
+    plan,
+)
+
+START = np.array([-1.0, 0.0, 0.0, -1.5, 0.0, 1.5, 0.0])
+GOAL = np.array([1.0, 0.0, 0.0, -1.5, 0.0, 1.5, 0.0])
+# A ball across the straight line (slightly off its axis, so the way around is unique).
+CENTER = np.array([0.0, 0.1, 0.05, -1.5, 0.0, 1.5, 0.0])
+RADIUS = 0.4
+AROUND = RADIUS - float(np.hypot(0.1, 0.05))
+"""Any path that avoids the ball leaves the straight line by at least this much (the line passes 0.11 from the centre)."""
+
+
+def ball_field() -> JointSpaceBallField:
+    return JointSpaceBallField([CENTER], [RADIUS])
+
+
+def deviation_from_line(path: np.ndarray) -> float:
+    d = (GOAL - START) / np.linalg.norm(GOAL - START)
+    rel = path - START
+    return float(np.max(np.linalg.norm(rel - np.outer(rel @ d, d), axis=1)))
+
+
+def test_straight_line_crosses_the_ball():
+    chk = FieldOracle(ball_field()).check_path(np.stack([START, GOAL]))
+    assert not chk.free and chk.min_clearance < -0.25
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_reactive_goes_around_the_ball(solver):
+    field = ball_field()
+    r = plan((START, GOAL), field, solver=solver, planner="reactive", oracle=FieldOracle(field))
+    assert r.success, r.failure_reason
+    assert r.reached_goal and r.collision_free and r.verified_by == "field"
+    assert r.track_error_rad <= 0.01 and r.failure_reason is None
+    assert np.allclose(r.path[0], START)
+    assert 20 < r.steps < 300 and len(r.path) == r.steps + 1
+    assert deviation_from_line(r.path) > AROUND  # it went around, not through
+    assert field(r.path).min() > 0.0
+    # every step respects the velocity bound (2 rad/s * 0.02 s per joint)
+    assert np.abs(np.diff(r.path, axis=0)).max() <= 0.04 + 1e-9
+    assert r.iterations >= (0 if solver == "qpoases" else r.steps)  # qpOASES counts working-set changes
+    assert r.plan_time_s == pytest.approx(r.field_time_s + r.solver_time_s + r.other_time_s, abs=1e-9)
+    assert r.n_field_calls >= r.steps
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_trajopt_goes_around_the_ball(solver):
+    field = ball_field()
+    r = plan((START, GOAL), field, solver=solver, planner="trajopt", oracle=FieldOracle(field), n_knots=12)
+    assert r.success, r.failure_reason
+    assert r.path.shape == (12, 7) and np.allclose(r.path[[0, -1]], [START, GOAL])
+    assert deviation_from_line(r.path) > AROUND
+    # constraint at knots and midpoints, so the dense check (field > 0 everywhere) passes
+    assert r.min_clearance_m > 0.0
+    assert r.steps == r.iterations > 0
+
+
+def test_trajopt_knots_are_the_shortest_way_around():
+    """With C >= m at knots and between them, the optimum hugs the sphere of radius RADIUS + m."""
+    field = ball_field()
+    p = TrajoptPlanner(field, "qpoases", n_knots=16, between=2, margin=0.05)
+    r = p.plan(START, GOAL, FieldOracle(field))
+    assert r.success
+    v = field(p.sample_weights @ r.path)  # the constrained samples: interior knots and 2 points per segment
+    assert len(v) == 14 + 15 * 2
+    assert v.min() >= 0.05 - 1e-6
+    assert np.isclose(v, 0.05, atol=1e-4).sum() >= 2  # active on the sphere
+
+
+def test_reactive_margin_is_relaxed_near_the_goal():
+    """A goal 1 mm outside the ball (less than the 0.02 rad margin) is still reached."""
+    d = np.array([1.0, 0.3, 0.0, 0.0, 0.2, 0.0, 0.0])
+    goal = CENTER + (RADIUS + 0.001) * d / np.linalg.norm(d)
+    start = CENTER + (RADIUS + 0.6) * d / np.linalg.norm(d)
+    field = ball_field()
+    r = ReactivePlanner(field, "qpoases").plan(start, goal, FieldOracle(field))
+    assert r.success, r.failure_reason
+    # without relaxation (radius -> 0) it stalls at the margin
+    r2 = ReactivePlanner(field, "qpoases", goal_relax_radius=1e-9, max_steps=100).plan(start, goal)
+    assert not r2.reached_goal
+
+
+def test_reactive_lookahead_and_barrier_options():
+    field = ball_field()
+    for kw in ({"lookahead": 2}, {"gamma": 0.5}):
+        r = ReactivePlanner(field, "osqp", **kw).plan(START, GOAL, FieldOracle(field))
+        assert r.success, (kw, r.failure_reason)
+
+
+def test_reactive_planner_is_reusable():
+    field = ball_field()
+    p = ReactivePlanner(field, "osqp")
+    a = p.plan(START, GOAL, FieldOracle(field))
+    b = p.plan(START, GOAL, FieldOracle(field))
+    assert a.success and b.success and np.allclose(a.path, b.path)
+    p.set_field(JointSpaceBallField([CENTER + 5.0], [0.1]))  # the ball moved away: straight to the goal
+    c = p.plan(START, GOAL)
+    assert c.reached_goal and deviation_from_line(c.path) < 1e-4
+
+
+def test_unknown_names_raise_with_the_valid_choices():
+    field = ball_field()
+    with pytest.raises(ValueError, match="valid solvers: ipopt, qrqp, osqp, qpoases"):
+        plan((START, GOAL), field, solver="cplex")
+    with pytest.raises(ValueError, match="valid planners: " + ", ".join(PLANNERS)):
+        plan((START, GOAL), field, planner="rrt")
+    with pytest.raises(ValueError, match="valid fields: " + ", ".join(FIELD_NAMES)):
+        plan((START, GOAL), "nope")
+    with pytest.raises(ValueError, match="unknown reactive option"):
+        plan((START, GOAL), field, n_knots=5)
+    with pytest.raises(ValueError, match="valid solvers"):
+        ReactivePlanner(field, "gurobi")
+
+
+class BrokenField(JointSpaceBallField):
+    """Raises after ``ok_calls`` evaluations."""
+
+    def __init__(self, ok_calls: int = 3) -> None:
+        super().__init__([CENTER], [RADIUS])
+        self.ok_calls = ok_calls
+        self.calls = 0
+
+    def _evaluate(self, q, per_point):
+        self.calls += 1
+        if self.calls > self.ok_calls:
+            raise RuntimeError("network exploded")
+        return super()._evaluate(q, per_point)
+
+
+@pytest.mark.parametrize("planner", PLANNERS)
+@pytest.mark.parametrize("solver", ["ipopt", "osqp"])
+def test_field_exception_gives_a_failed_result(planner, solver):
+    r = plan((START, GOAL), BrokenField(), solver=solver, planner=planner, oracle=False)
+    assert isinstance(r, PlanResult) and not r.success
+    assert "network exploded" in r.failure_reason
+
+
+def test_solver_exception_gives_a_failed_result():
+    p = ReactivePlanner(ball_field(), "qpoases")
+
+    def boom(**kwargs):
+        raise RuntimeError("solver crashed")
+
+    p._qp = boom
+    r = p.plan(START, GOAL)
+    assert not r.success and "solver crashed" in r.failure_reason
+
+
+def test_solver_failure_is_reported():
+    """An infeasible QP (a ball around the start that cannot be left) is a failed step, not an exception."""
+    field = JointSpaceBallField([START + 0.01], [5.0])  # C(start) ~ -5 rad: unreachable margin even with relaxation
+    p = ReactivePlanner(field, "qpoases", margin=0.0)
+    p.relax_fraction = 2.0  # disable the feasibility relaxation: the QP is then infeasible
+    r = p.plan(START, GOAL)
+    assert not r.success and "qpoases failed in step 0" in r.failure_reason
+
+
+class SlowField(JointSpaceBallField):
+    def _evaluate(self, q, per_point):
+        time.sleep(0.02)
+        return super()._evaluate(q, per_point)
+
+
+@pytest.mark.parametrize(("planner", "solver"), [("reactive", "osqp"), ("reactive", "ipopt"), ("trajopt", "qpoases")])
+def test_timeout_gives_a_failed_result(planner, solver):
+    field = SlowField([CENTER], [RADIUS])
+    r = plan((START, GOAL), field, solver=solver, planner=planner, oracle=False, time_limit_s=0.15)
+    assert not r.success and r.failure_reason.startswith("timeout")
+    assert r.plan_time_s < 2.0
+
+
+def test_no_oracle_means_not_verified():
+    r = plan((START, GOAL), ball_field(), solver="osqp", oracle=False)
+    assert r.reached_goal and r.collision_free is None and not r.success
+    assert r.failure_reason == "path not verified (no oracle)"
+    d = r.to_dict()
+    assert d["path"] is None and d["success"] is False
+
+
+# ------------------------------------------------------------------------------------------ real MBM
+
+
+MBM_PROBLEM = ("table_pick_panda", 4)
+"""Straight line start -> goal collides (Drake); the reactive planner with ``sdf`` goes around (all four solvers,
+dt = 0.02 s, 57 steps). Found by scanning the first 5 problems of 6 sets: of 29 whose straight line collides, the
+DESIGN planner with sdf solved 5 (others stall in local minima, or collide where the minimum switches between
+obstacles within one step)."""
+
+
+@pytest.fixture(scope="module")
+def mbm_case():
+    from cdflow_drake.fields import Scene, make_field
+    from cdflow_drake.limits import MBM
+    from cdflow_drake.oracle import DrakeOracle
+    from motionbenchmaker_data import load_problem
+
+    problem = load_problem(*MBM_PROBLEM)
+    oracle = DrakeOracle.for_problem(problem, limits=MBM)
+    field = make_field("sdf", Scene.from_problem(problem))
+    return problem, oracle, field
+
+
+def test_mbm_straight_line_collides(mbm_case):
+    problem, oracle, _ = mbm_case
+    chk = oracle.check_path(np.stack([problem.start, problem.goal]))
+    assert not chk.free
+
+
+@pytest.mark.parametrize("solver", ["osqp", "qpoases", "qrqp", "ipopt"])
+def test_mbm_reactive_sdf_goes_around_drake_verified(mbm_case, solver):
+    problem, oracle, field = mbm_case
+    r = plan(problem, field, solver=solver, planner="reactive", oracle=oracle)
+    assert r.success, r.failure_reason
+    assert r.verified_by == "drake" and r.collision_free and r.within_limits
+    assert r.track_error_rad <= 0.01
+    assert r.min_clearance_m > 0.0
+    # it left the straight line (which collides) by a clear distance
+    line = np.linspace(problem.start, problem.goal, len(r.path))
+    assert np.max(np.linalg.norm(r.path - line, axis=1)) > 0.1
+
+
+@pytest.fixture(scope="module")
+def box4_case():
+    from cdflow_drake.fields import Scene, make_field
+    from cdflow_drake.limits import MBM
+    from cdflow_drake.oracle import DrakeOracle
+    from motionbenchmaker_data import load_problem
+
+    problem = load_problem("box_panda", 4)
+    oracle = DrakeOracle.for_problem(problem, limits=MBM)
+    return problem, oracle, make_field("sdf", Scene.from_problem(problem))
+
+
+@pytest.mark.parametrize("solver", ["qpoases", "osqp", "qrqp"])
+def test_mbm_trajopt_sqp_sdf_goes_around_drake_verified(box4_case, solver):
+    """box_panda/0004: the straight line collides; 16 knots, SQP (exact cost Hessian) with each QP solver.
+    (IPOPT also solves it, in ~10 s here, so it is not in the fast suite.)"""
+    problem, oracle, field = box4_case
+    assert not oracle.check_path(np.stack([problem.start, problem.goal])).free
+    r = plan(problem, field, solver=solver, planner="trajopt", oracle=oracle, n_knots=16)
+    assert r.success, r.failure_reason
+    assert r.verified_by == "drake" and r.min_clearance_m > 0.0 and r.track_error_rad == 0.0
