@@ -53,7 +53,7 @@ PRESETS: dict[str, TrainPreset] = {
     "tiny": TrainPreset(steps=20, batch_size=32, checkpoint_every=10, model="fast", flow_objective="nll", max_samples=2),
     # 2 CPU cores: the fast architecture (sub-millisecond queries), flow trained by flow matching (the NLL costs
     # ~15x more per step on a CPU); the NLL is still computed for the model card on held-out data
-    "default": TrainPreset(steps=12000, batch_size=512, checkpoint_every=500, model="fast", flow_objective="fm"),
+    "default": TrainPreset(steps=6000, batch_size=256, checkpoint_every=500, model="default", flow_objective="fm"),
     # GPU: the paper's sizes and objective
     "paper": TrainPreset(steps=50000, batch_size=4000, checkpoint_every=1000, model="paper", threads=8),
 }
@@ -207,6 +207,7 @@ def train(
         "final_losses": rows[-1] if rows else None,
         "heldout_metrics": metrics,
     }
+    card = json.loads(json.dumps(card, default=str))  # plain JSON types: weights load with weights_only=True
     weights = out / f"{field}.pt"
     net.save(weights, extra=card)
     (out / f"{field}.json").write_text(json.dumps(card, indent=2, default=str))

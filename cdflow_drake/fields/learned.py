@@ -62,6 +62,59 @@ def drop_base_points(points: np.ndarray, margin: float = BASE_MARGIN) -> np.ndar
     return points[d[0, :, 0].numpy() > margin]
 
 
+class SphereCuller:
+    """World centres of the robot's link bounding spheres, by a numpy forward kinematics vectorised over B.
+
+    Uses TorchPanda's kinematic tables (read from the Drake plant); ~10x cheaper than the torch FK for the
+    small batches a planner sends, which matters in a sub-millisecond query.
+    """
+
+    def __init__(self, robot, points: np.ndarray) -> None:
+        from scipy.spatial import cKDTree
+
+        self.points = points
+        self.tree = cKDTree(points)
+        self.steps = robot._steps
+        self.link_slot = np.asarray(robot._link_slot)
+        self.centers = np.asarray(robot._centers, dtype=np.float64)
+        self.radii = np.asarray(robot._radii, dtype=np.float64)
+
+    def sphere_centres(self, q: np.ndarray) -> np.ndarray:
+        """(B, L, 3) world centres for ``q`` (B, 7)."""
+        B = len(q)
+        X = [np.broadcast_to(np.eye(4), (B, 4, 4))]
+        for _slot, pslot, X_PF, X_MC, axis, qi, X_FM in self.steps:
+            X_WF = X[pslot] @ X_PF
+            if axis is None:
+                X_WM = X_WF @ X_FM
+            else:
+                a = np.asarray(axis, dtype=np.float64)
+                K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+                th = q[:, qi][:, None, None]
+                T = np.zeros((B, 4, 4))
+                T[:, :3, :3] = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
+                T[:, 3, 3] = 1.0
+                X_WM = X_WF @ T
+            X.append(X_WM @ X_MC)
+        Xl = np.stack(X, axis=1)[:, self.link_slot]  # (B, L, 4, 4)
+        return np.einsum("blij,lj->bli", Xl[..., :3, :3], self.centers) + Xl[..., :3, 3]
+
+    def nearest(self, q: np.ndarray, k: int) -> np.ndarray:
+        """(B, k) indices of the points nearest to the spheres (distance to the closest sphere surface).
+
+        The k nearest points of every sphere centre (a KD-tree) form the pool; the k of the pool closest to a
+        sphere surface are returned (the exact k nearest up to ties between differently sized spheres).
+        """
+        c = self.sphere_centres(q)  # (B, L, 3)
+        B, L, _ = c.shape
+        _, pool = self.tree.query(c.reshape(-1, 3), k=k)
+        pool = np.sort(pool.reshape(B, L * k), axis=1)  # (B, L k)
+        d = (np.linalg.norm(self.points[pool][:, :, None, :] - c[:, None], axis=-1) - self.radii).min(axis=2)
+        d[:, 1:][pool[:, 1:] == pool[:, :-1]] = np.inf  # duplicates
+        best = np.argpartition(d, k - 1, axis=1)[:, :k]
+        return np.take_along_axis(pool, best, axis=1)
+
+
 class LearnedField(SceneField):
     """A trained network as a scene field.
 
@@ -98,31 +151,32 @@ class LearnedField(SceneField):
         self.k_nearest = k_nearest
         self.threads = threads
         self._gen = torch.Generator().manual_seed(seed)
-        self._robot = _torch_panda(self.dtype)
+        self._culler = SphereCuller(_torch_panda(torch.float64), pts)
 
-    def _candidates(self, q: torch.Tensor) -> torch.Tensor:
+    def _candidates(self, q: np.ndarray) -> torch.Tensor:
         """(B, K) indices of the points nearest to the robot's bounding spheres."""
         M = len(self.points)
         if self.k_nearest is None or self.k_nearest >= M:
             return torch.arange(M).expand(len(q), M)
-        c, r = self._robot.bounding_spheres(q)  # (B, L, 3), (L,)
-        d = (torch.cdist(self.points[None].expand(len(q), -1, -1), c) - r).amin(dim=2)  # (B, M)
-        return d.topk(self.k_nearest, dim=1, largest=False).indices
+        return torch.from_numpy(self._culler.nearest(q, self.k_nearest))
 
     def _evaluate(self, q: np.ndarray, per_point: bool) -> FieldResult:
         prev = torch.get_num_threads()
         torch.set_num_threads(self.threads)
         try:
             qt = torch.as_tensor(q, dtype=self.dtype)
-            with torch.no_grad():
-                idx = self._candidates(qt)  # (B, K)
-                cand = self.points[idx]  # (B, K, 3)
-                d_all = self.net.distance(qt[:, None, :].expand(-1, cand.shape[1], -1), cand)
-                best = cand[torch.arange(len(qt)), d_all.argmin(dim=1)]  # (B, 3)
+            idx = self._candidates(q)  # (B, K)
+            cand = self.points[idx]  # (B, K, 3)
+            rows = torch.arange(len(qt))
             if self.mc_samples:
+                with torch.no_grad():
+                    d_all = self.net.distance(qt[:, None, :].expand(-1, cand.shape[1], -1), cand)
+                best = cand[rows, d_all.argmin(dim=1)]  # (B, 3)
                 d, g = self.net.mc_distance_and_grad(qt, best, n_samples=self.mc_samples, generator=self._gen)
-            else:
-                d, g = self.net.distance_and_grad(qt, best)
+            else:  # values and gradients of all candidates in one fast pass, then the minimum
+                d_all, g_all = self.net.distance_and_grad(qt[:, None, :].expand(-1, cand.shape[1], -1), cand)
+                k = d_all.argmin(dim=1)
+                d, g = d_all[rows, k], g_all[rows, k]
             pp = None
             if per_point:
                 with torch.no_grad():
