@@ -23,8 +23,8 @@ PROJECTION_TOL = 0.005  # m
 
 def _value_and_grad(field: str, net, robot, q: torch.Tensor, p: torch.Tensor):
     if field == "sdf":
-        d, g = robot.distance_and_grad(q, p[:, None, :])
-        return d[:, 0], g[:, 0]
+        d, g, _, _ = robot.distance_and_grad(q.double(), p.double())
+        return d, g
     if field == "cdflow-mc":
         d, g = net.mc_distance_and_grad(q, p, n_samples=32, generator=torch.Generator().manual_seed(0))
         return d, g
@@ -60,7 +60,7 @@ def evaluate_network(net, data, field: str, n: int = 2000, robot=None) -> dict:
         qk = qk - (dk / gk.pow(2).sum(1).clamp_min(1e-9))[:, None] * gk
         if k in (1, 3):
             with torch.no_grad():
-                s = robot.signed_distance(qk, p.double()[:, None, :])[:, 0]
+                s = robot.distance_and_grad(qk, p.double())[0]
             out[f"projection_{k}step_success"] = float((s.abs() <= PROJECTION_TOL).double().mean())
     return out
 

@@ -132,8 +132,12 @@ def train(
     seed: int = 0,
     resume: bool = False,
     progress: bool = True,
-) -> Path:
-    """Train ``field`` on the dataset in ``data_dir``; returns the path of the final weights."""
+    stop_after: int | None = None,
+) -> Path | None:
+    """Train ``field`` on the dataset in ``data_dir``; returns the path of the final weights.
+
+    ``stop_after``: stop (checkpointed, returning None) once this step is reached, as an interruption would.
+    """
     torch.set_num_threads(preset.threads)
     out.mkdir(parents=True, exist_ok=True)
     data = load_batch(data_dir, "train")
@@ -172,11 +176,14 @@ def train(
             rows.append(row)
             bar.set_postfix(loss=f"{row['total']:.4f}")
         bar.update(1)
-        if step % preset.checkpoint_every == 0 or step == preset.steps:
+        if step % preset.checkpoint_every == 0 or step == preset.steps or step == stop_after:
             tmp = ckpt.with_suffix(".tmp")
             torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
                         "step": step, "rows": rows, "elapsed_s": time.perf_counter() - t_start}, tmp)
             tmp.replace(ckpt)
+        if step == stop_after:
+            bar.close()
+            return None
     bar.close()
     wall = time.perf_counter() - t_start
     if rows:
