@@ -2,25 +2,28 @@
 
 Everything is read from the Drake plant (``build_panda``): the joint tree (each joint's fixed frame poses
 ``frame_on_parent`` / ``frame_on_child``, revolute axes, weld poses), each robot collision geometry's body and
-pose in the body frame, and the geometry itself as Drake sees it in proximity queries: every robot geometry is
-a ``Mesh`` and Drake treats it as its convex hull, so the hull comes from ``Mesh.GetConvexHull()``.
+pose in the body frame, and the geometry itself.
 
-Signed distance from a point ``p`` to one convex hull (exact, in the geometry frame):
+Two geometries per link, because Drake itself uses two:
 
-- inside (every face plane value ``w_f = n_f . p - d_f <= 0``): ``s = max_f w_f`` (<= 0);
-- outside: ``s`` = distance to the closest point of the hull surface = the minimum of the plane distance over
-  faces whose plane projection of ``p`` falls inside the face, and of the point-segment distance over the
-  hull's edges (vertices are edge end points).
+- ``mesh``: the triangle surface of the link's OBJ file. This is what Drake's
+  ``QueryObject.ComputeSignedDistanceToPoint`` measures for a ``Mesh`` (its ``MeshDistanceBoundary``: exact
+  distance to the triangles, sign from angle-weighted pseudo-normals). The Panda OBJs are *nearly* convex:
+  16-52 triangles per link are dented inwards by up to ~0.4 mm relative to the hull.
+- ``hull``: ``Mesh.GetConvexHull()``, what Drake uses for robot-vs-obstacle pairs and collision checks.
 
-All of it is linear projections of ``p`` (one matrix product per link: face planes, in-face edge tests and,
-per edge, the coordinates along the edge and along two unit vectors perpendicular to it), so squared
-distances are sums of squares of small numbers (no cancellation) and the whole batch is a few tensor ops.
+``link_distances`` / ``signed_distance`` use the mesh (they agree with Drake's point query to ~1e-15 m);
+``geometry="hull"`` gives the hull. Per point and link, in the link frame, all batched tensor ops: a lower
+bound per triangle, ``max(|plane value|, |p - c_t| - r_t)`` (its bounding sphere), and an upper bound, the
+exact distance to the triangle of smallest bound; the exact closest point (Ericson's region test) is then
+computed only for the triangles whose bound is below it (a handful near the surface), and the sign comes
+from the pseudo-normal of the closest feature, as in Drake.
 
-``s(q, p)`` for the robot is the minimum over links. Gradients: plain autograd through ``link_distances`` /
-``signed_distance`` (w.r.t. ``q`` and ``p``), and a faster analytic path for samplers
-(``distance_and_grad``): ``ds/dp`` is the unit normal at the closest feature and, since rotating link ``k``
-about joint ``j``'s axis is rotating ``p`` the other way, ``ds/dq_j = -n . (omega_j x (p - o_j))`` for the
-joints the closest link depends on.
+``s(q, p)`` for the robot is the minimum over links (bounding spheres cull links that cannot be the minimum).
+Gradients: plain autograd through ``link_distances`` / ``signed_distance`` (w.r.t. ``q`` and ``p``), and a
+faster analytic path for samplers (``distance_and_grad``): ``ds/dp`` is the unit normal at the closest
+point and, since rotating link ``k`` about joint ``j``'s axis is rotating ``p`` the other way,
+``ds/dq_j = -n . (omega_j x (p - o_j))`` for the joints the closest link depends on.
 """
 
 from __future__ import annotations
@@ -33,25 +36,60 @@ import torch
 from pydrake.multibody.tree import JointIndex
 
 _BIG = 1.0e3  # metres: a finite "infinity" (keeps autograd free of inf * 0)
+GEOMETRIES = ("mesh", "hull")
 
 
 @dataclass(frozen=True)
-class HullGeometry:
-    """One link's convex hull, in the link geometry's frame G (metres).
+class LinkGeometry:
+    """A triangle surface in a link's body frame (metres).
 
     Attributes:
         name: body name.
-        vertices: (V, 3) hull vertices.
-        faces: (F, 3) vertex indices of triangles (outward counter-clockwise).
+        vertices: (V, 3).
+        faces: (F, 3) vertex indices, counter-clockwise seen from outside.
         normals: (F, 3) unit outward face normals.
-        edges: (E, 2) unique undirected edges.
+        pseudo: (F, 7, 3) unit pseudo-normals of each triangle's regions: face, edges (ab, bc, ca),
+            vertices (a, b, c); edge = sum of the two adjacent face normals, vertex = angle-weighted.
     """
 
     name: str
     vertices: np.ndarray
     faces: np.ndarray
     normals: np.ndarray
-    edges: np.ndarray
+    pseudo: np.ndarray
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _surface(name: str, V: np.ndarray, F: np.ndarray) -> LinkGeometry:
+    """Triangle surface with outward orientation, normals and pseudo-normals."""
+    F = np.asarray(F, dtype=np.int64).copy()
+    tv = V[F]
+    vol = np.einsum("ij,ij->i", tv[:, 0], np.cross(tv[:, 1], tv[:, 2])).sum() / 6.0
+    if vol < 0:
+        F = F[:, [0, 2, 1]]
+        tv = V[F]
+    n = _unit(np.cross(tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]))
+    # edge pseudo-normals
+    edge_n: dict[tuple[int, int], np.ndarray] = {}
+    for f, tri in enumerate(F):
+        for j in range(3):
+            key = tuple(sorted((int(tri[j]), int(tri[(j + 1) % 3]))))
+            edge_n[key] = edge_n.get(key, 0.0) + n[f]
+    vert_n = np.zeros_like(V)
+    for j in range(3):
+        a, b, c = tv[:, j], tv[:, (j + 1) % 3], tv[:, (j + 2) % 3]
+        cosang = np.einsum("ij,ij->i", _unit(b - a), _unit(c - a)).clip(-1, 1)
+        np.add.at(vert_n, F[:, j], np.arccos(cosang)[:, None] * n)
+    vert_n = _unit(vert_n)
+    pseudo = np.zeros((len(F), 7, 3))
+    pseudo[:, 0] = n
+    for j in range(3):
+        pseudo[:, 1 + j] = _unit(np.array([edge_n[tuple(sorted((int(t[j]), int(t[(j + 1) % 3]))))] for t in F]))
+        pseudo[:, 4 + j] = vert_n[F[:, j]]
+    return LinkGeometry(name, V, F, n, pseudo)
 
 
 def _rot_axis(axis: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
@@ -69,70 +107,81 @@ def _X(rt) -> np.ndarray:
     return np.asarray(rt.GetAsMatrix4(), dtype=np.float64)
 
 
-def _hull_from_drake(name: str, shape, X_BG: np.ndarray) -> HullGeometry:
-    """The hull Drake uses for a Mesh/Convex shape, expressed in the *body* frame."""
+def _read_obj(path: str) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices and triangles of an OBJ file as Drake reads them (``v`` and ``f`` records, fan-triangulated)."""
+    V, F = [], []
+    with open(path) as fh:
+        for line in fh:
+            parts = line.split()
+            if not parts:
+                continue
+            if parts[0] == "v":
+                V.append([float(x) for x in parts[1:4]])
+            elif parts[0] == "f":
+                idx = [int(t.split("/")[0]) for t in parts[1:]]
+                idx = [i - 1 if i > 0 else len(V) + i for i in idx]
+                F.extend((idx[0], idx[j], idx[j + 1]) for j in range(1, len(idx) - 1))
+    return np.array(V, dtype=np.float64), np.array(F, dtype=np.int64)
+
+
+def _geometries_from_drake(name: str, shape, X_BG: np.ndarray) -> tuple[LinkGeometry, LinkGeometry]:
+    """(mesh, hull) of a Drake Mesh/Convex shape, expressed in the *body* frame."""
+    R, t = X_BG[:3, :3], X_BG[:3, 3]
+    scale = np.asarray(shape.scale3() if hasattr(shape, "scale3") else [shape.scale()] * 3, dtype=np.float64)
     hull = shape.GetConvexHull()
-    V = np.array([hull.vertex(i) for i in range(hull.num_vertices())], dtype=np.float64)
-    tris, normals = [], []
+    HV = np.array([hull.vertex(i) for i in range(hull.num_vertices())], dtype=np.float64)
+    HF = []
     for f in range(hull.num_elements()):
         poly = hull.element(f)
         idx = [poly.vertex(j) for j in range(poly.num_vertices())]
-        for j in range(1, len(idx) - 1):  # fan triangulation of polygon faces
-            tris.append((idx[0], idx[j], idx[j + 1]))
-            normals.append(np.asarray(hull.face_normal(f), dtype=np.float64))
-    F = np.array(tris, dtype=np.int64)
-    N = np.array(normals)
-    # Orientation check: (b - a) x (c - a) must point along the outward normal.
-    cr = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    flip = np.einsum("ij,ij->i", cr, N) < 0
-    F[flip] = F[flip][:, [0, 2, 1]]
-    R, t = X_BG[:3, :3], X_BG[:3, 3]
-    V = V @ R.T + t
-    N = N @ R.T
-    N /= np.linalg.norm(N, axis=1, keepdims=True)
-    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    E = np.unique(e, axis=0)
-    return HullGeometry(name, V, F, N, E)
+        HF.extend((idx[0], idx[j], idx[j + 1]) for j in range(1, len(idx) - 1))
+    MV, MF = _read_obj(str(shape.source().path()))
+    MV = MV * scale
+    return _surface(name, MV @ R.T + t, MF), _surface(name, HV @ R.T + t, np.array(HF))
 
 
-def _link_tables(h: HullGeometry, F_max: int, E_max: int) -> tuple[np.ndarray, np.ndarray]:
-    """(3, K) projection matrix and (K,) offsets for one hull, K = 4 F_max + 3 E_max, padded.
+def _closest_on_triangles(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor, c: torch.Tensor):
+    """Closest points of triangles to points (Ericson's region test), batched.
 
-    Column blocks: [0, F) face planes; [F, 4F) in-face edge tests (>= 0 inside), face-major;
-    [4F, 4F + 3E) per edge: (coordinate along the unit edge, two perpendicular coordinates).
+    p: (..., 3) broadcast against a, b, c: (..., K, 3). Returns (p - x (..., K, 3), region (..., K) int:
+    0 face, 1 ab, 2 bc, 3 ca, 4 a, 5 b, 6 c).
     """
-    V, F, N, E = h.vertices, h.faces, h.normals, h.edges
-    K = 4 * F_max + 3 * E_max
-    A = np.zeros((3, K))
-    b = np.zeros(K)
-    nf, ne = len(F), len(E)
-    A[:, :nf] = N.T
-    b[:nf] = np.einsum("ij,ij->i", N, V[F[:, 0]])
-    b[nf:F_max] = _BIG  # padded planes: w = -BIG, never the max
-    for j in range(3):
-        a, c = V[F[:, j]], V[F[:, (j + 1) % 3]]
-        m = np.cross(N, c - a)
-        m /= np.linalg.norm(m, axis=1, keepdims=True)
-        cols = F_max + 3 * np.arange(nf) + j
-        A[:, cols] = m.T
-        b[cols] = np.einsum("ij,ij->i", m, a)
-    b[F_max + 3 * nf : 4 * F_max] = _BIG  # padded faces: test fails
-    a, c = V[E[:, 0]], V[E[:, 1]]
-    d = c - a
-    length = np.linalg.norm(d, axis=1)
-    u = d / length[:, None]
-    # two unit vectors perpendicular to u
-    ref = np.where(np.abs(u[:, [0]]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
-    v1 = np.cross(u, ref)
-    v1 /= np.linalg.norm(v1, axis=1, keepdims=True)
-    v2 = np.cross(u, v1)
-    base = 4 * F_max + 3 * np.arange(ne)
-    for j, w in enumerate((u, v1, v2)):
-        A[:, base + j] = w.T
-        b[base + j] = np.einsum("ij,ij->i", w, a)
-    pad = 4 * F_max + 3 * np.arange(ne, E_max)
-    b[pad + 1] = -_BIG  # padded edges: perpendicular coordinate BIG
-    return A, b
+    p = p.unsqueeze(-2)
+    ab, ac = b - a, c - a
+    ap, bp, cp = p - a, p - b, p - c
+    d1, d2 = (ab * ap).sum(-1), (ac * ap).sum(-1)
+    d3, d4 = (ab * bp).sum(-1), (ac * bp).sum(-1)
+    d5, d6 = (ab * cp).sum(-1), (ac * cp).sum(-1)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    tiny = torch.finfo(p.dtype).tiny
+    # region masks, in Ericson's order of precedence
+    rA = (d1 <= 0) & (d2 <= 0)
+    rB = (d3 >= 0) & (d4 <= d3)
+    rAB = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+    rC = (d6 >= 0) & (d5 <= d6)
+    rAC = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+    rBC = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+    den = va + vb + vc
+    den = torch.where(den.abs() > tiny, den, torch.full_like(den, tiny))
+    v_f, w_f = vb / den, vc / den
+    t_ab = d1 / torch.where((d1 - d3).abs() > tiny, d1 - d3, torch.full_like(d1, tiny))
+    t_ac = d2 / torch.where((d2 - d6).abs() > tiny, d2 - d6, torch.full_like(d2, tiny))
+    e_bc = (d4 - d3) + (d5 - d6)
+    t_bc = (d4 - d3) / torch.where(e_bc.abs() > tiny, e_bc, torch.full_like(e_bc, tiny))
+    # p - x for each region, selected back to front
+    r = ap - v_f[..., None] * ab - w_f[..., None] * ac
+    region = torch.zeros(r.shape[:-1], dtype=torch.long, device=p.device)
+    for mask, vec, code in (
+        (rBC, bp - t_bc[..., None] * (c - b), 2),
+        (rAC, ap - t_ac[..., None] * ac, 3),
+        (rC, cp, 6),
+        (rAB, ap - t_ab[..., None] * ab, 1),
+        (rB, bp, 5),
+        (rA, ap, 4),
+    ):
+        r = torch.where(mask[..., None], vec, r)
+        region = torch.where(mask, code, region)
+    return r, region
 
 
 class TorchPanda:
@@ -140,14 +189,16 @@ class TorchPanda:
 
     Args:
         system: a ``PandaSystem`` (default: ``build_panda(())``); only its robot geometries are used.
-        dtype: ``torch.float64`` (default; agrees with Drake to ~1e-9 m) or ``torch.float32``.
+        dtype: ``torch.float64`` (default; agrees with Drake's point query to ~1e-12 m) or ``torch.float32``
+            (~1e-6 m).
         device: torch device.
 
     Attributes:
         link_names: (L,) body name of each robot collision geometry, in ``system.robot_geometries`` order.
         n_links: L.
         prefix: (L,) int, number of leading arm joints the link's pose depends on (0 for panda_link0).
-        hulls: (L,) ``HullGeometry`` in the body frames.
+        meshes: (L,) ``LinkGeometry``, the OBJ surfaces (Drake's point-distance geometry), body frames.
+        hulls: (L,) ``LinkGeometry``, the convex hulls (Drake's collision geometry), body frames.
         lower, upper: (7,) joint limits read from the plant.
     """
 
@@ -165,22 +216,22 @@ class TorchPanda:
         self.lower = np.array([j.position_lower_limits()[0] for j in arm])
         self.upper = np.array([j.position_upper_limits()[0] for j in arm])
         q_index = {j.name(): i for i, j in enumerate(arm)}
-        # parent joint of every body
         parent_joint = {}
         for ji in range(plant.num_joints()):
             jt = plant.get_joint(JointIndex(ji))
             parent_joint[int(jt.child_body().index())] = jt
 
-        # geometries -> bodies; chain of each body back to the world
-        self.link_names, self.hulls, body_of_link = [], [], []
+        self.link_names, self.meshes, self.hulls, body_of_link = [], [], [], []
         for g in system.robot_geometries:
             body = plant.GetBodyFromFrameId(inspector.GetFrameId(g))
             X_BG = _X(inspector.GetPoseInFrame(g))
             shape = inspector.GetShape(g)
             if not hasattr(shape, "GetConvexHull"):
                 raise TypeError(f"robot geometry on {body.name()} is a {type(shape).__name__}, expected Mesh/Convex")
+            mesh, hull = _geometries_from_drake(body.name(), shape, X_BG)
             self.link_names.append(body.name())
-            self.hulls.append(_hull_from_drake(body.name(), shape, X_BG))
+            self.meshes.append(mesh)
+            self.hulls.append(hull)
             body_of_link.append(int(body.index()))
         self.n_links = len(self.link_names)
 
@@ -223,42 +274,42 @@ class TorchPanda:
         # joint slots: the body frame whose pose gives joint j's axis in world = child body of joint j
         self._joint_step = {qi: k for k, (_, _, _, _, _, qi, _) in enumerate(self._steps) if qi >= 0}
 
-        # distance tables
-        self.F_max = max(len(h.faces) for h in self.hulls)
-        self.E_max = max(len(h.edges) for h in self.hulls)
-        tabs = [_link_tables(h, self.F_max, self.E_max) for h in self.hulls]
-        self._A = np.stack([t[0] for t in tabs])  # (L, 3, K)
-        self._b = np.stack([t[1] for t in tabs])  # (L, K)
-        self._edge_len = np.zeros((self.n_links, self.E_max))
-        for i, h in enumerate(self.hulls):
-            d = h.vertices[h.edges[:, 1]] - h.vertices[h.edges[:, 0]]
-            self._edge_len[i, : len(h.edges)] = np.linalg.norm(d, axis=1)
-        L, Fm = self.n_links, self.F_max
-        self.V_max = max(len(h.vertices) for h in self.hulls)
-        self._N = np.zeros((L, Fm, 3))
-        self._d = np.full((L, Fm), _BIG)
-        self._tri_v = np.zeros((L, Fm, 3, 3))
-        self._tri_m = np.zeros((L, Fm, 3, 3))
-        self._verts = np.zeros((L, self.V_max, 3))
-        for i, h in enumerate(self.hulls):
-            nf = len(h.faces)
-            self._N[i, :nf] = h.normals
-            self._d[i, :nf] = np.einsum("ij,ij->i", h.normals, h.vertices[h.faces[:, 0]])
-            tv = h.vertices[h.faces]  # (F, 3, 3)
-            m = np.cross(h.normals[:, None, :], np.roll(tv, -1, axis=1) - tv)
-            m /= np.linalg.norm(m, axis=-1, keepdims=True)
-            self._tri_v[i, :nf], self._tri_m[i, :nf] = tv, m
-            self._tri_v[i, nf:] = tv[0]  # padded faces: copies of face 0 (never selected: plane value -BIG)
-            self._tri_m[i, nf:] = m[0]
-            self._verts[i] = h.vertices[0]
-            self._verts[i, : len(h.vertices)] = h.vertices
-        self.n_fallback = 0  # rows that needed the all-features kernel (diagnostics)
+        self._X_CM = {slot: np.linalg.inv(X_MC) for slot, _, _, X_MC, _, _, _ in self._steps}
+        self._build_tables()
+        self.max_rows = 1024  # rows per chunk of the distance kernel (keeps temporaries in cache)
+        self.n_pairs = 0  # (row, triangle) pairs evaluated exactly (diagnostics)
+        self.n_rows = 0
+        self._cache: dict = {}
+
+    def _build_tables(self) -> None:
+        """Per link and geometry: triangles, planes, bounding spheres and pseudo-normals (unpadded)."""
+        self._np_tables = {}
+        for gname, geos in (("mesh", self.meshes), ("hull", self.hulls)):
+            for i, g in enumerate(geos):
+                tv = g.vertices[g.faces]  # (F, 3, 3)
+                c = tv.mean(1)
+                self._np_tables[(gname, i)] = {
+                    "tri": tv,
+                    "N": g.normals,
+                    "d": np.einsum("ij,ij->i", g.normals, tv[:, 0]),
+                    "c": c,
+                    "c2": (c * c).sum(1),
+                    "r": np.linalg.norm(tv - c[:, None], axis=-1).max(1),
+                    "pseudo": g.pseudo,
+                }
+        self._tables: dict = {}
         self._centers = np.stack([h.vertices.mean(0) for h in self.hulls])
         self._radii = np.array([np.linalg.norm(h.vertices - h.vertices.mean(0), axis=1).max() for h in self.hulls])
-        self._cache: dict = {}
-        self.max_elements = 2.0e7  # working-set size (tensor elements) per chunk
 
-    # ------------------------------------------------------------------ helpers
+    def _tab(self, geometry: str, link: int, dtype: torch.dtype) -> dict:
+        key = (geometry, link, dtype)
+        if key not in self._tables:
+            if (geometry, link) not in self._np_tables:
+                raise ValueError(f"unknown geometry {geometry!r}; valid: {', '.join(GEOMETRIES)}")
+            self._tables[key] = {k: torch.as_tensor(v, device=self.device, dtype=dtype)
+                                 for k, v in self._np_tables[(geometry, link)].items()}
+        return self._tables[key]
+
     def _t(self, x, dtype=None) -> torch.Tensor:
         dtype = dtype or self.dtype
         key = (id(x), dtype)
@@ -270,12 +321,12 @@ class TorchPanda:
         return t
 
     def geometry_hash(self) -> str:
-        """sha256 of every hull (vertices rounded to 0.1 um, faces), link names and joint frames."""
+        """sha256 of every mesh and hull (vertices rounded to 0.1 um, faces), link names and joint frames."""
         h = hashlib.sha256()
-        for hull in self.hulls:
-            h.update(hull.name.encode())
-            h.update(np.round(hull.vertices, 7).tobytes())
-            h.update(hull.faces.tobytes())
+        for geo in (*self.meshes, *self.hulls):
+            h.update(geo.name.encode())
+            h.update(np.round(geo.vertices, 7).tobytes())
+            h.update(geo.faces.tobytes())
         for _, _, X_PF, X_MC, axis, qi, X_FM in self._steps:
             h.update(np.round(X_PF, 9).tobytes() + np.round(X_MC, 9).tobytes() + np.round(X_FM, 9).tobytes())
             h.update(str(qi).encode() + (np.round(axis, 9).tobytes() if axis is not None else b"w"))
@@ -328,119 +379,86 @@ class TorchPanda:
 
     def joint_axes(self, q) -> tuple[torch.Tensor, torch.Tensor]:
         """World joint axes: ((B, 7, 3) a point on each axis, (B, 7, 3) unit axis directions)."""
-        Xb = self.body_poses(q)
-        origins, axes = [], []
-        for qi in range(7):
-            k = self._joint_step[qi]
-            slot, _, _, X_MC, axis, _, _ = self._steps[k]
-            X_WM = Xb[:, slot] @ self._t(np.linalg.inv(X_MC), Xb.dtype)
-            origins.append(X_WM[:, :3, 3])
-            axes.append(X_WM[:, :3, :3] @ self._t(axis, Xb.dtype))
-        return torch.stack(origins, 1), torch.stack(axes, 1)
+        return self._axes_from_bodies(self.body_poses(q))
 
     # ------------------------------------------------------------------ distance
-    def _hull_sd(self, pL: torch.Tensor, links: torch.Tensor, need_normal: bool):
-        """Signed distance of points ``pL`` (..., Ls, 3), each in its link's frame; ``links`` (Ls,) link ids.
+    def _sd_link(self, pL: torch.Tensor, link: int, need_normal: bool, geometry: str = "mesh", far: float = 0.0):
+        """Exact signed distance of points ``pL`` (P, 3), in link ``link``'s body frame, to its surface.
 
-        Returns (s (..., Ls), normal in link frame (..., Ls, 3) or None).
-        """
-        F, E = self.F_max, self.E_max
-        A = self._t(self._A, pL.dtype)[links]  # (Ls, 3, K)
-        b = self._t(self._b, pL.dtype)[links]  # (Ls, K)
-        lens = self._t(self._edge_len, pL.dtype)[links]  # (Ls, E)
-        vals = torch.einsum("...ld,ldk->...lk", pL, A) - b
-        w = vals[..., :F]
-        wmax, fidx = w.max(dim=-1)
-        tests = vals[..., F : 4 * F].unflatten(-1, (F, 3))
-        in_face = (tests >= 0).all(dim=-1)
-        face_d = torch.where(in_face, w.abs(), torch.full_like(w, _BIG))
-        fmin, fmin_idx = face_d.min(dim=-1)
-        ed = vals[..., 4 * F :].unflatten(-1, (E, 3))
-        t = ed[..., 0]
-        over = torch.relu(-t) + torch.relu(t - lens)
-        d2 = ed[..., 1] ** 2 + ed[..., 2] ** 2 + over**2
-        emin2, emin_idx = d2.min(dim=-1)
-        emin = torch.sqrt(emin2.clamp_min(1e-30))
-        out = torch.minimum(fmin, emin)
-        s = torch.where(wmax > 0, out, wmax)
-        if not need_normal:
-            return s, None
-        # analytic unit normal (ds/dpL)
-        Nf = A[..., :F].transpose(-1, -2)  # (Ls, F, 3)
-        Ls = pL.shape[-2]
-        lidx = torch.arange(Ls, device=pL.device)
-        n_in = Nf[lidx, fidx]  # (..., Ls, 3) broadcast gather
-        n_face = Nf[lidx, fmin_idx]
-        Ae = A[..., 4 * F :].unflatten(-1, (E, 3))  # (Ls, 3, E, 3): [:, :, e, j] = column j of edge e
-        cols = Ae[lidx, :, emin_idx]  # (..., Ls, 3, 3): dims (d, j)
-        sel = torch.gather(ed, -2, emin_idx[..., None, None].expand(*emin_idx.shape, 1, 3)).squeeze(-2)
-        tt = sel[..., 0]
-        lsel = torch.gather(lens.expand(*tt.shape, E), -1, emin_idx[..., None]).squeeze(-1)
-        tcl = tt - tt.clamp(min=0).minimum(lsel)
-        vec = cols[..., 0] * tcl[..., None] + cols[..., 1] * sel[..., 1:2] + cols[..., 2] * sel[..., 2:3]
-        n_edge = vec / emin[..., None]
-        n_out = torch.where((fmin <= emin)[..., None], n_face, n_edge)
-        normal = torch.where((wmax > 0)[..., None], n_out, n_in)
-        return s, normal
+        Lower bounds per triangle ``lb_t = max(|plane value|, |p - c_t| - r_t)`` (bounding sphere); the
+        triangle of smallest bound gives an upper bound ``ub`` (its exact distance); the exact closest point is
+        then searched only among the triangles with ``lb_t <= ub`` (usually a handful), as flat (row, triangle)
+        pairs. Sign: the pseudo-normal of the closest feature (face, edge or vertex), as Drake does.
+        Differentiable w.r.t. ``pL``.
 
-    def _sd_link(self, pL: torch.Tensor, link: int, need_normal: bool, k: int = 6):
-        """Exact signed distance of points ``pL`` (P, 3), in link ``link``'s frame, to its hull.
-
-        Fast certified path: the face planes give the inside case exactly; outside, the closest point among the
-        ``k`` faces of largest plane value is certified as the hull's closest point ``x`` when
-        ``max_v (p - x) . (v - x) <= tol |p - x|`` over the hull's vertices (then the error is <= tol); rows
-        that fail the certificate (rare) use the all-features kernel. Differentiable w.r.t. ``pL``.
+        ``far > 0`` (optimisers' fast mode): rows whose largest hull plane value exceeds ``far`` in magnitude
+        (points at least ``far`` from the hull) get that plane value and its normal instead (a lower bound of
+        the distance, exact inside the hull and in the face regions); closer rows stay exact.
 
         Returns (s (P,), unit normal ds/dpL (P, 3) or None).
         """
-        dt = pL.dtype
-        N = self._t(self._N, dt)[link]  # (F, 3)
-        w = pL @ N.T - self._t(self._d, dt)[link]
-        wmax, fidx = w.max(dim=-1)
-        k = min(k, self.F_max)
-        wtop, top = w.topk(k, dim=-1)  # (P, k)
-        tv = self._t(self._tri_v, dt)[link][top]  # (P, k, 3, 3): vertex j of face
-        tm = self._t(self._tri_m, dt)[link][top]  # (P, k, 3, 3): in-plane inward normal of edge j
-        rel = pL[:, None, None, :] - tv  # (P, k, 3, 3): p - v_j
-        tests = (rel * tm).sum(-1)  # (P, k, 3)
-        inface = (tests >= 0).all(dim=-1) & (wtop > 0)
-        e = torch.roll(tv, -1, dims=2) - tv
-        tt = ((rel * e).sum(-1) / (e * e).sum(-1)).clamp(0.0, 1.0)
-        dvec = rel - tt[..., None] * e  # p - x on each edge
-        d2 = (dvec * dvec).sum(-1)  # (P, k, 3)
-        Ntop = N[top]  # (P, k, 3)
-        fd2 = torch.where(inface, wtop * wtop, torch.full_like(wtop, _BIG))
-        allv = torch.cat([fd2[..., None], d2], dim=-1).flatten(1)  # (P, 4k)
-        best2, bi = allv.min(dim=-1)
-        fvec = (wtop[..., None] * Ntop)[:, :, None, :]  # p - x for the face-interior candidate
-        uvec = torch.cat([fvec, dvec], dim=2).flatten(1, 2)  # (P, 4k, 3)
-        u = torch.gather(uvec, 1, bi[:, None, None].expand(-1, 1, 3)).squeeze(1)
-        dist = torch.sqrt(best2.clamp_min(1e-30))
-        inside = wmax <= 0
+        if far > 0:
+            T = self._tab("hull", link, pL.dtype)
+            wmax, fstar = (pL @ T["N"].T - T["d"]).max(dim=-1)
+            near = wmax.abs() < far
+            s = wmax.clone()
+            n = T["N"][fstar] if need_normal else None
+            rows = torch.nonzero(near).squeeze(1)
+            if rows.numel():
+                sn, nn = self._sd_link(pL[rows], link, need_normal, geometry)
+                s[rows] = sn
+                if need_normal:
+                    n[rows] = nn
+            return s, n
+        out_s, out_n = [], []
+        for i in range(0, pL.shape[0], self.max_rows):
+            s, n = self._sd_chunk(pL[i : i + self.max_rows], link, need_normal, geometry)
+            out_s.append(s)
+            out_n.append(n)
+        if not out_s:
+            return pL.new_zeros((0,)), (pL.new_zeros((0, 3)) if need_normal else None)
+        return torch.cat(out_s), (torch.cat(out_n) if need_normal else None)
+
+    def _sd_chunk(self, pL: torch.Tensor, link: int, need_normal: bool, geometry: str):
+        T = self._tab(geometry, link, pL.dtype)
+        P = pL.shape[0]
+        slack = 1e-9 if pL.dtype == torch.float64 else 1e-4
         with torch.no_grad():
-            x = pL - u
-            V = self._t(self._verts, dt)[link]  # (Vm, 3)
-            gap = (u @ V.T).max(dim=-1).values - (u * x).sum(-1)
-            tol = 1e-9 if dt == torch.float64 else 2e-6
-            ok = inside | (gap <= tol * dist.clamp_min(1e-12))
-        s = torch.where(inside, wmax, dist)
-        normal = None
+            pd = pL.detach()
+            w = pd @ T["N"].T - T["d"]
+            dc2 = (pd * pd).sum(1, keepdim=True) - 2.0 * (pd @ T["c"].T) + T["c2"]
+            lb = torch.maximum(w.abs(), torch.sqrt(dc2.clamp_min(0.0)) - T["r"]) - slack
+            t0 = lb.argmin(dim=-1)
+            tri0 = T["tri"][t0]
+            r0, _ = _closest_on_triangles(pd, tri0[:, None, 0], tri0[:, None, 1], tri0[:, None, 2])
+            ub = torch.sqrt((r0[:, 0] * r0[:, 0]).sum(-1))
+            rows, tris = torch.nonzero(lb <= ub[:, None] + slack, as_tuple=True)
+        tri = T["tri"][tris]
+        r, reg = _closest_on_triangles(pL[rows], tri[:, None, 0], tri[:, None, 1], tri[:, None, 2])
+        r, reg = r[:, 0], reg[:, 0]
+        d2 = (r * r).sum(-1)
+        with torch.no_grad():
+            best = torch.full((P,), float("inf"), dtype=pL.dtype, device=pL.device)
+            best = best.scatter_reduce(0, rows, d2.detach(), reduce="amin")
+            is_best = d2.detach() <= best[rows]
+            pair = torch.arange(rows.numel(), device=pL.device)
+            pick = torch.full((P,), -1, dtype=torch.long, device=pL.device)
+            pick = pick.scatter_reduce(0, rows[is_best], pair[is_best], reduce="amax")
+        u = r[pick]
+        dist = torch.sqrt(d2[pick].clamp_min(1e-30))
+        pn = T["pseudo"][tris[pick], reg[pick]]
+        sign = torch.where((u * pn).sum(-1) >= 0, 1.0, -1.0).to(pL.dtype)
+        s = sign * dist
+        n = None
         if need_normal:
-            normal = torch.where(inside[:, None], N[fidx], u / dist[:, None])
-        if not bool(ok.all()):
-            bad = torch.nonzero(~ok).squeeze(1)
-            li = torch.tensor([link], device=pL.device)
-            sb, nb = self._hull_sd(pL[bad][:, None, :], li, need_normal)
-            s = s.index_put((bad,), sb[:, 0])
-            if need_normal:
-                normal = normal.index_put((bad,), nb[:, 0])
-            self.n_fallback += int(bad.numel())
-        return s, normal
+            n = torch.where((dist > 1e-12)[:, None], sign[:, None] * u / dist[:, None], pn)
+        self.n_pairs += int(rows.numel())
+        self.n_rows += P
+        return s, n
 
     def _points_in_links(self, q: torch.Tensor, p: torch.Tensor, links: torch.Tensor):
         X = self.fk(q)[:, links]  # (B, Ls, 4, 4)
         R, t = X[..., :3, :3], X[..., :3, 3]
-        # pL[b, m, l] = R[b,l]^T (p[b,m] - t[b,l])
         pL = torch.einsum("blji,bmlj->bmli", R, p[:, :, None, :] - t[:, None, :, :])
         return pL, R, X
 
@@ -449,71 +467,71 @@ class TorchPanda:
             return torch.arange(self.n_links, device=self.device)
         return torch.as_tensor(links, dtype=torch.long, device=self.device).reshape(-1)
 
-    def _sphere_mask(self, q: torch.Tensor, p: torch.Tensor, li: torch.Tensor, margin: float = 0.0) -> torch.Tensor:
-        """(B, M, Ls) bool: links that can be the closest one (bounding-sphere bounds)."""
-        X = self.fk(q)[:, li]
-        c = torch.einsum("blij,lj->bli", X[..., :3, :3], self._t(self._centers, q.dtype)[li]) + X[..., :3, 3]
-        r = self._t(self._radii, q.dtype)[li]
+    def _sphere_mask(self, X: torch.Tensor, p: torch.Tensor, li: torch.Tensor) -> torch.Tensor:
+        """(B, M, Ls) bool: links that can be the closest one (bounding-sphere bounds); X (B, Ls, 4, 4)."""
+        c = torch.einsum("blij,lj->bli", X[..., :3, :3], self._t(self._centers, X.dtype)[li]) + X[..., :3, 3]
+        r = self._t(self._radii, X.dtype)[li]
         dc = torch.linalg.norm(p[:, :, None, :] - c[:, None], dim=-1)
         ub = (dc + r).min(dim=-1, keepdim=True).values
-        return (dc - r) <= ub + margin
+        return (dc - r) <= ub
 
-    def link_distances(self, q, p, links=None, cull: bool = False) -> torch.Tensor:
-        """(B, M, L) signed distance (m) from each point to each link's hull (autograd-able w.r.t. q and p).
+    def link_distances(self, q, p, links=None, geometry: str = "mesh", cull: bool = False) -> torch.Tensor:
+        """(B, M, L) signed distance (m) from each point to each link (autograd-able w.r.t. q and p).
 
         Args:
             q: (B, 7) or (7,) configurations, rad.
             p: (M, 3) points shared by all configurations, or (B, M, 3) per configuration; world frame, m.
             links: optional subset of link indices (then the last dimension is ``len(links)``).
-            cull: skip links that cannot be the closest (their entries are then a large positive number,
-                1000 m); ``signed_distance`` uses it.
+            geometry: ``mesh`` (default, Drake's ``ComputeSignedDistanceToPoint``) or ``hull``.
+            cull: skip links that cannot be the closest (their entries are then 1000 m);
+                ``signed_distance`` uses it.
         """
         q = self._as_q(q)
         p = self._as_p(p, q.shape[0])
         li = self._links(links)
         B, M, Ls = p.shape[0], p.shape[1], len(li)
-        pL, _, _ = self._points_in_links(q, p, li)
-        mask = self._sphere_mask(q, p, li) if cull else None
-        out = torch.full((B * M, Ls), _BIG, dtype=pL.dtype, device=pL.device)
+        pL, _, X = self._points_in_links(q, p, li)
         flat = pL.reshape(B * M, Ls, 3)
-        rows_per = max(1, int(self.max_elements // (4 * self.F_max)))
+        mask = self._sphere_mask(X, p, li).reshape(B * M, Ls) if cull else None
+        cols = []
         for j in range(Ls):
-            rows = torch.nonzero(mask.reshape(B * M, Ls)[:, j]).squeeze(1) if cull else None
-            pj = flat[:, j] if rows is None else flat[rows, j]
-            if pj.shape[0] == 0:
+            if mask is None:
+                cols.append(self._sd_link(flat[:, j], int(li[j]), False, geometry)[0])
                 continue
-            sj = torch.cat([self._sd_link(pj[i : i + rows_per], int(li[j]), False)[0]
-                            for i in range(0, pj.shape[0], rows_per)])
-            col = torch.full((B * M,), _BIG, dtype=pL.dtype, device=pL.device) if rows is not None else sj
-            if rows is not None:
-                col = col.index_put((rows,), sj)
-            out = out.index_put((torch.arange(B * M, device=pL.device), torch.full((B * M,), j, device=pL.device)), col)
-        return out.reshape(B, M, Ls)
+            rows = torch.nonzero(mask[:, j]).squeeze(1)
+            col = torch.full((B * M,), _BIG, dtype=pL.dtype, device=pL.device)
+            if rows.numel():
+                col = col.index_put((rows,), self._sd_link(flat[rows, j], int(li[j]), False, geometry)[0])
+            cols.append(col)
+        return torch.stack(cols, dim=-1).reshape(B, M, Ls)
 
-    def signed_distance(self, q, p, links=None, return_link: bool = False):
+    def signed_distance(self, q, p, links=None, return_link: bool = False, geometry: str = "mesh"):
         """(B, M) signed distance from each point to the robot (min over links), autograd-able.
 
         With ``return_link``, also (B, M) int64 ``link_index`` of the closest link (index into ``link_names``).
         """
-        d = self.link_distances(q, p, links, cull=True)
+        d = self.link_distances(q, p, links, geometry=geometry, cull=True)
         s, k = d.min(dim=-1)
         if return_link:
             return s, self._links(links)[k]
         return s
 
-    def link_index(self, q, p, links=None) -> torch.Tensor:
+    def link_index(self, q, p, links=None, geometry: str = "mesh") -> torch.Tensor:
         """(B, M) index (into ``link_names``) of the link closest to each point."""
         with torch.no_grad():
-            return self.signed_distance(q, p, links, return_link=True)[1]
+            return self.signed_distance(q, p, links, return_link=True, geometry=geometry)[1]
 
     @torch.no_grad()
-    def distance_and_grad(self, q, p, links=None, chunk: int = 16384):
+    def distance_and_grad(self, q, p, links=None, geometry: str = "mesh", far: float = 0.0, chunk: int = 8192):
         """Fast analytic signed distance and gradients for one point per configuration (no autograd graph).
 
         Args:
             q: (N, 7) configurations.
             p: (N, 3) one point per configuration.
             links: optional subset of link indices considered (e.g. one link's group for link-prefix problems).
+            geometry: ``mesh`` (Drake's point-query geometry) or ``hull``.
+            far: > 0 for optimisers: points farther than ``far`` (m) from a link get its hull plane bound
+                (see ``_sd_link``); the result is exact wherever ``|s| < far``.
 
         Returns:
             s (N,), ds/dq (N, 7), ds/dp (N, 3) (unit normal, world frame), link (N,) index of the closest link.
@@ -522,29 +540,29 @@ class TorchPanda:
         p = torch.as_tensor(p, dtype=self.dtype, device=self.device).reshape(-1, 3)
         li = self._links(links)
         prefix = self._t(self.prefix)[li].long()
+        slots = [self._link_slot[j] for j in li.tolist()]
         outs = []
         for i in range(0, q.shape[0], chunk):
             qc, pc = q[i : i + chunk], p[i : i + chunk]
             n = qc.shape[0]
             Xb = self.body_poses(qc)
-            X = Xb[:, [self._link_slot[j] for j in li.tolist()]]
+            X = Xb[:, slots]
             R, t = X[..., :3, :3], X[..., :3, 3]
             pL = torch.einsum("blji,blj->bli", R, pc[:, None, :] - t)
             s_all = torch.full((n, len(li)), _BIG, dtype=q.dtype, device=q.device)
             n_all = torch.zeros((n, len(li), 3), dtype=q.dtype, device=q.device)
-            mask = self._sphere_mask(qc, pc[:, None, :], li)[:, 0] if len(li) > 1 else None
+            mask = self._sphere_mask(X, pc[:, None, :], li)[:, 0] if len(li) > 1 else None
             for j in range(len(li)):
                 rows = torch.nonzero(mask[:, j]).squeeze(1) if mask is not None else torch.arange(n)
                 if rows.numel() == 0:
                     continue
-                sj, nj = self._sd_link(pL[rows, j], int(li[j]), True)
+                sj, nj = self._sd_link(pL[rows, j], int(li[j]), True, geometry, far)
                 s_all[rows, j] = sj
                 n_all[rows, j] = nj
             s, k = s_all.min(dim=-1)
             bi = torch.arange(n, device=q.device)
             nW = torch.einsum("bij,bj->bi", R[bi, k], n_all[bi, k])
             origins, axes = self._axes_from_bodies(Xb)
-            # ds/dq_j = -n . (omega_j x (p - o_j)) for j < prefix(link)
             lever = pc[:, None, :] - origins
             dq = -torch.einsum("bi,bji->bj", nW, torch.cross(axes, lever, dim=-1))
             mask7 = torch.arange(7, device=q.device)[None] < prefix[k][:, None]
@@ -554,14 +572,14 @@ class TorchPanda:
     def _axes_from_bodies(self, Xb: torch.Tensor):
         origins, axes = [], []
         for qi in range(7):
-            slot, _, _, X_MC, axis, _, _ = self._steps[self._joint_step[qi]]
-            X_WM = Xb[:, slot] @ self._t(np.linalg.inv(X_MC), Xb.dtype)
+            slot, _, _, _, axis, _, _ = self._steps[self._joint_step[qi]]
+            X_WM = Xb[:, slot] @ self._t(self._X_CM[slot], Xb.dtype)
             origins.append(X_WM[:, :3, 3])
             axes.append(X_WM[:, :3, :3] @ self._t(axis, Xb.dtype))
         return torch.stack(origins, 1), torch.stack(axes, 1)
 
     def bounding_spheres(self, q) -> tuple[torch.Tensor, torch.Tensor]:
-        """World centres (B, L, 3) and radii (L,) of spheres enclosing each hull (for culling)."""
+        """World centres (B, L, 3) and radii (L,) of spheres enclosing each link (for culling)."""
         X = self.fk(q)
-        c = torch.einsum("blij,lj->bli", X[..., :3, :3], self._t(self._centers)) + X[..., :3, 3]
-        return c, self._t(self._radii)
+        c = torch.einsum("blij,lj->bli", X[..., :3, :3], self._t(self._centers, X.dtype)) + X[..., :3, 3]
+        return c, self._t(self._radii, X.dtype)
