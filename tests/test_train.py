@@ -25,7 +25,7 @@ def tiny_data(tmp_path_factory):
 @pytest.mark.parametrize("field", ["cdf", "cdflow"])
 def test_train_tiny_writes_weights_card_and_curves(tiny_data, tmp_path, field):
     weights = train(field, tiny_data, tmp_path / field, get_preset("tiny"), seed=0, progress=False)
-    net, extra = (CDFNet if field == "cdf" else CDFlowNet).load_with_extra(weights)
+    _, extra = (CDFNet if field == "cdf" else CDFlowNet).load_with_extra(weights)
     assert extra["seed"] == 0 and extra["field"] == field and extra["geometry_hash"]
     assert set(extra["heldout_metrics"]) >= {"grad_cosine", "sign_accuracy", "distance_mae_rad",
                                              "projection_1step_success", "projection_3step_success"}
