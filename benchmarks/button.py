@@ -46,9 +46,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import importlib
 import math
-import signal
 import sys
 import time
 from functools import lru_cache
@@ -60,11 +58,8 @@ from benchmarks import tables
 from benchmarks.runner import (
     EXECUTORS,
     ResultLog,
-    SerialExecutor,
     check_config,
-    execute,
-    make_executor,
-    progress_bar,
+    run_and_log,
     run_metadata,
     update_run_json,
     write_json_atomic,
@@ -550,40 +545,7 @@ def _main(args, argv) -> int:
         f"{n_lines} to run -> {results}",
         file=sys.stderr,
     )
-    status = "complete"
-    if units:
-        if args.workers == 0 and args.executor == "process":
-            executor = SerialExecutor()
-        else:
-            executor = make_executor(args.executor, args.workers or None, args.ray_address, args.threads)
-        bar = progress_bar(n_lines, "button", enabled=not args.no_progress)
-        counts = {"ok": 0, "n": 0}
-
-        def on_rows(unit, rows):
-            for r in rows:
-                log.write(r)
-            counts["n"] += len(rows)
-            counts["ok"] += sum(bool(r["success"]) for r in rows)
-            bar.update(len(rows))
-            bar.set_postfix_str(f"success {counts['ok']}/{counts['n']}", refresh=False)
-
-        def on_term(signum, frame):
-            raise KeyboardInterrupt
-
-        old = signal.signal(signal.SIGTERM, on_term)
-        log.open()
-        try:
-            # the importable function (not __main__'s): Ray pickles __main__ functions by value
-            worker = importlib.import_module("benchmarks.button").run_unit
-            execute(units, worker, executor, on_rows, failure_rows)
-        except KeyboardInterrupt:
-            status = "interrupted"
-            print(f"\ninterrupted: {counts['n']} trials written; rerun with --resume to finish", file=sys.stderr)
-        finally:
-            signal.signal(signal.SIGTERM, old)
-            log.close()
-            bar.close()
-            executor.shutdown(kill=status != "complete")
+    status = run_and_log(units, "benchmarks.button", log, n_lines, args, failure_rows, "button", "trials")
     rows = [r for r in log.rows.values() if r["field"] in fields and r["trial"] < args.trials]
     meta["end_time"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     meta["wall_s"] = round(time.perf_counter() - t_run, 3)

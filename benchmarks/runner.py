@@ -569,3 +569,51 @@ def probe_task(task: Any) -> list[dict]:
     if task == "raise":
         raise RuntimeError("probe task raised")
     return [{"task": task, "pid": os.getpid()}]
+
+
+def run_and_log(units: list, worker_module: str, log: ResultLog, n_lines: int, args, failure_rows,
+                label: str, noun: str = "lines") -> str:
+    """Run ``units`` with ``worker_module.run_unit`` on the executor ``args`` asks for, writing each row to ``log``.
+
+    A progress bar counts rows and successes; SIGTERM or Ctrl-C stop cleanly (what was written stays, ``--resume``
+    finishes). Returns ``complete`` or ``interrupted``.
+    """
+    import importlib
+    import signal
+
+    if not units:
+        return "complete"
+    if args.workers == 0 and args.executor == "process":
+        executor = SerialExecutor()
+    else:
+        executor = make_executor(args.executor, args.workers or None, args.ray_address, args.threads)
+    bar = progress_bar(n_lines, label, enabled=not args.no_progress)
+    counts = {"ok": 0, "n": 0}
+
+    def on_rows(unit, rows):
+        for r in rows:
+            log.write(r)
+        counts["n"] += len(rows)
+        counts["ok"] += sum(bool(r["success"]) for r in rows)
+        bar.update(len(rows))
+        bar.set_postfix_str(f"success {counts['ok']}/{counts['n']}", refresh=False)
+
+    def on_term(signum, frame):
+        raise KeyboardInterrupt
+
+    status = "complete"
+    old = signal.signal(signal.SIGTERM, on_term)
+    log.open()
+    try:
+        # the importable function (not __main__'s): Ray pickles __main__ functions by value
+        worker = importlib.import_module(worker_module).run_unit
+        execute(units, worker, executor, on_rows, failure_rows)
+    except KeyboardInterrupt:
+        status = "interrupted"
+        print(f"\ninterrupted: {counts['n']} {noun} written; rerun with --resume to finish", file=sys.stderr)
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        log.close()
+        bar.close()
+        executor.shutdown(kill=status != "complete")
+    return status
