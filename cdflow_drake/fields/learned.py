@@ -73,6 +73,7 @@ class SphereCuller:
         from scipy.spatial import cKDTree
 
         self.points = points
+        self._p2 = (points * points).sum(1)
         self.tree = cKDTree(points)
         self.steps = robot._steps
         self.link_slot = np.asarray(robot._link_slot)
@@ -107,6 +108,11 @@ class SphereCuller:
         """
         c = self.sphere_centres(q)  # (B, L, 3)
         B, L, _ = c.shape
+        if B * L * len(self.points) <= 200_000:  # small batches: all distances by one matrix product
+            cc = c.reshape(-1, 3)
+            d2 = self._p2[:, None] - 2.0 * self.points @ cc.T + (cc * cc).sum(1)[None]  # (M, B L)
+            d = (np.sqrt(np.maximum(d2, 0.0)).reshape(-1, B, L) - self.radii).min(axis=2).T  # (B, M)
+            return np.argpartition(d, k - 1, axis=1)[:, :k]
         _, pool = self.tree.query(c.reshape(-1, 3), k=k)
         pool = np.sort(pool.reshape(B, L * k), axis=1)  # (B, L k)
         d = (np.linalg.norm(self.points[pool][:, :, None, :] - c[:, None], axis=-1) - self.radii).min(axis=2)
