@@ -55,6 +55,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks import tables
+from benchmarks.common import UsageError, choose_names, run_cli
 from benchmarks.runner import (
     EXECUTORS,
     ResultLog,
@@ -91,10 +92,6 @@ TRIAL_KEYS = (
     "final_field_value",
     "failure_reason",
 )
-
-
-class UsageError(ValueError):
-    """A bad command line (exit code 2)."""
 
 
 # ----------------------------------------------------------------------------------------------- placements
@@ -373,19 +370,7 @@ def run_unit(unit: dict) -> list[dict]:
 def _choose_fields(values: list[str] | None) -> list[str]:
     from cdflow_drake.fields import FIELD_NAMES
 
-    if not values:
-        return list(DEFAULT_FIELDS)
-    out = []
-    for v in values:
-        for part in v.split(","):
-            part = part.strip()
-            if part == "all":
-                out.extend(FIELD_NAMES)
-            elif part in FIELD_NAMES:
-                out.append(part)
-            elif part:
-                raise UsageError(f"unknown field {part!r}; valid fields: {', '.join(FIELD_NAMES)} (or all)")
-    return list(dict.fromkeys(out))
+    return choose_names(values, FIELD_NAMES, "field", DEFAULT_FIELDS)
 
 
 def write_placements(path: Path, placements: list[dict]) -> None:
@@ -449,14 +434,7 @@ def make_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = make_parser()
-    args = ap.parse_args(argv)
-    try:
-        return _main(args, argv)
-    except UsageError as exc:
-        ap.print_usage(sys.stderr)
-        print(f"{ap.prog}: error: {exc}", file=sys.stderr)
-        return 2
+    return run_cli(make_parser(), argv, _main)
 
 
 def _main(args, argv) -> int:

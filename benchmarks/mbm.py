@@ -37,7 +37,7 @@ import numpy as np
 
 import motionbenchmaker_data as mbm
 from benchmarks import tables
-from benchmarks.common import parse_indices
+from benchmarks.common import UsageError, choose_names, parse_indices, run_cli
 from benchmarks.runner import (
     EXECUTORS,
     ResultLog,
@@ -72,10 +72,6 @@ KTO_FIELD, KTO_SOLVER = "exact", "ipopt"
 DEFAULT_FIELDS: tuple[str, ...] = ("sdf", "cdf", "cdflow")
 
 
-class UsageError(ValueError):
-    """A bad command line (reported with the valid choices, exit code 2)."""
-
-
 # ----------------------------------------------------------------------------------------------- names
 def field_names() -> tuple[str, ...]:
     from cdflow_drake.fields import FIELD_NAMES
@@ -83,43 +79,9 @@ def field_names() -> tuple[str, ...]:
     return tuple(FIELD_NAMES)
 
 
-def _choose(values: list[str] | None, valid: tuple[str, ...], what: str, default: tuple[str, ...]) -> list[str]:
-    if not values:
-        return list(default)
-    out: list[str] = []
-    for v in values:
-        for part in v.split(","):
-            part = part.strip()
-            if not part:
-                continue
-            if part == "all":
-                out.extend(valid)
-            elif part in valid:
-                out.append(part)
-            else:
-                raise UsageError(f"unknown {what} {part!r}; valid {what}s: {', '.join(valid)} (or all)")
-    return list(dict.fromkeys(out))
-
-
 def resolve_sets(values: list[str] | None, available: list[str]) -> list[str]:
     """Set names; ``box`` is accepted for ``box_panda``. Unknown names: a ``UsageError`` listing the valid ones."""
-    if not values:
-        return list(available)
-    out = []
-    for v in values:
-        for part in v.split(","):
-            part = part.strip()
-            if not part:
-                continue
-            if part == "all":
-                out.extend(available)
-            elif part in available:
-                out.append(part)
-            elif f"{part}_panda" in available:
-                out.append(f"{part}_panda")
-            else:
-                raise UsageError(f"unknown set {part!r}; valid sets: {', '.join(available)} (or all)")
-    return list(dict.fromkeys(out))
+    return choose_names(values, available, "set", available, alias=lambda part: f"{part}_panda")
 
 
 def planner_option_names(planner: str) -> tuple[str, ...]:
@@ -387,24 +349,14 @@ def make_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = make_parser()
-    args = ap.parse_args(argv)
-    try:
-        return _main(args, argv)
-    except UsageError as exc:
-        ap.print_usage(sys.stderr)
-        print(f"{ap.prog}: error: {exc}", file=sys.stderr)
-        return 2
-    except mbm.DataNotFoundError as exc:
-        print(f"{ap.prog}: error: {exc}", file=sys.stderr)
-        return 2
+    return run_cli(make_parser(), argv, _main, errors=(mbm.DataNotFoundError,))
 
 
 def _main(args, argv) -> int:
     t_run = time.perf_counter()
-    solvers = _choose(args.solver, SOLVERS, "solver", SOLVERS)
-    fields = _choose(args.field, field_names(), "field", DEFAULT_FIELDS)
-    planners = _choose(args.planner, PLANNERS, "planner", ("reactive",))
+    solvers = choose_names(args.solver, SOLVERS, "solver", SOLVERS)
+    fields = choose_names(args.field, field_names(), "field", DEFAULT_FIELDS)
+    planners = choose_names(args.planner, PLANNERS, "planner", ("reactive",))
     if args.executor not in EXECUTORS:
         raise UsageError(f"unknown executor {args.executor!r}; valid executors: {', '.join(EXECUTORS)}")
     sets = resolve_sets(args.sets, mbm.list_sets())

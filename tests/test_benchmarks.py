@@ -15,6 +15,7 @@ import pytest
 
 import motionbenchmaker_data as mbm_data
 from benchmarks import mbm, tables
+from benchmarks.common import choose_names
 from benchmarks.runner import ProcessExecutor, ResultLog, SerialExecutor, execute, probe_task
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -89,8 +90,8 @@ def test_set_shorthand_and_all():
     avail = mbm_data.list_sets()
     assert mbm.resolve_sets(["box", "cage_panda"], avail) == ["box_panda", "cage_panda"]
     assert mbm.resolve_sets(None, avail) == avail and len(avail) == 10
-    assert mbm._choose(["all"], mbm.SOLVERS, "solver", ()) == list(mbm.SOLVERS)
-    assert mbm._choose(["ipopt,osqp", "ipopt"], mbm.SOLVERS, "solver", ()) == ["ipopt", "osqp"]
+    assert choose_names(["all"], mbm.SOLVERS, "solver", ()) == list(mbm.SOLVERS)
+    assert choose_names(["ipopt,osqp", "ipopt"], mbm.SOLVERS, "solver", ()) == ["ipopt", "osqp"]
 
 
 def test_units_group_solvers_per_problem_and_skip_done():
