@@ -179,10 +179,8 @@ class LearnedField(SceneField):
                     d_all = self.net.distance(qt[:, None, :].expand(-1, cand.shape[1], -1), cand)
                 best = cand[rows, d_all.argmin(dim=1)]  # (B, 3)
                 d, g = self.net.mc_distance_and_grad(qt, best, n_samples=self.mc_samples, generator=self._gen)
-            else:  # values and gradients of all candidates in one fast pass, then the minimum
-                d_all, g_all = self.net.distance_and_grad(qt[:, None, :].expand(-1, cand.shape[1], -1), cand)
-                k = d_all.argmin(dim=1)
-                d, g = d_all[rows, k], g_all[rows, k]
+            else:  # values of all candidates in one pass, the gradient of the minimising one only
+                d, g, _ = self.net.min_distance_and_grad(qt, cand)
             pp = None
             if per_point:
                 with torch.no_grad():

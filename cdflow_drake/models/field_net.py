@@ -59,13 +59,17 @@ class DistanceNet(Savable):
         pair of each configuration, so the cost is about that of the values alone.
 
         Args:
-            q: (B, 7) rad. points: (M, 3) m, M >= 1.
+            q: (B, 7) rad. points: (M, 3) m shared by all configurations, or (B, M, 3) one set per configuration
+                (e.g. the candidates left after culling); M >= 1.
 
         Returns:
-            C (B,) rad, dC/dq (B, 7), index of the minimising point (B,) long.
+            C (B,) rad, dC/dq (B, 7), index of the minimising point in its set (B,) long.
         """
+        if points.ndim not in (2, 3) or points.shape[-1] != 3 or (points.ndim == 3 and points.shape[0] != q.shape[0]):
+            raise ValueError(f"points must be (M, 3) or (B={q.shape[0]}, M, 3), got {tuple(points.shape)}")
         steps = self.distance_steps()
-        x = encode_inputs(q[:, None, :], points[None].to(q.dtype))  # (B, M, 9)
+        pts = points[None] if points.ndim == 2 else points
+        x = encode_inputs(q[:, None, :], pts.to(q.dtype))  # (B, M, 9)
         h = self.encoding.pe(x)
         pre = []
         for lin, act in steps:
