@@ -55,7 +55,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks import tables
-from benchmarks.common import UsageError, choose_names, run_cli
+from benchmarks.common import UsageError, choose_names, run_cli, use_weights
 from benchmarks.runner import (
     EXECUTORS,
     ResultLog,
@@ -424,6 +424,8 @@ def make_parser() -> argparse.ArgumentParser:
     ap.add_argument("--executor", default="process", help=f"{' | '.join(EXECUTORS)} (default process)")
     ap.add_argument("--ray-address", default=None, help="Ray cluster address for --executor ray")
     ap.add_argument("--threads", type=int, default=1, help="torch/BLAS threads per worker (default 1)")
+    ap.add_argument("--weights", nargs="+", default=[], metavar="NET=PATH",
+                    help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf, cdflow)")
     ap.add_argument("--out", type=Path, default=Path("results/button"), help="output folder (default results/button)")
     ap.add_argument("--resume", action="store_true", help="continue the run in --out")
     ap.add_argument("--overwrite", action="store_true", help="delete an existing trials.jsonl in --out first")
@@ -439,6 +441,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(args, argv) -> int:
     t_run = time.perf_counter()
+    use_weights(args.weights)
     fields = _choose_fields(args.fields)
     if args.step not in STEP_RULES:
         raise UsageError(f"unknown step rule {args.step!r}; valid: {', '.join(STEP_RULES)}")

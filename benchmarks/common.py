@@ -73,3 +73,23 @@ def run_cli(ap, argv, body, errors: tuple[type[BaseException], ...] = ()) -> int
     except errors as exc:
         print(f"{ap.prog}: error: {exc}", file=sys.stderr)
         return 2
+
+
+def use_weights(items) -> dict[str, str]:
+    """Point the learned fields (this process and its workers) at other weights: ``["cdf=PATH", ...]``."""
+    import os
+    from pathlib import Path
+
+    from cdflow_drake.fields.learned import WEIGHTS_ENV
+
+    chosen = {}
+    for item in items or ():
+        net, sep, path = str(item).partition("=")
+        if not sep or net not in WEIGHTS_ENV or not path:
+            raise UsageError(f"bad --weights {item!r}: use cdf=PATH or cdflow=PATH")
+        if not Path(path).is_file():
+            raise UsageError(f"--weights {item}: no such file (a training run writes OUT/{net}.pt)")
+        chosen[net] = str(Path(path).resolve())
+    for net, path in chosen.items():
+        os.environ[WEIGHTS_ENV[net]] = path
+    return chosen

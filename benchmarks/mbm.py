@@ -37,7 +37,7 @@ import numpy as np
 
 import motionbenchmaker_data as mbm
 from benchmarks import tables
-from benchmarks.common import UsageError, choose_names, parse_indices, run_cli
+from benchmarks.common import UsageError, choose_names, parse_indices, run_cli, use_weights
 from benchmarks.runner import (
     EXECUTORS,
     ResultLog,
@@ -332,6 +332,8 @@ def make_parser() -> argparse.ArgumentParser:
         "--ray-address", default=None, help="Ray cluster address for --executor ray (default: a local instance)"
     )
     ap.add_argument("--threads", type=int, default=1, help="torch/BLAS threads per worker (default 1)")
+    ap.add_argument("--weights", nargs="+", default=[], metavar="NET=PATH",
+                    help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf, cdflow)")
     ap.add_argument(
         "--opt",
         action="append",
@@ -354,6 +356,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(args, argv) -> int:
     t_run = time.perf_counter()
+    use_weights(args.weights)
     solvers = choose_names(args.solver, SOLVERS, "solver", SOLVERS)
     fields = choose_names(args.field, field_names(), "field", DEFAULT_FIELDS)
     planners = choose_names(args.planner, PLANNERS, "planner", ("reactive",))

@@ -46,6 +46,25 @@ class TrainPreset:
     trace: str = "hutchinson"  # trace estimator of the NLL's change of variables
     threads: int = 1
     model: str = "fast"  # architecture preset of the model config: fast | default | paper
+    n_freqs: int | None = None  # positional-encoding bands (None: the architecture preset's)
+    target_range: tuple[float, float] | None = None  # clamp y_d into [lo, hi] rad (a truncated field)
+    drop_below: float | None = None  # drop training queries with y_d < this, rad (base/unreachable points)
+    dist_over: float = 1.0  # expectile weight of distance over-estimates (LossWeights.dist_over)
+
+
+def prepare_targets(batch: CDFlowBatch, preset: TrainPreset) -> CDFlowBatch:
+    """Training queries after ``drop_below`` and ``target_range`` (the held-out split is never changed).
+
+    Truncation (as for truncated SDFs) spends the network on the band a planner's constraint sees: values above
+    ``hi`` only need to stay large, and ``y_d`` far below zero comes from points the arm cannot leave
+    (near the base), whose target is not a distance to a reachable boundary.
+    """
+    if preset.drop_below is not None:
+        batch = batch[batch.y_d >= preset.drop_below]
+    if preset.target_range is not None:
+        lo, hi = preset.target_range
+        batch.y_d = batch.y_d.clamp(lo, hi)
+    return batch
 
 
 PRESETS: dict[str, TrainPreset] = {
@@ -53,7 +72,10 @@ PRESETS: dict[str, TrainPreset] = {
     "tiny": TrainPreset(steps=20, batch_size=32, checkpoint_every=10, model="fast", flow_objective="nll", max_samples=2),
     # 2 CPU cores: the fast architecture (sub-millisecond queries), flow trained by flow matching (the NLL costs
     # ~15x more per step on a CPU); the NLL is still computed for the model card on held-out data
-    "default": TrainPreset(steps=6000, batch_size=256, checkpoint_every=500, model="default", flow_objective="fm"),
+    # 4 encoding bands, the field truncated to [-0.3, 1] rad and over-estimates weighted 5x (a conservative
+    # field: over-estimating the distance is what lets a planner into collision)
+    "default": TrainPreset(steps=12000, batch_size=256, checkpoint_every=500, model="default", flow_objective="fm",
+                           n_freqs=4, target_range=(-0.3, 1.0), drop_below=-1.0, dist_over=5.0),
     # GPU: the paper's sizes and objective
     "paper": TrainPreset(steps=50000, batch_size=4000, checkpoint_every=1000, model="paper", threads=8),
 }
@@ -85,15 +107,17 @@ def build_model(field: str, preset: TrainPreset, dtype: torch.dtype = torch.floa
         raise ValueError(f"field {field!r} is not trained; trainable fields: {', '.join(TRAINABLE)}")
     cfg_cls = CDFConfig if field == "cdf" else CDFlowConfig
     cfg = {"fast": cfg_cls.fast, "paper": cfg_cls.paper, "default": cfg_cls}[preset.model]()
+    if preset.n_freqs is not None:
+        cfg = replace(cfg, n_freqs=preset.n_freqs)
     net = (CDFNet if field == "cdf" else CDFlowNet)(cfg)
     return net.to(dtype)
 
 
 def _loss(field: str, net, batch: CDFlowBatch, preset: TrainPreset, gen: torch.Generator) -> dict:
     if field == "cdf":
-        return cdf_loss(net, batch, generator=gen)
+        return cdf_loss(net, batch, LossWeights.li2024(dist_over=preset.dist_over), generator=gen)
     return net.losses(
-        batch, LossWeights(), flow_objective=preset.flow_objective, max_samples=preset.max_samples,
+        batch, LossWeights(dist_over=preset.dist_over), flow_objective=preset.flow_objective, max_samples=preset.max_samples,
         sample_noise=preset.sample_noise, trace=preset.trace, generator=gen,
     )
 
@@ -140,7 +164,7 @@ def train(
     """
     torch.set_num_threads(preset.threads)
     out.mkdir(parents=True, exist_ok=True)
-    data = load_batch(data_dir, "train")
+    data = prepare_targets(load_batch(data_dir, "train"), preset)
     held = load_batch(data_dir, "test")
     n = len(data)
     torch.manual_seed(seed)

@@ -44,6 +44,8 @@ def _lines(path: Path) -> list[dict]:
         (["--problems", "1-x"], "bad --problems"),
         (["--problems", "79-200"], "not installed"),
         (["--opt", "warp=9"], "unknown option 'warp'"),
+        (["--weights", "cdflow"], "use cdf=PATH or cdflow=PATH"),
+        (["--weights", "cdflow=/no/such/cdflow.pt"], "no such file"),
     ],
 )
 def test_cli_rejects_unknown_names(args, needle, tmp_path, capsys):
@@ -53,6 +55,22 @@ def test_cli_rejects_unknown_names(args, needle, tmp_path, capsys):
     assert needle in err
     assert "Traceback" not in err
     assert not (tmp_path / "r" / "results.jsonl").exists()
+
+
+def test_weights_option_points_the_fields_at_other_files(tmp_path, monkeypatch):
+    import shutil
+
+    from benchmarks.common import use_weights
+    from cdflow_drake.fields.learned import WEIGHTS_ENV, load_network, weights_path
+
+    for env in WEIGHTS_ENV.values():
+        monkeypatch.setenv(env, "")  # restored (unset) after the test
+    shipped = weights_path("cdf")
+    copy = tmp_path / "cdf.pt"
+    shutil.copy(shipped, copy)
+    use_weights([f"cdf={copy}"])
+    assert weights_path("cdf") == copy.resolve() and weights_path("cdflow").parent == shipped.parent
+    assert load_network("cdf") is not load_network("cdf", str(shipped))  # cached per file
 
 
 def test_cli_error_has_no_traceback_in_a_subprocess(tmp_path):

@@ -8,6 +8,7 @@ import torch
 
 from cdflow_drake.fields import FIELD_NAMES, JointSpaceBallField, Scene, make_field
 from cdflow_drake.fields.learned import LearnedField, drop_base_points, load_network
+from cdflow_drake.limits import MBM
 from cdflow_drake.models import CDFConfig, CDFlowConfig, CDFlowNet, CDFNet
 
 
@@ -98,6 +99,20 @@ def test_culling_keeps_the_minimum(box_problem, box_scene):
     assert np.all(culled(qs) >= full(qs) - 1e-12)
 
 
+@pytest.mark.parametrize("batch", [1, 5])
+def test_culler_returns_the_exact_k_nearest_to_the_spheres(box_scene, batch):
+    from cdflow_drake.fields.learned import SphereCuller, _torch_panda
+
+    pts = np.asarray(box_scene.points)
+    culler = SphereCuller(_torch_panda(torch.float64), pts)
+    qs = MBM.sample(batch, np.random.default_rng(1))
+    c = culler.sphere_centres(qs)  # (B, L, 3)
+    brute = (np.linalg.norm(pts[None, :, None] - c[:, None], axis=-1) - culler.radii).min(axis=2)  # (B, M)
+    got = culler.nearest(qs, 16)
+    for b in range(batch):
+        assert np.allclose(np.sort(brute[b, got[b]]), np.sort(brute[b])[:16])
+
+
 def test_mc_field_is_seeded(box_problem, box_scene):
     torch.manual_seed(0)
     net = CDFlowNet(CDFlowConfig.fast()).double().eval()
@@ -120,3 +135,14 @@ def test_incompatible_weights_are_refused(tmp_path):
     load_network.cache_clear()
     with pytest.raises(IncompatibleWeightsError, match="different meshes or finger opening"):
         load_network("cdf", str(path))
+
+
+def test_culler_sphere_centres_match_the_torch_mirror():
+    from cdflow_drake.fields.learned import SphereCuller, _torch_panda
+
+    tp = _torch_panda(torch.float64)
+    culler = SphereCuller(tp, np.zeros((1, 3)))
+    qs = MBM.sample(6, np.random.default_rng(2))
+    with torch.no_grad():
+        c_ref, _ = tp.bounding_spheres(torch.as_tensor(qs))
+    np.testing.assert_allclose(culler.sphere_centres(qs), c_ref.numpy(), atol=1e-12)

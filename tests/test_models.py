@@ -294,6 +294,18 @@ def test_min_distance_and_grad_is_the_minimum_pair():
     assert torch.allclose(g, g_all[torch.arange(4), idx], atol=1e-12)
 
 
+def test_min_distance_and_grad_takes_one_point_set_per_configuration():
+    model = tiny_cdf().double()
+    q, _ = random_queries(3, F64)
+    sets = torch.stack([random_queries(5, F64, seed=s)[1] for s in (1, 2, 3)])  # (3, 5, 3)
+    d, g, idx = model.min_distance_and_grad(q, sets)
+    for b in range(3):
+        db, gb, ib = model.min_distance_and_grad(q[b : b + 1], sets[b])
+        assert torch.allclose(d[b], db[0], atol=1e-12) and torch.allclose(g[b], gb[0], atol=1e-12) and idx[b] == ib[0]
+    with pytest.raises(ValueError, match=r"\(B=3, M, 3\)"):
+        model.min_distance_and_grad(q, sets[:2])
+
+
 # -- field losses --------------------------------------------------------------------------------------------------------
 def test_hessian_estimators():
     model = tiny_cdf().double()
@@ -324,6 +336,16 @@ def test_field_losses_zero_at_perfect_prediction():
     assert t["grad"].item() == pytest.approx(0.0, abs=1e-12)
     assert t["eik"].item() == pytest.approx(0.0, abs=1e-12)
     assert t["ten"].item() == pytest.approx(0.0, abs=1e-12)
+
+
+def test_expectile_weight_penalises_over_estimates_only():
+    q = torch.zeros(2, 7, dtype=F64, requires_grad=True)
+    g = torch.ones(2, 7, dtype=F64)
+    y = torch.tensor([0.0, 0.0], dtype=F64)
+    over, under = torch.tensor([0.1, 0.1], dtype=F64), torch.tensor([-0.1, -0.1], dtype=F64)
+    mse = field_losses(over, g, q, y, g, tension=None)["dist"].item()
+    assert field_losses(over, g, q, y, g, tension=None, over_weight=5.0)["dist"].item() == pytest.approx(5 * mse)
+    assert field_losses(under, g, q, y, g, tension=None, over_weight=5.0)["dist"].item() == pytest.approx(mse)
 
 
 def test_cdf_loss_matches_li_formula():

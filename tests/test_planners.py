@@ -99,6 +99,21 @@ def test_reactive_margin_is_relaxed_near_the_goal():
     assert not r2.reached_goal
 
 
+def test_reactive_reaches_a_goal_a_conservative_field_puts_inside():
+    """The field's ball is 1 cm larger than the true one (a conservative field): the goal, 5 mm outside the true
+    ball, reads C(goal) = -5 mm. The margin floor min(0, C(goal)) keeps it admissible; the path is judged by
+    the true ball."""
+    d = np.array([1.0, 0.3, 0.0, 0.0, 0.2, 0.0, 0.0])
+    d /= np.linalg.norm(d)
+    goal = CENTER + (RADIUS + 0.005) * d
+    start = CENTER + (RADIUS + 0.6) * d
+    conservative = JointSpaceBallField([CENTER], [RADIUS + 0.01])
+    assert conservative(goal[None])[0] == pytest.approx(-0.005)
+    r = ReactivePlanner(conservative, "qpoases").plan(start, goal, FieldOracle(ball_field()))
+    assert r.success, r.failure_reason
+    assert np.all(conservative(r.path) >= -0.005 - 1e-6)  # never deeper than the goal itself
+
+
 def test_reactive_lookahead_and_barrier_options():
     field = ball_field()
     for kw in ({"lookahead": 2}, {"gamma": 0.5}):

@@ -10,7 +10,7 @@ import torch
 from cdflow_drake.evaluate import evaluate_network
 from cdflow_drake.fields import Scene, make_field
 from cdflow_drake.models import CDFlowNet, CDFNet
-from cdflow_drake.train import get_preset, load_batch, main, train
+from cdflow_drake.train import get_preset, load_batch, main, prepare_targets, train
 
 
 @pytest.fixture(scope="module")
@@ -82,3 +82,16 @@ def test_shipped_weights_load_and_have_cards():
         card = json.loads((WEIGHTS_DIR / f"{field}.json").read_text())
         assert card["n_parameters"] == net.n_parameters()
         assert card["seed"] == 0 and "command" in card
+
+
+def test_prepare_targets_drops_and_truncates(tiny_data):
+    from dataclasses import replace
+
+    batch = load_batch(tiny_data, "train")
+    preset = replace(get_preset("tiny"), target_range=(-0.3, 1.0), drop_below=-1.0)
+    n_drop = int((batch.y_d < -1.0).sum())
+    out = prepare_targets(load_batch(tiny_data, "train"), preset)
+    assert len(out) == len(batch) - n_drop
+    assert out.y_d.min() >= -0.3 and out.y_d.max() <= 1.0
+    kept = batch.y_d >= -1.0
+    assert torch.equal(out.y_d, batch.y_d[kept].clamp(-0.3, 1.0)) and torch.equal(out.q, batch.q[kept])

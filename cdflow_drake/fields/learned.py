@@ -9,6 +9,7 @@ are dropped: the field is undefined there (every q collides).
 
 from __future__ import annotations
 
+import os
 from functools import lru_cache
 from pathlib import Path
 
@@ -18,6 +19,8 @@ import torch
 from .base import FieldResult, Scene, SceneField, check_points
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+WEIGHTS_ENV = {"cdf": "CDFLOW_DRAKE_CDF_WEIGHTS", "cdflow": "CDFLOW_DRAKE_CDFLOW_WEIGHTS"}
+"""Environment variables naming other weights files than the shipped ones (e.g. a training run's output)."""
 BASE_MARGIN = 0.01  # m
 
 
@@ -29,25 +32,32 @@ def _torch_panda(dtype: torch.dtype):
 
 
 def weights_path(field: str) -> Path:
-    """Path of the shipped weights of ``cdf`` or ``cdflow``."""
-    return WEIGHTS_DIR / f"{field}.pt"
+    """Path of the weights of ``cdf`` or ``cdflow``: ``$CDFLOW_DRAKE_<NET>_WEIGHTS`` if set, else the shipped ones."""
+    return Path(os.environ.get(WEIGHTS_ENV[field]) or WEIGHTS_DIR / f"{field}.pt")
 
 
-@lru_cache(maxsize=4)
 def load_network(field: str, path: str | None = None):
-    """The trained network of ``cdf`` / ``cdflow`` (shipped weights unless ``path``), in eval mode."""
-    from ..models import CDFlowNet, CDFNet
-    from ..weights import check_compatible
-
-    cls = {"cdf": CDFNet, "cdflow": CDFlowNet}[field]
+    """The trained network of ``cdf`` / ``cdflow`` (``weights_path(field)`` unless ``path``), in eval mode."""
     p = Path(path) if path else weights_path(field)
     if not p.is_file():
         raise FileNotFoundError(
             f"no weights for field {field!r} at {p}; train them with "
             f"`python -m cdflow_drake.train --field {field} --preset default` (or pass weights=PATH)"
         )
-    net, extra = cls.load_with_extra(p)
-    check_compatible(extra, p)
+    return _load_network(field, str(p.resolve()))
+
+
+load_network.cache_clear = lambda: _load_network.cache_clear()  # type: ignore[attr-defined]
+
+
+@lru_cache(maxsize=4)
+def _load_network(field: str, path: str):
+    from ..models import CDFlowNet, CDFNet
+    from ..weights import check_compatible
+
+    cls = {"cdf": CDFNet, "cdflow": CDFlowNet}[field]
+    net, extra = cls.load_with_extra(Path(path))
+    check_compatible(extra, Path(path))
     return net.eval()
 
 
@@ -73,30 +83,35 @@ class SphereCuller:
         from scipy.spatial import cKDTree
 
         self.points = points
-        self._p2 = (points * points).sum(1)
         self.tree = cKDTree(points)
-        self.steps = robot._steps
         self.link_slot = np.asarray(robot._link_slot)
         self.centers = np.asarray(robot._centers, dtype=np.float64)
         self.radii = np.asarray(robot._radii, dtype=np.float64)
+        # per kinematic step: parent slot, fixed transforms, and for a joint its Rodrigues matrices K, K^2
+        self.steps = []
+        for _slot, pslot, X_PF, X_MC, axis, qi, X_FM in robot._steps:
+            X_PF, X_MC = np.asarray(X_PF, dtype=np.float64), np.asarray(X_MC, dtype=np.float64)
+            if axis is None:
+                self.steps.append((pslot, X_PF @ np.asarray(X_FM, dtype=np.float64) @ X_MC, None, None, None))
+                continue
+            a = np.asarray(axis, dtype=np.float64)
+            K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+            self.steps.append((pslot, X_PF, X_MC, (K, K @ K), qi))
 
     def sphere_centres(self, q: np.ndarray) -> np.ndarray:
         """(B, L, 3) world centres for ``q`` (B, 7)."""
         B = len(q)
         X = [np.broadcast_to(np.eye(4), (B, 4, 4))]
-        for _slot, pslot, X_PF, X_MC, axis, qi, X_FM in self.steps:
-            X_WF = X[pslot] @ X_PF
-            if axis is None:
-                X_WM = X_WF @ X_FM
-            else:
-                a = np.asarray(axis, dtype=np.float64)
-                K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-                th = q[:, qi][:, None, None]
-                T = np.zeros((B, 4, 4))
-                T[:, :3, :3] = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
-                T[:, 3, 3] = 1.0
-                X_WM = X_WF @ T
-            X.append(X_WM @ X_MC)
+        eye3 = np.eye(3)
+        for pslot, X_PF, X_MC, KK, qi in self.steps:
+            if KK is None:  # fixed joint: X_PF X_FM X_MC folded into one matrix
+                X.append(X[pslot] @ X_PF)
+                continue
+            th = q[:, qi][:, None, None]
+            T = np.zeros((B, 4, 4))
+            T[:, :3, :3] = eye3 + np.sin(th) * KK[0] + (1.0 - np.cos(th)) * KK[1]
+            T[:, 3, 3] = 1.0
+            X.append(((X[pslot] @ X_PF) @ T) @ X_MC)
         Xl = np.stack(X, axis=1)[:, self.link_slot]  # (B, L, 4, 4)
         return np.einsum("blij,lj->bli", Xl[..., :3, :3], self.centers) + Xl[..., :3, 3]
 
@@ -104,18 +119,17 @@ class SphereCuller:
         """(B, k) indices of the points nearest to the spheres (distance to the closest sphere surface).
 
         The k nearest points of every sphere centre (a KD-tree) form the pool; the k of the pool closest to a
-        sphere surface are returned (the exact k nearest up to ties between differently sized spheres).
+        sphere surface are returned. This is exact (up to ties): the points nearest to a sphere's surface are
+        the points nearest to its centre, so the k nearest to any sphere are all in that sphere's pool.
         """
         c = self.sphere_centres(q)  # (B, L, 3)
         B, L, _ = c.shape
-        if B * L * len(self.points) <= 200_000:  # small batches: all distances by one matrix product
-            cc = c.reshape(-1, 3)
-            d2 = self._p2[:, None] - 2.0 * self.points @ cc.T + (cc * cc).sum(1)[None]  # (M, B L)
-            d = (np.sqrt(np.maximum(d2, 0.0)).reshape(-1, B, L) - self.radii).min(axis=2).T  # (B, M)
-            return np.argpartition(d, k - 1, axis=1)[:, :k]
+        k = min(k, len(self.points))
         _, pool = self.tree.query(c.reshape(-1, 3), k=k)
         pool = np.sort(pool.reshape(B, L * k), axis=1)  # (B, L k)
-        d = (np.linalg.norm(self.points[pool][:, :, None, :] - c[:, None], axis=-1) - self.radii).min(axis=2)
+        pp = self.points[pool]  # (B, L k, 3)
+        d2 = (pp * pp).sum(-1)[..., None] - 2.0 * pp @ c.transpose(0, 2, 1) + (c * c).sum(-1)[:, None, :]
+        d = (np.sqrt(np.maximum(d2, 0.0)) - self.radii).min(axis=2)  # (B, L k) distance to the nearest sphere
         d[:, 1:][pool[:, 1:] == pool[:, :-1]] = np.inf  # duplicates
         best = np.argpartition(d, k - 1, axis=1)[:, :k]
         return np.take_along_axis(pool, best, axis=1)

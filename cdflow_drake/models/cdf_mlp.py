@@ -86,6 +86,7 @@ def cdf_loss(
     q = batch.q.detach().requires_grad_(True)
     d = model.distance(q, batch.p)
     (g,) = torch.autograd.grad(d.sum(), q, create_graph=True)
-    terms = field_losses(d, g, q, batch.y_d, batch.y_g, tension if weights.ten else None, generator)
+    terms = field_losses(d, g, q, batch.y_d, batch.y_g, tension if weights.ten else None, generator,
+                         over_weight=weights.dist_over)
     terms["total"] = weights.total(terms)
     return terms

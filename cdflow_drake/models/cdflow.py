@@ -209,7 +209,8 @@ class CDFlowNet(DistanceNet):
         terms: dict[str, Tensor] = {}
         if weights.dist or weights.grad or weights.eik or weights.ten:
             (g,) = torch.autograd.grad(d.sum(), q, create_graph=True)
-            terms = field_losses(d, g, q, batch.y_d, batch.y_g, tension if weights.ten else None, generator)
+            terms = field_losses(d, g, q, batch.y_d, batch.y_g, tension if weights.ten else None, generator,
+                         over_weight=weights.dist_over)
         if weights.nll:
             if batch.samples is None:
                 raise ValueError("the flow term needs batch.samples (set weights.nll = 0 to train the head only)")

@@ -24,11 +24,13 @@ class LossWeights:
     grad: float = 0.1
     eik: float = 0.01
     ten: float = 0.01
+    dist_over: float = 1.0
+    """Expectile weight of over-estimates in ``L_dist`` (see :func:`field_losses`); 1 = the paper's MSE."""
 
     @classmethod
-    def li2024(cls) -> LossWeights:
+    def li2024(cls, dist_over: float = 1.0) -> LossWeights:
         """The CDF baseline's weights (no flow term)."""
-        return cls(nll=0.0)
+        return cls(nll=0.0, dist_over=dist_over)
 
     def total(self, terms: dict[str, Tensor]) -> Tensor:
         """Weighted sum over the terms present (``nll`` also weights a ``fm`` flow-matching term)."""
@@ -82,6 +84,7 @@ def field_losses(
     y_g: Tensor,
     tension: str | None = "hutchinson",
     generator: torch.Generator | None = None,
+    over_weight: float = 1.0,
 ) -> dict[str, Tensor]:
     """Batch means of the paper's regression terms.
 
@@ -89,13 +92,15 @@ def field_losses(
         d_pred: (B,) predicted signed distance. grad_pred: (B, 7) its gradient w.r.t. ``q`` (``create_graph=True``).
         q: (B, 7) the leaf ``grad_pred`` was taken w.r.t. y_d: (B,), y_g: (B, 7) targets (see ``CDFlowBatch``).
         tension: estimator for ``L_ten`` (see :func:`hessian_frobenius_sq`), None to skip it.
+        over_weight: weight of the squared error where ``d > y_d`` (an expectile loss; 1 = plain MSE). Values
+            > 1 make the field conservative: over-estimating a distance is what lets a planner into collision.
 
     Returns:
-        ``dist`` = mean (d - y_d)^2, ``grad`` = mean 1 - cos(grad, y_g), ``eik`` = mean | ||grad|| - 1 |,
+        ``dist`` = mean w (d - y_d)^2, ``grad`` = mean 1 - cos(grad, y_g), ``eik`` = mean | ||grad|| - 1 |,
         ``ten`` = mean ||H||_F^2 (estimate).
     """
     out = {
-        "dist": (d_pred - y_d).square().mean(),
+        "dist": (torch.where(d_pred > y_d, over_weight, 1.0) * (d_pred - y_d).square()).mean(),
         "grad": (1.0 - F.cosine_similarity(grad_pred, y_g, dim=-1, eps=1e-8)).mean(),
         "eik": (grad_pred.norm(dim=-1) - 1.0).abs().mean(),
     }

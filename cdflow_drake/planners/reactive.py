@@ -12,8 +12,11 @@ Choices (defaults in ``ReactiveOptions``):
 - The constraint is the **hard linear** one above (``gamma = 1``). ``gamma < 1`` gives the discrete
   control-barrier form ``grad C . u dt >= -gamma (C(q_k) - m_k)`` (the field may shrink by at most a fraction
   gamma of its excess over the margin per step).
-- **Margin near the goal**: ``m_k = margin * min(1, ||q_k - q_goal|| / goal_relax_radius)``: the full margin
-  away from the goal, shrinking linearly to 0 at the goal (MBM goals may be 0.3 mm from an obstacle).
+- **Margin near the goal**: ``m_k = s margin + (1 - s) floor`` with ``s = min(1, ||q_k - q_goal|| /
+  goal_relax_radius)`` and ``floor = min(0, C(q_goal))``: the full margin away from the goal, shrinking
+  linearly to 0 at the goal (MBM goals may be 0.3 mm from an obstacle), or to the field's own value at the
+  goal where a (conservative, learned) field puts the given collision-free goal slightly inside: the goal is
+  then still admissible. Exact fields have ``C(q_goal) >= 0`` and so ``floor = 0``.
 - **Feasibility**: when no admissible ``u`` can lift the linearised field to ``m_k`` in one step (deep
   inside the margin), the requirement is lowered to 90 % of what the velocity/limit box can reach
   (``n_relaxed`` counts such steps): the step then moves away as fast as possible instead of failing.
@@ -272,6 +275,11 @@ class ReactivePlanner:
                 self._qp = self._make_qp()
         return u, False, status, its
 
+    def _margin_at(self, d: float, floor: float) -> float:
+        """The required field value at joint distance ``d`` from the goal (see the module docstring)."""
+        s = min(1.0, d / self.opt.goal_relax_radius)
+        return s * self.margin + (1.0 - s) * floor
+
     def plan(self, start: np.ndarray, goal: np.ndarray, oracle=None) -> PlanResult:
         """Run from ``start`` to ``goal`` ((7,) rad); verify the executed path with ``oracle`` if given."""
         o = self.opt
@@ -297,6 +305,8 @@ class ReactivePlanner:
         best, best_k = np.inf, 0
         dt = o.dt
         try:
+            vg, _ = ev(goal[None])
+            floor = min(0.0, float(vg[0])) if ev.error is None and np.isfinite(vg[0]) else 0.0
             for k in range(o.max_steps):
                 d = float(np.linalg.norm(q - goal))
                 if d <= o.goal_tol:
@@ -314,7 +324,7 @@ class ReactivePlanner:
                     failure = _field_failure(ev, k, o.time_limit_s)
                     break
                 c, grad = float(v[0]), g[0]
-                m_k = self.margin * min(1.0, d / o.goal_relax_radius)
+                m_k = self._margin_at(d, floor)
                 lb, ub = self._bounds(q)
                 need = o.gamma * (m_k - c)  # grad . u dt >= need
                 reach = dt * float(np.sum(np.maximum(grad * lb, grad * ub)))
@@ -333,7 +343,7 @@ class ReactivePlanner:
                         vn, gn = ev(qn[None])
                         if ev.error is not None:
                             break
-                        m_n = self.margin * min(1.0, float(np.linalg.norm(qn - goal)) / o.goal_relax_radius)
+                        m_n = self._margin_at(float(np.linalg.norm(qn - goal)), floor)
                         if vn[0] >= m_n - 1e-6:
                             break
                         A.append(dt * gn[0])
