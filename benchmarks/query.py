@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 import motionbenchmaker_data as mbm
+from benchmarks.common import UsageError, use_weights
 from cdflow_drake.fields import FIELD_NAMES, Scene, check_field_name, make_field
 from cdflow_drake.limits import MBM
 
@@ -49,13 +50,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--weights", nargs="+", default=[], metavar="NET=PATH",
+                    help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf, cdflow)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     try:
+        use_weights(args.weights)
         for f in args.fields:
             check_field_name(f)
         problem = mbm.load_problem(args.set, args.index)
-    except (ValueError, mbm.MBMDataError) as e:
+    except (ValueError, UsageError, mbm.MBMDataError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     scene = Scene.from_problem(problem, density=args.density, seed=args.seed)

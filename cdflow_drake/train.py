@@ -3,7 +3,8 @@
     python -m cdflow_drake.train --field cdflow --preset default [--data data/default] [--out runs/cdflow]
                                  [--resume] [--seed 0] [--install]
 
-Presets: ``tiny`` (tests, seconds), ``default`` (2 CPU cores, well under 45 minutes), ``paper`` (the paper's
+Presets: ``tiny`` (tests, seconds), ``default`` (2 CPU cores, well under 45 minutes), ``fast`` (the default
+recipe on a 64-wide network, for sub-millisecond scene queries), ``paper`` (the paper's
 sizes and 50k steps, for a GPU). Checkpoints every ``checkpoint_every`` steps to ``OUT/checkpoint.pt``
 (``--resume`` continues from it, bit-identically for the same seed), a progress bar, ``OUT/losses.csv``
 and ``OUT/losses.png``; at the end ``OUT/<field>.pt`` and its model card. ``--install`` copies the weights
@@ -76,6 +77,9 @@ PRESETS: dict[str, TrainPreset] = {
     # field: over-estimating the distance is what lets a planner into collision)
     "default": TrainPreset(steps=12000, batch_size=256, checkpoint_every=500, model="default", flow_objective="fm",
                            n_freqs=4, target_range=(-0.3, 1.0), drop_below=-1.0, dist_over=5.0),
+    # the default recipe on the 64-wide architecture: ~10x cheaper distance path, for sub-millisecond queries
+    "fast": TrainPreset(steps=12000, batch_size=256, checkpoint_every=500, model="fast", flow_objective="fm",
+                        n_freqs=4, target_range=(-0.3, 1.0), drop_below=-1.0, dist_over=5.0),
     # GPU: the paper's sizes and objective
     "paper": TrainPreset(steps=50000, batch_size=4000, checkpoint_every=1000, model="paper", threads=8),
 }

@@ -68,7 +68,7 @@ def test_cli_errors(tmp_path, capsys):
     assert main(["--field", "sdf", "--data", str(tmp_path)]) == 2
     assert "trainable fields: cdf, cdflow" in capsys.readouterr().err
     assert main(["--field", "cdf", "--preset", "huge", "--data", str(tmp_path)]) == 2
-    assert "valid presets: tiny, default, paper" in capsys.readouterr().err
+    assert "valid presets: tiny, default, fast, paper" in capsys.readouterr().err
     assert main(["--field", "cdf", "--data", str(tmp_path / "none")]) == 2
     assert "python -m cdflow_drake.sampling" in capsys.readouterr().err
 
@@ -95,3 +95,14 @@ def test_prepare_targets_drops_and_truncates(tiny_data):
     assert out.y_d.min() >= -0.3 and out.y_d.max() <= 1.0
     kept = batch.y_d >= -1.0
     assert torch.equal(out.y_d, batch.y_d[kept].clamp(-0.3, 1.0)) and torch.equal(out.q, batch.q[kept])
+
+
+@pytest.mark.parametrize("name", ["tiny", "default", "fast", "paper"])
+def test_every_preset_builds_both_networks(name):
+    from cdflow_drake.train import PRESETS, build_model
+
+    preset = PRESETS[name]
+    for field in ("cdf", "cdflow"):
+        net = build_model(field, preset)
+        if preset.n_freqs is not None:
+            assert net.config.n_freqs == preset.n_freqs
