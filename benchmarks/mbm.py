@@ -295,15 +295,19 @@ def selected_rows(rows, problems, planners, fields, solvers) -> list[dict]:
 def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
     """Print Table II and the per-set breakdown; save table2.csv, per_set.csv, summary.csv in ``out``."""
     text, t2 = tables.table2(rows)
+    otext, oc = tables.outcomes(rows)
     ptext, ps = tables.per_set(rows)
     tables.write_csv(out / "table2.csv", t2)
+    tables.write_csv(out / "outcomes.csv", oc)
     tables.write_csv(out / "per_set.csv", ps)
     tables.write_csv(out / "summary.csv", tables.summary(rows))
     if not quiet:
         print(text)
         print()
+        print(otext)
+        print()
         print(ptext)
-        print(f"\nCSV: {out / 'table2.csv'}, {out / 'per_set.csv'}, {out / 'summary.csv'}")
+        print(f"\nCSV: {out / 'table2.csv'}, {out / 'outcomes.csv'}, {out / 'per_set.csv'}, {out / 'summary.csv'}")
 
 
 def make_parser() -> argparse.ArgumentParser:

@@ -87,11 +87,31 @@ def _group(rows: Sequence[dict], keys: Sequence[str]) -> dict[tuple, list[dict]]
     return out
 
 
+TABLE2_COLUMNS = (("Succ.%", "success_pct", "succ_pct", ".0f"), ("Track.", "track_rad", "track_rad", ".2f"),
+                  ("Steps", "opt_steps", "opt_steps", ".0f"))
+OUTCOME_COLUMNS = (("Reach%", "reached_pct", "reached_pct", ".0f"), ("Free%", "collision_free_pct", "free_pct", ".0f"))
+
+
 def table2(rows: Sequence[dict]) -> tuple[str, list[dict]]:
     """The paper's Table II: rows = (planner,) solver; for each field: Succ. %, Track. rad, Opt Steps.
 
     Returns (printable text, CSV rows: one per table row, wide, ``<field>_succ_pct`` etc. plus ``<field>_n``).
     """
+    title = ("Table II: MotionBenchMaker ({n} problems; Succ. % | Track. = mean ||q_final - q_goal|| rad | "
+             "Opt Steps = mean steps, all runs)")
+    return _wide_table(rows, title, TABLE2_COLUMNS)
+
+
+def outcomes(rows: Sequence[dict]) -> tuple[str, list[dict]]:
+    """Where success is lost, same layout as Table II: for each field, the % of runs that reached the goal and
+    the % whose executed path passed Drake's dense check (success needs both)."""
+    title = ("Outcomes ({n} problems; Reach% = final configuration within the goal tolerance | Free% = executed "
+             "path collision-free under Drake's dense check)")
+    return _wide_table(rows, title, OUTCOME_COLUMNS)
+
+
+def _wide_table(rows: Sequence[dict], title: str, columns) -> tuple[str, list[dict]]:
+    """Rows = (planner,) solver; a group of ``columns`` (header, stat key, CSV suffix, format) per field."""
     if not rows:
         return "(no results)", []
     fields = _order({r["field"] for r in rows}, FIELD_ORDER)
@@ -100,16 +120,12 @@ def table2(rows: Sequence[dict]) -> tuple[str, list[dict]]:
     problems = {(r["set"], r["index"]) for r in rows}
     one_planner = len(planners) == 1
     method_w = 18 if one_planner else 28
-    cw = 22
+    cw = 7 * len(columns) + 1
     head1 = f"{'':{method_w}s}" + "".join(f"| {FIELD_LABEL.get(f, f):^{cw - 2}s}" for f in fields)
-    head2 = f"{'Method':{method_w}s}" + "".join(f"| {'Succ.%':>6s} {'Track.':>6s} {'Steps':>6s} " for _ in fields)
-    lines = [
-        f"Table II: MotionBenchMaker ({len(problems)} problems; Succ. % | Track. = mean ||q_final - q_goal|| rad | "
-        "Opt Steps = mean steps, all runs)",
-        head1,
-        head2,
-        "-" * len(head2),
-    ]
+    head2 = f"{'Method':{method_w}s}" + "".join(
+        "| " + " ".join(f"{h:>6s}" for h, *_ in columns) + " " for _ in fields
+    )
+    lines = [title.format(n=len(problems)), head1, head2, "-" * len(head2)]
     csv_rows = []
     ns = set()
     for planner in planners:
@@ -123,20 +139,14 @@ def table2(rows: Sequence[dict]) -> tuple[str, list[dict]]:
                 cell = groups.get((planner, solver, f))
                 if not cell:
                     line += f"| {'':{cw - 2}s}"
-                    for k in ("succ_pct", "track_rad", "opt_steps", "n"):
-                        crow[f"{f}_{k}"] = None
+                    crow.update({f"{f}_{suffix}": None for _, _, suffix, _ in columns})
+                    crow[f"{f}_n"] = None
                     continue
                 s = cell_stats(cell)
                 ns.add(s["n"])
-                line += f"| {_fmt(s['success_pct'], '.0f', 6)} {_fmt(s['track_rad'], '.2f', 6)} {_fmt(s['opt_steps'], '.0f', 6)} "
-                crow.update(
-                    {
-                        f"{f}_succ_pct": s["success_pct"],
-                        f"{f}_track_rad": s["track_rad"],
-                        f"{f}_opt_steps": s["opt_steps"],
-                        f"{f}_n": s["n"],
-                    }
-                )
+                line += "| " + " ".join(_fmt(s[key], fmt, 6) for _, key, _, fmt in columns) + " "
+                crow.update({f"{f}_{suffix}": s[key] for _, key, suffix, _ in columns})
+                crow[f"{f}_n"] = s["n"]
             lines.append(line)
             csv_rows.append(crow)
     if len(ns) > 1:

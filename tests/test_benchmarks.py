@@ -439,3 +439,20 @@ def test_drake_kto_row_in_the_benchmark():
     assert (row["planner"], row["field"], row["solver"]) == ("drake-kto", "exact", "ipopt")
     assert tuple(row) == mbm.RESULT_KEYS
     assert row["success"] or row["failure_reason"]
+
+
+def test_outcomes_table_splits_success_into_reached_and_collision_free():
+    rows = _synthetic_rows()
+    text, csv_rows = tables.outcomes(rows)
+    lines = text.splitlines()
+    assert lines[0].startswith("Outcomes (8 problems") and lines[2].count("Reach%") == 4
+    for crow in csv_rows:
+        for f in ("sdf", "cdf", "cdflow", "exact"):
+            cell = [r for r in rows if (r["planner"], r["solver"], r["field"]) == (crow["planner"], crow["solver"], f)]
+            if not cell:
+                assert crow[f"{f}_reached_pct"] is None
+                continue
+            assert crow[f"{f}_reached_pct"] == pytest.approx(100 * np.mean([r["reached_goal"] for r in cell]))
+            free = [r["collision_free"] for r in cell if r["collision_free"] is not None]
+            if free:
+                assert crow[f"{f}_free_pct"] == pytest.approx(100 * np.mean(free))
