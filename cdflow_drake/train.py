@@ -63,8 +63,7 @@ def prepare_targets(batch: CDFlowBatch, preset: TrainPreset) -> CDFlowBatch:
     if preset.drop_below is not None:
         batch = batch[batch.y_d >= preset.drop_below]
     if preset.target_range is not None:
-        lo, hi = preset.target_range
-        batch.y_d = batch.y_d.clamp(lo, hi)
+        batch = replace(batch, y_d=batch.y_d.clamp(*preset.target_range))
     return batch
 
 

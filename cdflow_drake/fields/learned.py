@@ -47,9 +47,6 @@ def load_network(field: str, path: str | None = None):
     return _load_network(field, str(p.resolve()))
 
 
-load_network.cache_clear = lambda: _load_network.cache_clear()  # type: ignore[attr-defined]
-
-
 @lru_cache(maxsize=4)
 def _load_network(field: str, path: str):
     from ..models import CDFlowNet, CDFNet
@@ -59,6 +56,9 @@ def _load_network(field: str, path: str):
     net, extra = cls.load_with_extra(Path(path))
     check_compatible(extra, Path(path))
     return net.eval()
+
+
+load_network.cache_clear = _load_network.cache_clear  # type: ignore[attr-defined]  (tests reload weights)
 
 
 def drop_base_points(points: np.ndarray, margin: float = BASE_MARGIN) -> np.ndarray:

@@ -276,25 +276,18 @@ class KtoPlanner:
         except Exception as exc:  # never end a benchmark run
             failure = f"drake-kto raised {type(exc).__name__}: {exc}"
         plan_time = time.perf_counter() - t_start
-        track = float(np.linalg.norm(path[-1] - goal_in))
-        reached = track <= o.goal_tol
-        res = PlanResult(
-            success=False,
-            reached_goal=reached,
-            collision_free=None,
-            path=path,
-            steps=iterations,
-            track_error_rad=track,
-            iterations=iterations,
-            field_time_s=0.0,
-            solver_time_s=solve_time,
-            other_time_s=plan_time - solve_time,
+        res = PlanResult.unverified(
+            path,
+            goal_in,
+            o.goal_tol,
             plan_time_s=plan_time,
+            solver_time_s=solve_time,
+            steps=iterations,
+            iterations=iterations,
             failure_reason=failure,
             planner=KTO_PLANNER,
             solver=KTO_SOLVER,
             field_name=KTO_FIELD,
-            goal_tol=o.goal_tol,
             solver_status=status,
             extra={"solver_ok": solver_ok, "refine_rounds": n_refined},
         )

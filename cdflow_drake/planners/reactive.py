@@ -391,31 +391,27 @@ class ReactivePlanner:
             ev.soft_fail = False
         plan_time = time.perf_counter() - t_start
         path_arr = np.asarray(path)
-        track = float(np.linalg.norm(path_arr[-1] - goal_in))
-        reached = track <= o.goal_tol
-        if failure is None and not reached:
-            failure = f"step cap of {o.max_steps} reached, {track:.3g} rad from the goal"
-        field_time = ev.time_s
-        res = PlanResult(
-            success=False,
-            reached_goal=reached,
-            collision_free=None,
-            path=path_arr,
-            steps=len(path_arr) - 1,
-            track_error_rad=track,
-            iterations=iterations,
-            field_time_s=field_time,
-            solver_time_s=solver_time - field_in_solver,
-            other_time_s=plan_time - field_time - (solver_time - field_in_solver),
+        res = PlanResult.unverified(
+            path_arr,
+            goal_in,
+            o.goal_tol,
             plan_time_s=plan_time,
-            failure_reason=None if reached else failure,
+            field_time_s=ev.time_s,
+            solver_time_s=solver_time - field_in_solver,
+            steps=len(path_arr) - 1,
+            iterations=iterations,
             planner=self.planner_name,
             solver=self.solver,
             field_name=ev.name,
-            goal_tol=o.goal_tol,
             n_field_calls=ev.n_calls,
             n_field_configs=ev.n_configs,
             solver_status=status,
             n_relaxed=n_relaxed,
         )
+        if res.reached_goal:
+            res.failure_reason = None
+        else:
+            res.failure_reason = failure or (
+                f"step cap of {o.max_steps} reached, {res.track_error_rad:.3g} rad from the goal"
+            )
         return verify(res, oracle, self.limits)

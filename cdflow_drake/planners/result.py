@@ -75,6 +75,39 @@ class PlanResult:
     n_relaxed: int = 0
     extra: dict = field(default_factory=dict)
 
+    @classmethod
+    def unverified(
+        cls,
+        path: np.ndarray,
+        goal: np.ndarray,
+        goal_tol: float,
+        *,
+        plan_time_s: float,
+        field_time_s: float = 0.0,
+        solver_time_s: float = 0.0,
+        **attrs,
+    ) -> PlanResult:
+        """A run before its dense check (see :func:`verify`): ``track_error_rad`` and ``reached_goal`` from
+        ``path[-1]`` and ``goal`` ((7,) rad), ``other_time_s`` as the rest of ``plan_time_s``.
+
+        ``solver_time_s`` excludes the field time inside the solver. ``attrs``: the other attributes.
+        """
+        path = np.asarray(path)
+        track = float(np.linalg.norm(path[-1] - np.asarray(goal)))
+        return cls(
+            success=False,
+            reached_goal=track <= goal_tol,
+            collision_free=None,
+            path=path,
+            track_error_rad=track,
+            goal_tol=goal_tol,
+            plan_time_s=plan_time_s,
+            field_time_s=field_time_s,
+            solver_time_s=solver_time_s,
+            other_time_s=plan_time_s - field_time_s - solver_time_s,
+            **attrs,
+        )
+
     def to_dict(self, with_path: bool = False) -> dict:
         """A JSON-friendly dict (the path as nested lists only when ``with_path``)."""
         d = asdict(self)

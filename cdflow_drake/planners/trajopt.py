@@ -229,30 +229,24 @@ class TrajoptPlanner:
                 field_in_solver = ev.time_s
         plan_time = time.perf_counter() - t_start
         path = np.vstack([start, self.limits.clip(X), goal])
-        track = float(np.linalg.norm(path[-1] - goal_in))
-        reached = track <= o.goal_tol
-        if failure is None and not reached:
-            failure = f"goal outside the joint limits: {track:.3g} rad from the clipped goal"
-        res = PlanResult(
-            success=False,
-            reached_goal=reached,
-            collision_free=None,
-            path=path,
-            steps=iterations,
-            track_error_rad=track,
-            iterations=iterations,
+        res = PlanResult.unverified(
+            path,
+            goal_in,
+            o.goal_tol,
+            plan_time_s=plan_time,
             field_time_s=ev.time_s,
             solver_time_s=solver_time - field_in_solver,
-            other_time_s=plan_time - ev.time_s - (solver_time - field_in_solver),
-            plan_time_s=plan_time,
+            steps=iterations,
+            iterations=iterations,
             failure_reason=failure,
             planner=self.planner_name,
             solver=self.solver,
             field_name=ev.name,
-            goal_tol=o.goal_tol,
             n_field_calls=ev.n_calls,
             n_field_configs=ev.n_configs,
             solver_status=status,
             extra={"solver_ok": solver_ok, "n_samples": self.n_samples},
         )
+        if failure is None and not res.reached_goal:
+            res.failure_reason = f"goal outside the joint limits: {res.track_error_rad:.3g} rad from the clipped goal"
         return verify(res, oracle, self.limits)
