@@ -97,7 +97,9 @@ class DrakeOracle:
         finger_opening: float = MBM_FINGER_OPENING,
         mesh_mode: str = "convex",
     ) -> None:
-        self.system: PandaSystem = build_panda(obstacles, finger_opening=finger_opening, limits=limits, mesh_mode=mesh_mode)
+        self.system: PandaSystem = build_panda(
+            obstacles, finger_opening=finger_opening, limits=limits, mesh_mode=mesh_mode
+        )
         self.limits = limits
         self._context = self.system.create_context()
         self._plant_context = self.system.plant_context(self._context)
@@ -125,8 +127,46 @@ class DrakeOracle:
         p_BC = self._X_BG[geometry].multiply(p_GC)
         plant = self.system.plant
         return plant.CalcJacobianTranslationalVelocity(
-            self._plant_context, JacobianWrtVariable.kQDot, body.body_frame(), p_BC, plant.world_frame(), plant.world_frame()
+            self._plant_context,
+            JacobianWrtVariable.kQDot,
+            body.body_frame(),
+            p_BC,
+            plant.world_frame(),
+            plant.world_frame(),
         )
+
+    def _pair_gradient(self, qo, pair):
+        """Normal ``n`` (3,), relative Jacobian ``J`` (3, 7) (``d distance / dq = n @ J``) and witness points."""
+        X_WA = qo.GetPoseInWorld(pair.id_A)
+        X_WB = qo.GetPoseInWorld(pair.id_B)
+        p_WCa, p_WCb = X_WA.multiply(pair.p_ACa), X_WB.multiply(pair.p_BCb)
+        J = np.zeros((3, 7))
+        if pair.id_A in self._robot_ids:
+            J += self._point_jacobian(pair.id_A, pair.p_ACa)
+        if pair.id_B in self._robot_ids:
+            J -= self._point_jacobian(pair.id_B, pair.p_BCb)
+        return pair.nhat_BA_W, J, p_WCa, p_WCb  # d = n . (p_WCa - p_WCb)
+
+    def pair_distances(
+        self, q: np.ndarray, max_distance: float, include_self: bool = True
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Every geometry pair closer than ``max_distance`` (m) at one (7,) ``q``: distances (K,) in metres,
+        ascending, and their gradients (K, 7) in m/rad; robot vs scene, and robot vs itself with ``include_self``
+        (SRDF-filtered pairs are never reported)."""
+        qs = check_q(q)
+        if len(qs) != 1:
+            raise ValueError(f"pair_distances takes one configuration, got {len(qs)}")
+        qo = self._query(qs[0])
+        d, g = [], []
+        for pair in qo.ComputeSignedDistancePairwiseClosestPoints(max_distance):
+            a_robot, b_robot = pair.id_A in self._robot_ids, pair.id_B in self._robot_ids
+            if not (a_robot or b_robot) or (a_robot and b_robot and not include_self):
+                continue
+            n, J, _, _ = self._pair_gradient(qo, pair)
+            d.append(pair.distance)
+            g.append(n @ J)
+        order = np.argsort(d, kind="stable")
+        return np.asarray(d, dtype=np.float64)[order], np.asarray(g, dtype=np.float64).reshape(-1, 7)[order]
 
     def min_distance(
         self, q: np.ndarray, max_distance: float = 1.0, include_self: bool = False, bodies: Sequence[str] | None = None
@@ -161,15 +201,7 @@ class DrakeOracle:
                     best = pair
             if best is None:
                 continue
-            X_WA = qo.GetPoseInWorld(best.id_A)
-            X_WB = qo.GetPoseInWorld(best.id_B)
-            p_WCa, p_WCb = X_WA.multiply(best.p_ACa), X_WB.multiply(best.p_BCb)
-            n = best.nhat_BA_W  # d = n . (p_WCa - p_WCb)
-            J = np.zeros((3, 7))
-            if best.id_A in self._robot_ids:
-                J += self._point_jacobian(best.id_A, best.p_ACa)
-            if best.id_B in self._robot_ids:
-                J -= self._point_jacobian(best.id_B, best.p_BCb)
+            n, J, p_WCa, p_WCb = self._pair_gradient(qo, best)
             dist[b] = best.distance
             grad[b] = n @ J
             robot_id, other_id = (best.id_A, best.id_B) if best.id_A in mine else (best.id_B, best.id_A)

@@ -48,6 +48,7 @@ from ..constraints.casadi import FieldCallback
 from ..constraints.evaluator import FieldDeadlineError, FieldEvaluator, as_evaluator
 from ..limits import MBM, JointLimits, get_limits
 from .result import PlanResult, verify
+from .safety import SafetyFilter
 from .solvers import (
     QP_SOLVERS,
     AbortCallback,
@@ -110,6 +111,12 @@ class ReactiveOptions:
             field at the tentative next configuration and, if it falls short of the margin (the minimum
             switched to another obstacle or link), add that linearisation as a second row and re-solve, up
             to k times (one extra field call per step, reused by the next step).
+        safety: add the Drake safety filter (``planners.safety``): exact-geometry rows near contact and
+            backtracking of colliding steps, so the executed path is collision-free by construction. Needs a
+            ``DrakeOracle`` passed to ``plan``. Off by default (the paper's setting: the field alone).
+        safety_margin, safety_activation: the filter's exact clearance margin and activation distance, m.
+        safety_rows: at most this many exact rows (closest pairs) at ``q_k``, and as many again at the
+            tentative ``q_{k+1}``.
         solver_options: extra CasADi options for the QP (``conic``) or NLP (``nlpsol``) solver.
     """
 
@@ -128,6 +135,10 @@ class ReactiveOptions:
     time_limit_s: float | None = 60.0
     ipopt_hessian: str = "limited-memory"
     lookahead: int = 0
+    safety: bool = False
+    safety_margin: float = 0.005
+    safety_activation: float = 0.05
+    safety_rows: int = 8
     solver_options: dict = field(default_factory=dict)
 
     @classmethod
@@ -172,11 +183,15 @@ class ReactivePlanner:
         self.R = _weight_matrix(o.R, "R")
         self.margin = default_margin(self.evaluator.units) if o.margin is None else float(o.margin)
         self._lam_prev = None
+        self.n_fallback = 0
         if o.lookahead < 0:
             raise ValueError("lookahead must be >= 0")
         self._H = 2.0 * (o.dt**2 * self.Q + self.R)
+        if o.safety and (o.safety_rows < 1 or not 0 <= o.safety_margin < o.safety_activation):
+            raise ValueError("safety: need safety_rows >= 1 and 0 <= safety_margin < safety_activation")
+        self._n_safe = 2 * int(o.safety_rows) if o.safety else 0  # rows at q_k, rows at the tentative q_{k+1}
         if self.solver in QP_SOLVERS:
-            self._n_rows = 1 + int(o.lookahead)
+            self._n_rows = 1 + int(o.lookahead) + self._n_safe
             self._qp = self._make_qp()
         else:
             self._build_nlp()
@@ -187,18 +202,82 @@ class ReactivePlanner:
         )
 
     def _build_nlp(self) -> None:
+        """IPOPT on the true constraint ``C(q_k + u dt) >= m_k`` plus ``n_safe`` parametric linear rows, and a
+        fallback IPOPT on the linearised constraint (same rows) for steps where the first does not converge
+        (the scene minimum is non-smooth where the closest point switches; IPOPT can then cycle at its cap)."""
         dt = self.opt.dt
         hess = "gauss-newton" if self.opt.ipopt_hessian == "exact" else "none"
         self._callback = FieldCallback(self.evaluator, 1, hessian=hess, name="field_step")
+        n_s = self._n_safe
         u = ca.MX.sym("u", 7)
-        p = ca.MX.sym("p", 14)  # q_k, q_goal
+        p = ca.MX.sym("p", 14 + 7 * n_s)  # q_k, q_goal, safety rows (row-major)
         qn = p[:7] + dt * u
-        e = qn - p[7:]
+        e = qn - p[7:14]
         f = ca.bilin(ca.DM(self.Q), e, e) + ca.bilin(ca.DM(self.R), u, u)
-        nlp = {"x": u, "p": p, "f": f, "g": self._callback(qn)}
-        extra = {"ipopt.max_iter": 50, "ipopt.tol": 1e-6, **self.opt.solver_options}
-        self._abort = AbortCallback(7, 1, 14, self._should_stop)
+        rows = [ca.dot(p[14 + 7 * i : 21 + 7 * i], u) for i in range(n_s)]
+        nlp = {"x": u, "p": p, "f": f, "g": ca.vertcat(self._callback(qn), *rows)}
+        extra = {"ipopt.max_iter": 30, "ipopt.tol": 1e-6, **self.opt.solver_options}
+        self._abort = AbortCallback(7, 1 + n_s, 14 + 7 * n_s, self._should_stop)
         self._nlp = make_nlpsol("ipopt", nlp, self.opt.ipopt_hessian, extra, abort=self._abort)
+        # Fallback: every row linear (a QP, solved by IPOPT with the exact Hessian in a few iterations).
+        ul = ca.SX.sym("u", 7)
+        pl = ca.SX.sym("p", 14 + 7 * (1 + n_s))
+        el = pl[:7] + dt * ul - pl[7:14]
+        fl = ca.bilin(ca.DM(self.Q), el, el) + ca.bilin(ca.DM(self.R), ul, ul)
+        gl = ca.vertcat(*[ca.dot(pl[14 + 7 * i : 21 + 7 * i], ul) for i in range(1 + n_s)])
+        self._nlp_lin = make_nlpsol("ipopt", {"x": ul, "p": pl, "f": fl, "g": gl}, "exact", {"ipopt.max_iter": 100})
+
+    def _solve_nlp(self, q, goal, c, need, grad, safe, lb, ub) -> tuple[np.ndarray, bool, str, int]:
+        """One IPOPT step: the field row ``C(q + u dt) >= c + need`` and ``safe`` rows ``a . u >= b``; if it
+        does not converge to a feasible step, the linearised step (``dt grad . u >= need``) by IPOPT."""
+        n_s = self._n_safe
+        A = np.zeros((n_s, 7))
+        lbs = np.full(n_s, -np.inf)
+        for i, (a, b) in enumerate(safe):
+            A[i], lbs[i] = a, b
+        sol = self._nlp(
+            x0=np.zeros(7),
+            p=np.concatenate([q, goal, A.reshape(-1)]),
+            lbx=lb,
+            ubx=ub,
+            lbg=np.concatenate([[c + need], lbs]),
+            ubg=np.inf,
+        )
+        stats = self._nlp.stats()
+        u = np.asarray(sol["x"], dtype=np.float64).reshape(7)
+        ok, status, its = solve_ok(stats), str(stats.get("return_status", "")), iteration_count(stats)
+        if not ok and np.all(np.isfinite(u)):
+            # An unconverged but feasible step (e.g. the iteration cap on the non-smooth sdf) is used;
+            # feasible = within 1 % of the margin (0.1 mm for sdf's 1 cm).
+            g = np.asarray(sol["g"]).reshape(-1)
+            tol = 1e-2 * self.margin + 1e-6
+            ok = bool(
+                g[0] >= c + need - tol
+                and np.all(g[1:] >= lbs - 1e-6)
+                and np.all(u >= lb - 1e-9)
+                and np.all(u <= ub + 1e-9)
+            )
+        if ok or self._should_stop():
+            return u, ok, status, its
+        self.n_fallback += 1
+        Al = np.zeros((1 + n_s, 7))
+        Al[0], Al[1:] = self.opt.dt * grad, A
+        sol = self._nlp_lin(
+            x0=np.zeros(7),
+            p=np.concatenate([q, goal, Al.reshape(-1)]),
+            lbx=lb,
+            ubx=ub,
+            lbg=np.concatenate([[need], lbs]),
+            ubg=np.inf,
+        )
+        stats = self._nlp_lin.stats()
+        u = np.asarray(sol["x"], dtype=np.float64).reshape(7)
+        return (
+            u,
+            solve_ok(stats),
+            f"{status}; linearised: {stats.get('return_status', '')}",
+            its + iteration_count(stats),
+        )
 
     def _should_stop(self) -> bool:
         ev = self.evaluator
@@ -275,6 +354,59 @@ class ReactivePlanner:
                 self._qp = self._make_qp()
         return u, False, status, its
 
+    def _need(self, need: float, grad: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> tuple[float, int]:
+        """``need`` (``grad . u dt >= need``) lowered to ``relax_fraction`` of what the box can reach, and 1 if so."""
+        reach = self.opt.dt * float(np.sum(np.maximum(grad * lb, grad * ub)))
+        if need > self.relax_fraction * reach:
+            return self.relax_fraction * reach, 1
+        return need, 0
+
+    def _safety_row(self, d, grad, safety, dist_goal, lb, ub, u_at=None) -> tuple[np.ndarray, float]:
+        """Row ``a . u >= b`` from the exact distance ``d`` (m) and gradient at ``q`` (``u_at`` None) or at
+        ``q + u_at dt`` (then linearised about ``u_at``); margin relaxed near the goal and to what one step
+        can reach."""
+        dt = self.opt.dt
+        s = min(1.0, dist_goal / self.opt.goal_relax_radius)
+        need, _ = self._need(s * safety.margin - d, grad, lb, ub)
+        a = dt * np.asarray(grad, dtype=np.float64)
+        return a, need + (0.0 if u_at is None else float(a @ u_at))
+
+    def _solve(self, q, goal, c, need, grad, safe, lb, ub, u0) -> tuple[np.ndarray, bool, str, int]:
+        """One step with the field row (``need = -inf``: without it) and the exact ``safe`` rows."""
+        if self.solver in QP_SOLVERS:
+            rows = ([(self.opt.dt * grad, need)] if np.isfinite(need) else []) + list(safe)
+            if not rows:
+                rows = [(np.zeros(7), -np.inf)]
+            A = np.asarray([r[0] for r in rows])
+            b = np.asarray([r[1] for r in rows], dtype=np.float64)
+            return self._solve_qp(q, goal, A, b, lb, ub, u0)
+        return self._solve_nlp(q, goal, c, need, grad, safe, lb, ub)
+
+    def _lookahead(self, q, goal, u, grad, need, safe, lb, ub, floor) -> tuple[np.ndarray, int]:
+        """QP solvers, ``lookahead > 0``: re-linearise the field at the tentative next configuration (module
+        docstring); returns the step and the extra iterations."""
+        ev, dt = self.evaluator, self.opt.dt
+        A, b = [dt * grad], [need]
+        its = 0
+        for _ in range(self.opt.lookahead):
+            qn = self.limits.clip(q + dt * u)
+            vn, gn = ev(qn[None])
+            if ev.error is not None:
+                break
+            m_n = self._margin_at(float(np.linalg.norm(qn - goal)), floor)
+            if vn[0] >= m_n - 1e-6:
+                break
+            A.append(dt * gn[0])
+            b.append(m_n - vn[0] + float(dt * gn[0] @ u))
+            rows_a = np.asarray(A + [r[0] for r in safe])
+            rows_b = np.asarray(b + [r[1] for r in safe])
+            u2, ok2, _, its2 = self._solve_qp(q, goal, rows_a, rows_b, lb, ub, u)
+            its += its2
+            if not ok2:  # the rows contradict each other: keep the last good step
+                break
+            u = u2
+        return u, its
+
     def _margin_at(self, d: float, floor: float) -> float:
         """The required field value at joint distance ``d`` from the goal (see the module docstring)."""
         s = min(1.0, d / self.opt.goal_relax_radius)
@@ -304,6 +436,11 @@ class ReactivePlanner:
         u_prev = np.zeros(7)
         best, best_k = np.inf, 0
         dt = o.dt
+        n_field_dropped = 0
+        self.n_fallback = 0
+        safety = None
+        if o.safety:
+            safety = SafetyFilter(oracle, margin=o.safety_margin, activation=o.safety_activation, rows=o.safety_rows)
         try:
             vg, _ = ev(goal[None])
             floor = min(0.0, float(vg[0])) if ev.error is None and np.isfinite(vg[0]) else 0.0
@@ -326,47 +463,33 @@ class ReactivePlanner:
                 c, grad = float(v[0]), g[0]
                 m_k = self._margin_at(d, floor)
                 lb, ub = self._bounds(q)
-                need = o.gamma * (m_k - c)  # grad . u dt >= need
-                reach = dt * float(np.sum(np.maximum(grad * lb, grad * ub)))
-                if need > self.relax_fraction * reach:
-                    need = self.relax_fraction * reach
-                    n_relaxed += 1
+                need, relaxed = self._need(o.gamma * (m_k - c), grad, lb, ub)
+                n_relaxed += relaxed
+                safe = []
+                if safety is not None:
+                    safe = [self._safety_row(di, gi, safety, d, lb, ub) for di, gi in zip(*safety.distances(q))]
                 u0 = np.clip(u_prev, lb, ub)
                 t0 = time.perf_counter()
                 f0 = ev.time_s
-                if self.solver in QP_SOLVERS:
-                    u, ok, status, its = self._solve_qp(q, goal, (dt * grad)[None], np.array([need]), lb, ub, u0)
-                    A, b = [dt * grad], [need]
-                    for _ in range(o.lookahead if ok else 0):
-                        # Re-linearise at the tentative next configuration; add the row if it is short.
-                        qn = self.limits.clip(q + dt * u)
-                        vn, gn = ev(qn[None])
-                        if ev.error is not None:
-                            break
-                        m_n = self._margin_at(float(np.linalg.norm(qn - goal)), floor)
-                        if vn[0] >= m_n - 1e-6:
-                            break
-                        A.append(dt * gn[0])
-                        b.append(m_n - vn[0] + float(dt * gn[0] @ u))
-                        u2, ok2, _, its2 = self._solve_qp(q, goal, np.asarray(A), np.asarray(b), lb, ub, u)
+                u, ok, status, its = self._solve(q, goal, c, need, grad, safe, lb, ub, u0)
+                if ok and self.solver in QP_SOLVERS:
+                    u, its2 = self._lookahead(q, goal, u, grad, need, safe, lb, ub, floor)
+                    its += its2
+                if ok and safety is not None:
+                    # Re-linearise the exact distances at the tentative next configuration; re-solve once.
+                    qn = self.limits.clip(q + dt * u)
+                    dn_goal = float(np.linalg.norm(qn - goal))
+                    extra = [
+                        self._safety_row(di, gi, safety, dn_goal, lb, ub, u) for di, gi in zip(*safety.distances(qn))
+                    ]
+                    extra = [r for r in extra if float(r[0] @ u) < r[1] - 1e-9]
+                    if extra:
+                        u2, ok2, _, its2 = self._solve(q, goal, c, need, grad, [*safe, *extra], lb, ub, u)
                         its += its2
-                        if not ok2:  # the rows contradict each other: keep the last good step
-                            break
-                        u = u2
-                else:
-                    sol = self._nlp(
-                        x0=np.zeros(7), p=np.concatenate([q, goal]), lbx=lb, ubx=ub, lbg=c + need, ubg=np.inf
-                    )
-                    stats = self._nlp.stats()
-                    u = np.asarray(sol["x"], dtype=np.float64).reshape(7)
-                    ok, status, its = solve_ok(stats), str(stats.get("return_status", "")), iteration_count(stats)
-                    if not ok and np.all(np.isfinite(u)):
-                        # An unconverged but feasible step (e.g. the iteration cap on the non-smooth sdf) is used;
-                        # feasible = within 1 % of the margin (0.1 mm for sdf's 1 cm).
-                        gv = float(np.asarray(sol["g"]).reshape(-1)[0])
-                        ok = gv >= c + need - (1e-2 * self.margin + 1e-6) and bool(
-                            np.all(u >= lb - 1e-9) and np.all(u <= ub + 1e-9)
-                        )
+                        if ok2:
+                            safe += extra
+                            safety.n_rows_added += len(extra)
+                            u = u2
                 solver_time += time.perf_counter() - t0
                 field_in_solver += ev.time_s - f0
                 iterations += its
@@ -377,8 +500,18 @@ class ReactivePlanner:
                     if ev.deadline is not None and time.perf_counter() > ev.deadline:
                         failure = f"timeout after {o.time_limit_s:g} s ({k} steps; {self.solver}: {status})"
                         break
-                    failure = f"{self.solver} failed in step {k}: {status}"
-                    break
+                    if safety is None or not safe:
+                        failure = f"{self.solver} failed in step {k}: {status}"
+                        break
+                    # The field row and the exact rows contradict each other: the exact rows win.
+                    u, ok, status, its2 = self._solve(q, goal, c, -np.inf, grad, safe, lb, ub, u0)
+                    iterations += its2
+                    if not ok or not np.all(np.isfinite(u)):
+                        failure = f"{self.solver} failed in step {k}: {status}"
+                        break
+                    n_field_dropped += 1
+                if safety is not None:
+                    u = safety.backtrack(q, np.clip(u, lb, ub), dt, self.limits.clip)
                 q = self.limits.clip(q + dt * np.clip(u, lb, ub))
                 path.append(q.copy())
                 u_prev = u
@@ -408,6 +541,13 @@ class ReactivePlanner:
             solver_status=status,
             n_relaxed=n_relaxed,
         )
+        res.extra["n_ipopt_fallback"] = self.n_fallback
+        if safety is not None:
+            res.extra.update(
+                safety_rows_added=safety.n_rows_added,
+                safety_halvings=safety.n_halvings,
+                field_row_dropped=n_field_dropped,
+            )
         if res.reached_goal:
             res.failure_reason = None
         else:
