@@ -336,14 +336,25 @@ def make_parser() -> argparse.ArgumentParser:
         "--ray-address", default=None, help="Ray cluster address for --executor ray (default: a local instance)"
     )
     ap.add_argument("--threads", type=int, default=1, help="torch/BLAS threads per worker (default 1)")
-    ap.add_argument("--weights", nargs="+", default=[], metavar="NET=PATH",
-                    help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf, cdflow)")
+    ap.add_argument(
+        "--weights",
+        nargs="+",
+        default=[],
+        metavar="NET=PATH",
+        help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf, cdflow)",
+    )
     ap.add_argument(
         "--opt",
         action="append",
         default=None,
         metavar="KEY=VALUE",
         help="planner option (ReactiveOptions/TrajoptOptions/KtoOptions field), e.g. dt=0.02, reactive.margin=0.03",
+    )
+    ap.add_argument(
+        "--preset",
+        default="paper",
+        help="reactive planner preset: paper (the field alone, the paper's planner; default) or robust (Drake "
+        "safety filter, escapes from local minima, bidirectional connect); --opt overrides single options",
     )
     ap.add_argument("--out", type=Path, default=Path("results/mbm"), help="output folder (default results/mbm)")
     ap.add_argument("--resume", action="store_true", help="continue the run in --out: only the missing lines run")
@@ -378,6 +389,12 @@ def _main(args, argv) -> int:
     if args.workers is not None and args.workers < 0:
         raise UsageError("--workers must be >= 0")
     options = parse_options(args.opt, planners)
+    from cdflow_drake.planners import REACTIVE_PRESETS
+
+    if args.preset not in REACTIVE_PRESETS:
+        raise UsageError(f"unknown preset {args.preset!r}; valid presets: {', '.join(REACTIVE_PRESETS)}")
+    if "reactive" in options:
+        options["reactive"] = {**REACTIVE_PRESETS[args.preset], **options["reactive"]}
     limit_time = None if args.limit_time is None or args.limit_time <= 0 else float(args.limit_time)
     out: Path = args.out
     results = out / "results.jsonl"

@@ -44,6 +44,7 @@ def _lines(path: Path) -> list[dict]:
         (["--problems", "1-x"], "bad --problems"),
         (["--problems", "79-200"], "not installed"),
         (["--opt", "warp=9"], "unknown option 'warp'"),
+        (["--preset", "fast"], "valid presets: paper, robust"),
         (["--weights", "cdflow"], "use cdf=PATH or cdflow=PATH"),
         (["--weights", "cdflow=/no/such/cdflow.pt"], "no such file"),
     ],

@@ -60,10 +60,13 @@ def test_gradient_matches_finite_differences(box_problem, box_oracle):
     for q in [box_problem.start, box_problem.start + 0.1 * rng.standard_normal(7)]:
         r = box_oracle.min_distance(q)
         h = 1e-6
-        fd = np.array([
-            (box_oracle.min_distance(q + h * e).distance[0] - box_oracle.min_distance(q - h * e).distance[0]) / (2 * h)
-            for e in np.eye(7)
-        ])
+        fd = np.array(
+            [
+                (box_oracle.min_distance(q + h * e).distance[0] - box_oracle.min_distance(q - h * e).distance[0])
+                / (2 * h)
+                for e in np.eye(7)
+            ]
+        )
         np.testing.assert_allclose(r.grad[0], fd, atol=1e-5)
 
 
@@ -124,3 +127,29 @@ def test_mbm_limits_contain_every_start_and_goal():
     qs = np.array([q for s in mbm.list_sets() for p in mbm.iter_problems(s) for q in (p.start, p.goal)])
     assert MBM.contains(qs).all()
     assert (~DATASHEET.contains(qs)).sum() == 3  # table_pick 31/49 and table_under_pick 3 goals: joint 4
+
+
+def test_pair_distances_are_every_close_pair(box_problem, box_oracle):
+    q = np.asarray(box_problem.goal)
+    d, g = box_oracle.pair_distances(q, 0.2)
+    assert d.ndim == 1 and g.shape == (len(d), 7) and len(d) >= 2
+    assert np.all(np.diff(d) >= 0) and np.all(d < 0.2)
+    best = box_oracle.min_distance(q, max_distance=0.2, include_self=True)
+    assert d[0] == pytest.approx(best.distance[0], abs=1e-12)
+    np.testing.assert_allclose(g[0], best.grad[0], atol=1e-12)
+    # the closest pair's gradient against central differences of the minimum distance
+    eps = 1e-6
+    fd = np.array(
+        [
+            (
+                box_oracle.min_distance(q + eps * e, 0.2, include_self=True).distance[0]
+                - box_oracle.min_distance(q - eps * e, 0.2, include_self=True).distance[0]
+            )
+            / (2 * eps)
+            for e in np.eye(7)
+        ]
+    )
+    np.testing.assert_allclose(g[0], fd, atol=1e-5)
+    assert len(box_oracle.pair_distances(q, 0.2, include_self=False)[0]) <= len(d)
+    with pytest.raises(ValueError, match="one configuration"):
+        box_oracle.pair_distances(np.stack([q, q]), 0.2)

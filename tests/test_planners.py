@@ -274,3 +274,89 @@ def test_mbm_trajopt_sqp_sdf_goes_around_drake_verified(box4_case, solver):
     r = plan(problem, field, solver=solver, planner="trajopt", oracle=oracle, n_knots=16)
     assert r.success, r.failure_reason
     assert r.verified_by == "drake" and r.min_clearance_m > 0.0 and r.track_error_rad == 0.0
+
+
+def test_ipopt_falls_back_to_the_linearised_step():
+    """An IPOPT step that cannot converge (1 iteration allowed) is replaced by the linearised step, also solved
+    by IPOPT: the planner still goes around the ball."""
+    field = ball_field()
+    r = plan((START, GOAL), field, solver="ipopt", oracle=FieldOracle(field), solver_options={"ipopt.max_iter": 1})
+    assert r.success, r.failure_reason
+    assert r.extra["n_ipopt_fallback"] > 0
+    assert deviation_from_line(r.path) > AROUND
+
+
+def test_safety_filter_needs_a_drake_oracle():
+    field = ball_field()
+    r = plan((START, GOAL), field, solver="osqp", oracle=FieldOracle(field), safety=True)
+    assert not r.success and "DrakeOracle" in r.failure_reason
+
+
+@pytest.fixture(scope="module")
+def cage3_case():
+    from cdflow_drake.fields import Scene, make_field
+    from cdflow_drake.limits import MBM
+    from cdflow_drake.oracle import DrakeOracle
+    from motionbenchmaker_data import load_problem
+
+    problem = load_problem("cage_panda", 3)
+    return problem, DrakeOracle.for_problem(problem, limits=MBM), make_field("cdflow", Scene.from_problem(problem))
+
+
+@pytest.mark.parametrize("solver", ["osqp", "qpoases"])
+def test_safety_filter_keeps_a_learned_field_out_of_collision(cage3_case, solver):
+    """cage_panda/0003 with the shipped cdflow: the field alone reaches the goal through a cage bar (the dense
+    check finds the collision); with the Drake safety filter the same planner reaches it collision-free."""
+    problem, oracle, field = cage3_case
+    alone = plan(problem, field, solver=solver, oracle=oracle)
+    assert alone.reached_goal and alone.collision_free is False
+    safe = plan(problem, field, solver=solver, oracle=oracle, safety=True)
+    assert safe.success, safe.failure_reason
+    assert safe.verified_by == "drake" and safe.min_clearance_m > 0.0
+    assert safe.extra["safety_rows_added"] > 0
+
+
+def test_escapes_leave_a_local_minimum():
+    """A ball centred on the straight line: the goal-directed step has no sideways component, so the plain
+    planner stops in front of the ball; random escapes (seeded) find the way around."""
+    center = 0.5 * (START + GOAL)
+    field = JointSpaceBallField([center], [RADIUS])
+    stuck = plan((START, GOAL), field, solver="osqp", oracle=FieldOracle(field))
+    assert not stuck.success and stuck.failure_reason.startswith("stuck")
+    r = plan((START, GOAL), field, solver="osqp", oracle=FieldOracle(field), escapes=5, max_steps=600)
+    assert r.success, r.failure_reason
+    assert r.extra["n_escapes"] >= 1 and field(r.path).min() > 0.0
+    again = plan((START, GOAL), field, solver="osqp", oracle=FieldOracle(field), escapes=5, max_steps=600)
+    np.testing.assert_array_equal(again.path, r.path)  # seeded
+
+
+@pytest.fixture(scope="module")
+def box1_case():
+    from cdflow_drake.fields import Scene, make_field
+    from cdflow_drake.limits import MBM
+    from cdflow_drake.oracle import DrakeOracle
+    from motionbenchmaker_data import load_problem
+
+    problem = load_problem("box_panda", 1)
+    return problem, DrakeOracle.for_problem(problem, limits=MBM), make_field("sdf", Scene.from_problem(problem))
+
+
+def test_connect_solves_the_reverse_problem(box1_case):
+    """box_panda/0001 (the goal inside the box): from the start the step planner stalls on the box; driving from
+    the goal out to the start works, and the plan is that run reversed, Drake-verified."""
+    problem, oracle, field = box1_case
+    alone = plan(problem, field, solver="osqp", oracle=oracle, safety=True)
+    assert alone.failure_reason.startswith("stuck")
+    r = plan(problem, field, solver="osqp", oracle=oracle, safety=True, connect=1, max_steps=600)
+    assert r.success, r.failure_reason
+    assert r.extra["connect_rounds"] == 1 and r.collision_free and r.track_error_rad == 0.0
+    np.testing.assert_allclose(r.path[0], problem.start)
+    assert np.abs(np.diff(r.path, axis=0)).max() <= 0.04 + 1e-9  # still the velocity bound per step
+
+
+def test_reactive_presets_are_valid_options():
+    from cdflow_drake.planners import REACTIVE_PRESETS, ReactiveOptions
+
+    assert REACTIVE_PRESETS["paper"] == {}
+    for opts in REACTIVE_PRESETS.values():
+        ReactiveOptions(**opts)

@@ -5,7 +5,7 @@
 """
 
 from .api import plan
-from .reactive import CDF_Q, DEFAULT_MARGIN, ReactiveOptions, ReactivePlanner
+from .reactive import CDF_Q, DEFAULT_MARGIN, REACTIVE_PRESETS, ReactiveOptions, ReactivePlanner
 from .result import DENSE_STEP_RAD, FieldOracle, PlanResult, verify
 from .solvers import PLANNERS, QP_SOLVERS, SOLVERS, check_planner_name, check_solver_name
 from .trajopt import TrajoptOptions, TrajoptPlanner
@@ -16,6 +16,7 @@ __all__ = [
     "DENSE_STEP_RAD",
     "PLANNERS",
     "QP_SOLVERS",
+    "REACTIVE_PRESETS",
     "SOLVERS",
     "FieldOracle",
     "PlanResult",

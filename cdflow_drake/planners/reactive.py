@@ -67,6 +67,14 @@ DEFAULT_MARGIN = {"m": 0.01, "rad": 0.02}
 """Default constraint margin by field units: 1 cm for ``sdf``, 0.02 rad for configuration-space fields."""
 
 
+REACTIVE_PRESETS: dict[str, dict] = {
+    "paper": {},
+    "robust": {"safety": True, "escapes": 5, "connect": 4, "max_steps": 1500},
+}
+"""Named option sets: ``paper`` = the defaults (the paper's planner: the field alone, one drive, 300 steps);
+``robust`` = the Drake safety filter, random escapes from local minima and the bidirectional connect."""
+
+
 def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> str:
     if ev.timed_out or isinstance(ev.error, FieldDeadlineError):
         return f"timeout after {limit:g} s ({step} steps)"
@@ -111,6 +119,16 @@ class ReactiveOptions:
             field at the tentative next configuration and, if it falls short of the margin (the minimum
             switched to another obstacle or link), add that linearisation as a second row and re-solve, up
             to k times (one extra field call per step, reused by the next step).
+        escapes: when stuck (a local minimum), head for a random waypoint instead of failing, at most this
+            many times per drive (the run from the start, and each ``connect`` round) (Barraquand and Latombe's randomized path planner; 0 = off, the paper's planner).
+            The waypoint is ``escape_radius`` rad away, the best by field value of ``escape_candidates`` random
+            directions; it is followed (same constraints) for at most ``escape_steps`` steps, then the goal
+            again with a fresh stuck window. ``seed`` seeds the directions.
+        connect: when the run from the start is stuck (after its escapes), drive from the goal to the start
+            (the reverse problem), then alternately from one path's end to the other path's nearest node, at
+            most ``connect`` drives, until they meet (a greedy bidirectional connect, as RRT-Connect's, with two
+            paths instead of trees); the path is then the start's run up to the meeting node followed by the
+            goal's run reversed. 0 = off. All drives share ``max_steps``.
         safety: add the Drake safety filter (``planners.safety``): exact-geometry rows near contact and
             backtracking of colliding steps, so the executed path is collision-free by construction. Needs a
             ``DrakeOracle`` passed to ``plan``. Off by default (the paper's setting: the field alone).
@@ -135,6 +153,12 @@ class ReactiveOptions:
     time_limit_s: float | None = 60.0
     ipopt_hessian: str = "limited-memory"
     lookahead: int = 0
+    escapes: int = 0
+    escape_radius: float = 0.5
+    escape_steps: int = 25
+    escape_candidates: int = 8
+    seed: int = 0
+    connect: int = 0
     safety: bool = False
     safety_margin: float = 0.005
     safety_activation: float = 0.05
@@ -144,6 +168,27 @@ class ReactiveOptions:
     @classmethod
     def names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls))
+
+
+@dataclass
+class _RunState:
+    """One direction's path and counters (``plan`` drives from the start, and with ``connect`` from the goal)."""
+
+    path: list
+    rng: np.random.Generator
+    safety: SafetyFilter | None = None
+    k: int = 0
+    solver_time: float = 0.0
+    field_in_solver: float = 0.0
+    iterations: int = 0
+    n_relaxed: int = 0
+    n_escapes: int = 0
+    n_field_dropped: int = 0
+    status: str = ""
+
+    def merge_counts(self, other: _RunState) -> None:
+        for name in ("solver_time", "field_in_solver", "iterations", "n_relaxed", "n_escapes", "n_field_dropped"):
+            setattr(self, name, getattr(self, name) + getattr(other, name))
 
 
 class ReactivePlanner:
@@ -186,6 +231,8 @@ class ReactivePlanner:
         self.n_fallback = 0
         if o.lookahead < 0:
             raise ValueError("lookahead must be >= 0")
+        if o.escapes < 0 or o.escape_radius <= 0 or o.escape_steps < 1 or o.escape_candidates < 1:
+            raise ValueError("escapes must be >= 0, escape_radius > 0, escape_steps and escape_candidates >= 1")
         self._H = 2.0 * (o.dt**2 * self.Q + self.R)
         if o.safety and (o.safety_rows < 1 or not 0 <= o.safety_margin < o.safety_activation):
             raise ValueError("safety: need safety_rows >= 1 and 0 <= safety_margin < safety_activation")
@@ -216,7 +263,15 @@ class ReactivePlanner:
         f = ca.bilin(ca.DM(self.Q), e, e) + ca.bilin(ca.DM(self.R), u, u)
         rows = [ca.dot(p[14 + 7 * i : 21 + 7 * i], u) for i in range(n_s)]
         nlp = {"x": u, "p": p, "f": f, "g": ca.vertcat(self._callback(qn), *rows)}
-        extra = {"ipopt.max_iter": 30, "ipopt.tol": 1e-6, **self.opt.solver_options}
+        extra = {
+            "ipopt.max_iter": 10,
+            "ipopt.tol": 1e-6,
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.warm_start_bound_push": 1e-6,
+            "ipopt.warm_start_mult_bound_push": 1e-6,
+            "ipopt.mu_init": 1e-4,
+            **self.opt.solver_options,
+        }
         self._abort = AbortCallback(7, 1 + n_s, 14 + 7 * n_s, self._should_stop)
         self._nlp = make_nlpsol("ipopt", nlp, self.opt.ipopt_hessian, extra, abort=self._abort)
         # Fallback: every row linear (a QP, solved by IPOPT with the exact Hessian in a few iterations).
@@ -228,15 +283,34 @@ class ReactivePlanner:
         self._nlp_lin = make_nlpsol("ipopt", {"x": ul, "p": pl, "f": fl, "g": gl}, "exact", {"ipopt.max_iter": 100})
 
     def _solve_nlp(self, q, goal, c, need, grad, safe, lb, ub) -> tuple[np.ndarray, bool, str, int]:
-        """One IPOPT step: the field row ``C(q + u dt) >= c + need`` and ``safe`` rows ``a . u >= b``; if it
-        does not converge to a feasible step, the linearised step (``dt grad . u >= need``) by IPOPT."""
+        """One IPOPT step. First the linearised step (``dt grad . u >= need`` and the ``safe`` rows ``a . u >= b``;
+        a QP, no field calls), then IPOPT on the true constraint ``C(q + u dt) >= c + need`` warm-started from it
+        (primal and multipliers). If the nonlinear solve does not converge to a feasible step, the linearised
+        step is used (``n_fallback`` counts these steps)."""
         n_s = self._n_safe
         A = np.zeros((n_s, 7))
         lbs = np.full(n_s, -np.inf)
         for i, (a, b) in enumerate(safe):
             A[i], lbs[i] = a, b
-        sol = self._nlp(
+        Al = np.zeros((1 + n_s, 7))
+        Al[0], Al[1:] = self.opt.dt * grad, A
+        lin = self._nlp_lin(
             x0=np.zeros(7),
+            p=np.concatenate([q, goal, Al.reshape(-1)]),
+            lbx=lb,
+            ubx=ub,
+            lbg=np.concatenate([[need], lbs]),
+            ubg=np.inf,
+        )
+        stats_l = self._nlp_lin.stats()
+        u_lin = np.asarray(lin["x"], dtype=np.float64).reshape(7)
+        ok_lin = solve_ok(stats_l) and bool(np.all(np.isfinite(u_lin)))
+        its = iteration_count(stats_l)
+        warm = {"x0": u_lin, "lam_x0": lin["lam_x"], "lam_g0": lin["lam_g"]} if ok_lin else {"x0": np.zeros(7)}
+        if not np.isfinite(need):
+            return u_lin, ok_lin, str(stats_l.get("return_status", "")), its
+        sol = self._nlp(
+            **warm,
             p=np.concatenate([q, goal, A.reshape(-1)]),
             lbx=lb,
             ubx=ub,
@@ -245,7 +319,8 @@ class ReactivePlanner:
         )
         stats = self._nlp.stats()
         u = np.asarray(sol["x"], dtype=np.float64).reshape(7)
-        ok, status, its = solve_ok(stats), str(stats.get("return_status", "")), iteration_count(stats)
+        ok, status = solve_ok(stats), str(stats.get("return_status", ""))
+        its += iteration_count(stats)
         if not ok and np.all(np.isfinite(u)):
             # An unconverged but feasible step (e.g. the iteration cap on the non-smooth sdf) is used;
             # feasible = within 1 % of the margin (0.1 mm for sdf's 1 cm).
@@ -257,27 +332,10 @@ class ReactivePlanner:
                 and np.all(u >= lb - 1e-9)
                 and np.all(u <= ub + 1e-9)
             )
-        if ok or self._should_stop():
+        if ok or self._should_stop() or not ok_lin:
             return u, ok, status, its
         self.n_fallback += 1
-        Al = np.zeros((1 + n_s, 7))
-        Al[0], Al[1:] = self.opt.dt * grad, A
-        sol = self._nlp_lin(
-            x0=np.zeros(7),
-            p=np.concatenate([q, goal, Al.reshape(-1)]),
-            lbx=lb,
-            ubx=ub,
-            lbg=np.concatenate([[need], lbs]),
-            ubg=np.inf,
-        )
-        stats = self._nlp_lin.stats()
-        u = np.asarray(sol["x"], dtype=np.float64).reshape(7)
-        return (
-            u,
-            solve_ok(stats),
-            f"{status}; linearised: {stats.get('return_status', '')}",
-            its + iteration_count(stats),
-        )
+        return u_lin, True, f"{status}; linearised step used", its
 
     def _should_stop(self) -> bool:
         ev = self.evaluator
@@ -382,7 +440,7 @@ class ReactivePlanner:
             return self._solve_qp(q, goal, A, b, lb, ub, u0)
         return self._solve_nlp(q, goal, c, need, grad, safe, lb, ub)
 
-    def _lookahead(self, q, goal, u, grad, need, safe, lb, ub, floor) -> tuple[np.ndarray, int]:
+    def _lookahead(self, q, goal, u, grad, need, safe, lb, ub, floor, target=None) -> tuple[np.ndarray, int]:
         """QP solvers, ``lookahead > 0``: re-linearise the field at the tentative next configuration (module
         docstring); returns the step and the extra iterations."""
         ev, dt = self.evaluator, self.opt.dt
@@ -400,17 +458,118 @@ class ReactivePlanner:
             b.append(m_n - vn[0] + float(dt * gn[0] @ u))
             rows_a = np.asarray(A + [r[0] for r in safe])
             rows_b = np.asarray(b + [r[1] for r in safe])
-            u2, ok2, _, its2 = self._solve_qp(q, goal, rows_a, rows_b, lb, ub, u)
+            u2, ok2, _, its2 = self._solve_qp(q, goal if target is None else target, rows_a, rows_b, lb, ub, u)
             its += its2
             if not ok2:  # the rows contradict each other: keep the last good step
                 break
             u = u2
         return u, its
 
+    def _escape_waypoint(self, q: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """A random waypoint ``escape_radius`` rad from ``q`` (within the joint limits): of
+        ``escape_candidates`` uniform directions, the one where the field is largest (one batched call)."""
+        o = self.opt
+        n = max(1, int(o.escape_candidates))
+        dirs = rng.standard_normal((n, 7))
+        cand = self.limits.clip(q + o.escape_radius * dirs / np.linalg.norm(dirs, axis=1, keepdims=True))
+        if n == 1:
+            return cand[0]
+        v, _ = self.evaluator(cand)
+        if self.evaluator.error is not None or not np.any(np.isfinite(v)):
+            return cand[0]
+        return cand[int(np.nanargmax(v))]
+
     def _margin_at(self, d: float, floor: float) -> float:
         """The required field value at joint distance ``d`` from the goal (see the module docstring)."""
         s = min(1.0, d / self.opt.goal_relax_radius)
         return s * self.margin + (1.0 - s) * floor
+
+    def _drive(self, q: np.ndarray, aim: np.ndarray, goal: np.ndarray, floor: float, st: _RunState) -> str | None:
+        """Step from ``q`` towards ``aim`` until within ``goal_tol`` of it (None) or a failure (its reason);
+        appends the configurations to ``st.path``. Margins use the distance to the real ``goal``."""
+        o, ev, dt = self.opt, self.evaluator, self.opt.dt
+        safety = st.safety
+        target, esc_k, n_esc = aim, 0, 0
+        best, best_k = np.inf, st.k
+        u_prev = np.zeros(7)
+        self._lam_prev = None
+        while st.k < o.max_steps:
+            k = st.k
+            d = float(np.linalg.norm(q - aim))
+            if d <= o.goal_tol:
+                return None
+            if ev.deadline is not None and time.perf_counter() > ev.deadline:
+                return f"timeout after {o.time_limit_s:g} s ({k} steps)"
+            if target is not aim:  # escaping: until the waypoint is reached or escape_steps have passed
+                if np.linalg.norm(q - target) <= o.goal_tol or k - esc_k >= o.escape_steps:
+                    target, best, best_k = aim, d, k
+            elif d < best - o.stuck_tol:
+                best, best_k = d, k
+            elif k - best_k >= o.stuck_window:
+                if n_esc >= o.escapes:
+                    return (
+                        f"stuck: no progress towards the goal in {o.stuck_window} steps (local minimum), "
+                        f"{d:.3g} rad away" + (f", after {n_esc} escapes" if n_esc else "")
+                    )
+                target, esc_k = self._escape_waypoint(q, st.rng), k
+                st.n_escapes += 1
+                n_esc += 1
+            v, g = ev(q[None])
+            if ev.error is not None:
+                return _field_failure(ev, k, o.time_limit_s)
+            c, grad = float(v[0]), g[0]
+            d_goal = float(np.linalg.norm(q - goal))
+            m_k = self._margin_at(d_goal, floor)
+            lb, ub = self._bounds(q)
+            need, relaxed = self._need(o.gamma * (m_k - c), grad, lb, ub)
+            st.n_relaxed += relaxed
+            safe = []
+            if safety is not None:
+                safe = [self._safety_row(di, gi, safety, d_goal, lb, ub) for di, gi in zip(*safety.distances(q))]
+            u0 = np.clip(u_prev, lb, ub)
+            t0 = time.perf_counter()
+            f0 = ev.time_s
+            u, ok, st.status, its = self._solve(q, target, c, need, grad, safe, lb, ub, u0)
+            if ok and self.solver in QP_SOLVERS:
+                u, its2 = self._lookahead(q, goal, u, grad, need, safe, lb, ub, floor, target)
+                its += its2
+            if ok and safety is not None:
+                # Re-linearise the exact distances at the tentative next configuration; re-solve once.
+                qn = self.limits.clip(q + dt * u)
+                dn_goal = float(np.linalg.norm(qn - goal))
+                extra = [self._safety_row(di, gi, safety, dn_goal, lb, ub, u) for di, gi in zip(*safety.distances(qn))]
+                extra = [r for r in extra if float(r[0] @ u) < r[1] - 1e-9]
+                if extra:
+                    u2, ok2, _, its2 = self._solve(q, target, c, need, grad, [*safe, *extra], lb, ub, u)
+                    its += its2
+                    if ok2:
+                        safe += extra
+                        safety.n_rows_added += len(extra)
+                        u = u2
+            st.solver_time += time.perf_counter() - t0
+            st.field_in_solver += ev.time_s - f0
+            st.iterations += its
+            if ev.error is not None:
+                return _field_failure(ev, k, o.time_limit_s)
+            if not ok or not np.all(np.isfinite(u)):
+                if ev.deadline is not None and time.perf_counter() > ev.deadline:
+                    return f"timeout after {o.time_limit_s:g} s ({k} steps; {self.solver}: {st.status})"
+                if safety is None:
+                    return f"{self.solver} failed in step {k}: {st.status}"
+                # The field row and the exact rows contradict each other: the exact rows win; if even they
+                # cannot be met, stay (the stuck test and the escapes take over).
+                u, ok, _, its2 = self._solve(q, target, c, -np.inf, grad, safe, lb, ub, u0)
+                st.iterations += its2
+                st.n_field_dropped += 1
+                if not ok or not np.all(np.isfinite(u)):
+                    u = np.zeros(7)
+            if safety is not None:
+                u = safety.backtrack(q, np.clip(u, lb, ub), dt, self.limits.clip)
+            q = self.limits.clip(q + dt * np.clip(u, lb, ub))
+            st.path.append(q.copy())
+            st.k += 1
+            u_prev = u
+        return None if float(np.linalg.norm(q - aim)) <= o.goal_tol else "step cap"
 
     def plan(self, start: np.ndarray, goal: np.ndarray, oracle=None) -> PlanResult:
         """Run from ``start`` to ``goal`` ((7,) rad); verify the executed path with ``oracle`` if given."""
@@ -421,100 +580,43 @@ class ReactivePlanner:
         ev = self.evaluator
         ev.reset_stats()
         ev.clear_cache()
-        self._lam_prev = None
         t_start = time.perf_counter()
         ev.deadline = None if o.time_limit_s is None else t_start + o.time_limit_s
         ev.soft_fail = True
-        solver_time = 0.0
-        field_in_solver = 0.0
-        iterations = 0
-        n_relaxed = 0
-        status = ""
-        failure = None
-        q = start.copy()
-        path = [q.copy()]
-        u_prev = np.zeros(7)
-        best, best_k = np.inf, 0
-        dt = o.dt
-        n_field_dropped = 0
         self.n_fallback = 0
         safety = None
         if o.safety:
             safety = SafetyFilter(oracle, margin=o.safety_margin, activation=o.safety_activation, rows=o.safety_rows)
+        fwd = _RunState(path=[start.copy()], rng=np.random.default_rng(o.seed), safety=safety)
+        failure = None
+        rounds = 0
         try:
             vg, _ = ev(goal[None])
             floor = min(0.0, float(vg[0])) if ev.error is None and np.isfinite(vg[0]) else 0.0
-            for k in range(o.max_steps):
-                d = float(np.linalg.norm(q - goal))
-                if d <= o.goal_tol:
-                    break
-                if ev.deadline is not None and time.perf_counter() > ev.deadline:
-                    failure = f"timeout after {o.time_limit_s:g} s ({k} steps)"
-                    break
-                if d < best - o.stuck_tol:
-                    best, best_k = d, k
-                elif k - best_k >= o.stuck_window:
-                    failure = f"stuck: no progress towards the goal in {o.stuck_window} steps (local minimum), {d:.3g} rad away"
-                    break
-                v, g = ev(q[None])
-                if ev.error is not None:
-                    failure = _field_failure(ev, k, o.time_limit_s)
-                    break
-                c, grad = float(v[0]), g[0]
-                m_k = self._margin_at(d, floor)
-                lb, ub = self._bounds(q)
-                need, relaxed = self._need(o.gamma * (m_k - c), grad, lb, ub)
-                n_relaxed += relaxed
-                safe = []
-                if safety is not None:
-                    safe = [self._safety_row(di, gi, safety, d, lb, ub) for di, gi in zip(*safety.distances(q))]
-                u0 = np.clip(u_prev, lb, ub)
-                t0 = time.perf_counter()
-                f0 = ev.time_s
-                u, ok, status, its = self._solve(q, goal, c, need, grad, safe, lb, ub, u0)
-                if ok and self.solver in QP_SOLVERS:
-                    u, its2 = self._lookahead(q, goal, u, grad, need, safe, lb, ub, floor)
-                    its += its2
-                if ok and safety is not None:
-                    # Re-linearise the exact distances at the tentative next configuration; re-solve once.
-                    qn = self.limits.clip(q + dt * u)
-                    dn_goal = float(np.linalg.norm(qn - goal))
-                    extra = [
-                        self._safety_row(di, gi, safety, dn_goal, lb, ub, u) for di, gi in zip(*safety.distances(qn))
-                    ]
-                    extra = [r for r in extra if float(r[0] @ u) < r[1] - 1e-9]
-                    if extra:
-                        u2, ok2, _, its2 = self._solve(q, goal, c, need, grad, [*safe, *extra], lb, ub, u)
-                        its += its2
-                        if ok2:
-                            safe += extra
-                            safety.n_rows_added += len(extra)
-                            u = u2
-                solver_time += time.perf_counter() - t0
-                field_in_solver += ev.time_s - f0
-                iterations += its
-                if ev.error is not None:
-                    failure = _field_failure(ev, k, o.time_limit_s)
-                    break
-                if not ok or not np.all(np.isfinite(u)):
-                    if ev.deadline is not None and time.perf_counter() > ev.deadline:
-                        failure = f"timeout after {o.time_limit_s:g} s ({k} steps; {self.solver}: {status})"
+            failure = self._drive(start.copy(), goal, goal, floor, fwd)
+            if failure is not None and failure.startswith("stuck") and o.connect > 0:
+                # Bidirectional: alternately drive from the goal's end towards the start's end and back.
+                bwd = _RunState(path=[goal.copy()], rng=np.random.default_rng(o.seed + 1), safety=safety, k=fwd.k)
+                for rounds in range(1, o.connect + 1):
+                    mover, other = (bwd, fwd) if rounds % 2 else (fwd, bwd)
+                    # Round 1 drives from the goal to the start (the reverse problem); later rounds to the
+                    # other path's node nearest to the mover's end (the paths may join anywhere).
+                    nodes = np.asarray(other.path)
+                    j = 0 if rounds == 1 else int(np.argmin(np.linalg.norm(nodes - mover.path[-1], axis=1)))
+                    mover.k = max(fwd.k, bwd.k)
+                    why = self._drive(mover.path[-1].copy(), nodes[j].copy(), goal, floor, mover)
+                    fwd.k = bwd.k = mover.k
+                    if why is None:
+                        if safety is None or safety.segment_free(mover.path[-1], nodes[j]):
+                            other.path = other.path[: j + 1]
+                            fwd.path += bwd.path[::-1]
+                            failure = None
+                            break
+                        why = "the two ends met but the joining segment collides"
+                    failure = why
+                    if not why.startswith("stuck"):
                         break
-                    if safety is None or not safe:
-                        failure = f"{self.solver} failed in step {k}: {status}"
-                        break
-                    # The field row and the exact rows contradict each other: the exact rows win.
-                    u, ok, status, its2 = self._solve(q, goal, c, -np.inf, grad, safe, lb, ub, u0)
-                    iterations += its2
-                    if not ok or not np.all(np.isfinite(u)):
-                        failure = f"{self.solver} failed in step {k}: {status}"
-                        break
-                    n_field_dropped += 1
-                if safety is not None:
-                    u = safety.backtrack(q, np.clip(u, lb, ub), dt, self.limits.clip)
-                q = self.limits.clip(q + dt * np.clip(u, lb, ub))
-                path.append(q.copy())
-                u_prev = u
+                fwd.merge_counts(bwd)
         except FieldDeadlineError:
             failure = f"timeout after {o.time_limit_s:g} s"
         except Exception as exc:  # a solver exception ends this run, never the benchmark
@@ -522,6 +624,16 @@ class ReactivePlanner:
         finally:
             ev.deadline = None
             ev.soft_fail = False
+        st = fwd
+        solver_time, field_in_solver, iterations, n_relaxed, status = (
+            st.solver_time,
+            st.field_in_solver,
+            st.iterations,
+            st.n_relaxed,
+            st.status,
+        )
+        path = st.path
+        n_escapes, n_field_dropped = st.n_escapes, st.n_field_dropped
         plan_time = time.perf_counter() - t_start
         path_arr = np.asarray(path)
         res = PlanResult.unverified(
@@ -542,6 +654,8 @@ class ReactivePlanner:
             n_relaxed=n_relaxed,
         )
         res.extra["n_ipopt_fallback"] = self.n_fallback
+        res.extra["n_escapes"] = n_escapes
+        res.extra["connect_rounds"] = rounds
         if safety is not None:
             res.extra.update(
                 safety_rows_added=safety.n_rows_added,
@@ -551,7 +665,7 @@ class ReactivePlanner:
         if res.reached_goal:
             res.failure_reason = None
         else:
-            res.failure_reason = failure or (
-                f"step cap of {o.max_steps} reached, {res.track_error_rad:.3g} rad from the goal"
-            )
+            if failure in (None, "step cap"):
+                failure = f"step cap of {o.max_steps} reached, {res.track_error_rad:.3g} rad from the goal"
+            res.failure_reason = failure
         return verify(res, oracle, self.limits)
