@@ -99,18 +99,25 @@ def test_culling_keeps_the_minimum(box_problem, box_scene):
     assert np.all(culled(qs) >= full(qs) - 1e-12)
 
 
-@pytest.mark.parametrize("batch", [1, 5])
-def test_culler_returns_the_exact_k_nearest_to_the_spheres(box_scene, batch):
+@pytest.mark.parametrize("batch", [1, 5, 40])
+@pytest.mark.parametrize("radius", [0.5, 0.3, 0.05, np.inf])
+def test_culler_returns_the_exact_k_nearest_to_the_spheres(box_scene, batch, radius):
+    """Against brute force, whether the bounded search suffices (large radius), never does (0.05 m: every row
+    is searched again) or sometimes does (a mix of rows in one batch)."""
     from cdflow_drake.fields.learned import SphereCuller, _torch_panda
 
     pts = np.asarray(box_scene.points)
     culler = SphereCuller(_torch_panda(torch.float64), pts)
+    culler.search_radius = radius
     qs = MBM.sample(batch, np.random.default_rng(1))
     c = culler.sphere_centres(qs)  # (B, L, 3)
     brute = (np.linalg.norm(pts[None, :, None] - c[:, None], axis=-1) - culler.radii).min(axis=2)  # (B, M)
-    got = culler.nearest(qs, 16)
-    for b in range(batch):
-        assert np.allclose(np.sort(brute[b, got[b]]), np.sort(brute[b])[:16])
+    for k in (16, 64):
+        got = culler.nearest(qs, k)
+        assert got.shape == (batch, k)
+        for b in range(batch):
+            assert len(set(got[b])) == k
+            assert np.allclose(np.sort(brute[b, got[b]]), np.sort(brute[b])[:k])
 
 
 def test_mc_field_is_seeded(box_problem, box_scene):
@@ -146,3 +153,36 @@ def test_culler_sphere_centres_match_the_torch_mirror():
     with torch.no_grad():
         c_ref, _ = tp.bounding_spheres(torch.as_tensor(qs))
     np.testing.assert_allclose(culler.sphere_centres(qs), c_ref.numpy(), atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["cdf", "cdflow"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_numpy_head_matches_torch(kind, dtype):
+    """The numpy copy of the distance path gives the torch reverse pass's value, gradient and minimiser."""
+    from cdflow_drake.models.numpy_head import NumpyDistanceHead
+
+    torch.manual_seed(1)
+    cfg = CDFConfig.fast() if kind == "cdf" else CDFlowConfig(n_freqs=4, encoder_hidden=(32, 32), head_hidden=(16,))
+    net = (CDFNet(cfg) if kind == "cdf" else CDFlowNet(cfg)).to(dtype).eval()
+    rng = np.random.default_rng(0)
+    q, pts = rng.uniform(-2.5, 2.5, (5, 7)), rng.uniform(-0.8, 0.8, (5, 40, 3))
+    d, g, i = net.min_distance_and_grad(torch.as_tensor(q, dtype=dtype), torch.as_tensor(pts, dtype=dtype))
+    dn, gn, i_n = NumpyDistanceHead(net).min_distance_and_grad(q, pts)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    np.testing.assert_array_equal(i_n, i.numpy())
+    np.testing.assert_allclose(dn, d.double().numpy(), atol=tol)
+    np.testing.assert_allclose(gn, g.double().numpy(), atol=10 * tol)
+    assert dn.dtype == np.float64 and gn.shape == (5, 7)
+
+
+def test_learned_field_numpy_and_torch_paths_agree(box_problem, box_scene):
+    torch.manual_seed(0)
+    net = CDFlowNet(CDFlowConfig.fast()).double().eval()
+    fast = LearnedField(box_scene, net, "cdflow")  # numpy for batches <= 4
+    ref = LearnedField(box_scene, net, "cdflow", numpy_batch=0)
+    for qs in (box_problem.start, np.stack([box_problem.start, box_problem.goal])):
+        a, b = fast.evaluate(qs), ref.evaluate(qs)
+        np.testing.assert_allclose(a.value, b.value, atol=1e-12)
+        np.testing.assert_allclose(a.grad, b.grad, atol=1e-10)
+    q = box_problem.start
+    np.testing.assert_allclose(fast.evaluate(q).grad[0], _fd_grad(fast, q), atol=1e-5)

@@ -10,12 +10,14 @@ are dropped: the field is undefined there (every q collides).
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from ..models.numpy_head import NumpyDistanceHead
 from .base import FieldResult, Scene, SceneField, check_points
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
@@ -72,12 +74,36 @@ def drop_base_points(points: np.ndarray, margin: float = BASE_MARGIN) -> np.ndar
     return points[d[0, :, 0].numpy() > margin]
 
 
+_BLAS = None
+
+
+@contextmanager
+def blas_threads(n: int):
+    """Limit numpy's BLAS to ``n`` threads inside the block (threadpoolctl; a few microseconds)."""
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS = ThreadpoolController().select(user_api="blas").lib_controllers
+    prev = [lc.get_num_threads() for lc in _BLAS]
+    try:
+        for lc in _BLAS:
+            lc.set_num_threads(n)
+        yield
+    finally:
+        for lc, p in zip(_BLAS, prev, strict=True):
+            lc.set_num_threads(p)
+
+
 class SphereCuller:
     """World centres of the robot's link bounding spheres, by a numpy forward kinematics vectorised over B.
 
     Uses TorchPanda's kinematic tables (read from the Drake plant); ~10x cheaper than the torch FK for the
     small batches a planner sends, which matters in a sub-millisecond query.
     """
+
+    search_radius = 0.5
+    """m: the KD-tree search is first bounded to this distance from each sphere centre (see ``nearest``)."""
 
     def __init__(self, robot, points: np.ndarray) -> None:
         from scipy.spatial import cKDTree
@@ -115,24 +141,47 @@ class SphereCuller:
         Xl = np.stack(X, axis=1)[:, self.link_slot]  # (B, L, 4, 4)
         return np.einsum("blij,lj->bli", Xl[..., :3, :3], self.centers) + Xl[..., :3, 3]
 
+    @staticmethod
+    def _rank(score: np.ndarray, pool: np.ndarray, M: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pool entries per row sorted by score, a mask of each point's first (best) entry, and the scores."""
+        B = len(score)
+        order = np.argsort(score, axis=1, kind="stable")
+        ranked = np.take_along_axis(pool, order, axis=1)
+        key = (ranked + (np.arange(B) * (M + 1))[:, None]).ravel()  # index M: "no point" of a bounded search
+        _, first = np.unique(key, return_index=True)
+        keep = np.zeros(key.size, dtype=bool)
+        keep[first] = True
+        keep = keep.reshape(ranked.shape) & (ranked < M)
+        return ranked, keep, np.take_along_axis(score, order, axis=1)
+
     def nearest(self, q: np.ndarray, k: int) -> np.ndarray:
         """(B, k) indices of the points nearest to the spheres (distance to the closest sphere surface).
 
-        The k nearest points of every sphere centre (a KD-tree) form the pool; the k of the pool closest to a
-        sphere surface are returned. This is exact (up to ties): the points nearest to a sphere's surface are
-        the points nearest to its centre, so the k nearest to any sphere are all in that sphere's pool.
+        Every sphere centre's k nearest points (a KD-tree) form the pool, each scored by its distance to that
+        sphere's surface; a point in several pools keeps its smallest score; the k best are returned. This is
+        exact (up to ties): if p is among the k points nearest to the union of spheres, with l* its nearest
+        sphere, every point nearer to centre l* than p is also nearer to sphere l*'s surface, so p is among
+        l*'s k nearest and is scored there exactly; every other score is an upper bound of the true one.
         """
         c = self.sphere_centres(q)  # (B, L, 3)
         B, L, _ = c.shape
-        k = min(k, len(self.points))
-        _, pool = self.tree.query(c.reshape(-1, 3), k=k)
-        pool = np.sort(pool.reshape(B, L * k), axis=1)  # (B, L k)
-        pp = self.points[pool]  # (B, L k, 3)
-        d2 = (pp * pp).sum(-1)[..., None] - 2.0 * pp @ c.transpose(0, 2, 1) + (c * c).sum(-1)[:, None, :]
-        d = (np.sqrt(np.maximum(d2, 0.0)) - self.radii).min(axis=2)  # (B, L k) distance to the nearest sphere
-        d[:, 1:][pool[:, 1:] == pool[:, :-1]] = np.inf  # duplicates
-        best = np.argpartition(d, k - 1, axis=1)[:, :k]
-        return np.take_along_axis(pool, best, axis=1)
+        M = len(self.points)
+        k = min(k, M)
+        dd, pool = self.tree.query(c.reshape(-1, 3), k=k, distance_upper_bound=self.search_radius)
+        score = (dd.reshape(B, L, k) - self.radii[None, :, None]).reshape(B, L * k)
+        pool = pool.reshape(B, L * k)
+        ranked, keep, ranked_score = self._rank(score, pool, M)
+        # The bounded search (much cheaper) is exact for a row if it found k distinct points scoring below what
+        # any point outside every centre's search radius can score; other rows are searched again unbounded.
+        sure = (keep & (ranked_score < self.search_radius - self.radii.max())).sum(axis=1)
+        redo = sure < k
+        if np.any(redo):
+            dd2, pool2 = self.tree.query(c[redo].reshape(-1, 3), k=k)
+            score2 = (dd2.reshape(-1, L, k) - self.radii[None, :, None]).reshape(-1, L * k)
+            ranked[redo], keep[redo], _ = self._rank(score2, pool2.reshape(-1, L * k), M)
+        rank = np.cumsum(keep, axis=1)
+        sel = keep & (rank <= k)
+        return ranked[sel].reshape(B, k)
 
 
 class LearnedField(SceneField):
@@ -145,7 +194,10 @@ class LearnedField(SceneField):
         mc_samples: if set (``cdflow-mc``), the gradient and value are the flow's Monte-Carlo expectations
             with this many samples at the minimising point.
         k_nearest: points per configuration evaluated after culling (None: all).
-        threads: torch intra-op threads used during evaluation.
+        threads: torch intra-op (and numpy BLAS) threads used during evaluation.
+        numpy_batch: batches of at most this many configurations (head gradient only) run on a numpy copy of
+            the network (``NumpyDistanceHead``: no torch dispatch overhead, ~3-6x faster for one configuration);
+            0: always torch. The copy is taken at construction: build a new field after changing the weights.
         seed: seed of the Monte-Carlo samples.
     """
 
@@ -158,6 +210,7 @@ class LearnedField(SceneField):
         k_nearest: int | None = 64,
         threads: int = 1,
         seed: int = 0,
+        numpy_batch: int = 4,
     ) -> None:
         super().__init__(scene)
         self.name = name
@@ -172,6 +225,9 @@ class LearnedField(SceneField):
         self.threads = threads
         self._gen = torch.Generator().manual_seed(seed)
         self._culler = SphereCuller(_torch_panda(torch.float64), pts)
+        self._points_np = np.asarray(pts, dtype=np.float64)
+        self.numpy_batch = int(numpy_batch) if mc_samples is None else 0
+        self._np_head = NumpyDistanceHead(net) if self.numpy_batch > 0 else None
 
     def _candidates(self, q: np.ndarray) -> torch.Tensor:
         """(B, K) indices of the points nearest to the robot's bounding spheres."""
@@ -181,6 +237,13 @@ class LearnedField(SceneField):
         return torch.from_numpy(self._culler.nearest(q, self.k_nearest))
 
     def _evaluate(self, q: np.ndarray, per_point: bool) -> FieldResult:
+        if self._np_head is not None and not per_point and len(q) <= self.numpy_batch:
+            with blas_threads(self.threads):
+                idx = self._culler.nearest(q, self.k_nearest) if self.k_nearest else None
+                P = self._points_np
+                cand = P[idx] if idx is not None else np.broadcast_to(P, (len(q), *P.shape))
+                d, g, _ = self._np_head.min_distance_and_grad(q, cand)
+            return FieldResult(d, g)
         prev = torch.get_num_threads()
         torch.set_num_threads(self.threads)
         try:
