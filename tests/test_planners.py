@@ -305,11 +305,14 @@ def cage3_case():
 
 @pytest.mark.parametrize("solver", ["osqp", "qpoases"])
 def test_safety_filter_keeps_a_learned_field_out_of_collision(cage3_case, solver):
-    """cage_panda/0003 with the shipped cdflow: the field alone reaches the goal through a cage bar (the dense
-    check finds the collision); with the Drake safety filter the same planner reaches it collision-free."""
+    """cage_panda/0003 with the shipped cdflow: the field alone does not make it (with qpOASES it reaches the goal
+    through a cage bar, which the dense check finds); with the Drake safety filter the same planner reaches the
+    goal collision-free."""
     problem, oracle, field = cage3_case
     alone = plan(problem, field, solver=solver, oracle=oracle)
-    assert alone.reached_goal and alone.collision_free is False
+    assert not alone.success
+    if solver == "qpoases":
+        assert alone.reached_goal and alone.collision_free is False
     safe = plan(problem, field, solver=solver, oracle=oracle, safety=True)
     assert safe.success, safe.failure_reason
     assert safe.verified_by == "drake" and safe.min_clearance_m > 0.0

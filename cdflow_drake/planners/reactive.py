@@ -27,8 +27,17 @@ Choices (defaults in ``ReactiveOptions``):
   steps (a local minimum), a solver failure, or the time limit.
 - Solver handling: each QP answer is checked against its constraints (QRQP can report success at an
   infeasible point, CasADi issue #3141; it gets active-set warm starts and retries); qpOASES is rebuilt
-  after a failed solve (its hot start needs a solved previous QP); IPOPT starts each step from ``u = 0`` and
-  an unconverged IPOPT step is used if it is feasible to 1 % of the margin (the ``sdf`` is non-smooth).
+  after a failed solve (its hot start needs a solved previous QP). IPOPT first solves the linearised step (a
+  QP, by IPOPT, no field calls), then the true constraint warm-started from it (at most 10 iterations); an
+  unconverged step is used if it is feasible to 1 % of the margin, else the linearised step is
+  (``extra["n_ipopt_fallback"]``): where the closest point switches the scene minimum is non-smooth and
+  IPOPT can cycle at its iteration cap, which before this ended 80 % of the IPOPT runs on MBM.
+- Beyond the paper's planner (all off by default; ``REACTIVE_PRESETS["robust"]`` turns them on):
+  ``safety`` (``planners.safety``: Drake's exact geometry adds rows near contact and backtracks colliding
+  steps, so the executed path is collision-free by construction), ``escapes`` (random waypoints out of local
+  minima, as Barraquand and Latombe's randomized path planner) and ``connect`` (drive from the goal towards
+  the start and alternate, a greedy bidirectional connect). With them the planner is no longer purely
+  reactive: ``connect`` plans offline and returns the joined path.
 - Defaults: dt = 0.02 s, u_max = 2 rad/s per joint (0.04 rad per step), Q = the CDF authors' diagonal
   (150, 190, 80, 70, 70, 90, 100), R = 0.01 I, margin 0.01 m (``sdf``) / 0.02 rad (CDF fields),
   goal_relax_radius 0.2 rad, goal_tol 0.01 rad, 300 steps, stuck after 40 steps without 1 mrad of progress.
@@ -69,7 +78,7 @@ DEFAULT_MARGIN = {"m": 0.01, "rad": 0.02}
 
 REACTIVE_PRESETS: dict[str, dict] = {
     "paper": {},
-    "robust": {"safety": True, "escapes": 5, "connect": 4, "max_steps": 1500},
+    "robust": {"safety": True, "escapes": 5, "escape_growth": 1.0, "connect": 4, "max_steps": 1500},
 }
 """Named option sets: ``paper`` = the defaults (the paper's planner: the field alone, one drive, 300 steps);
 ``robust`` = the Drake safety filter, random escapes from local minima and the bidirectional connect."""
@@ -123,7 +132,9 @@ class ReactiveOptions:
             many times per drive (the run from the start, and each ``connect`` round) (Barraquand and Latombe's randomized path planner; 0 = off, the paper's planner).
             The waypoint is ``escape_radius`` rad away, the best by field value of ``escape_candidates`` random
             directions; it is followed (same constraints) for at most ``escape_steps`` steps, then the goal
-            again with a fresh stuck window. ``seed`` seeds the directions.
+            again with a fresh stuck window. ``escape_growth`` g: the i-th escape of a drive (i = 0, 1, ...)
+            goes ``(1 + g i)`` times as far and may take as many times the steps (random walks of growing
+            length, as in the randomized path planner). ``seed`` seeds the directions.
         connect: when the run from the start is stuck (after its escapes), drive from the goal to the start
             (the reverse problem), then alternately from one path's end to the other path's nearest node, at
             most ``connect`` drives, until they meet (a greedy bidirectional connect, as RRT-Connect's, with two
@@ -157,6 +168,7 @@ class ReactiveOptions:
     escape_radius: float = 0.5
     escape_steps: int = 25
     escape_candidates: int = 8
+    escape_growth: float = 0.0
     seed: int = 0
     connect: int = 0
     safety: bool = False
@@ -465,13 +477,13 @@ class ReactivePlanner:
             u = u2
         return u, its
 
-    def _escape_waypoint(self, q: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """A random waypoint ``escape_radius`` rad from ``q`` (within the joint limits): of
+    def _escape_waypoint(self, q: np.ndarray, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
+        """A random waypoint ``scale * escape_radius`` rad from ``q`` (within the joint limits): of
         ``escape_candidates`` uniform directions, the one where the field is largest (one batched call)."""
         o = self.opt
         n = max(1, int(o.escape_candidates))
         dirs = rng.standard_normal((n, 7))
-        cand = self.limits.clip(q + o.escape_radius * dirs / np.linalg.norm(dirs, axis=1, keepdims=True))
+        cand = self.limits.clip(q + scale * o.escape_radius * dirs / np.linalg.norm(dirs, axis=1, keepdims=True))
         if n == 1:
             return cand[0]
         v, _ = self.evaluator(cand)
@@ -489,7 +501,7 @@ class ReactivePlanner:
         appends the configurations to ``st.path``. Margins use the distance to the real ``goal``."""
         o, ev, dt = self.opt, self.evaluator, self.opt.dt
         safety = st.safety
-        target, esc_k, n_esc = aim, 0, 0
+        target, esc_k, n_esc, esc_scale = aim, 0, 0, 1.0
         best, best_k = np.inf, st.k
         u_prev = np.zeros(7)
         self._lam_prev = None
@@ -501,7 +513,7 @@ class ReactivePlanner:
             if ev.deadline is not None and time.perf_counter() > ev.deadline:
                 return f"timeout after {o.time_limit_s:g} s ({k} steps)"
             if target is not aim:  # escaping: until the waypoint is reached or escape_steps have passed
-                if np.linalg.norm(q - target) <= o.goal_tol or k - esc_k >= o.escape_steps:
+                if np.linalg.norm(q - target) <= o.goal_tol or k - esc_k >= o.escape_steps * esc_scale:
                     target, best, best_k = aim, d, k
             elif d < best - o.stuck_tol:
                 best, best_k = d, k
@@ -511,7 +523,8 @@ class ReactivePlanner:
                         f"stuck: no progress towards the goal in {o.stuck_window} steps (local minimum), "
                         f"{d:.3g} rad away" + (f", after {n_esc} escapes" if n_esc else "")
                     )
-                target, esc_k = self._escape_waypoint(q, st.rng), k
+                esc_scale = 1.0 + o.escape_growth * n_esc
+                target, esc_k = self._escape_waypoint(q, st.rng, esc_scale), k
                 st.n_escapes += 1
                 n_esc += 1
             v, g = ev(q[None])
