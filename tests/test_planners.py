@@ -175,7 +175,7 @@ def test_solver_exception_gives_a_failed_result():
     def boom(**kwargs):
         raise RuntimeError("solver crashed")
 
-    p._qp = boom
+    p._step.qp = boom
     r = p.plan(START, GOAL)
     assert not r.success and "solver crashed" in r.failure_reason
 

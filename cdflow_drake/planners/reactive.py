@@ -25,7 +25,7 @@ Choices (defaults in ``ReactiveOptions``):
   with one row the robot can enter another obstacle within one step (seen on MBM with ``sdf``).
 - Stop: ``||q_k - q_goal|| <= goal_tol``, the step cap, no progress towards the goal in ``stuck_window``
   steps (a local minimum), a solver failure, or the time limit.
-- Solver handling: each QP answer is checked against its constraints (QRQP can report success at an
+- Solver handling (``planners.step``: ``QPStep``, ``IpoptStep``): each QP answer is checked against its constraints (QRQP can report success at an
   infeasible point, CasADi issue #3141; it gets active-set warm starts and retries); qpOASES is rebuilt
   after a failed solve (its hot start needs a solved previous QP). IPOPT first solves the linearised step (a
   QP, by IPOPT, no field calls), then the true constraint warm-started from it (at most 10 iterations); an
@@ -50,24 +50,14 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field, fields
 
-import casadi as ca
 import numpy as np
 
-from ..constraints.casadi import FieldCallback
 from ..constraints.evaluator import FieldDeadlineError, FieldEvaluator, as_evaluator
 from ..limits import MBM, JointLimits, get_limits
 from .result import PlanResult, verify
 from .safety import SafetyFilter
-from .solvers import (
-    QP_SOLVERS,
-    AbortCallback,
-    check_solver_name,
-    iteration_count,
-    make_conic,
-    make_nlpsol,
-    quiet_stdout,
-    solve_ok,
-)
+from .solvers import QP_SOLVERS, check_solver_name
+from .step import IpoptStep, QPStep
 
 CDF_Q = (150.0, 190.0, 80.0, 70.0, 70.0, 90.0, 100.0)
 """Goal weights of the CDF authors' QP planner (frankaemika/qp_mp.py)."""
@@ -239,115 +229,20 @@ class ReactivePlanner:
         self.Q = _weight_matrix(o.Q, "Q")
         self.R = _weight_matrix(o.R, "R")
         self.margin = default_margin(self.evaluator.units) if o.margin is None else float(o.margin)
-        self._lam_prev = None
-        self.n_fallback = 0
         if o.lookahead < 0:
             raise ValueError("lookahead must be >= 0")
         if o.escapes < 0 or o.escape_radius <= 0 or o.escape_steps < 1 or o.escape_candidates < 1:
             raise ValueError("escapes must be >= 0, escape_radius > 0, escape_steps and escape_candidates >= 1")
-        self._H = 2.0 * (o.dt**2 * self.Q + self.R)
         if o.safety and (o.safety_rows < 1 or not 0 <= o.safety_margin < o.safety_activation):
             raise ValueError("safety: need safety_rows >= 1 and 0 <= safety_margin < safety_activation")
         self._n_safe = 2 * int(o.safety_rows) if o.safety else 0  # rows at q_k, rows at the tentative q_{k+1}
         if self.solver in QP_SOLVERS:
-            self._n_rows = 1 + int(o.lookahead) + self._n_safe
-            self._qp = self._make_qp()
+            n_rows = 1 + int(o.lookahead) + self._n_safe
+            self._step = QPStep(self.solver, self.Q, self.R, o.dt, n_rows, o.solver_options)
         else:
-            self._build_nlp()
-
-    def _make_qp(self):
-        return make_conic(
-            self.solver, ca.Sparsity.dense(7, 7), ca.Sparsity.dense(self._n_rows, 7), self.opt.solver_options
-        )
-
-    def _build_nlp(self) -> None:
-        """IPOPT on the true constraint ``C(q_k + u dt) >= m_k`` plus ``n_safe`` parametric linear rows, and a
-        fallback IPOPT on the linearised constraint (same rows) for steps where the first does not converge
-        (the scene minimum is non-smooth where the closest point switches; IPOPT can then cycle at its cap)."""
-        dt = self.opt.dt
-        hess = "gauss-newton" if self.opt.ipopt_hessian == "exact" else "none"
-        self._callback = FieldCallback(self.evaluator, 1, hessian=hess, name="field_step")
-        n_s = self._n_safe
-        u = ca.MX.sym("u", 7)
-        p = ca.MX.sym("p", 14 + 7 * n_s)  # q_k, q_goal, safety rows (row-major)
-        qn = p[:7] + dt * u
-        e = qn - p[7:14]
-        f = ca.bilin(ca.DM(self.Q), e, e) + ca.bilin(ca.DM(self.R), u, u)
-        rows = [ca.dot(p[14 + 7 * i : 21 + 7 * i], u) for i in range(n_s)]
-        nlp = {"x": u, "p": p, "f": f, "g": ca.vertcat(self._callback(qn), *rows)}
-        extra = {
-            "ipopt.max_iter": 10,
-            "ipopt.tol": 1e-6,
-            "ipopt.warm_start_init_point": "yes",
-            "ipopt.warm_start_bound_push": 1e-6,
-            "ipopt.warm_start_mult_bound_push": 1e-6,
-            "ipopt.mu_init": 1e-4,
-            **self.opt.solver_options,
-        }
-        self._abort = AbortCallback(7, 1 + n_s, 14 + 7 * n_s, self._should_stop)
-        self._nlp = make_nlpsol("ipopt", nlp, self.opt.ipopt_hessian, extra, abort=self._abort)
-        # Fallback: every row linear (a QP, solved by IPOPT with the exact Hessian in a few iterations).
-        ul = ca.SX.sym("u", 7)
-        pl = ca.SX.sym("p", 14 + 7 * (1 + n_s))
-        el = pl[:7] + dt * ul - pl[7:14]
-        fl = ca.bilin(ca.DM(self.Q), el, el) + ca.bilin(ca.DM(self.R), ul, ul)
-        gl = ca.vertcat(*[ca.dot(pl[14 + 7 * i : 21 + 7 * i], ul) for i in range(1 + n_s)])
-        self._nlp_lin = make_nlpsol("ipopt", {"x": ul, "p": pl, "f": fl, "g": gl}, "exact", {"ipopt.max_iter": 100})
-
-    def _solve_nlp(self, q, goal, c, need, grad, safe, lb, ub) -> tuple[np.ndarray, bool, str, int]:
-        """One IPOPT step. First the linearised step (``dt grad . u >= need`` and the ``safe`` rows ``a . u >= b``;
-        a QP, no field calls), then IPOPT on the true constraint ``C(q + u dt) >= c + need`` warm-started from it
-        (primal and multipliers). If the nonlinear solve does not converge to a feasible step, the linearised
-        step is used (``n_fallback`` counts these steps)."""
-        n_s = self._n_safe
-        A = np.zeros((n_s, 7))
-        lbs = np.full(n_s, -np.inf)
-        for i, (a, b) in enumerate(safe):
-            A[i], lbs[i] = a, b
-        Al = np.zeros((1 + n_s, 7))
-        Al[0], Al[1:] = self.opt.dt * grad, A
-        lin = self._nlp_lin(
-            x0=np.zeros(7),
-            p=np.concatenate([q, goal, Al.reshape(-1)]),
-            lbx=lb,
-            ubx=ub,
-            lbg=np.concatenate([[need], lbs]),
-            ubg=np.inf,
-        )
-        stats_l = self._nlp_lin.stats()
-        u_lin = np.asarray(lin["x"], dtype=np.float64).reshape(7)
-        ok_lin = solve_ok(stats_l) and bool(np.all(np.isfinite(u_lin)))
-        its = iteration_count(stats_l)
-        warm = {"x0": u_lin, "lam_x0": lin["lam_x"], "lam_g0": lin["lam_g"]} if ok_lin else {"x0": np.zeros(7)}
-        if not np.isfinite(need):
-            return u_lin, ok_lin, str(stats_l.get("return_status", "")), its
-        sol = self._nlp(
-            **warm,
-            p=np.concatenate([q, goal, A.reshape(-1)]),
-            lbx=lb,
-            ubx=ub,
-            lbg=np.concatenate([[c + need], lbs]),
-            ubg=np.inf,
-        )
-        stats = self._nlp.stats()
-        u = np.asarray(sol["x"], dtype=np.float64).reshape(7)
-        ok, status = solve_ok(stats), str(stats.get("return_status", ""))
-        its += iteration_count(stats)
-        if not ok and np.all(np.isfinite(u)):
-            # An unconverged but feasible step (e.g. the iteration cap on the non-smooth sdf) is used;
-            # feasible = within 1 % of the margin (0.1 mm for sdf's 1 cm).
-            g = np.asarray(sol["g"]).reshape(-1)
-            tol = 1e-2 * self.margin + 1e-6
-            ok = bool(
-                g[0] >= c + need - tol
-                and np.all(g[1:] >= lbs - 1e-6)
-                and np.all(u >= lb - 1e-9)
-                and np.all(u <= ub + 1e-9)
+            self._step = IpoptStep(
+                self.evaluator, self.Q, self.R, o.dt, self._n_safe, o.ipopt_hessian, o.solver_options, self._should_stop
             )
-        if ok or self._should_stop() or not ok_lin:
-            return u, ok, status, its
-        self.n_fallback += 1
-        return u_lin, True, f"{status}; linearised step used", its
 
     def _should_stop(self) -> bool:
         ev = self.evaluator
@@ -364,65 +259,6 @@ class ReactivePlanner:
         lb = np.minimum(np.maximum(-self.u_max, (self.limits.lower - q) / dt), self.u_max)
         ub = np.maximum(np.minimum(self.u_max, (self.limits.upper - q) / dt), -self.u_max)
         return lb, np.maximum(ub, lb)
-
-    def _solve_qp(self, q, goal, A, b, lb, ub, u0) -> tuple[np.ndarray, bool, str, int]:
-        """One step QP with constraint rows ``A u >= b`` (A (k, 7), k <= 1 + lookahead) and the box.
-
-        The answer is checked against the constraints: QRQP can report success at a point that violates
-        them (CasADi issue #3141), so QRQP is warm-started with an active-set guess (the previous step's
-        multipliers, else: a row is active if the box-clipped unconstrained minimiser violates it) and, after
-        a bad answer, retried with other guesses (the bounds the bad answer crossed, the bounds active at the
-        box-clipped minimiser; every row active)."""
-        dt = self.opt.dt
-        k = len(b)
-        n_rows = self._n_rows
-        Af = np.zeros((n_rows, 7))
-        Af[:k] = A
-        lba = np.full(n_rows, -np.inf)
-        lba[:k] = b
-        g = 2.0 * dt * (self.Q @ (q - goal))
-        kw = {"h": self._H, "g": g, "a": Af, "lba": lba, "uba": np.inf, "lbx": lb, "ubx": ub, "x0": u0}
-        hints: list[dict | None] = [{}]
-        if self.solver == "qpoases":
-            hints = [{}, {}]  # qpOASES hot-starts from its last QP; after a failed one it needs a fresh instance
-        if self.solver == "qrqp":
-            u_free_raw = np.linalg.solve(self._H, -g)
-            u_free = np.clip(u_free_raw, lb, ub)
-            guess = {"lam_a0": np.where(Af @ u_free < lba, -1.0, 0.0), "lam_x0": np.zeros(7)}
-            active = np.where(np.isfinite(lba), -1.0, 0.0)
-            box = np.where(u_free_raw > ub, 1.0, np.where(u_free_raw < lb, -1.0, 0.0))
-            prev = [] if self._lam_prev is None or k > 1 else [self._lam_prev]
-            hints = [*prev, guess, None, None, {"lam_a0": active, "lam_x0": box}]
-        its = 0
-        status = ""
-        u = u0
-        tol = 1e-5 * (1.0 + float(np.max(np.abs(b))))
-        for hint in hints:
-            if hint is None:  # guess from the last bad answer
-                crossed = np.where(u >= ub - 1e-9, 1.0, np.where(u <= lb + 1e-9, -1.0, 0.0))
-                hint = {"lam_a0": np.where(np.isfinite(lba), -1.0, 0.0), "lam_x0": crossed}
-            if self.solver == "qpoases":
-                with quiet_stdout():  # qpOASES prints some errors whatever its printLevel
-                    sol = self._qp(**{**kw, **hint})
-            else:
-                sol = self._qp(**{**kw, **hint})
-            stats = self._qp.stats()
-            its += iteration_count(stats)
-            status = str(stats.get("return_status", ""))
-            u = np.asarray(sol["x"], dtype=np.float64).reshape(7)
-            viol = max(float(np.max(b - A @ u)), float(np.max(u - ub)), float(np.max(lb - u)))
-            if solve_ok(stats) and np.all(np.isfinite(u)) and viol <= tol:
-                if self.solver == "qrqp" and k == 1:
-                    self._lam_prev = {
-                        "lam_x0": np.sign(np.asarray(sol["lam_x"]).reshape(7)),
-                        "lam_a0": np.sign(np.asarray(sol["lam_a"]).reshape(n_rows)),
-                    }
-                return u, True, status, its
-            if solve_ok(stats):
-                status = f"{status} but constraints violated by {viol:.3g}"
-            elif self.solver == "qpoases":
-                self._qp = self._make_qp()
-        return u, False, status, its
 
     def _need(self, need: float, grad: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> tuple[float, int]:
         """``need`` (``grad . u dt >= need``) lowered to ``relax_fraction`` of what the box can reach, and 1 if so."""
@@ -449,8 +285,8 @@ class ReactivePlanner:
                 rows = [(np.zeros(7), -np.inf)]
             A = np.asarray([r[0] for r in rows])
             b = np.asarray([r[1] for r in rows], dtype=np.float64)
-            return self._solve_qp(q, goal, A, b, lb, ub, u0)
-        return self._solve_nlp(q, goal, c, need, grad, safe, lb, ub)
+            return self._step.solve(q, goal, A, b, lb, ub, u0)
+        return self._step.solve(q, goal, c, need, grad, safe, lb, ub, self.margin)
 
     def _lookahead(self, q, goal, u, grad, need, safe, lb, ub, floor, target=None) -> tuple[np.ndarray, int]:
         """QP solvers, ``lookahead > 0``: re-linearise the field at the tentative next configuration (module
@@ -470,7 +306,7 @@ class ReactivePlanner:
             b.append(m_n - vn[0] + float(dt * gn[0] @ u))
             rows_a = np.asarray(A + [r[0] for r in safe])
             rows_b = np.asarray(b + [r[1] for r in safe])
-            u2, ok2, _, its2 = self._solve_qp(q, goal if target is None else target, rows_a, rows_b, lb, ub, u)
+            u2, ok2, _, its2 = self._step.solve(q, goal if target is None else target, rows_a, rows_b, lb, ub, u)
             its += its2
             if not ok2:  # the rows contradict each other: keep the last good step
                 break
@@ -504,7 +340,7 @@ class ReactivePlanner:
         target, esc_k, n_esc, esc_scale = aim, 0, 0, 1.0
         best, best_k = np.inf, st.k
         u_prev = np.zeros(7)
-        self._lam_prev = None
+        self._step.reset()
         while st.k < o.max_steps:
             k = st.k
             d = float(np.linalg.norm(q - aim))
@@ -596,7 +432,7 @@ class ReactivePlanner:
         t_start = time.perf_counter()
         ev.deadline = None if o.time_limit_s is None else t_start + o.time_limit_s
         ev.soft_fail = True
-        self.n_fallback = 0
+        self._step.n_fallback = 0
         safety = None
         if o.safety:
             safety = SafetyFilter(oracle, margin=o.safety_margin, activation=o.safety_activation, rows=o.safety_rows)
@@ -666,7 +502,7 @@ class ReactivePlanner:
             solver_status=status,
             n_relaxed=n_relaxed,
         )
-        res.extra["n_ipopt_fallback"] = self.n_fallback
+        res.extra["n_ipopt_fallback"] = self._step.n_fallback
         res.extra["n_escapes"] = n_escapes
         res.extra["connect_rounds"] = rounds
         if safety is not None:
