@@ -246,6 +246,7 @@ def run_trial(
     max_steps: int = 100,
     step_rule: str = "newton",
     max_step: float = 1.5,
+    creep: float = 0.0,
     limits=None,
 ) -> dict:
     """Project ``q0`` onto the button with ``field`` until Drake's ``oracle`` reports contact.
@@ -254,6 +255,9 @@ def run_trial(
         field: a ``SceneField`` of the button scene.
         oracle: a ``DrakeOracle`` whose only obstacle is the button (the judge of contact).
         self_oracle: a ``DrakeOracle`` of the robot alone (self-collision of the contact configuration).
+        creep: a guarded approach, rad (0: off, the paper's projection): when the projection step is shorter
+            than this (converged on the field's zero level set) but Drake reports no contact yet, step this
+            far along ``-grad C`` from then on, towards the button, until contact (or the step cap).
     Returns the trial's metrics (``TRIAL_KEYS`` less field/trial/category) and ``q`` (the last configuration).
     """
     from cdflow_drake.limits import DATASHEET
@@ -266,6 +270,7 @@ def run_trial(
     success = False
     self_coll = None
     value = None
+    creeping = False
     t0 = time.perf_counter()
     while True:
         d = oracle.min_distance(q, max_distance=1.0)
@@ -302,6 +307,9 @@ def run_trial(
         norm = float(np.linalg.norm(dq))
         if norm > max_step:
             dq *= max_step / norm
+        if creeping or norm < creep:  # converged without contact: approach along -grad from now on
+            creeping = True
+            dq = -creep * g / np.sqrt(gg)
         q = limits.clip(q + dq)
         steps += 1
     return {
@@ -359,6 +367,7 @@ def run_unit(unit: dict) -> list[dict]:
                 max_steps=o["max_steps"],
                 step_rule=o["step"],
                 max_step=o["max_step"],
+                creep=o.get("creep", 0.0),
             )
             rows.append(_trial_row(unit, p, **res))
         except Exception as exc:
@@ -416,6 +425,13 @@ def make_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--step", default="newton", help=f"{' | '.join(STEP_RULES)} (default newton)")
     ap.add_argument("--max-step", type=float, default=1.5, help="cap on ||dq|| per step, rad (default 1.5)")
+    ap.add_argument(
+        "--creep",
+        type=float,
+        default=0.0,
+        help="guarded approach: once the projection step is shorter than this (rad), step this far along -grad "
+        "until Drake reports contact (default 0: off, the paper's projection)",
+    )
     ap.add_argument("--button-points", type=int, default=32, help="surface points of the button (0: the centre)")
     ap.add_argument("--chunk", type=int, default=10, help="trials per work unit (default 10)")
     ap.add_argument(
@@ -450,8 +466,8 @@ def _main(args, argv) -> int:
     for name, v in (("--trials", args.trials), ("--max-steps", args.max_steps), ("--chunk", args.chunk - 1)):
         if v < 0:
             raise UsageError(f"{name} must be >= {1 if name == '--chunk' else 0}")
-    if args.time_limit <= 0 or args.contact_tol < 0 or args.max_step <= 0:
-        raise UsageError("--time-limit and --max-step must be > 0, --contact-tol >= 0")
+    if args.time_limit <= 0 or args.contact_tol < 0 or args.max_step <= 0 or args.creep < 0:
+        raise UsageError("--time-limit and --max-step must be > 0, --contact-tol and --creep >= 0")
     out: Path = args.out
     results = out / "trials.jsonl"
     log = ResultLog(results, ("field", "trial"), TRIAL_KEYS)
@@ -467,6 +483,7 @@ def _main(args, argv) -> int:
         "max_steps": args.max_steps,
         "step": args.step,
         "max_step": args.max_step,
+        "creep": args.creep,
         "button_points": args.button_points,
     }
     config = {"seed": args.seed, "proportions": list(PROPORTIONS), "trials": args.trials, **options}
