@@ -118,6 +118,22 @@ def test_projection_rules_on_analytic_fields():
     assert not flat["success"] and flat["failure_reason"].startswith("step cap") and flat["steps"] == 5
 
 
+def test_creep_reaches_contact_a_conservative_field_stops_short_of():
+    """A field whose zero set is 0.1 rad short of the true contact (a conservative learned field): the paper's
+    projection converges onto it and never touches; the guarded approach steps on along -grad (0.02 rad
+    each) and touches after about 0.1 / 0.02 more steps."""
+    center = button.HOME_Q + np.array([0.5, -0.3, 0.2, 0.1, 0.0, 0.2, -0.4])
+    truth = JointSpaceBallField([center], [0.2])
+    short = JointSpaceBallField([center], [0.3])
+    judge = _BallOracle(truth)
+    kw = {"contact_tol": 1e-3, "time_limit": 3.0, "max_steps": 30, "max_step": 10.0}
+    plain = button.run_trial(short, judge, judge, **kw)
+    assert not plain["success"] and plain["failure_reason"].startswith("step cap")
+    guarded = button.run_trial(short, judge, judge, creep=0.02, **kw)
+    assert guarded["success"], guarded["failure_reason"]
+    assert 1 + 4 <= guarded["steps"] <= 1 + 6
+
+
 def test_sdf_ee_trials_make_contact_verified_by_drake(placements, alone):
     chosen = [p for p in placements if p["category"] == "regular"][:4]
     n_ok = 0
