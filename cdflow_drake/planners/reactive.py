@@ -473,43 +473,32 @@ class ReactivePlanner:
         finally:
             ev.deadline = None
             ev.soft_fail = False
-        st = fwd
-        solver_time, field_in_solver, iterations, n_relaxed, status = (
-            st.solver_time,
-            st.field_in_solver,
-            st.iterations,
-            st.n_relaxed,
-            st.status,
-        )
-        path = st.path
-        n_escapes, n_field_dropped = st.n_escapes, st.n_field_dropped
-        plan_time = time.perf_counter() - t_start
-        path_arr = np.asarray(path)
+        path = np.asarray(fwd.path)
         res = PlanResult.unverified(
-            path_arr,
+            path,
             goal_in,
             o.goal_tol,
-            plan_time_s=plan_time,
+            plan_time_s=time.perf_counter() - t_start,
             field_time_s=ev.time_s,
-            solver_time_s=solver_time - field_in_solver,
-            steps=len(path_arr) - 1,
-            iterations=iterations,
+            solver_time_s=fwd.solver_time - fwd.field_in_solver,
+            steps=len(path) - 1,
+            iterations=fwd.iterations,
             planner=self.planner_name,
             solver=self.solver,
             field_name=ev.name,
             n_field_calls=ev.n_calls,
             n_field_configs=ev.n_configs,
-            solver_status=status,
-            n_relaxed=n_relaxed,
+            solver_status=fwd.status,
+            n_relaxed=fwd.n_relaxed,
         )
         res.extra["n_ipopt_fallback"] = self._step.n_fallback
-        res.extra["n_escapes"] = n_escapes
+        res.extra["n_escapes"] = fwd.n_escapes
         res.extra["connect_rounds"] = rounds
         if safety is not None:
             res.extra.update(
                 safety_rows_added=safety.n_rows_added,
                 safety_halvings=safety.n_halvings,
-                field_row_dropped=n_field_dropped,
+                field_row_dropped=fwd.n_field_dropped,
             )
         if res.reached_goal:
             res.failure_reason = None
