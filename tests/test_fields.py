@@ -6,10 +6,14 @@ import numpy as np
 import pytest
 import torch
 
+from cdflow_drake.compiled import HAVE_NUMBA
 from cdflow_drake.fields import FIELD_NAMES, JointSpaceBallField, Scene, make_field
+from cdflow_drake.fields.culling import SphereCuller
 from cdflow_drake.fields.learned import LearnedField, drop_base_points, load_network
 from cdflow_drake.limits import MBM
 from cdflow_drake.models import CDFConfig, CDFlowConfig, CDFlowNet, CDFNet
+
+COMPILED = [False, pytest.param(True, marks=pytest.mark.skipif(not HAVE_NUMBA, reason="needs numba"))]
 
 
 @pytest.fixture(scope="module")
@@ -99,25 +103,52 @@ def test_culling_keeps_the_minimum(box_problem, box_scene):
     assert np.all(culled(qs) >= full(qs) - 1e-12)
 
 
+def _brute_scores(culler, pts, qs):
+    c = culler.sphere_centres(qs)  # (B, L, 3)
+    return (np.linalg.norm(pts[None, :, None] - c[:, None], axis=-1) - culler.radii).min(axis=2)  # (B, M)
+
+
+def _assert_k_nearest(got, brute, k):
+    assert got.shape == (len(brute), k)
+    for b in range(len(brute)):
+        assert len(set(got[b])) == k
+        np.testing.assert_allclose(brute[b, got[b]], np.sort(brute[b])[:k])  # the k best, best first
+
+
 @pytest.mark.parametrize("batch", [1, 5, 40])
 @pytest.mark.parametrize("radius", [0.5, 0.3, 0.05, np.inf])
 def test_culler_returns_the_exact_k_nearest_to_the_spheres(box_scene, batch, radius):
-    """Against brute force, whether the bounded search suffices (large radius), never does (0.05 m: every row
-    is searched again) or sometimes does (a mix of rows in one batch)."""
-    from cdflow_drake.fields.learned import SphereCuller, _torch_panda
+    """numpy path, against brute force, whether the bounded search suffices (large radius), never does (0.05 m:
+    every row is searched again) or sometimes does (a mix of rows in one batch)."""
+    from cdflow_drake.fields.learned import _torch_panda
 
     pts = np.asarray(box_scene.points)
-    culler = SphereCuller(_torch_panda(torch.float64), pts)
+    culler = SphereCuller(_torch_panda(torch.float64), pts, compiled=False)
     culler.search_radius = radius
     qs = MBM.sample(batch, np.random.default_rng(1))
-    c = culler.sphere_centres(qs)  # (B, L, 3)
-    brute = (np.linalg.norm(pts[None, :, None] - c[:, None], axis=-1) - culler.radii).min(axis=2)  # (B, M)
+    brute = _brute_scores(culler, pts, qs)
     for k in (16, 64):
+        _assert_k_nearest(culler.nearest(qs, k), brute, k)
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="needs numba")
+@pytest.mark.parametrize("leaf_size", [4, 32, 10_000])
+def test_compiled_culler_returns_the_exact_k_nearest_to_the_spheres(box_scene, leaf_size, monkeypatch):
+    """The leaf-bounded scan against brute force and the numpy path: many small leaves (most pruned), the
+    default, one leaf holding every point; k from 1 to more than there are points."""
+    from cdflow_drake.fields.learned import _torch_panda
+
+    monkeypatch.setattr(SphereCuller, "leaf_size", leaf_size)
+    pts = np.asarray(box_scene.points)
+    culler = SphereCuller(_torch_panda(torch.float64), pts, compiled=True)
+    ref = SphereCuller(_torch_panda(torch.float64), pts, compiled=False)
+    qs = np.concatenate([MBM.sample(30, np.random.default_rng(4)), np.zeros((1, 7))])
+    brute = _brute_scores(ref, pts, qs)
+    for k in (1, 16, 64):
         got = culler.nearest(qs, k)
-        assert got.shape == (batch, k)
-        for b in range(batch):
-            assert len(set(got[b])) == k
-            assert np.allclose(np.sort(brute[b, got[b]]), np.sort(brute[b])[:k])
+        _assert_k_nearest(got, brute, k)
+        np.testing.assert_array_equal(np.sort(got, axis=1), np.sort(ref.nearest(qs, k), axis=1))
+    assert culler.nearest(qs[:2], len(pts) + 5).shape == (2, len(pts))
 
 
 def test_mc_field_is_seeded(box_problem, box_scene):
@@ -144,30 +175,37 @@ def test_incompatible_weights_are_refused(tmp_path):
         load_network("cdf", str(path))
 
 
-def test_culler_sphere_centres_match_the_torch_mirror():
-    from cdflow_drake.fields.learned import SphereCuller, _torch_panda
+@pytest.mark.parametrize("compiled", COMPILED)
+def test_culler_sphere_centres_match_the_torch_mirror(compiled):
+    from cdflow_drake.fields.learned import _torch_panda
 
     tp = _torch_panda(torch.float64)
-    culler = SphereCuller(tp, np.zeros((1, 3)))
+    culler = SphereCuller(tp, np.zeros((1, 3)), compiled=compiled)
     qs = MBM.sample(6, np.random.default_rng(2))
     with torch.no_grad():
         c_ref, _ = tp.bounding_spheres(torch.as_tensor(qs))
     np.testing.assert_allclose(culler.sphere_centres(qs), c_ref.numpy(), atol=1e-12)
 
 
-@pytest.mark.parametrize("kind", ["cdf", "cdflow"])
+@pytest.mark.parametrize("kind", ["cdf", "cdflow", "cdflow-relu", "cdflow-softplus", "cdflow-tanh"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_numpy_head_matches_torch(kind, dtype):
-    """The numpy copy of the distance path gives the torch reverse pass's value, gradient and minimiser."""
+@pytest.mark.parametrize("compiled", COMPILED)
+def test_numpy_head_matches_torch(kind, dtype, compiled):
+    """The numpy copy of the distance path (numpy values, compiled or numpy minimiser gradient) gives the torch
+    reverse pass's value, gradient and minimiser, for every activation."""
     from cdflow_drake.models.numpy_head import NumpyDistanceHead
 
     torch.manual_seed(1)
-    cfg = CDFConfig.fast() if kind == "cdf" else CDFlowConfig(n_freqs=4, encoder_hidden=(32, 32), head_hidden=(16,))
+    act = kind.split("-")[1] if "-" in kind else "silu"
+    small = {"n_freqs": 4, "encoder_hidden": (32, 32), "head_hidden": (16,), "activation": act, "softplus_beta": 5.0}
+    cfg = CDFConfig.fast() if kind == "cdf" else CDFlowConfig(**small)
     net = (CDFNet(cfg) if kind == "cdf" else CDFlowNet(cfg)).to(dtype).eval()
     rng = np.random.default_rng(0)
     q, pts = rng.uniform(-2.5, 2.5, (5, 7)), rng.uniform(-0.8, 0.8, (5, 40, 3))
     d, g, i = net.min_distance_and_grad(torch.as_tensor(q, dtype=dtype), torch.as_tensor(pts, dtype=dtype))
-    dn, gn, i_n = NumpyDistanceHead(net).min_distance_and_grad(q, pts)
+    head = NumpyDistanceHead(net, compiled=compiled)
+    assert head.compiled == compiled
+    dn, gn, i_n = head.min_distance_and_grad(q, pts)
     tol = 1e-5 if dtype == torch.float32 else 1e-12
     np.testing.assert_array_equal(i_n, i.numpy())
     np.testing.assert_allclose(dn, d.double().numpy(), atol=tol)
@@ -186,3 +224,15 @@ def test_learned_field_numpy_and_torch_paths_agree(box_problem, box_scene):
         np.testing.assert_allclose(a.grad, b.grad, atol=1e-10)
     q = box_problem.start
     np.testing.assert_allclose(fast.evaluate(q).grad[0], _fd_grad(fast, q), atol=1e-5)
+
+
+def test_numba_can_be_switched_off():
+    """``CDFLOW_DRAKE_NO_NUMBA=1`` selects the numpy paths (same answers, tested above)."""
+    import os
+    import subprocess
+    import sys
+
+    code = "from cdflow_drake.compiled import HAVE_NUMBA; print(HAVE_NUMBA)"
+    env = {**os.environ, "CDFLOW_DRAKE_NO_NUMBA": "1"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

@@ -19,6 +19,7 @@ import torch
 
 from ..models.numpy_head import NumpyDistanceHead
 from .base import FieldResult, Scene, SceneField, check_points
+from .culling import SphereCuller
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 WEIGHTS_ENV = {"cdf": "CDFLOW_DRAKE_CDF_WEIGHTS", "cdflow": "CDFLOW_DRAKE_CDFLOW_WEIGHTS"}
@@ -93,95 +94,6 @@ def blas_threads(n: int):
     finally:
         for lc, p in zip(_BLAS, prev, strict=True):
             lc.set_num_threads(p)
-
-
-class SphereCuller:
-    """World centres of the robot's link bounding spheres, by a numpy forward kinematics vectorised over B.
-
-    Uses TorchPanda's kinematic tables (read from the Drake plant); ~10x cheaper than the torch FK for the
-    small batches a planner sends, which matters in a sub-millisecond query.
-    """
-
-    search_radius = 0.5
-    """m: the KD-tree search is first bounded to this distance from each sphere centre (see ``nearest``)."""
-
-    def __init__(self, robot, points: np.ndarray) -> None:
-        from scipy.spatial import cKDTree
-
-        self.points = points
-        self.tree = cKDTree(points)
-        self.link_slot = np.asarray(robot._link_slot)
-        self.centers = np.asarray(robot._centers, dtype=np.float64)
-        self.radii = np.asarray(robot._radii, dtype=np.float64)
-        # per kinematic step: parent slot, fixed transforms, and for a joint its Rodrigues matrices K, K^2
-        self.steps = []
-        for _slot, pslot, X_PF, X_MC, axis, qi, X_FM in robot._steps:
-            X_PF, X_MC = np.asarray(X_PF, dtype=np.float64), np.asarray(X_MC, dtype=np.float64)
-            if axis is None:
-                self.steps.append((pslot, X_PF @ np.asarray(X_FM, dtype=np.float64) @ X_MC, None, None, None))
-                continue
-            a = np.asarray(axis, dtype=np.float64)
-            K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-            self.steps.append((pslot, X_PF, X_MC, (K, K @ K), qi))
-
-    def sphere_centres(self, q: np.ndarray) -> np.ndarray:
-        """(B, L, 3) world centres for ``q`` (B, 7)."""
-        B = len(q)
-        X = [np.broadcast_to(np.eye(4), (B, 4, 4))]
-        eye3 = np.eye(3)
-        for pslot, X_PF, X_MC, KK, qi in self.steps:
-            if KK is None:  # fixed joint: X_PF X_FM X_MC folded into one matrix
-                X.append(X[pslot] @ X_PF)
-                continue
-            th = q[:, qi][:, None, None]
-            T = np.zeros((B, 4, 4))
-            T[:, :3, :3] = eye3 + np.sin(th) * KK[0] + (1.0 - np.cos(th)) * KK[1]
-            T[:, 3, 3] = 1.0
-            X.append(((X[pslot] @ X_PF) @ T) @ X_MC)
-        Xl = np.stack(X, axis=1)[:, self.link_slot]  # (B, L, 4, 4)
-        return np.einsum("blij,lj->bli", Xl[..., :3, :3], self.centers) + Xl[..., :3, 3]
-
-    @staticmethod
-    def _rank(score: np.ndarray, pool: np.ndarray, M: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Pool entries per row sorted by score, a mask of each point's first (best) entry, and the scores."""
-        B = len(score)
-        order = np.argsort(score, axis=1, kind="stable")
-        ranked = np.take_along_axis(pool, order, axis=1)
-        key = (ranked + (np.arange(B) * (M + 1))[:, None]).ravel()  # index M: "no point" of a bounded search
-        _, first = np.unique(key, return_index=True)
-        keep = np.zeros(key.size, dtype=bool)
-        keep[first] = True
-        keep = keep.reshape(ranked.shape) & (ranked < M)
-        return ranked, keep, np.take_along_axis(score, order, axis=1)
-
-    def nearest(self, q: np.ndarray, k: int) -> np.ndarray:
-        """(B, k) indices of the points nearest to the spheres (distance to the closest sphere surface).
-
-        Every sphere centre's k nearest points (a KD-tree) form the pool, each scored by its distance to that
-        sphere's surface; a point in several pools keeps its smallest score; the k best are returned. This is
-        exact (up to ties): if p is among the k points nearest to the union of spheres, with l* its nearest
-        sphere, every point nearer to centre l* than p is also nearer to sphere l*'s surface, so p is among
-        l*'s k nearest and is scored there exactly; every other score is an upper bound of the true one.
-        """
-        c = self.sphere_centres(q)  # (B, L, 3)
-        B, L, _ = c.shape
-        M = len(self.points)
-        k = min(k, M)
-        dd, pool = self.tree.query(c.reshape(-1, 3), k=k, distance_upper_bound=self.search_radius)
-        score = (dd.reshape(B, L, k) - self.radii[None, :, None]).reshape(B, L * k)
-        pool = pool.reshape(B, L * k)
-        ranked, keep, ranked_score = self._rank(score, pool, M)
-        # The bounded search (much cheaper) is exact for a row if it found k distinct points scoring below what
-        # any point outside every centre's search radius can score; other rows are searched again unbounded.
-        sure = (keep & (ranked_score < self.search_radius - self.radii.max())).sum(axis=1)
-        redo = sure < k
-        if np.any(redo):
-            dd2, pool2 = self.tree.query(c[redo].reshape(-1, 3), k=k)
-            score2 = (dd2.reshape(-1, L, k) - self.radii[None, :, None]).reshape(-1, L * k)
-            ranked[redo], keep[redo], _ = self._rank(score2, pool2.reshape(-1, L * k), M)
-        rank = np.cumsum(keep, axis=1)
-        sel = keep & (rank <= k)
-        return ranked[sel].reshape(B, k)
 
 
 class LearnedField(SceneField):
