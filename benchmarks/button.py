@@ -1,6 +1,6 @@
 """The paper's Table I: whole-body button pressing by kinematic projection, in Drake.
 
-    python -m benchmarks.button                       # 1000 placements, fields sdf-ee cdf cdflow
+    python -m benchmarks.button                       # 1000 placements, fields sdf-ee cdf cdflow cdflow-mc
     python -m benchmarks.button --fields sdf-ee --trials 50 --out results/button_small
 
 Setup (the paper's, with the choices it leaves open made explicit):
@@ -49,6 +49,7 @@ import datetime as _dt
 import math
 import sys
 import time
+import warnings
 from functools import lru_cache
 from pathlib import Path
 
@@ -76,7 +77,7 @@ EE_BODIES = ("panda_hand", "panda_leftfinger", "panda_rightfinger")
 ARM_BODIES = ("panda_link2", "panda_link3", "panda_link4", "panda_link5")
 SINGULAR_REACH = 0.88
 CLOSE_RHO, CLOSE_Z = 0.25, 0.5
-DEFAULT_FIELDS = ("sdf-ee", "cdf", "cdflow")
+DEFAULT_FIELDS = ("sdf-ee", "cdf", "cdflow", "cdflow-mc")
 STEP_RULES = ("newton", "gradient")
 TRIAL_KEYS = (
     "field",
@@ -235,6 +236,50 @@ def _robot_alone():
     return DrakeOracle(())
 
 
+def self_safe_step(
+    self_oracle, q: np.ndarray, dq: np.ndarray, margin: float, limits, activation: float = 0.05, halvings: int = 6
+) -> np.ndarray:
+    """``dq`` (7,) corrected so that the robot keeps ``margin`` m between its own parts (SRDF-filtered pairs aside).
+
+    The least-squares change of ``dq`` (OSQP) that keeps every self pair closer than ``activation`` m at ``margin``,
+    linearised at ``q`` and again at the tentative ``q + dq`` (the step may be long); the joint limits hold. If
+    Drake still finds self-collision at ``q + dq``, the step is halved (up to ``halvings`` times).
+    """
+    from qpsolvers import solve_qp
+    from scipy import sparse
+
+    lb, ub = limits.lower - q, limits.upper - q
+    A, b = [], []
+    u = dq
+    for tentative in (False, True):  # linearised at q, then at the tentative q + dq
+        off = np.clip(u, lb, ub) if tentative else np.zeros(7)
+        d, G = self_oracle.pair_distances(q + off, activation, include_self=True)
+        if len(d) == 0:
+            continue
+        A.append(G)
+        b.append(margin - d + G @ off)  # d + G (dq - off) >= margin
+        with warnings.catch_warnings():  # osqp's notice about a future default of raise_error
+            warnings.simplefilter("ignore", PendingDeprecationWarning)
+            sol = solve_qp(
+                sparse.identity(7, format="csc"),
+                -dq,
+                sparse.csc_matrix(-np.concatenate(A)),
+                -np.concatenate(b),
+                lb=lb,
+                ub=ub,
+                solver="osqp",
+                eps_abs=1e-7,
+                eps_rel=1e-7,
+            )
+        if sol is not None and np.all(np.isfinite(sol)):
+            u = sol
+    for _ in range(halvings):
+        if not self_oracle.in_collision(limits.clip(q + u))[0]:
+            break
+        u = 0.5 * u
+    return u
+
+
 def run_trial(
     field,
     oracle,
@@ -247,6 +292,7 @@ def run_trial(
     step_rule: str = "newton",
     max_step: float = 1.5,
     creep: float = 0.0,
+    self_margin: float = 0.0,
     limits=None,
 ) -> dict:
     """Project ``q0`` onto the button with ``field`` until Drake's ``oracle`` reports contact.
@@ -258,6 +304,8 @@ def run_trial(
         creep: a guarded approach, rad (0: off, the paper's projection): when the projection step is shorter
             than this (converged on the field's zero level set) but Drake reports no contact yet, step this
             far along ``-grad C`` from then on, towards the button, until contact (or the step cap).
+        self_margin: m (0: off, the paper's projection): every step is corrected by ``self_safe_step`` so that
+            the robot does not run into itself (a contact in self-collision is a failure).
     Returns the trial's metrics (``TRIAL_KEYS`` less field/trial/category) and ``q`` (the last configuration).
     """
     from cdflow_drake.limits import DATASHEET
@@ -310,6 +358,8 @@ def run_trial(
         if creeping or norm < creep:  # converged without contact: approach along -grad from now on
             creeping = True
             dq = -creep * g / np.sqrt(gg)
+        if self_margin > 0:
+            dq = self_safe_step(self_oracle, q, dq, self_margin, limits)
         q = limits.clip(q + dq)
         steps += 1
     return {
@@ -368,6 +418,7 @@ def run_unit(unit: dict) -> list[dict]:
                 step_rule=o["step"],
                 max_step=o["max_step"],
                 creep=o.get("creep", 0.0),
+                self_margin=o.get("self_margin", 0.0),
             )
             rows.append(_trial_row(unit, p, **res))
         except Exception as exc:
@@ -432,6 +483,13 @@ def make_parser() -> argparse.ArgumentParser:
         help="guarded approach: once the projection step is shorter than this (rad), step this far along -grad "
         "until Drake reports contact (default 0: off, the paper's projection)",
     )
+    ap.add_argument(
+        "--self-margin",
+        type=float,
+        default=0.0,
+        help="keep the robot this far (m) from itself at every step, by a Drake-linearised correction of the step "
+        "(default 0: off, the paper's projection)",
+    )
     ap.add_argument("--button-points", type=int, default=32, help="surface points of the button (0: the centre)")
     ap.add_argument("--chunk", type=int, default=10, help="trials per work unit (default 10)")
     ap.add_argument(
@@ -440,8 +498,13 @@ def make_parser() -> argparse.ArgumentParser:
     ap.add_argument("--executor", default="process", help=f"{' | '.join(EXECUTORS)} (default process)")
     ap.add_argument("--ray-address", default=None, help="Ray cluster address for --executor ray")
     ap.add_argument("--threads", type=int, default=1, help="torch/BLAS threads per worker (default 1)")
-    ap.add_argument("--weights", nargs="+", default=[], metavar="NET=PATH",
-                    help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf, cdflow)")
+    ap.add_argument(
+        "--weights",
+        nargs="+",
+        default=[],
+        metavar="NET=PATH",
+        help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf, cdflow)",
+    )
     ap.add_argument("--out", type=Path, default=Path("results/button"), help="output folder (default results/button)")
     ap.add_argument("--resume", action="store_true", help="continue the run in --out")
     ap.add_argument("--overwrite", action="store_true", help="delete an existing trials.jsonl in --out first")
@@ -466,8 +529,8 @@ def _main(args, argv) -> int:
     for name, v in (("--trials", args.trials), ("--max-steps", args.max_steps), ("--chunk", args.chunk - 1)):
         if v < 0:
             raise UsageError(f"{name} must be >= {1 if name == '--chunk' else 0}")
-    if args.time_limit <= 0 or args.contact_tol < 0 or args.max_step <= 0 or args.creep < 0:
-        raise UsageError("--time-limit and --max-step must be > 0, --contact-tol and --creep >= 0")
+    if args.time_limit <= 0 or args.contact_tol < 0 or args.max_step <= 0 or args.creep < 0 or args.self_margin < 0:
+        raise UsageError("--time-limit and --max-step must be > 0, --contact-tol, --creep and --self-margin >= 0")
     out: Path = args.out
     results = out / "trials.jsonl"
     log = ResultLog(results, ("field", "trial"), TRIAL_KEYS)
@@ -484,6 +547,7 @@ def _main(args, argv) -> int:
         "step": args.step,
         "max_step": args.max_step,
         "creep": args.creep,
+        "self_margin": args.self_margin,
         "button_points": args.button_points,
     }
     config = {"seed": args.seed, "proportions": list(PROPORTIONS), "trials": args.trials, **options}

@@ -156,6 +156,39 @@ def test_sdf_ee_trials_make_contact_verified_by_drake(placements, alone):
     assert not res["success"] and res["failure_reason"].startswith("timeout")
 
 
+def test_self_margin_turns_a_self_colliding_contact_into_a_success(alone):
+    """A close placement (trial 7 of the 1000, seed 0) that sdf-ee touches with its hand folded into the arm: the
+    paper's projection ends in self-collision (a failure); with the self-distance correction of every step the
+    contact is made free of self-collision, as Drake checks."""
+    scene = button.button_scene(np.array([0.05933184289884718, -0.01917598261812066, 0.41798077667195765]))
+    oracle, field = DrakeOracle(scene.obstacles), make_field("sdf-ee", scene)
+    plain = button.run_trial(field, oracle, alone)
+    assert not plain["success"] and plain["self_collision"] and "self-collision" in plain["failure_reason"]
+    safe = button.run_trial(field, oracle, alone, self_margin=0.005)
+    assert safe["success"] and not safe["self_collision"] and safe["steps"] <= 10
+    assert not alone.in_collision(safe["q"])[0] and oracle.min_distance(safe["q"]).distance[0] <= 0.005
+
+
+def test_self_safe_step_keeps_the_margin_and_leaves_free_steps_alone(alone):
+    from cdflow_drake.limits import DATASHEET
+
+    free = np.array([0.01, -0.02, 0.0, 0.01, 0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(button.self_safe_step(alone, button.HOME_Q, free, 0.005, DATASHEET), free)
+    # a random step (seeded) that ends in self-collision
+    rng = np.random.default_rng(0)
+    q0 = button.HOME_Q.copy()
+    bad = None
+    for _ in range(500):
+        dq = rng.uniform(-1.5, 1.5, 7)
+        if alone.in_collision(DATASHEET.clip(q0 + dq))[0]:
+            bad = dq
+            break
+    assert bad is not None
+    u = button.self_safe_step(alone, q0, bad, 0.005, DATASHEET)
+    assert not alone.in_collision(DATASHEET.clip(q0 + u))[0]
+    assert np.linalg.norm(u) > 0
+
+
 def test_button_cli_small_run_and_resume(tmp_path, capsys):
     out = tmp_path / "b"
     args = ["--fields", "sdf-ee", "--trials", "6", "--seed", "3", "--out", str(out), "--workers", "0", "--no-progress"]
@@ -198,5 +231,7 @@ def test_table1_from_synthetic_rows():
     assert lines[3].split()[-4:] == ["40.0%", "2.00", "2.000", "10"]
     assert lines[4].startswith("CDFlow") and lines[4].split()[-4:] == ["90.0%", "2.00", "1.000", "10"]
     assert out[0]["field"] == "sdf-ee" and out[0]["timeouts"] == 6
-    assert {(c["field"], c["category"]) for c in cat} == {(f, c) for f in ("sdf-ee", "cdflow") for c in ("close", "regular")}
+    assert {(c["field"], c["category"]) for c in cat} == {
+        (f, c) for f in ("sdf-ee", "cdflow") for c in ("close", "regular")
+    }
     assert "close" in ctext
