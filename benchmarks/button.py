@@ -56,7 +56,15 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks import tables
-from benchmarks.common import UsageError, choose_names, run_cli, use_weights
+from benchmarks.common import (
+    UsageError,
+    add_execution_options,
+    add_output_options,
+    choose_names,
+    run_cli,
+    use_weights,
+    warm_up,
+)
 from benchmarks.runner import (
     EXECUTORS,
     ResultLog,
@@ -258,8 +266,9 @@ def self_safe_step(
             continue
         A.append(G)
         b.append(margin - d + G @ off)  # d + G (dq - off) >= margin
-        with warnings.catch_warnings():  # osqp's notice about a future default of raise_error
+        with warnings.catch_warnings():  # osqp's notice about raise_error; qpsolvers' notice of a non-solved exit
             warnings.simplefilter("ignore", PendingDeprecationWarning)
+            warnings.filterwarnings("ignore", message="OSQP exited with status", category=UserWarning)
             sol = solve_qp(
                 sparse.identity(7, format="csc"),
                 -dq,
@@ -404,6 +413,7 @@ def run_unit(unit: dict) -> list[dict]:
             scene = button_scene(np.asarray(p["center"]), o["button_points"])
             oracle = DrakeOracle(scene.obstacles)
             field = make_field(unit["field"], scene)
+            warm_up(unit["field"], field, HOME_Q)
         except Exception as exc:
             rows.append(_trial_row(unit, p, failure_reason=f"error: set-up: {type(exc).__name__}: {exc}"))
             continue
@@ -492,25 +502,8 @@ def make_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--button-points", type=int, default=32, help="surface points of the button (0: the centre)")
     ap.add_argument("--chunk", type=int, default=10, help="trials per work unit (default 10)")
-    ap.add_argument(
-        "--workers", type=int, default=None, help="parallel workers (default: CPU count; 0: in this process)"
-    )
-    ap.add_argument("--executor", default="process", help=f"{' | '.join(EXECUTORS)} (default process)")
-    ap.add_argument("--ray-address", default=None, help="Ray cluster address for --executor ray")
-    ap.add_argument("--threads", type=int, default=1, help="torch/BLAS threads per worker (default 1)")
-    ap.add_argument(
-        "--weights",
-        nargs="+",
-        default=[],
-        metavar="NET=PATH",
-        help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf, cdflow)",
-    )
-    ap.add_argument("--out", type=Path, default=Path("results/button"), help="output folder (default results/button)")
-    ap.add_argument("--resume", action="store_true", help="continue the run in --out")
-    ap.add_argument("--overwrite", action="store_true", help="delete an existing trials.jsonl in --out first")
-    ap.add_argument("--report", action="store_true", help="only print/save the tables of the existing results")
-    ap.add_argument("--no-progress", action="store_true")
-    ap.add_argument("--quiet", action="store_true", help="print no tables")
+    add_execution_options(ap, EXECUTORS)
+    add_output_options(ap, "results/button", "trials.jsonl")
     return ap
 
 

@@ -24,6 +24,20 @@ def parse_indices(spec: str | None, available: list[int]) -> list[int]:
     return sorted(set(out))
 
 
+_WARM: set[str] = set()
+
+
+def warm_up(name: str, field, q) -> None:
+    """Evaluate ``field`` once at ``q`` (7,), untimed, the first time this process builds a field called ``name``.
+
+    The first query of a process compiles the numba kernels (or loads them from numba's disk cache) and fills
+    torch's caches; benchmarks call this so that one-time cost does not enter their query times.
+    """
+    if name not in _WARM:
+        field.evaluate(q)
+        _WARM.add(name)
+
+
 class UsageError(ValueError):
     """A bad command line (reported with the valid choices, exit code 2)."""
 
@@ -93,3 +107,34 @@ def use_weights(items) -> dict[str, str]:
     for net, path in chosen.items():
         os.environ[WEIGHTS_ENV[net]] = path
     return chosen
+
+
+def add_execution_options(ap, executors: tuple[str, ...] | list[str]) -> None:
+    """``--workers --executor --ray-address --threads --weights`` (how and where the work units run)."""
+    ap.add_argument(
+        "--workers", type=int, default=None, help="parallel workers (default: CPU count; 0: in this process)"
+    )
+    ap.add_argument("--executor", default="process", help=f"{' | '.join(executors)} (default process)")
+    ap.add_argument(
+        "--ray-address", default=None, help="Ray cluster address for --executor ray (default: a local instance)"
+    )
+    ap.add_argument("--threads", type=int, default=1, help="torch/BLAS threads per worker (default 1)")
+    ap.add_argument(
+        "--weights",
+        nargs="+",
+        default=[],
+        metavar="NET=PATH",
+        help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf, cdflow)",
+    )
+
+
+def add_output_options(ap, default_out: str, lines_file: str) -> None:
+    """``--out --resume --overwrite --report --no-progress --quiet`` (where results go, resuming them)."""
+    from pathlib import Path
+
+    ap.add_argument("--out", type=Path, default=Path(default_out), help=f"output folder (default {default_out})")
+    ap.add_argument("--resume", action="store_true", help="continue the run in --out: only the missing lines run")
+    ap.add_argument("--overwrite", action="store_true", help=f"delete an existing {lines_file} in --out first")
+    ap.add_argument("--report", action="store_true", help="only print/save the tables of the existing results")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--quiet", action="store_true", help="print no tables")

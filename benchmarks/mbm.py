@@ -37,7 +37,16 @@ import numpy as np
 
 import motionbenchmaker_data as mbm
 from benchmarks import tables
-from benchmarks.common import UsageError, choose_names, parse_indices, run_cli, use_weights
+from benchmarks.common import (
+    UsageError,
+    add_execution_options,
+    add_output_options,
+    choose_names,
+    parse_indices,
+    run_cli,
+    use_weights,
+    warm_up,
+)
 from benchmarks.runner import (
     EXECUTORS,
     ResultLog,
@@ -216,6 +225,7 @@ def run_unit(unit: dict) -> list[dict]:
         from cdflow_drake.fields import make_field
 
         field = make_field(unit["field"], _scene(unit["set"], unit["index"], unit["density"], unit["seed"]))
+        warm_up(unit["field"], field, problem.start)
     except Exception as exc:
         return failure_rows(
             unit, f"error: field {unit['field']!r} could not be built: {type(exc).__name__}: {exc}", track0
@@ -328,21 +338,7 @@ def make_parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--limit-time", type=float, default=60.0, help="wall-time limit per planning run, s (default 60; 0: none)"
     )
-    ap.add_argument(
-        "--workers", type=int, default=None, help="parallel workers (default: CPU count; 0: in this process)"
-    )
-    ap.add_argument("--executor", default="process", help=f"{' | '.join(EXECUTORS)} (default process)")
-    ap.add_argument(
-        "--ray-address", default=None, help="Ray cluster address for --executor ray (default: a local instance)"
-    )
-    ap.add_argument("--threads", type=int, default=1, help="torch/BLAS threads per worker (default 1)")
-    ap.add_argument(
-        "--weights",
-        nargs="+",
-        default=[],
-        metavar="NET=PATH",
-        help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf, cdflow)",
-    )
+    add_execution_options(ap, EXECUTORS)
     ap.add_argument(
         "--opt",
         action="append",
@@ -356,12 +352,7 @@ def make_parser() -> argparse.ArgumentParser:
         help="reactive planner preset: paper (the field alone, the paper's planner; default) or robust (Drake "
         "safety filter, escapes from local minima, bidirectional connect); --opt overrides single options",
     )
-    ap.add_argument("--out", type=Path, default=Path("results/mbm"), help="output folder (default results/mbm)")
-    ap.add_argument("--resume", action="store_true", help="continue the run in --out: only the missing lines run")
-    ap.add_argument("--overwrite", action="store_true", help="delete an existing results.jsonl in --out first")
-    ap.add_argument("--report", action="store_true", help="only print/save the tables of the existing results")
-    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
-    ap.add_argument("--quiet", action="store_true", help="print no tables")
+    add_output_options(ap, "results/mbm", "results.jsonl")
     return ap
 
 

@@ -457,3 +457,24 @@ def test_outcomes_table_splits_success_into_reached_and_collision_free():
             free = [r["collision_free"] for r in cell if r["collision_free"] is not None]
             if free:
                 assert crow[f"{f}_free_pct"] == pytest.approx(100 * np.mean(free))
+
+
+def test_warm_up_evaluates_once_per_field_name():
+    """The benchmarks' untimed first query runs once per field name and process, at the given configuration."""
+    from benchmarks import common
+    from benchmarks.button import HOME_Q, button_scene
+    from cdflow_drake.fields import make_field
+
+    field = make_field("sdf-ee", button_scene(np.array([0.5, 0.0, 0.4]), 8))
+    seen = []
+
+    class Counting:
+        def evaluate(self, q):
+            seen.append(np.array(q))
+            return field.evaluate(q)
+
+    name = "sdf-ee (warm-up test)"
+    common._WARM.discard(name)
+    common.warm_up(name, Counting(), HOME_Q)
+    common.warm_up(name, Counting(), HOME_Q)
+    assert len(seen) == 1 and np.array_equal(seen[0], HOME_Q)
