@@ -55,7 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks import tables
+from benchmarks import plots, tables
 from benchmarks.common import (
     UsageError,
     add_execution_options,
@@ -470,6 +470,9 @@ def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
         print()
         print(ctext)
         print(f"\nCSV: {out / 'table1.csv'}, {out / 'table1_by_category.csv'}")
+    png = plots.save_table1_plot(rows, out / "table1.png")
+    if not quiet:
+        print(f"Plot: {png}" if png else "(no plot: pip install matplotlib)")
 
 
 def make_parser() -> argparse.ArgumentParser:

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 import motionbenchmaker_data as mbm
-from benchmarks import tables
+from benchmarks import plots, tables
 from benchmarks.common import (
     UsageError,
     add_execution_options,
@@ -318,6 +318,9 @@ def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
         print()
         print(ptext)
         print(f"\nCSV: {out / 'table2.csv'}, {out / 'outcomes.csv'}, {out / 'per_set.csv'}, {out / 'summary.csv'}")
+    png = plots.save_table2_plot(rows, out / "table2.png")
+    if not quiet:
+        print(f"Plot: {png}" if png else "(no plot: pip install matplotlib)")
 
 
 def make_parser() -> argparse.ArgumentParser:

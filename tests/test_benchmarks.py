@@ -261,6 +261,7 @@ def test_per_set_breakdown_and_report(tmp_path, capsys):
     assert rc == 0 and "Table II" in out and "drake-kto / IPOPT" in out
     header = (tmp_path / "table2.csv").read_text().splitlines()[0].split(",")
     assert header[:3] == ["method", "planner", "solver"] and "cdflow_succ_pct" in header
+    assert (tmp_path / "table2.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and "Plot:" in out
 
 
 # ----------------------------------------------------------------------------------------------- result log

@@ -198,8 +198,9 @@ def test_button_cli_small_run_and_resume(tmp_path, capsys):
     assert sorted(r["trial"] for r in rows) == list(range(6))
     assert all(tuple(r) == button.TRIAL_KEYS and r["field"] == "sdf-ee" for r in rows)
     assert "Table I" in printed and "SDF-based (EE only)" in printed and "Query Time (ms)" in printed
-    for name in ("table1.csv", "table1_by_category.csv", "placements.csv", "run.json"):
+    for name in ("table1.csv", "table1_by_category.csv", "placements.csv", "run.json", "table1.png"):
         assert (out / name).is_file()
+    assert (out / "table1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len((out / "placements.csv").read_text().splitlines()) == 7
     # resume: nothing left to run, no new lines
     assert button.main([*args, "--resume", "--quiet"]) == 0
