@@ -470,7 +470,7 @@ def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
         print()
         print(ctext)
         print(f"\nCSV: {out / 'table1.csv'}, {out / 'table1_by_category.csv'}")
-    png = plots.save_table1_plot(rows, out / "table1.png")
+    png = plots.save_table1_plot(t1, cat, rows, out / "table1.png")
     if not quiet:
         print(f"Plot: {png}" if png else "(no plot: pip install matplotlib)")
 

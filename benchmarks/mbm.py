@@ -310,7 +310,8 @@ def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
     tables.write_csv(out / "table2.csv", t2)
     tables.write_csv(out / "outcomes.csv", oc)
     tables.write_csv(out / "per_set.csv", ps)
-    tables.write_csv(out / "summary.csv", tables.summary(rows))
+    summ = tables.summary(rows)
+    tables.write_csv(out / "summary.csv", summ)
     if not quiet:
         print(text)
         print()
@@ -318,7 +319,10 @@ def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
         print()
         print(ptext)
         print(f"\nCSV: {out / 'table2.csv'}, {out / 'outcomes.csv'}, {out / 'per_set.csv'}, {out / 'summary.csv'}")
-    png = plots.save_table2_plot(rows, out / "table2.png")
+    n_problems = {
+        p: len({(r["set"], r["index"]) for r in rows if r["planner"] == p}) for p in {r["planner"] for r in rows}
+    }
+    png = plots.save_table2_plot(summ, ps, n_problems, out / "table2.png")
     if not quiet:
         print(f"Plot: {png}" if png else "(no plot: pip install matplotlib)")
 

@@ -39,16 +39,21 @@ def _grouped_bars(ax, groups: list[str], series: dict[str, list[float]], ylabel:
     ax.legend(fontsize=8, ncols=min(len(series), 4), loc="upper center", bbox_to_anchor=(0.5, -0.08))
 
 
-def save_table2_plot(rows: Sequence[dict], path: Path) -> Path | None:
-    """Success % per solver and field (one panel per planner), and per set (a heatmap per field), as a PNG."""
+def save_table2_plot(
+    summary_rows: Sequence[dict], per_set_rows: Sequence[dict], n_problems: dict[str, int], path: Path
+) -> Path | None:
+    """Success % per solver and field (one panel per planner), and per set (a heatmap per field), as a PNG.
+
+    ``summary_rows`` and ``per_set_rows`` are the long rows of ``tables.summary`` and ``tables.per_set``;
+    ``n_problems`` maps each planner to its number of problems (for the titles).
+    """
     plt = _pyplot()
-    if plt is None or not rows:
+    if plt is None or not summary_rows:
         return None
-    stats = {(s["planner"], s["solver"], s["field"]): s for s in tables.summary(rows)}
+    stats = {(s["planner"], s["solver"], s["field"]): s for s in summary_rows}
     planners = tables._order({k[0] for k in stats}, tables.PLANNER_ORDER)
     fields = tables._order({k[2] for k in stats}, tables.FIELD_ORDER)
-    _, per_set_rows = tables.per_set(rows)
-    sets = sorted({r["set"] for r in rows})
+    sets = sorted({r["set"] for r in per_set_rows})
     columns = [(p, s) for p in planners for s in tables._order({k[1] for k in stats if k[0] == p}, tables.SOLVER_ORDER)]
     fig, axes = plt.subplots(
         2, max(len(planners), len(fields)), figsize=(4.5 * max(len(planners), len(fields)), 8.5), squeeze=False
@@ -67,8 +72,7 @@ def save_table2_plot(rows: Sequence[dict], path: Path) -> Path | None:
             if any((p, s, f) in stats for s in solvers)
         }
         _grouped_bars(ax, [tables.SOLVER_LABEL.get(s, s) for s in solvers], series, "success %")
-        n = len({(r["set"], r["index"]) for r in rows if r["planner"] == p})
-        ax.set_title(f"{p} planner: success % ({n} problems)")
+        ax.set_title(f"{p} planner: success % ({n_problems.get(p, '?')} problems)")
     cell = {(r["set"], r["planner"], r["solver"], r["field"]): r["success_pct"] for r in per_set_rows}
     for j, f in enumerate(fields):
         ax = axes[1, j]
@@ -88,22 +92,22 @@ def save_table2_plot(rows: Sequence[dict], path: Path) -> Path | None:
     return path
 
 
-def save_table1_plot(rows: Sequence[dict], path: Path) -> Path | None:
-    """Success % per field and placement category, and the step counts of the successful trials, as a PNG."""
+def save_table1_plot(
+    table1_rows: Sequence[dict], category_rows: Sequence[dict], rows: Sequence[dict], path: Path
+) -> Path | None:
+    """Success % per field and placement category, and the step counts of the successful trials, as a PNG.
+
+    ``table1_rows`` and ``category_rows`` are the CSV rows of ``tables.table1``; ``rows`` the trial rows (steps).
+    """
     plt = _pyplot()
-    if plt is None or not rows:
+    if plt is None or not table1_rows:
         return None
-    fields = tables._order({r["field"] for r in rows}, ("sdf-ee", "sdf", "cdf", "cdflow", "cdflow-mc"))
-    cats = [c for c in ("close", "regular", "singular") if any(r.get("category") == c for r in rows)]
+    fields = [r["field"] for r in table1_rows]
+    cats = [c for c in ("close", "regular", "singular") if any(r["category"] == c for r in category_rows)]
     groups = ["all", *cats]
-    series = {}
-    for f in fields:
-        fr = [r for r in rows if r["field"] == f]
-        vals = []
-        for g in groups:
-            sel = [r for r in fr if g == "all" or r.get("category") == g]
-            vals.append(100.0 * np.mean([bool(r.get("success")) for r in sel]) if sel else np.nan)
-        series[tables.BUTTON_FIELD_LABEL.get(f, f)] = vals
+    pct = {(r["field"], "all"): r["success_pct"] for r in table1_rows}
+    pct.update({(r["field"], r["category"]): r["success_pct"] for r in category_rows})
+    series = {tables.BUTTON_FIELD_LABEL.get(f, f): [pct.get((f, g), np.nan) for g in groups] for f in fields}
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.8))
     _grouped_bars(a1, groups, series, "success %")
     a1.set_title(f"Button task: success % ({len({r['trial'] for r in rows})} placements)")
