@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 
+from cdflow_drake.constraints import FieldEvaluator
 from cdflow_drake.fields import FIELD_NAMES, JointSpaceBallField
 from cdflow_drake.planners import (
     PLANNERS,
@@ -19,6 +20,7 @@ from cdflow_drake.planners import (
     TrajoptPlanner,
     plan,
 )
+from cdflow_drake.planners.step import IpoptStep
 
 START = np.array([-1.0, 0.0, 0.0, -1.5, 0.0, 1.5, 0.0])
 GOAL = np.array([1.0, 0.0, 0.0, -1.5, 0.0, 1.5, 0.0])
@@ -280,10 +282,61 @@ def test_ipopt_falls_back_to_the_linearised_step():
     """An IPOPT step that cannot converge (1 iteration allowed) is replaced by the linearised step, also solved
     by IPOPT: the planner still goes around the ball."""
     field = ball_field()
-    r = plan((START, GOAL), field, solver="ipopt", oracle=FieldOracle(field), solver_options={"ipopt.max_iter": 1})
+    r = plan(
+        (START, GOAL),
+        field,
+        solver="ipopt",
+        oracle=FieldOracle(field),
+        solver_options={"ipopt.max_iter": 1},
+        ipopt_shortcut=False,  # every step goes through the nonlinear solve
+    )
     assert r.success, r.failure_reason
     assert r.extra["n_ipopt_fallback"] > 0
     assert deviation_from_line(r.path) > AROUND
+
+
+def _ipopt_step(shortcut: bool) -> IpoptStep:
+    ev = FieldEvaluator(ball_field())
+    return IpoptStep(ev, np.eye(7), 0.01 * np.eye(7), 0.02, 0, "limited-memory", {}, lambda: False, shortcut=shortcut)
+
+
+@pytest.mark.parametrize(
+    ("q", "goal", "shortcut_taken"),
+    [
+        (START, GOAL, True),  # far from the ball: the field row is inactive, the true constraint holds
+        (CENTER + np.array([-RADIUS - 0.015, 0, 0, 0, 0, 0, 0]), GOAL, False),  # at the margin, heading in
+    ],
+)
+def test_ipopt_shortcut_returns_the_nlp_optimum(q, goal, shortcut_taken):
+    """The skipped nonlinear solve could not have changed the answer: with and without the shortcut the step is
+    the same, and the shortcut is taken only where the field row is inactive."""
+    lb, ub = np.full(7, -2.0), np.full(7, 2.0)
+    answers = []
+    for shortcut in (True, False):
+        step = _ipopt_step(shortcut)
+        c, grad = step.evaluator(q[None])
+        need = 0.02 - float(c[0])  # the next configuration must be 0.02 rad outside the ball
+        u, ok, _, _ = step.solve(q, goal, float(c[0]), need, grad[0], [], lb, ub, 0.02)
+        assert ok
+        assert step.n_shortcut == (1 if shortcut and shortcut_taken else 0)
+        assert ball_field()(q[None] + 0.02 * u[None])[0] >= 0.02 - 1e-6
+        answers.append(u)
+    np.testing.assert_allclose(answers[0], answers[1], atol=1e-5)
+
+
+def test_ipopt_shortcut_keeps_the_plan():
+    """The whole plan is the same with and without the shortcut, with fewer field calls."""
+    field = ball_field()
+    runs = [
+        plan((START, GOAL), field, solver="ipopt", oracle=FieldOracle(field), ipopt_shortcut=flag)
+        for flag in (True, False)
+    ]
+    assert all(r.success for r in runs)
+    assert runs[0].extra["n_ipopt_shortcut"] > 0 and runs[1].extra["n_ipopt_shortcut"] == 0
+    assert runs[0].steps == pytest.approx(runs[1].steps, abs=2)
+    n = min(len(runs[0].path), len(runs[1].path))
+    np.testing.assert_allclose(runs[0].path[:n], runs[1].path[:n], atol=1e-3)
+    assert runs[0].n_field_calls < runs[1].n_field_calls
 
 
 def test_safety_filter_needs_a_drake_oracle():

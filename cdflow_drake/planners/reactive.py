@@ -114,6 +114,9 @@ class ReactiveOptions:
         limits: joint limits (``JointLimits`` or a name, default ``MBM``).
         time_limit_s: wall-time limit of one ``plan`` call (None: none).
         ipopt_hessian: IPOPT's Hessian, ``limited-memory`` or ``exact`` (field curvature dropped).
+        ipopt_shortcut: skip IPOPT's nonlinear solve where it cannot change the answer: the field row is
+            inactive at the linearised step and the true constraint holds there (one field call instead of
+            IPOPT's ~9; ``extra["n_ipopt_shortcut"]`` counts them). False: always solve (the reference).
         lookahead: QP solvers only; 0 = DESIGN.md's single linearisation. k > 0: after solving, evaluate the
             field at the tentative next configuration and, if it falls short of the margin (the minimum
             switched to another obstacle or link), add that linearisation as a second row and re-solve, up
@@ -153,6 +156,7 @@ class ReactiveOptions:
     limits: JointLimits | str = MBM
     time_limit_s: float | None = 60.0
     ipopt_hessian: str = "limited-memory"
+    ipopt_shortcut: bool = True
     lookahead: int = 0
     escapes: int = 0
     escape_radius: float = 0.5
@@ -241,7 +245,15 @@ class ReactivePlanner:
             self._step = QPStep(self.solver, self.Q, self.R, o.dt, n_rows, o.solver_options)
         else:
             self._step = IpoptStep(
-                self.evaluator, self.Q, self.R, o.dt, self._n_safe, o.ipopt_hessian, o.solver_options, self._should_stop
+                self.evaluator,
+                self.Q,
+                self.R,
+                o.dt,
+                self._n_safe,
+                o.ipopt_hessian,
+                o.solver_options,
+                self._should_stop,
+                shortcut=o.ipopt_shortcut,
             )
 
     def _should_stop(self) -> bool:
@@ -433,6 +445,7 @@ class ReactivePlanner:
         ev.deadline = None if o.time_limit_s is None else t_start + o.time_limit_s
         ev.soft_fail = True
         self._step.n_fallback = 0
+        self._step.n_shortcut = 0
         safety = None
         if o.safety:
             safety = SafetyFilter(oracle, margin=o.safety_margin, activation=o.safety_activation, rows=o.safety_rows)
@@ -492,6 +505,7 @@ class ReactivePlanner:
             n_relaxed=fwd.n_relaxed,
         )
         res.extra["n_ipopt_fallback"] = self._step.n_fallback
+        res.extra["n_ipopt_shortcut"] = self._step.n_shortcut
         res.extra["n_escapes"] = fwd.n_escapes
         res.extra["connect_rounds"] = rounds
         if safety is not None:

@@ -32,7 +32,7 @@ class QPStep:
         self.solver, self.Q, self.dt, self.n_rows, self.options = solver, Q, dt, n_rows, options
         self.H = 2.0 * (dt**2 * Q + R)
         self.lam_prev = None
-        self.n_fallback = 0  # (IPOPT's counter; a QP step has no fallback)
+        self.n_fallback = self.n_shortcut = 0  # (IPOPT's counters; a QP step has neither)
         self.qp = self._make()
 
     def _make(self):
@@ -104,14 +104,24 @@ class IpoptStep:
     (10 here, warm-started); a step that does not converge is used if it is feasible to 1 % of the margin,
     else the linearised step is (``n_fallback`` counts these).
 
+    Shortcut (``shortcut=True``): where the field row is inactive at the linearised step ``u_lin``, ``u_lin``
+    also minimises the convex objective over the box and the linear rows alone, a superset of the NLP's
+    feasible set; if the true constraint holds at ``u_lin`` (one field call), ``u_lin`` is the NLP's optimum
+    and the nonlinear solve is skipped (``n_shortcut`` counts these).
+
     Args:
         evaluator: the ``FieldEvaluator``. should_stop: checked once per IPOPT iteration (time limit, field error).
         hessian: IPOPT's ``limited-memory`` or ``exact`` (Gauss-Newton field curvature dropped).
+        shortcut: skip the nonlinear solve where it cannot change the answer (above).
     """
 
-    def __init__(self, evaluator, Q, R, dt: float, n_extra: int, hessian: str, options: dict, should_stop) -> None:
-        self.dt, self.n_extra = dt, n_extra
+    def __init__(
+        self, evaluator, Q, R, dt: float, n_extra: int, hessian: str, options: dict, should_stop, shortcut: bool = True
+    ) -> None:
+        self.dt, self.n_extra, self.shortcut = dt, n_extra, shortcut
+        self.evaluator = evaluator
         self.n_fallback = 0
+        self.n_shortcut = 0
         cb_hess = "gauss-newton" if hessian == "exact" else "none"
         self._callback = FieldCallback(evaluator, 1, hessian=cb_hess, name="field_step")
         u = ca.MX.sym("u", 7)
@@ -168,6 +178,12 @@ class IpoptStep:
         its = iteration_count(stats_l)
         if not np.isfinite(need):
             return u_lin, ok_lin, str(stats_l.get("return_status", "")), its
+        if self.shortcut and ok_lin and self.dt * float(grad @ u_lin) > need + 1e-6 * (1.0 + abs(need)):
+            # The field row is inactive at u_lin and the true constraint holds there: u_lin is the NLP's optimum.
+            v, _ = self.evaluator(np.asarray(q + self.dt * u_lin, dtype=np.float64).reshape(1, 7))
+            if np.isfinite(v[0]) and v[0] >= c + need:
+                self.n_shortcut += 1
+                return u_lin, True, str(stats_l.get("return_status", "")), its
         warm = {"x0": u_lin, "lam_x0": lin["lam_x"], "lam_g0": lin["lam_g"]} if ok_lin else {"x0": np.zeros(7)}
         sol = self.nlp(
             **warm,
