@@ -61,6 +61,7 @@ from benchmarks.common import (
     add_execution_options,
     add_output_options,
     choose_names,
+    plot_message,
     run_cli,
     use_weights,
     warm_up,
@@ -472,7 +473,7 @@ def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
         print(f"\nCSV: {out / 'table1.csv'}, {out / 'table1_by_category.csv'}")
     png = plots.save_table1_plot(t1, cat, rows, out / "table1.png")
     if not quiet:
-        print(f"Plot: {png}" if png else "(no plot: pip install matplotlib)")
+        print(plot_message(png, len(rows)))
 
 
 def make_parser() -> argparse.ArgumentParser:

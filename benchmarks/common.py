@@ -11,17 +11,23 @@ def parse_indices(spec: str | None, available: list[int]) -> list[int]:
     for part in spec.split(","):
         part = part.strip()
         try:
-            if "-" in part:
-                a, b = (int(x) for x in part.split("-", 1))
-                out.extend(range(a, b + 1))
-            else:
-                out.append(int(part))
+            a, b = (int(x) for x in part.split("-", 1)) if "-" in part else (int(part), int(part))
         except ValueError:
             raise ValueError(f"bad --problems {spec!r}: use e.g. 1-20 or 1,5,7") from None
+        if a > b:
+            raise ValueError(f"bad --problems {spec!r}: the range {part} is empty (write it low-high: {b}-{a})")
+        out.extend(range(a, b + 1))
     missing = sorted(set(out) - set(available))
     if missing:
         raise ValueError(f"problems {missing[:5]} are not installed (available {available[0]}-{available[-1]})")
     return sorted(set(out))
+
+
+def plot_message(png, n_rows: int) -> str:
+    """What the scripts print about their plot: its path, or why there is none."""
+    if png:
+        return f"Plot: {png}"
+    return "(no plot: no results)" if n_rows == 0 else "(no plot: pip install matplotlib)"
 
 
 _WARM: set[str] = set()

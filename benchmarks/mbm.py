@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import dataclasses
 import datetime as _dt
 import sys
 import time
@@ -43,6 +44,7 @@ from benchmarks.common import (
     add_output_options,
     choose_names,
     parse_indices,
+    plot_message,
     run_cli,
     use_weights,
     warm_up,
@@ -93,14 +95,48 @@ def resolve_sets(values: list[str] | None, available: list[str]) -> list[str]:
     return choose_names(values, available, "set", available, alias=lambda part: f"{part}_panda")
 
 
-def planner_option_names(planner: str) -> tuple[str, ...]:
+def planner_options_class(planner: str) -> type:
+    """The options dataclass of ``planner`` (``ReactiveOptions``, ``TrajoptOptions`` or ``KtoOptions``)."""
     if planner == KTO:
         from cdflow_drake.planners.kto import KtoOptions
 
-        return KtoOptions.names()
+        return KtoOptions
     from cdflow_drake.planners import ReactiveOptions, TrajoptOptions
 
-    return {"reactive": ReactiveOptions, "trajopt": TrajoptOptions}[planner].names()
+    return {"reactive": ReactiveOptions, "trajopt": TrajoptOptions}[planner]
+
+
+def planner_option_names(planner: str) -> tuple[str, ...]:
+    return planner_options_class(planner).names()
+
+
+_TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
+_TYPES = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,), "tuple": (tuple, list), "dict": (dict,)}
+
+
+def coerce_option(cls: type, key: str, value):
+    """``value`` checked against the annotation of ``cls.key`` (bools also from true/false/yes/no/on/off/1/0).
+
+    Raises ``UsageError`` naming the expected type. Annotations with other types (e.g. ``JointLimits | str``)
+    accept those as given.
+    """
+    ann = {f.name: str(f.type) for f in dataclasses.fields(cls)}[key]
+    kinds = [t.strip() for t in ann.split("|")]
+    if kinds == ["bool"]:
+        if isinstance(value, bool):
+            return value
+        text = str(value).strip().lower()
+        if text in _TRUE + _FALSE:
+            return text in _TRUE
+        raise UsageError(f"--opt {key}={value!r}: expected a bool (True or False)")
+    if value is None and "None" in kinds:
+        return None
+    if any(k not in _TYPES and k != "None" for k in kinds):
+        return value  # a type this check does not know (e.g. JointLimits): left to the planner
+    allowed = tuple(t for k in kinds if k in _TYPES for t in _TYPES[k])
+    if (isinstance(value, bool) and bool not in allowed) or not isinstance(value, allowed):
+        raise UsageError(f"--opt {key}={value!r}: expected {ann}")
+    return value
 
 
 def parse_options(items: list[str] | None, planners: list[str]) -> dict[str, dict]:
@@ -127,7 +163,7 @@ def parse_options(items: list[str] | None, planners: list[str]) -> dict[str, dic
             valid = sorted({n for p in planners for n in planner_option_names(p)} - {"time_limit_s"})
             raise UsageError(f"unknown option {key!r} for planner(s) {', '.join(planners)}; valid: {', '.join(valid)}")
         for p in targets:
-            out[p][key] = value
+            out[p][key] = coerce_option(planner_options_class(p), key, value)
     return out
 
 
@@ -324,7 +360,7 @@ def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
     }
     png = plots.save_table2_plot(summ, ps, n_problems, out / "table2.png")
     if not quiet:
-        print(f"Plot: {png}" if png else "(no plot: pip install matplotlib)")
+        print(plot_message(png, len(rows)))
 
 
 def make_parser() -> argparse.ArgumentParser:

@@ -44,6 +44,10 @@ def _lines(path: Path) -> list[dict]:
         (["--problems", "1-x"], "bad --problems"),
         (["--problems", "79-200"], "not installed"),
         (["--opt", "warp=9"], "unknown option 'warp'"),
+        (["--problems", "5-1"], "the range 5-1 is empty (write it low-high: 1-5)"),
+        (["--opt", "ipopt_shortcut=maybe"], "expected a bool"),
+        (["--opt", "dt=fast"], "--opt dt='fast': expected float"),
+        (["--opt", "max_steps=2.5"], "expected int"),
         (["--preset", "fast"], "valid presets: paper, robust"),
         (["--weights", "cdflow"], "use cdf=PATH or cdflow=PATH"),
         (["--weights", "cdflow=/no/such/cdflow.pt"], "no such file"),
@@ -56,6 +60,28 @@ def test_cli_rejects_unknown_names(args, needle, tmp_path, capsys):
     assert needle in err
     assert "Traceback" not in err
     assert not (tmp_path / "r" / "results.jsonl").exists()
+
+
+def test_opt_values_are_typed():
+    opts = mbm.parse_options(
+        ["ipopt_shortcut=false", "safety=True", "margin=None", "u_max=(2, 2, 2, 2, 2, 2, 2)", "ipopt_hessian=exact"],
+        ["reactive"],
+    )["reactive"]
+    assert opts == {
+        "ipopt_shortcut": False,
+        "safety": True,
+        "margin": None,
+        "u_max": (2, 2, 2, 2, 2, 2, 2),
+        "ipopt_hessian": "exact",
+    }
+
+
+def test_plot_message_says_why_there_is_no_plot():
+    from benchmarks.common import plot_message
+
+    assert plot_message("r/table2.png", 3) == "Plot: r/table2.png"
+    assert plot_message(None, 0) == "(no plot: no results)"
+    assert "pip install matplotlib" in plot_message(None, 3)
 
 
 def test_weights_option_points_the_fields_at_other_files(tmp_path, monkeypatch):
