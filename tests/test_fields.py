@@ -73,6 +73,23 @@ def test_base_points_are_dropped():
     np.testing.assert_allclose(drop_base_points(pts), pts[1:])
 
 
+def test_base_points_sphere_prefilter_matches_brute_force(box_scene):
+    """The bounding-sphere prefilter keeps exactly the points the exact distance to every point keeps."""
+    import torch
+
+    from cdflow_drake.fields.learned import BASE_MARGIN, _torch_panda
+
+    rng = np.random.default_rng(0)
+    pts = np.concatenate([box_scene.points, rng.uniform([-0.3, -0.3, -0.1], [0.3, 0.3, 0.4], size=(500, 3))])
+    tp = _torch_panda(torch.float64)
+    link0 = [i for i, n in enumerate(tp.link_names) if n == "panda_link0"]
+    d = tp.link_distances(torch.zeros(1, 7, dtype=torch.float64), torch.as_tensor(pts), links=link0)
+    brute = pts[d[0].min(dim=-1).values.numpy() > BASE_MARGIN]
+    kept = drop_base_points(pts)
+    assert 0 < len(kept) < len(pts)
+    np.testing.assert_array_equal(kept, brute)
+
+
 @pytest.fixture(scope="module", params=["cdf", "cdflow"])
 def learned(request, box_scene):
     torch.manual_seed(0)

@@ -65,14 +65,24 @@ load_network.cache_clear = _load_network.cache_clear  # type: ignore[attr-define
 
 
 def drop_base_points(points: np.ndarray, margin: float = BASE_MARGIN) -> np.ndarray:
-    """``points`` without those within ``margin`` m of (or inside) panda_link0."""
+    """``points`` without those within ``margin`` m of (or inside) panda_link0.
+
+    Only the points inside link0's bounding sphere grown by ``margin`` get the exact mesh distance; the others
+    are farther than ``margin`` from it by the sphere bound.
+    """
     if len(points) == 0:
         return points
     tp = _torch_panda(torch.float64)
     link0 = [i for i, n in enumerate(tp.link_names) if n == "panda_link0"]
     with torch.no_grad():
-        d = tp.link_distances(torch.zeros(1, 7, dtype=torch.float64), torch.as_tensor(points), links=link0)
-    return points[d[0, :, 0].numpy() > margin]
+        centres, radii = tp.bounding_spheres(torch.zeros(1, 7, dtype=torch.float64))
+        c, r = centres[0, link0].numpy(), radii[link0].numpy()
+        near = np.any(np.linalg.norm(points[:, None, :] - c[None], axis=-1) <= r[None] + margin, axis=1)
+        keep = ~near
+        if near.any():
+            d = tp.link_distances(torch.zeros(1, 7, dtype=torch.float64), torch.as_tensor(points[near]), links=link0)
+            keep[near] = d[0, :, :].min(dim=-1).values.numpy() > margin
+    return points[keep]
 
 
 _BLAS = None
