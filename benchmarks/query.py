@@ -4,8 +4,9 @@
                                [--density 300] [--repeats 200] [--batch 64]
 
 One torch thread, median over ``--repeats`` queries at random configurations, for a single configuration
-and for a batch of ``--batch`` configurations. Prints one line per field and, last, the cdflow
-single-query median in ms.
+and for a batch of ``--batch`` configurations, and the time to build the field for the scene (a second
+``make_field``, once weights and robot tables are cached: the per-problem cost in a benchmark). Prints one
+line per field and, last, the cdflow single-query median in ms.
 """
 
 from __future__ import annotations
@@ -41,8 +42,9 @@ def time_field(field, qs: np.ndarray, batch: int, repeats: int) -> tuple[float, 
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.query", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks.query", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--fields", nargs="+", default=list(FIELD_NAMES))
     ap.add_argument("--set", default="bookshelf_tall_panda")
     ap.add_argument("--index", type=int, default=1)
@@ -50,8 +52,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--weights", nargs="+", default=[], metavar="NET=PATH",
-                    help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf, cdflow)")
+    ap.add_argument(
+        "--weights",
+        nargs="+",
+        default=[],
+        metavar="NET=PATH",
+        help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf, cdflow)",
+    )
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     try:
@@ -65,19 +72,24 @@ def main(argv: list[str] | None = None) -> int:
     scene = Scene.from_problem(problem, density=args.density, seed=args.seed)
     rng = np.random.default_rng(args.seed)
     qs = MBM.sample(max(args.repeats, args.batch), rng)
-    print(f"scene {problem.name}: {len(scene.points)} points ({args.density:g}/m^2), 1 thread, "
-          f"median of {args.repeats} single queries and {max(1, args.repeats // 10)} batches of {args.batch}")
-    print(f"{'field':10s} {'single ms':>10s} {f'batch{args.batch} ms':>12s} {'per-config us':>14s}")
+    print(
+        f"scene {problem.name}: {len(scene.points)} points ({args.density:g}/m^2), 1 thread, "
+        f"median of {args.repeats} single queries and {max(1, args.repeats // 10)} batches of {args.batch}"
+    )
+    print(f"{'field':10s} {'single ms':>10s} {f'batch{args.batch} ms':>12s} {'per-config us':>14s} {'build ms':>9s}")
     medians = {}
     for f in args.fields:
         try:
+            make_field(f, scene)  # cold: loads weights, builds robot tables
+            t0 = time.perf_counter()
             field = make_field(f, scene)
+            build = time.perf_counter() - t0
         except (FileNotFoundError, RuntimeError, ValueError) as e:
             print(f"{f:10s} unavailable: {e}")
             continue
         s, b = time_field(field, qs, args.batch, args.repeats)
         medians[f] = s
-        print(f"{f:10s} {1e3 * s:10.3f} {1e3 * b:12.3f} {1e6 * b / args.batch:14.1f}")
+        print(f"{f:10s} {1e3 * s:10.3f} {1e3 * b:12.3f} {1e6 * b / args.batch:14.1f} {1e3 * build:9.1f}")
     if "cdflow" in medians:
         print(f"cdflow single-query median: {1e3 * medians['cdflow']:.3f} ms")
     return 0

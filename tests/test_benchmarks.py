@@ -257,7 +257,8 @@ def test_table2_layout_from_synthetic_rows():
         "drake-kto / IPOPT",
     ]
     cells = body[0].split("|")
-    assert cells[1].split() == ["25", "0.23", "170"]  # sdf: 2 of 8 succeed; track (2*0.01+6*0.3)/8, steps (2*80+6*200)/8
+    # sdf: 2 of 8 succeed; track (2*0.01+6*0.3)/8, steps (2*80+6*200)/8
+    assert cells[1].split() == ["25", "0.23", "170"]
     assert cells[2].split() == ["50", "0.15", "140"]
     assert cells[3].split() == ["100", "0.01", "80"]
     assert cells[4].strip() == ""  # reactive rows have no exact-geometry cell
@@ -505,3 +506,13 @@ def test_warm_up_evaluates_once_per_field_name():
     common.warm_up(name, Counting(), HOME_Q)
     common.warm_up(name, Counting(), HOME_Q)
     assert len(seen) == 1 and np.array_equal(seen[0], HOME_Q)
+
+
+def test_query_benchmark_prints_query_and_build_times(capsys):
+    from benchmarks import query
+
+    assert query.main(["--fields", "cdflow", "--repeats", "3", "--batch", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "build ms" in out and "cdflow single-query median:" in out
+    cols = next(line for line in out.splitlines() if line.startswith("cdflow ")).split()
+    assert len(cols) == 5 and all(float(c) > 0 for c in cols[1:])
