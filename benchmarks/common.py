@@ -115,6 +115,17 @@ def use_weights(items) -> dict[str, str]:
     return chosen
 
 
+def add_weights_option(ap) -> None:
+    """``--weights NET=PATH ...`` (other weights than the shipped ones; see ``use_weights``)."""
+    ap.add_argument(
+        "--weights",
+        nargs="+",
+        default=[],
+        metavar="NET=PATH",
+        help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf, cdflow)",
+    )
+
+
 def add_execution_options(ap, executors: tuple[str, ...] | list[str]) -> None:
     """``--workers --executor --ray-address --threads --weights`` (how and where the work units run)."""
     ap.add_argument(
@@ -125,13 +136,7 @@ def add_execution_options(ap, executors: tuple[str, ...] | list[str]) -> None:
         "--ray-address", default=None, help="Ray cluster address for --executor ray (default: a local instance)"
     )
     ap.add_argument("--threads", type=int, default=1, help="torch/BLAS threads per worker (default 1)")
-    ap.add_argument(
-        "--weights",
-        nargs="+",
-        default=[],
-        metavar="NET=PATH",
-        help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf, cdflow)",
-    )
+    add_weights_option(ap)
 
 
 def add_output_options(ap, default_out: str, lines_file: str) -> None:

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 import motionbenchmaker_data as mbm
-from benchmarks.common import UsageError, use_weights
+from benchmarks.common import UsageError, add_weights_option, use_weights
 from cdflow_drake.fields import FIELD_NAMES, Scene, check_field_name, make_field
 from cdflow_drake.limits import MBM
 
@@ -52,13 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument(
-        "--weights",
-        nargs="+",
-        default=[],
-        metavar="NET=PATH",
-        help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf, cdflow)",
-    )
+    add_weights_option(ap)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     try:
