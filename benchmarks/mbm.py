@@ -53,6 +53,7 @@ from benchmarks.runner import (
     EXECUTORS,
     ResultLog,
     check_config,
+    load_config,
     run_and_log,
     run_metadata,
     update_run_json,
@@ -165,6 +166,44 @@ def parse_options(items: list[str] | None, planners: list[str]) -> dict[str, dic
         for p in targets:
             out[p][key] = coerce_option(planner_options_class(p), key, value)
     return out
+
+
+RAISABLE_OPTIONS: dict[str, tuple[str, ...]] = {"reactive": ("max_steps", "escapes", "connect")}
+"""Budgets that act only once a run has used up the old value (the step cap, the escapes per drive, the
+connect rounds): raising one cannot change a line that succeeded, as the planner is deterministic, so
+``--retry-failed`` may raise them (plus ``--limit-time``) and rerun only the failed lines."""
+
+
+def retry_config_diffs(old: dict, new: dict) -> tuple[list[str], list[str]]:
+    """``(raised, other)``: the budgets of ``RAISABLE_OPTIONS`` (and ``limit_time``) that ``new`` raises over
+    ``old`` (run configs, as in ``run.json``), and every other difference in ``density``, ``seed``,
+    ``limit_time`` or the planner options, which ``--retry-failed`` refuses."""
+    raised, other = [], []
+    for k in ("density", "seed"):
+        if k in old and old[k] != new.get(k):
+            other.append(f"{k}: {old[k]!r} before, now {new.get(k)!r}")
+    if "limit_time" in old:
+        a, b = old["limit_time"], new.get("limit_time")
+        if a != b:
+            if b is None or (a is not None and b > a):
+                raised.append(f"limit_time {a} -> {b}")
+            else:
+                other.append(f"limit_time: {a!r} before, now {b!r} (only a longer limit keeps the successes valid)")
+    old_opts, new_opts = old.get("options", {}) or {}, new.get("options", {}) or {}
+    for planner in sorted(set(old_opts) | set(new_opts)):
+        defaults = {f.name: f.default for f in dataclasses.fields(planner_options_class(planner))}
+        a_opts, b_opts = old_opts.get(planner, {}), new_opts.get(planner, {})
+        for key in sorted(set(a_opts) | set(b_opts)):
+            a, b = a_opts.get(key, defaults.get(key)), b_opts.get(key, defaults.get(key))
+            if a == b:
+                continue
+            if key in RAISABLE_OPTIONS.get(planner, ()) and b > a:
+                raised.append(f"{planner}.{key} {a} -> {b}")
+            elif key in RAISABLE_OPTIONS.get(planner, ()):
+                other.append(f"{planner}.{key}: {a!r} before, now {b!r} (only a raise keeps the successes valid)")
+            else:
+                other.append(f"{planner}.{key}: {a!r} before, now {b!r}")
+    return raised, other
 
 
 # ----------------------------------------------------------------------------------------------- worker
@@ -396,6 +435,13 @@ def make_parser() -> argparse.ArgumentParser:
         "safety filter, escapes from local minima, bidirectional connect); --opt overrides single options",
     )
     add_output_options(ap, "results/mbm", "results.jsonl")
+    ap.add_argument(
+        "--retry-failed",
+        action="store_true",
+        help="with --resume: rerun the selected lines that failed (moved to results.retried-TIME.jsonl first), "
+        f"e.g. after raising a budget (--opt {', '.join(RAISABLE_OPTIONS['reactive'])}, --limit-time); other "
+        "settings must be the run's own",
+    )
     return ap
 
 
@@ -451,14 +497,42 @@ def _main(args, argv) -> int:
         if not args.overwrite:
             raise UsageError(f"{results} exists: pass --resume to continue that run or --overwrite to start over")
         results.unlink()
+    raised: list[str] = []
+    if args.retry_failed and not (args.resume and results.exists()):
+        raise UsageError(
+            f"--retry-failed reruns the failed lines of an existing run: pass --resume and the --out of one (no {results})"
+        )
     if args.resume and results.exists():
-        diffs = check_config(out, config, ("density", "seed", "options"))
-        if diffs:
-            raise UsageError(f"--resume with settings that differ from the run in {out}: " + "; ".join(diffs))
-        warn = check_config(out, config, ("limit_time",))
-        if warn:
-            print(f"warning: {warn[0]} (lines already written keep their limit)", file=sys.stderr)
+        if args.retry_failed:
+            raised, diffs = retry_config_diffs(load_config(out), config)
+            if diffs:
+                raise UsageError(
+                    f"--retry-failed with settings that differ from the run in {out} (beyond raising "
+                    f"{', '.join(RAISABLE_OPTIONS['reactive'])} or --limit-time): " + "; ".join(diffs)
+                )
+        else:
+            diffs = check_config(out, config, ("density", "seed", "options"))
+            if diffs:
+                raise UsageError(f"--resume with settings that differ from the run in {out}: " + "; ".join(diffs))
+            warn = check_config(out, config, ("limit_time",))
+            if warn:
+                print(f"warning: {warn[0]} (lines already written keep their limit)", file=sys.stderr)
     done = log.load()
+    retried = None
+    if args.retry_failed:
+        failed = [log.key(r) for r in selected_rows(list(done.values()), problems, planners, fields, solvers)]
+        failed = [k for k in failed if not done[k]["success"]]
+        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        backup = out / f"results.retried-{stamp}.jsonl"
+        log.remove(failed, backup)
+        done = log.rows
+        retried = {"lines": len(failed), "moved_to": backup.name if failed else None, "raised": raised}
+        print(
+            f"--retry-failed: {len(failed)} failed line(s)"
+            + (f" moved to {backup}" if failed else "")
+            + (f"; raised {', '.join(raised)}" if raised else ""),
+            file=sys.stderr,
+        )
     if log.truncated_bytes or log.n_bad or log.n_duplicates:
         print(
             f"{results}: cut off a truncated last line ({log.truncated_bytes} bytes), skipped {log.n_bad} unreadable "
@@ -500,6 +574,8 @@ def _main(args, argv) -> int:
             "lines_to_run": n_lines,
         }
     )
+    if retried is not None:
+        meta["retried_failed"] = retried
     update_run_json(out, meta, config)
     combos = [
         f"{p}/exact/ipopt" if p == KTO else f"{p} x ({', '.join(fields)}) x ({', '.join(solvers)})" for p in planners

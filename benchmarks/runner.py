@@ -135,7 +135,7 @@ class ResultLog:
         if k in self.rows:
             self.n_duplicates += 1
             return False
-        line = json.dumps(clean_json(row), allow_nan=False, separators=(", ", ": ")) + "\n"
+        line = self._line(row)
         if self._fh is None:
             self.open()
         self._fh.write(line)
@@ -143,6 +143,32 @@ class ResultLog:
         os.fsync(self._fh.fileno())
         self.rows[k] = row
         return True
+
+    def remove(self, keys: Iterable[tuple], backup: Path | None = None) -> list[dict]:
+        """Take the lines with ``keys`` out of the file, appending them to ``backup`` first (if given); the
+        file is rewritten via a temporary file and a rename. Returns the removed rows (file order)."""
+        drop = set(keys) & set(self.rows)
+        if not drop:
+            return []
+        removed = [r for k, r in self.rows.items() if k in drop]
+        self.close()
+        if backup is not None:
+            with open(backup, "a", encoding="utf-8") as f:
+                f.writelines(self._line(r) for r in removed)
+                f.flush()
+                os.fsync(f.fileno())
+        self.rows = {k: r for k, r in self.rows.items() if k not in drop}
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.writelines(self._line(r) for r in self.rows.values())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+        return removed
+
+    @staticmethod
+    def _line(row: dict) -> str:
+        return json.dumps(clean_json(row), allow_nan=False, separators=(", ", ": ")) + "\n"
 
     def close(self) -> None:
         if self._fh is not None:
@@ -251,15 +277,19 @@ def update_run_json(out: Path, meta: dict, config: dict) -> dict:
     return doc
 
 
+def load_config(out: Path) -> dict:
+    """The ``config`` of ``out/run.json`` ({} when there is none or it cannot be read)."""
+    path = Path(out) / "run.json"
+    try:
+        return json.loads(path.read_text()).get("config", {}) or {}
+    except (ValueError, OSError):
+        return {}
+
+
 def check_config(out: Path, config: dict, strict_keys: Iterable[str]) -> list[str]:
     """Differences between ``config`` and the one in ``out/run.json`` for ``strict_keys`` (resume safety)."""
     path = Path(out) / "run.json"
-    if not path.exists():
-        return []
-    try:
-        old = json.loads(path.read_text()).get("config", {})
-    except (ValueError, OSError):
-        return []
+    old = load_config(out)
     diffs = []
     for k in strict_keys:
         if k in old and clean_json(old[k]) != clean_json(config.get(k)):
@@ -571,8 +601,9 @@ def probe_task(task: Any) -> list[dict]:
     return [{"task": task, "pid": os.getpid()}]
 
 
-def run_and_log(units: list, worker_module: str, log: ResultLog, n_lines: int, args, failure_rows,
-                label: str, noun: str = "lines") -> str:
+def run_and_log(
+    units: list, worker_module: str, log: ResultLog, n_lines: int, args, failure_rows, label: str, noun: str = "lines"
+) -> str:
     """Run ``units`` with ``worker_module.run_unit`` on the executor ``args`` asks for, writing each row to ``log``.
 
     A progress bar counts rows and successes; SIGTERM or Ctrl-C stop cleanly (what was written stays, ``--resume``

@@ -435,6 +435,79 @@ def test_sigkill_then_resume_loses_and_duplicates_nothing(tmp_path):
     assert run["lines_before"] == len(first) and len(run["history"]) == 1
 
 
+def test_retry_failed_reruns_only_the_failed_lines_with_a_raised_step_cap(tmp_path, capsys):
+    out = tmp_path / "run"
+    base = ["--field", "sdf", "--solver", "osqp", "--sets", EASY[0], "--problems", "1,4", "--density", "50"]
+    base += ["--out", str(out), "--workers", "0", "--no-progress", "--quiet"]
+    assert mbm.main([*base, "--opt", "max_steps=60"]) == 0  # problem 4 needs 57 steps, problem 1 needs 67
+    first = {r["index"]: r for r in _lines(out / "results.jsonl")}
+    assert first[4]["success"] and first[4]["opt_steps"] == 57
+    assert not first[1]["success"] and first[1]["failure_reason"].startswith("step cap of 60")
+    capsys.readouterr()
+    assert mbm.main([*base, "--opt", "max_steps=300", "--resume", "--retry-failed"]) == 0
+    err = capsys.readouterr().err
+    assert "1 failed line(s) moved to" in err and "raised reactive.max_steps 60 -> 300" in err
+    assert "1 lines done, 1 to run" in err
+    rows = _lines(out / "results.jsonl")
+    assert rows[0] == first[4]  # the success is kept as it was
+    assert rows[1]["index"] == 1 and rows[1]["success"] and rows[1]["opt_steps"] == 67
+    (backup,) = out.glob("results.retried-*.jsonl")
+    assert _lines(backup) == [first[1]]
+    run = json.loads((out / "run.json").read_text())
+    assert run["retried_failed"]["lines"] == 1 and run["config"]["options"]["reactive"]["max_steps"] == 300
+    # A plain --resume now compares against the raised cap; nothing failed, so a retry moves nothing.
+    assert mbm.main([*base, "--opt", "max_steps=300", "--resume"]) == 0
+    assert mbm.main([*base, "--opt", "max_steps=300", "--resume", "--retry-failed"]) == 0
+    assert "--retry-failed: 0 failed line(s)" in capsys.readouterr().err
+    assert len(list(out.glob("results.retried-*.jsonl"))) == 1
+
+
+@pytest.mark.parametrize(
+    ("opt", "needle"),
+    [
+        ("max_steps=200", "reactive.max_steps: 400 before, now 200 (only a raise keeps the successes valid)"),
+        ("margin=0.03", "reactive.margin: None before, now 0.03"),
+    ],
+)
+def test_retry_failed_refuses_settings_that_could_change_a_success(tmp_path, capsys, opt, needle):
+    out = tmp_path / "run"
+    (out).mkdir()
+    (out / "results.jsonl").write_text("")
+    config = {"density": 300.0, "seed": 0, "limit_time": 60.0, "options": {"reactive": {"max_steps": 400}}}
+    (out / "run.json").write_text(json.dumps({"config": config}))
+    args = ["--field", "sdf", "--solver", "osqp", "--sets", "box", "--problems", "1", "--out", str(out)]
+    assert mbm.main([*args, "--opt", opt, "--resume", "--retry-failed"]) == 2
+    assert needle in capsys.readouterr().err
+    assert mbm.main([*args, "--retry-failed"]) == 2  # without --resume
+    assert "pass --resume" in capsys.readouterr().err
+
+
+def test_retry_config_diffs():
+    old = {"density": 300.0, "seed": 0, "limit_time": 60.0, "options": {"reactive": {"max_steps": 1500, "connect": 4}}}
+    new = {"density": 300.0, "seed": 0, "limit_time": None, "options": {"reactive": {"max_steps": 4000, "connect": 4}}}
+    assert mbm.retry_config_diffs(old, new) == (["limit_time 60.0 -> None", "reactive.max_steps 1500 -> 4000"], [])
+    _, other = mbm.retry_config_diffs(old, {**new, "seed": 1, "limit_time": 30.0})
+    assert other == [
+        "seed: 0 before, now 1",
+        "limit_time: 60.0 before, now 30.0 (only a longer limit keeps the successes valid)",
+    ]
+    new["options"]["reactive"]["escapes"] = 9  # from the default (0)
+    assert "reactive.escapes 0 -> 9" in mbm.retry_config_diffs(old, new)[0]
+
+
+def test_result_log_remove_keeps_a_backup(tmp_path):
+    log = ResultLog(tmp_path / "r.jsonl", ("k",))
+    with log:
+        for k in range(4):
+            log.write({"k": k, "v": k * k})
+    removed = log.remove([(1,), (3,), (7,)], tmp_path / "b.jsonl")
+    assert [r["k"] for r in removed] == [1, 3]
+    assert [r["k"] for r in _lines(tmp_path / "r.jsonl")] == [0, 2] and list(log.rows) == [(0,), (2,)]
+    assert _lines(tmp_path / "b.jsonl") == [{"k": 1, "v": 1}, {"k": 3, "v": 9}]
+    assert log.write({"k": 1, "v": 2})  # a removed key can be written again
+    assert ResultLog(tmp_path / "r.jsonl", ("k",)).load().keys() == {(0,), (2,), (1,)}
+
+
 # ----------------------------------------------------------------------------------------------- drake-kto
 def test_drake_kto_on_an_easy_problem():
     from cdflow_drake.planners import PlanResult
