@@ -68,10 +68,11 @@ DEFAULT_MARGIN = {"m": 0.01, "rad": 0.02}
 
 REACTIVE_PRESETS: dict[str, dict] = {
     "paper": {},
-    "robust": {"safety": True, "escapes": 5, "escape_growth": 1.0, "connect": 4, "max_steps": 1500},
+    "robust": {"safety": True, "escapes": 5, "escape_growth": 1.0, "connect": 4, "max_steps": 4000},
 }
 """Named option sets: ``paper`` = the defaults (the paper's planner: the field alone, one drive, 300 steps);
-``robust`` = the Drake safety filter, random escapes from local minima and the bidirectional connect."""
+``robust`` = the Drake safety filter, random escapes from local minima and the bidirectional connect, 4000
+steps for all drives together (1500 before 2026-12-16: raising it changes only the runs that reached it)."""
 
 
 def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> str:
