@@ -410,6 +410,22 @@ def test_connect_solves_the_reverse_problem(box1_case):
     assert np.abs(np.diff(r.path, axis=0)).max() <= 0.04 + 1e-9  # still the velocity bound per step
 
 
+def test_raising_a_budget_leaves_a_success_unchanged(box1_case):
+    """``benchmarks.mbm --retry-failed`` relies on this: max_steps, escapes and connect only act once a run has
+    used up the old value, so a run that succeeded is the same run with larger budgets."""
+    center = 0.5 * (START + GOAL)
+    field = JointSpaceBallField([center], [RADIUS])
+    a = plan((START, GOAL), field, solver="osqp", oracle=FieldOracle(field), escapes=5, max_steps=600)
+    b = plan((START, GOAL), field, solver="osqp", oracle=FieldOracle(field), escapes=9, max_steps=1500)
+    assert a.success and a.extra["n_escapes"] >= 1
+    np.testing.assert_array_equal(a.path, b.path)
+    problem, oracle, sdf = box1_case
+    a = plan(problem, sdf, solver="osqp", oracle=oracle, safety=True, connect=1, max_steps=600)
+    b = plan(problem, sdf, solver="osqp", oracle=oracle, safety=True, connect=4, max_steps=4000)
+    assert a.success and a.extra["connect_rounds"] == b.extra["connect_rounds"] == 1
+    np.testing.assert_array_equal(a.path, b.path)
+
+
 def test_reactive_presets_are_valid_options():
     from cdflow_drake.planners import REACTIVE_PRESETS, ReactiveOptions
 
