@@ -520,8 +520,8 @@ def _main(args, argv) -> int:
     done = log.load()
     retried = None
     if args.retry_failed:
-        failed = [log.key(r) for r in selected_rows(list(done.values()), problems, planners, fields, solvers)]
-        failed = [k for k in failed if not done[k]["success"]]
+        selected = selected_rows(list(done.values()), problems, planners, fields, solvers)
+        failed = [log.key(r) for r in selected if not r["success"]]
         stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
         backup = out / f"results.retried-{stamp}.jsonl"
         log.remove(failed, backup)
