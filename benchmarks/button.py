@@ -290,6 +290,16 @@ def self_safe_step(
     return u
 
 
+def touching_sample(oracle, self_oracle, q: np.ndarray, candidates: np.ndarray, contact_tol: float):
+    """The candidate (n, 7) nearest to ``q`` (7,) that touches the scene (Drake distance <= ``contact_tol`` m)
+    free of self-collision, or None."""
+    d = oracle.min_distance(candidates, max_distance=contact_tol + 0.01).distance
+    for k in np.argsort(np.linalg.norm(candidates - q, axis=1)):
+        if d[k] <= contact_tol and not self_oracle.in_collision(candidates[k])[0]:
+            return candidates[k].copy()
+    return None
+
+
 def run_trial(
     field,
     oracle,
@@ -303,6 +313,7 @@ def run_trial(
     max_step: float = 1.5,
     creep: float = 0.0,
     self_margin: float = 0.0,
+    verify_samples: bool = False,
     limits=None,
 ) -> dict:
     """Project ``q0`` onto the button with ``field`` until Drake's ``oracle`` reports contact.
@@ -316,6 +327,10 @@ def run_trial(
             far along ``-grad C`` from then on, towards the button, until contact (or the step cap).
         self_margin: m (0: off, the paper's projection): every step is corrected by ``self_safe_step`` so that
             the robot does not run into itself (a contact in self-collision is a failure).
+        verify_samples: sample-and-verify (off: the paper's projection). A Monte-Carlo field (``cdflow-mc``)
+            returns the flow's samples of collision configurations with every evaluation; Drake checks them
+            all, and if one touches the button free of self-collision, the step goes there (the nearest such
+            sample) instead of along the gradient. Fields without samples project as usual.
     Returns the trial's metrics (``TRIAL_KEYS`` less field/trial/category) and ``q`` (the last configuration).
     """
     from cdflow_drake.limits import DATASHEET
@@ -357,6 +372,12 @@ def run_trial(
         if not (np.isfinite(value) and np.all(np.isfinite(g))):
             reason = "field returned a non-finite value or gradient"
             break
+        if verify_samples and r.samples is not None:
+            hit = touching_sample(oracle, self_oracle, q, limits.clip(r.samples[0]), contact_tol)
+            if hit is not None:
+                q = hit
+                steps += 1
+                continue
         gg = float(g @ g)
         if gg < 1e-12:
             reason = f"zero field gradient ({1000 * dist:.1f} mm away)"
@@ -413,7 +434,8 @@ def run_unit(unit: dict) -> list[dict]:
         try:
             scene = button_scene(np.asarray(p["center"]), o["button_points"])
             oracle = DrakeOracle(scene.obstacles)
-            field = make_field(unit["field"], scene)
+            extra = {"mc_samples": o["mc_samples"]} if o.get("mc_samples") and unit["field"] == "cdflow-mc" else {}
+            field = make_field(unit["field"], scene, **extra)
             warm_up(unit["field"], field, HOME_Q)
         except Exception as exc:
             rows.append(_trial_row(unit, p, failure_reason=f"error: set-up: {type(exc).__name__}: {exc}"))
@@ -430,6 +452,7 @@ def run_unit(unit: dict) -> list[dict]:
                 max_step=o["max_step"],
                 creep=o.get("creep", 0.0),
                 self_margin=o.get("self_margin", 0.0),
+                verify_samples=o.get("verify_samples", False),
             )
             rows.append(_trial_row(unit, p, **res))
         except Exception as exc:
@@ -504,6 +527,19 @@ def make_parser() -> argparse.ArgumentParser:
         help="keep the robot this far (m) from itself at every step, by a Drake-linearised correction of the step "
         "(default 0: off, the paper's projection)",
     )
+    ap.add_argument(
+        "--verify-samples",
+        action="store_true",
+        help="sample-and-verify: Drake checks the flow samples of a Monte-Carlo field (cdflow-mc) at every step and "
+        "goes to the nearest one touching the button (default off: the paper's projection)",
+    )
+    ap.add_argument(
+        "--mc-samples",
+        type=int,
+        default=None,
+        help="flow samples per query of cdflow-mc (default: the field's, 32); more samples, fewer steps with "
+        "--verify-samples",
+    )
     ap.add_argument("--button-points", type=int, default=32, help="surface points of the button (0: the centre)")
     ap.add_argument("--chunk", type=int, default=10, help="trials per work unit (default 10)")
     add_execution_options(ap, EXECUTORS)
@@ -526,6 +562,8 @@ def _main(args, argv) -> int:
     for name, v in (("--trials", args.trials), ("--max-steps", args.max_steps), ("--chunk", args.chunk - 1)):
         if v < 0:
             raise UsageError(f"{name} must be >= {1 if name == '--chunk' else 0}")
+    if args.mc_samples is not None and args.mc_samples < 1:
+        raise UsageError("--mc-samples must be >= 1")
     if args.time_limit <= 0 or args.contact_tol < 0 or args.max_step <= 0 or args.creep < 0 or args.self_margin < 0:
         raise UsageError("--time-limit and --max-step must be > 0, --contact-tol, --creep and --self-margin >= 0")
     out: Path = args.out
@@ -546,6 +584,8 @@ def _main(args, argv) -> int:
         "creep": args.creep,
         "self_margin": args.self_margin,
         "button_points": args.button_points,
+        "verify_samples": args.verify_samples,
+        "mc_samples": args.mc_samples,
     }
     config = {"seed": args.seed, "proportions": list(PROPORTIONS), "trials": args.trials, **options}
     if results.exists() and not args.resume:
@@ -553,7 +593,9 @@ def _main(args, argv) -> int:
             raise UsageError(f"{results} exists: pass --resume to continue that run or --overwrite to start over")
         results.unlink()
     if args.resume and results.exists():
-        diffs = check_config(out, config, ("seed", "trials", "proportions", *options))
+        diffs = check_config(
+            out, config, ("seed", "trials", "proportions", *options), {"verify_samples": False, "mc_samples": None}
+        )
         if diffs:
             raise UsageError(f"--resume with settings that differ from the run in {out}: " + "; ".join(diffs))
     done = log.load()

@@ -286,10 +286,15 @@ def load_config(out: Path) -> dict:
         return {}
 
 
-def check_config(out: Path, config: dict, strict_keys: Iterable[str]) -> list[str]:
-    """Differences between ``config`` and the one in ``out/run.json`` for ``strict_keys`` (resume safety)."""
+def check_config(out: Path, config: dict, strict_keys: Iterable[str], defaults: dict | None = None) -> list[str]:
+    """Differences between ``config`` and the one in ``out/run.json`` for ``strict_keys`` (resume safety).
+
+    ``defaults``: the values of options added after a run was made, for a ``run.json`` that lacks them.
+    """
     path = Path(out) / "run.json"
     old = load_config(out)
+    if old:
+        old = {**(defaults or {}), **old}
     diffs = []
     for k in strict_keys:
         if k in old and clean_json(old[k]) != clean_json(config.get(k)):

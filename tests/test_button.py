@@ -73,11 +73,11 @@ class _BallOracle:
         self.field = field
 
     def min_distance(self, q, max_distance=1.0):
-        v = float(self.field.evaluate(q).value[0])
-        return SimpleNamespace(distance=np.array([min(v, max_distance)]), robot_body=["ball"])
+        v = np.minimum(self.field.evaluate(q).value, max_distance)
+        return SimpleNamespace(distance=v, robot_body=["ball"] * len(v))
 
     def in_collision(self, q):
-        return np.array([False])
+        return np.zeros(len(np.atleast_2d(q)), dtype=bool)
 
 
 class _Scaled(JointSpaceBallField):
@@ -132,6 +132,48 @@ def test_creep_reaches_contact_a_conservative_field_stops_short_of():
     guarded = button.run_trial(short, judge, judge, creep=0.02, **kw)
     assert guarded["success"], guarded["failure_reason"]
     assert 1 + 4 <= guarded["steps"] <= 1 + 6
+
+
+class _Proposing(JointSpaceBallField):
+    """A ball field that also returns fixed candidate configurations, as a Monte-Carlo field returns its samples."""
+
+    def __init__(self, centers, radii, candidates):
+        super().__init__(centers, radii)
+        self.candidates = np.asarray(candidates, dtype=np.float64)
+
+    def _evaluate(self, q, per_point):
+        r = super()._evaluate(q, per_point)
+        r.samples = np.broadcast_to(self.candidates, (len(q), *self.candidates.shape))
+        return r
+
+
+def test_verify_samples_jumps_to_the_nearest_touching_candidate():
+    """Sample-and-verify: of three candidates, one misses, one touches far away, one touches near; the trial goes
+    to the near one in one step (the field alone, a gradient field stopping short, never gets there)."""
+    center = button.HOME_Q + np.array([0.5, -0.3, 0.2, 0.1, 0.0, 0.2, -0.4])
+    truth = JointSpaceBallField([center], [0.2])
+    u = (button.HOME_Q - center) / np.linalg.norm(button.HOME_Q - center)
+    v = np.roll(u, 1) - (np.roll(u, 1) @ u) * u
+    v /= np.linalg.norm(v)
+    near, far, miss = center + 0.2 * u, center + 0.2 * v, center + 0.5 * u
+    short = _Proposing([center], [0.3], [miss, far, near])
+    judge = _BallOracle(truth)
+    kw = {"contact_tol": 1e-3, "time_limit": 3.0, "max_steps": 30, "max_step": 10.0}
+    assert not button.run_trial(short, judge, judge, **kw)["success"]
+    res = button.run_trial(short, judge, judge, verify_samples=True, **kw)
+    assert res["success"] and res["steps"] == 1
+    np.testing.assert_array_equal(res["q"], near)
+    assert button.touching_sample(judge, judge, button.HOME_Q, np.array([miss]), 1e-3) is None
+
+
+def test_verify_samples_with_cdflow_mc_on_a_real_placement(placements, alone):
+    """The shipped CDFlow's samples, checked by Drake: a regular placement touched free of self-collision."""
+    p = next(p for p in placements if p["category"] == "regular")
+    scene = button.button_scene(p["center"])
+    oracle = DrakeOracle(scene.obstacles)
+    res = button.run_trial(make_field("cdflow-mc", scene), oracle, alone, verify_samples=True, max_steps=20)
+    assert res["success"], res["failure_reason"]
+    assert oracle.min_distance(res["q"], max_distance=1.0).distance[0] <= 0.005 and not alone.in_collision(res["q"])[0]
 
 
 def test_sdf_ee_trials_make_contact_verified_by_drake(placements, alone):
@@ -210,6 +252,17 @@ def test_button_cli_small_run_and_resume(tmp_path, capsys):
     # a different placement seed cannot resume this run
     assert button.main([*args[:-5], "--seed", "4", "--out", str(out), "--resume", "--workers", "0"]) == 2
     assert "differ" in capsys.readouterr().err
+    # nor can sample-and-verify or another sample count
+    assert button.main([*args, "--resume", "--verify-samples"]) == 2
+    assert "verify_samples: False" in capsys.readouterr().err
+    assert button.main([*args, "--resume", "--mc-samples", "64"]) == 2
+    assert "mc_samples: None" in capsys.readouterr().err
+    # a run made before these options existed (no key in run.json) resumes as it was made
+    doc = json.loads((out / "run.json").read_text())
+    del doc["config"]["verify_samples"], doc["config"]["mc_samples"]
+    (out / "run.json").write_text(json.dumps(doc))
+    assert button.main([*args, "--resume", "--quiet"]) == 0
+    assert button.main([*args, "--resume", "--verify-samples"]) == 2
 
 
 def test_button_cli_errors(tmp_path, capsys):
@@ -217,6 +270,8 @@ def test_button_cli_errors(tmp_path, capsys):
     assert "valid fields: sdf, sdf-ee, cdf, cdflow, cdflow-mc" in capsys.readouterr().err
     assert button.main(["--step", "leap", "--out", str(tmp_path)]) == 2
     assert "valid: newton, gradient" in capsys.readouterr().err
+    assert button.main(["--mc-samples", "0", "--out", str(tmp_path)]) == 2
+    assert "--mc-samples must be >= 1" in capsys.readouterr().err
 
 
 def test_table1_from_synthetic_rows():

@@ -174,6 +174,11 @@ def test_mc_field_is_seeded(box_problem, box_scene):
     a = LearnedField(box_scene, net, "cdflow-mc", mc_samples=8, seed=3).evaluate(box_problem.start)
     b = LearnedField(box_scene, net, "cdflow-mc", mc_samples=8, seed=3).evaluate(box_problem.start)
     np.testing.assert_array_equal(a.grad, b.grad)
+    # the samples behind the estimate come back: (B, n, 7), and the head-gradient field has none
+    assert a.samples.shape == (1, 8, 7) and np.all(np.isfinite(a.samples))
+    u = a.samples[0] - box_problem.start
+    np.testing.assert_allclose(a.value[0], np.linalg.norm(u, axis=1).mean() * np.sign(a.value[0]), rtol=1e-9)
+    assert LearnedField(box_scene, net, "cdflow").evaluate(box_problem.start).samples is None
 
 
 def test_missing_weights_name_the_train_command(tmp_path):

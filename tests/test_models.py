@@ -570,6 +570,9 @@ def test_mc_distance_and_grad_known_samples(monkeypatch):
     d, g = net.mc_distance_and_grad(q, p, 16, sign=sign)
     assert torch.allclose(d, sign * b.norm(), atol=1e-6)  # E||q - q'|| = ||u|| = ||b||
     assert torch.allclose(g, -sign[:, None] * b / b.norm(), atol=1e-6)  # E[(q - q') / ||q - q'||] = -b / ||b||
+    d2, g2, qs = net.mc_distance_and_grad(q, p, 16, sign=sign, return_samples=True)
+    assert qs.shape == (3, 16, 7) and torch.allclose(qs, q[:, None] + b, atol=1e-6)  # q' = q + u
+    assert torch.allclose(d2, d) and torch.allclose(g2, g)
     d_head = net.distance(q, p)
     d, _ = net.mc_distance_and_grad(q, p, 4)  # default sign: the head's
     assert torch.equal(torch.sign(d), torch.where(d_head < 0, -1.0, 1.0).to(F64))

@@ -71,6 +71,18 @@ def test_library_cdf(robot):
     assert cdf_from_library(q[None], lq, lk, lm)[0] < 1e-9
 
 
+def test_library_reachable_groups_cover_the_edge_of_the_workspace(robot):
+    """Near full extension only the hand's group touches the point: drawing among the groups that reach it
+    finds several times more entries, and every entry touches the point."""
+    pts = np.array([[0.6, 0.0, 1.05]])  # 0.93 m from the shoulder
+    _, _, uniform = build_library(robot, pts, 96, seed=0, iters=60)
+    lq, lk, lm = build_library(robot, pts, 96, seed=0, iters=60, reachable_groups=True)
+    assert lm.sum() >= 3 * max(uniform.sum(), 1)
+    assert set(lk[lm].tolist()) <= {6, 7}  # link7 / hand / fingers (prefix 7) or link6
+    s = robot.signed_distance(lq[0, lm[0]], pts).numpy()[:, 0]
+    assert np.abs(s).max() < 1e-4
+
+
 def test_dataset_tiny_deterministic_and_resumable(tmp_path):
     cfg = PRESETS["tiny"]
     a, b = tmp_path / "a", tmp_path / "b"

@@ -39,12 +39,15 @@ class FieldResult:
         grad: (B, 7) dC/dq.
         per_point: (B, M) per-point values c±(q, p) when asked for, else None.
         time_s: wall time of the evaluation, seconds.
+        samples: (B, n, 7) the flow's collision configurations q' behind a Monte-Carlo estimate
+            (``cdflow-mc``: candidates touching the minimising point, rad), else None.
     """
 
     value: np.ndarray
     grad: np.ndarray
     per_point: np.ndarray | None = None
     time_s: float = 0.0
+    samples: np.ndarray | None = None
 
 
 def check_q(q: np.ndarray) -> np.ndarray:

@@ -173,11 +173,15 @@ class LearnedField(SceneField):
             idx = self._candidates(q)  # (B, K)
             cand = self.points[idx]  # (B, K, 3)
             rows = torch.arange(len(qt))
+            samples = None
             if self.mc_samples:
                 with torch.no_grad():
                     d_all = self.net.distance(qt[:, None, :].expand(-1, cand.shape[1], -1), cand)
                 best = cand[rows, d_all.argmin(dim=1)]  # (B, 3)
-                d, g = self.net.mc_distance_and_grad(qt, best, n_samples=self.mc_samples, generator=self._gen)
+                d, g, qs = self.net.mc_distance_and_grad(
+                    qt, best, n_samples=self.mc_samples, generator=self._gen, return_samples=True
+                )
+                samples = qs.double().numpy()
             else:  # values of all candidates in one pass, the gradient of the minimising one only
                 d, g, _ = self.net.min_distance_and_grad(qt, cand)
             pp = None
@@ -186,7 +190,7 @@ class LearnedField(SceneField):
                     P = self.points
                     pp = self.net.distance(qt[:, None, :].expand(-1, len(P), -1), P[None].expand(len(qt), -1, -1))
                     pp = pp.double().numpy()
-            return FieldResult(d.detach().double().numpy(), g.detach().double().numpy(), pp)
+            return FieldResult(d.detach().double().numpy(), g.detach().double().numpy(), pp, samples=samples)
         finally:
             torch.set_num_threads(prev)
 

@@ -139,20 +139,23 @@ class CDFlowNet(DistanceNet):
         n_samples: int = 64,
         generator: torch.Generator | None = None,
         sign: Tensor | None = None,
-    ) -> tuple[Tensor, Tensor]:
+        return_samples: bool = False,
+    ) -> tuple[Tensor, Tensor] | tuple[Tensor, Tensor, Tensor]:
         """The paper's Monte-Carlo mode: ``sign * E||u||`` and ``sign * E[-u / ||u||]`` over flow samples.
 
         Args:
             q: (B, 7); p: (B, 3); n_samples: samples per query.
             sign: (B,) +-1; default ``sign(d_hat)`` from the head (+1 where d_hat = 0).
+            return_samples: also return the samples.
 
         Returns:
-            d (B,) rad, g (B, 7) (norm <= 1).
+            d (B,) rad, g (B, 7) (norm <= 1) [, the samples q' (B, n_samples, 7)].
         """
         if sign is None:
             sign = torch.where(self.distance(q, p) < 0, -1.0, 1.0).to(q.dtype)
         qs = self.sample(q, p, n_samples, generator)
-        return expected_distance_and_grad(q, qs, None, sign)
+        d, g = expected_distance_and_grad(q, qs, None, sign)
+        return (d, g, qs) if return_samples else (d, g)
 
     @torch.no_grad()
     def mc_min_distance_and_grad(
@@ -209,8 +212,16 @@ class CDFlowNet(DistanceNet):
         terms: dict[str, Tensor] = {}
         if weights.dist or weights.grad or weights.eik or weights.ten:
             (g,) = torch.autograd.grad(d.sum(), q, create_graph=True)
-            terms = field_losses(d, g, q, batch.y_d, batch.y_g, tension if weights.ten else None, generator,
-                         over_weight=weights.dist_over)
+            terms = field_losses(
+                d,
+                g,
+                q,
+                batch.y_d,
+                batch.y_g,
+                tension if weights.ten else None,
+                generator,
+                over_weight=weights.dist_over,
+            )
         if weights.nll:
             if batch.samples is None:
                 raise ValueError("the flow term needs batch.samples (set weights.nll = 0 to train the head only)")

@@ -411,13 +411,18 @@ def adaptive_refinement_sampling(
 
 
 def build_library(robot, points, n_per_point: int = 128, *, limits: JointLimits = DATASHEET,
-                  periodic_q1: bool = True, seed: int = 0, iters: int = 25):
+                  periodic_q1: bool = True, seed: int = 0, iters: int = 25, reachable_groups: bool = False,
+                  reach_margin: float = 0.05):
     """The CDF baseline's per-point zero-level-set library (Li et al.), batched over points.
 
     For each point, ``n_per_point`` uniform configurations, each assigned a random link group, are projected
     onto that group's zero-level set by Newton steps (``optimize_to_boundary(..., project_only=True)``). Each entry keeps its contact link's joint prefix ``k``:
     the CDF of ``(q, p)`` is then ``min over entries ||q_{1:k} - q'_{1:k}||`` (``cdf_from_library``), because
     with contact on link ``k`` the trailing joints can take ``q``'s values.
+
+    ``reachable_groups``: draw each entry's group among those that can reach the point (``group_reach``, with
+    ``reach_margin`` m) instead of among all 7; near the edge of the workspace only the hand's can, and uniform
+    groups leave those points with almost no entries.
 
     Returns (lib_q (G, n, 7) float64, lib_k (G, n) int8 prefix length, mask (G, n) bool).
     """
@@ -430,8 +435,17 @@ def build_library(robot, points, n_per_point: int = 128, *, limits: JointLimits 
     if periodic_q1:
         x0[:, 0] = (torch.rand(G * n, generator=gen, dtype=dt) * 2 - 1) * np.pi
     pp = pts[:, None].expand(G, n, 3).reshape(-1, 3)
+    if reachable_groups:
+        reach = torch.as_tensor(group_reach(robot)[1:], dtype=dt)  # (7, 2), groups 1..7
+        rp = (pts - torch.tensor(SHOULDER, dtype=dt)).norm(dim=-1)
+        can = (rp[:, None] >= reach[None, :, 0] - reach_margin) & (rp[:, None] <= reach[None, :, 1] + reach_margin)
+        can[~can.any(1)] = True  # out of every group's reach: no entry converges anyway
+        draw = torch.multinomial(can.to(dt), n, replacement=True, generator=gen)  # (G, n) in 0..6
+        groups = (draw + 1).reshape(-1)
+    else:
+        groups = torch.randint(1, 8, (G * n,), generator=gen)
     x, _, ok, lk = optimize_to_boundary(robot, x0, x0, pp, limits=limits, periodic_q1=periodic_q1, iters=iters,
-                                        project_only=True, groups=torch.randint(1, 8, (G * n,), generator=gen))
+                                        project_only=True, groups=groups)
     if periodic_q1:
         x[:, 0] = torch.remainder(x[:, 0] + np.pi, TWO_PI) - np.pi
     k = torch.as_tensor(robot.prefix)[lk]

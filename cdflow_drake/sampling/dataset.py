@@ -60,11 +60,17 @@ class Config:
     s_max: int = 16
     iters: int = 60
     mode_thr: float = 0.1
+    library_iters: int = 25
+    reachable_groups: bool = False
     extra: dict = field(default_factory=dict)
 
 
 PRESETS = {
     "default": Config(),
+    # default + the edge of the workspace: the grid up to z = 1.35 m and r = 1.05 m (the fingertips reach about
+    # 1.0 m from the shoulder), library entries drawn among the link groups that reach the point, more Newton
+    # iterations for them (near full extension the projection converges slowly)
+    "reach": Config(r_max=1.05, z_max=1.35, library_iters=60, reachable_groups=True),
     "tiny": Config(r_min=0.4, r_max=0.6, z_min=0.3, z_max=0.3, grid_step=0.2, points_per_shard=1, n_uniform=3,
                    n_near=3, n_test=2, n_library=24, n_global=1, n_local=2, iters=40),
 }
@@ -158,7 +164,8 @@ def run_shard(cfg: Config, seed: int, shard: int, pts: np.ndarray, point_ids: np
     robot = _robot()
     ss = np.random.SeedSequence([seed, shard])
     s_lib, s_tr, s_te, s_q1, s_q2 = (int(x) for x in ss.generate_state(5))
-    lib_q, lib_k, lib_mask = build_library(robot, pts, cfg.n_library, seed=s_lib)
+    lib_q, lib_k, lib_mask = build_library(robot, pts, cfg.n_library, seed=s_lib, iters=cfg.library_iters,
+                                           reachable_groups=cfg.reachable_groups)
     shards = out / "shards"
     _save_npz(shards / f"lib_{shard:04d}.npz", points=pts.astype(np.float32), point=point_ids.astype(np.int32),
               lib_q=lib_q.astype(np.float32), lib_k=lib_k, lib_mask=lib_mask)
