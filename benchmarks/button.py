@@ -70,6 +70,7 @@ from benchmarks.runner import (
     EXECUTORS,
     ResultLog,
     check_config,
+    load_config,
     run_and_log,
     run_metadata,
     update_run_json,
@@ -485,8 +486,19 @@ def write_placements(path: Path, placements: list[dict]) -> None:
     tables.write_csv(path, rows)
 
 
-def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
-    text, t1, ctext, cat = tables.table1(rows)
+def describe_options(config: dict) -> str:
+    """The options of a run that differ from the paper's projection, as command-line flags ('' for none)."""
+    flags = []
+    for key, flag in (("self_margin", "--self-margin"), ("creep", "--creep"), ("mc_samples", "--mc-samples")):
+        if config.get(key):
+            flags.append(f"{flag} {config[key]:g}")
+    if config.get("verify_samples"):
+        flags.append("--verify-samples")
+    return " ".join(flags)
+
+
+def report(rows: list[dict], out: Path, quiet: bool = False, config: dict | None = None) -> None:
+    text, t1, ctext, cat = tables.table1(rows, describe_options(config or {}))
     tables.write_csv(out / "table1.csv", t1)
     tables.write_csv(out / "table1_by_category.csv", cat)
     if not quiet:
@@ -573,7 +585,8 @@ def _main(args, argv) -> int:
         if not results.exists():
             raise UsageError(f"no results at {results}")
         log.load()
-        report([r for r in log.rows.values() if r["field"] in fields and r["trial"] < args.trials], out, args.quiet)
+        rows = [r for r in log.rows.values() if r["field"] in fields and r["trial"] < args.trials]
+        report(rows, out, args.quiet, load_config(out))
         return 0
     options = {
         "contact_tol": args.contact_tol,
@@ -660,7 +673,7 @@ def _main(args, argv) -> int:
     except (OSError, ValueError):
         pass
     write_json_atomic(out / "run.json", {**meta, "config": config, "history": history})
-    report(rows, out, args.quiet)
+    report(rows, out, args.quiet, config)
     return 0 if status == "complete" else 130
 
 

@@ -87,8 +87,11 @@ def _group(rows: Sequence[dict], keys: Sequence[str]) -> dict[tuple, list[dict]]
     return out
 
 
-TABLE2_COLUMNS = (("Succ.%", "success_pct", "succ_pct", ".0f"), ("Track.", "track_rad", "track_rad", ".2f"),
-                  ("Steps", "opt_steps", "opt_steps", ".0f"))
+TABLE2_COLUMNS = (
+    ("Succ.%", "success_pct", "succ_pct", ".0f"),
+    ("Track.", "track_rad", "track_rad", ".2f"),
+    ("Steps", "opt_steps", "opt_steps", ".0f"),
+)
 OUTCOME_COLUMNS = (("Reach%", "reached_pct", "reached_pct", ".0f"), ("Free%", "collision_free_pct", "free_pct", ".0f"))
 
 
@@ -97,16 +100,20 @@ def table2(rows: Sequence[dict]) -> tuple[str, list[dict]]:
 
     Returns (printable text, CSV rows: one per table row, wide, ``<field>_succ_pct`` etc. plus ``<field>_n``).
     """
-    title = ("Table II: MotionBenchMaker ({n} problems; Succ. % | Track. = mean ||q_final - q_goal|| rad | "
-             "Opt Steps = mean steps, all runs)")
+    title = (
+        "Table II: MotionBenchMaker ({n} problems; Succ. % | Track. = mean ||q_final - q_goal|| rad | "
+        "Opt Steps = mean steps, all runs)"
+    )
     return _wide_table(rows, title, TABLE2_COLUMNS)
 
 
 def outcomes(rows: Sequence[dict]) -> tuple[str, list[dict]]:
     """Where success is lost, same layout as Table II: for each field, the % of runs that reached the goal and
     the % whose executed path passed Drake's dense check (success needs both)."""
-    title = ("Outcomes ({n} problems; Reach% = final configuration within the goal tolerance | Free% = executed "
-             "path collision-free under Drake's dense check)")
+    title = (
+        "Outcomes ({n} problems; Reach% = final configuration within the goal tolerance | Free% = executed "
+        "path collision-free under Drake's dense check)"
+    )
     return _wide_table(rows, title, OUTCOME_COLUMNS)
 
 
@@ -122,9 +129,7 @@ def _wide_table(rows: Sequence[dict], title: str, columns) -> tuple[str, list[di
     method_w = 18 if one_planner else 28
     cw = 7 * len(columns) + 1
     head1 = f"{'':{method_w}s}" + "".join(f"| {FIELD_LABEL.get(f, f):^{cw - 2}s}" for f in fields)
-    head2 = f"{'Method':{method_w}s}" + "".join(
-        "| " + " ".join(f"{h:>6s}" for h, *_ in columns) + " " for _ in fields
-    )
+    head2 = f"{'Method':{method_w}s}" + "".join("| " + " ".join(f"{h:>6s}" for h, *_ in columns) + " " for _ in fields)
     lines = [title.format(n=len(problems)), head1, head2, "-" * len(head2)]
     csv_rows = []
     ns = set()
@@ -240,17 +245,19 @@ def button_stats(rows: Sequence[dict]) -> dict:
     }
 
 
-def table1(rows: Sequence[dict]) -> tuple[str, list[dict], str, list[dict]]:
+def table1(rows: Sequence[dict], settings: str = "") -> tuple[str, list[dict], str, list[dict]]:
     """Table I: rows = fields: Success Rate, Avg. Steps (successful trials), Query Time (ms).
 
-    Returns (text, CSV rows, per-category text, per-category CSV rows).
+    ``settings``: the run's non-default options, shown in the title. Returns (text, CSV rows, per-category text,
+    per-category CSV rows).
     """
     if not rows:
         return "(no results)", [], "", []
     fields = _order({r["field"] for r in rows}, ("sdf-ee", "sdf", "cdf", "cdflow", "cdflow-mc"))
     n_trials = len({r["trial"] for r in rows})
     head = f"{'Method':24s} {'Success Rate':>12s} {'Avg. Steps':>10s} {'Query Time (ms)':>15s} {'n':>5s}"
-    lines = [f"Table I: whole-body button task ({n_trials} placements)", head, "-" * len(head)]
+    title = f"Table I: whole-body button task ({n_trials} placements{', ' + settings if settings else ''})"
+    lines = [title, head, "-" * len(head)]
     out = []
     by_field = _group(rows, ("field",))
     for f in fields:
