@@ -437,10 +437,14 @@ def make_parser() -> argparse.ArgumentParser:
     add_output_options(ap, "results/mbm", "results.jsonl")
     ap.add_argument(
         "--retry-failed",
-        action="store_true",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="REASON",
         help="with --resume: rerun the selected lines that failed (moved to results.retried-TIME.jsonl first), "
         f"e.g. after raising a budget (--opt {', '.join(RAISABLE_OPTIONS['reactive'])}, --limit-time); other "
-        "settings must be the run's own",
+        "settings must be the run's own. REASON: only the failures whose failure_reason contains it (e.g. "
+        "'timeout', to re-measure runs stopped by the time limit on a busy machine)",
     )
     return ap
 
@@ -498,12 +502,13 @@ def _main(args, argv) -> int:
             raise UsageError(f"{results} exists: pass --resume to continue that run or --overwrite to start over")
         results.unlink()
     raised: list[str] = []
-    if args.retry_failed and not (args.resume and results.exists()):
+    retry = args.retry_failed is not None
+    if retry and not (args.resume and results.exists()):
         raise UsageError(
             f"--retry-failed reruns the failed lines of an existing run: pass --resume and the --out of one (no {results})"
         )
     if args.resume and results.exists():
-        if args.retry_failed:
+        if retry:
             raised, diffs = retry_config_diffs(load_config(out), config)
             if diffs:
                 raise UsageError(
@@ -519,16 +524,20 @@ def _main(args, argv) -> int:
                 print(f"warning: {warn[0]} (lines already written keep their limit)", file=sys.stderr)
     done = log.load()
     retried = None
-    if args.retry_failed:
+    if retry:
         selected = selected_rows(list(done.values()), problems, planners, fields, solvers)
-        failed = [log.key(r) for r in selected if not r["success"]]
+        reason = args.retry_failed
+        failed = [log.key(r) for r in selected if not r["success"] and reason in (r.get("failure_reason") or "")]
         stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
         backup = out / f"results.retried-{stamp}.jsonl"
         log.remove(failed, backup)
         done = log.rows
         retried = {"lines": len(failed), "moved_to": backup.name if failed else None, "raised": raised}
+        if reason:
+            retried["reason"] = reason
         print(
             f"--retry-failed: {len(failed)} failed line(s)"
+            + (f" with {reason!r} in the failure reason" if reason else "")
             + (f" moved to {backup}" if failed else "")
             + (f"; raised {', '.join(raised)}" if raised else ""),
             file=sys.stderr,

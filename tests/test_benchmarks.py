@@ -444,9 +444,15 @@ def test_retry_failed_reruns_only_the_failed_lines_with_a_raised_step_cap(tmp_pa
     assert first[4]["success"] and first[4]["opt_steps"] == 57
     assert not first[1]["success"] and first[1]["failure_reason"].startswith("step cap of 60")
     capsys.readouterr()
-    assert mbm.main([*base, "--opt", "max_steps=300", "--resume", "--retry-failed"]) == 0
+    # a reason filter: no failure was a timeout, so nothing moves and nothing runs
+    assert mbm.main([*base, "--opt", "max_steps=60", "--resume", "--retry-failed", "timeout"]) == 0
     err = capsys.readouterr().err
-    assert "1 failed line(s) moved to" in err and "raised reactive.max_steps 60 -> 300" in err
+    assert "--retry-failed: 0 failed line(s) with 'timeout' in the failure reason" in err and "0 to run" in err
+    assert not list(out.glob("results.retried-*.jsonl"))
+    assert mbm.main([*base, "--opt", "max_steps=300", "--resume", "--retry-failed", "step cap"]) == 0
+    err = capsys.readouterr().err
+    assert "1 failed line(s) with 'step cap' in the failure reason moved to" in err
+    assert "raised reactive.max_steps 60 -> 300" in err
     assert "1 lines done, 1 to run" in err
     rows = _lines(out / "results.jsonl")
     assert rows[0] == first[4]  # the success is kept as it was
@@ -455,6 +461,7 @@ def test_retry_failed_reruns_only_the_failed_lines_with_a_raised_step_cap(tmp_pa
     assert _lines(backup) == [first[1]]
     run = json.loads((out / "run.json").read_text())
     assert run["retried_failed"]["lines"] == 1 and run["config"]["options"]["reactive"]["max_steps"] == 300
+    assert run["retried_failed"]["reason"] == "step cap"
     # A plain --resume now compares against the raised cap; nothing failed, so a retry moves nothing.
     assert mbm.main([*base, "--opt", "max_steps=300", "--resume"]) == 0
     assert mbm.main([*base, "--opt", "max_steps=300", "--resume", "--retry-failed"]) == 0
