@@ -35,6 +35,9 @@ Setup (the paper's, with the choices it leaves open made explicit):
   (default 5 mm; touching or penetrating, like a contact report in a simulator), checked before every step.
   The contact configuration must be free of self-collision (SRDF-filtered pairs, Drake); a contact in
   self-collision ends the trial as a failure.
+- **Sample-and-verify** (``--verify-samples``, off by default): ``cdflow-mc`` answers each query with its flow
+  samples of collision configurations too (``--mc-samples``, default 32); Drake checks them, and the step goes
+  to the nearest one touching the button free of self-collision (else the usual projection step).
 - **Failure**: no contact within ``--time-limit`` s of wall time (default 3 s, the paper's; the time counts the
   field evaluations, the steps and the Drake checks, not the per-trial set-up) or ``--max-steps`` steps
   (default 100), or a field error.
