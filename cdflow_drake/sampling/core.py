@@ -80,6 +80,13 @@ def group_reach(robot, n: int = 500, seed: int = 0) -> np.ndarray:
     return out
 
 
+def can_reach(robot, p: torch.Tensor, margin: float = 0.05) -> torch.Tensor:
+    """(N, 8) bool: which link groups (``link_groups``) can touch each point ``p`` (N, 3) (``group_reach`` + margin m)."""
+    reach = torch.as_tensor(group_reach(robot), dtype=p.dtype)
+    rp = (p - torch.tensor(SHOULDER, dtype=p.dtype)).norm(dim=-1)[:, None]
+    return (rp >= reach[:, 0] - margin) & (rp <= reach[:, 1] + margin)
+
+
 def _eval(robot, x, p, groups, glinks, far):
     """distance_and_grad per row with each row's link group."""
     N = x.shape[0]
@@ -320,9 +327,7 @@ def adaptive_refinement_sampling(
     pp = p[:, None].expand(N, G, 3).reshape(-1, 3)
     gg = grp.repeat(N)
     # link-prefix pruning: skip groups that cannot reach the point (shoulder-distance intervals, 5 cm margin)
-    reach = torch.as_tensor(group_reach(robot), dtype=dt)
-    rp = (pp - torch.tensor(SHOULDER, dtype=dt)).norm(dim=-1)
-    can = (rp >= reach[gg, 0] - reach_margin) & (rp <= reach[gg, 1] + reach_margin)
+    can = can_reach(robot, pp, reach_margin)[torch.arange(len(gg)), gg]
     run = torch.nonzero(can).squeeze(1)
     xg = seeds.reshape(-1, 7).clone()
     sg = torch.full((N * G,), float("nan"), dtype=dt)
@@ -436,9 +441,7 @@ def build_library(robot, points, n_per_point: int = 128, *, limits: JointLimits 
         x0[:, 0] = (torch.rand(G * n, generator=gen, dtype=dt) * 2 - 1) * np.pi
     pp = pts[:, None].expand(G, n, 3).reshape(-1, 3)
     if reachable_groups:
-        reach = torch.as_tensor(group_reach(robot)[1:], dtype=dt)  # (7, 2), groups 1..7
-        rp = (pts - torch.tensor(SHOULDER, dtype=dt)).norm(dim=-1)
-        can = (rp[:, None] >= reach[None, :, 0] - reach_margin) & (rp[:, None] <= reach[None, :, 1] + reach_margin)
+        can = can_reach(robot, pts, reach_margin)[:, 1:]  # groups 1..7
         can[~can.any(1)] = True  # out of every group's reach: no entry converges anyway
         draw = torch.multinomial(can.to(dt), n, replacement=True, generator=gen)  # (G, n) in 0..6
         groups = (draw + 1).reshape(-1)
