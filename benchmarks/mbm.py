@@ -431,8 +431,9 @@ def make_parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--preset",
         default="paper",
-        help="reactive planner preset: paper (the field alone, the paper's planner; default) or robust (Drake "
-        "safety filter, escapes from local minima, bidirectional connect); --opt overrides single options",
+        help="planner preset: paper (the field alone, the paper's planner; default) or robust (reactive: Drake "
+        "safety filter, escapes from local minima, bidirectional connect; trajopt: knots seeded by the robust "
+        "reactive planner, exact rows where the dense check collides); --opt overrides single options",
     )
     add_output_options(ap, "results/mbm", "results.jsonl")
     ap.add_argument(
@@ -473,12 +474,13 @@ def _main(args, argv) -> int:
     if args.workers is not None and args.workers < 0:
         raise UsageError("--workers must be >= 0")
     options = parse_options(args.opt, planners)
-    from cdflow_drake.planners import REACTIVE_PRESETS
+    from cdflow_drake.planners import REACTIVE_PRESETS, TRAJOPT_PRESETS
 
     if args.preset not in REACTIVE_PRESETS:
         raise UsageError(f"unknown preset {args.preset!r}; valid presets: {', '.join(REACTIVE_PRESETS)}")
-    if "reactive" in options:
-        options["reactive"] = {**REACTIVE_PRESETS[args.preset], **options["reactive"]}
+    for name, presets in (("reactive", REACTIVE_PRESETS), ("trajopt", TRAJOPT_PRESETS)):
+        if name in options:
+            options[name] = {**presets[args.preset], **options[name]}
     limit_time = None if args.limit_time is None or args.limit_time <= 0 else float(args.limit_time)
     out: Path = args.out
     results = out / "results.jsonl"

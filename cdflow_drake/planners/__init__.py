@@ -8,7 +8,7 @@ from .api import plan
 from .reactive import CDF_Q, DEFAULT_MARGIN, REACTIVE_PRESETS, ReactiveOptions, ReactivePlanner
 from .result import DENSE_STEP_RAD, FieldOracle, PlanResult, verify
 from .solvers import PLANNERS, QP_SOLVERS, SOLVERS, check_planner_name, check_solver_name
-from .trajopt import TrajoptOptions, TrajoptPlanner
+from .trajopt import TRAJOPT_PRESETS, TrajoptOptions, TrajoptPlanner
 
 __all__ = [
     "CDF_Q",
@@ -18,6 +18,7 @@ __all__ = [
     "QP_SOLVERS",
     "REACTIVE_PRESETS",
     "SOLVERS",
+    "TRAJOPT_PRESETS",
     "FieldOracle",
     "PlanResult",
     "ReactiveOptions",

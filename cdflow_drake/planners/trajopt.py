@@ -12,10 +12,27 @@ curvature dropped (``FieldCallback(hessian="gauss-newton")``), so each SQP subpr
 Margins: ``m * min(1, d_start / r, d_goal / r)``, with d the joint distance of the sample's position on the
 initial straight line to the start/goal and ``r = goal_relax_radius``: the full margin along the path,
 shrinking to 0 at the fixed endpoints (MBM goals may be 0.3 mm from an obstacle).
+
+Robust mode (``TRAJOPT_PRESETS["robust"]``, off by default; every piece is also an option of its own):
+
+- ``init_path="reactive"``: the knots start on the path of the robust reactive planner (the same field, the
+  Drake safety filter, escapes and connect; ``seed_solver`` takes its steps), instead of the straight line,
+  which runs through the shelves and boxes of most MBM scenes. A verified seed is shortcut greedily (every new
+  segment dense-checked by Drake) and its vertices become knots, so the initial knot path passes the dense
+  check. The seed's time counts in ``plan_time_s``. Runs with the same field object, start and goal (the
+  benchmark's four solvers on one problem) share one seed: each result reports its time, ``extra["seed_reused"]``
+  says which.
+- ``exact_rounds=R``: after each solve the knot path is checked densely with the oracle (Drake), and each
+  colliding stretch gets exact rows ``d(q) >= exact_margin`` (Drake's minimum distance, robot vs scene and
+  robot vs itself, at that interpolation weight of its segment's knots); then the problem is solved again, at
+  most R more times (lazy constraint generation, as TrajOpt adds contacts where they occur).
+- ``trust_radius``: a trust region around the last knots that passed the check (TrajOpt's accept/shrink
+  loop); with a verified seed the returned path always passes the dense check, which still judges it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field, fields
 
@@ -25,9 +42,24 @@ import numpy as np
 from ..constraints.casadi import FieldCallback
 from ..constraints.evaluator import FieldDeadlineError, FieldEvaluator, as_evaluator
 from ..limits import MBM, JointLimits, get_limits
-from .reactive import default_margin
+from .reactive import REACTIVE_PRESETS, ReactiveOptions, ReactivePlanner, default_margin
+from .refine import ExactClearance, colliding_samples, knots_on_polyline, resample_path, shortcut_path
 from .result import PlanResult, verify
 from .solvers import AbortCallback, check_solver_name, iteration_count, make_nlpsol, solve_ok
+
+INIT_PATHS: tuple[str, ...] = ("line", "reactive")
+
+TRAJOPT_PRESETS: dict[str, dict] = {
+    "paper": {},
+    "robust": {"init_path": "reactive", "exact_rounds": 4, "tol_du": 1e-2, "max_iter": 20, "trust_radius": 0.1},
+}
+"""Named option sets, the same names as ``REACTIVE_PRESETS``: ``paper`` = the defaults (straight-line start,
+the field alone); ``robust`` = knots from the shortcut robust reactive path, up to 4 more solves with exact
+rows where the dense check collides, a 0.1 rad trust region, a stationarity tolerance of 1e-2 and 20
+iterations per solve."""
+
+EXACT_SLOT_CHUNK = 8
+"""Exact rows are added in solver objects built for multiples of this many rows (unused rows are inactive)."""
 
 
 @dataclass
@@ -47,7 +79,24 @@ class TrajoptOptions:
         ipopt_hessian: IPOPT's Hessian: ``exact`` (default; the cost's exact Hessian, the field's curvature
             dropped: Gauss-Newton-like, 4x fewer iterations than L-BFGS here) or ``limited-memory``.
         sqp_hessian: ``exact`` (cost curvature only; convex QPs) or ``limited-memory`` (BFGS).
-        init: (N, 7) initial knots (None: the straight line).
+        init: (N, 7) initial knots (None: ``init_path``).
+        init_path: the initial knots when ``init`` is None: ``line`` (the straight line) or ``reactive`` (the
+            robust reactive planner's path with the same field, resampled; needs a ``DrakeOracle``).
+        seed_solver: the reactive seed's solver.
+        exact_rounds: rounds of exact rows at the dense check's collisions, each followed by a re-solve
+            (0: none; needs a ``DrakeOracle``).
+        exact_margin: clearance the exact rows ask for, m (shrinks near start and goal like ``margin``).
+        exact_slots: exact rows at most, over all rounds.
+        trust_radius: a trust region, rad per joint (None: none). Each solve keeps the knots within this of
+            the last accepted knots; a result that passes the dense check is accepted (the region doubles),
+            one that does not gets exact rows and the region halves. Only when the initial knots pass the
+            check (a shortcut reactive seed): the returned knots are then the last accepted ones, which pass.
+            The field rows then ask for ``min(margin, C(accepted knots' samples))``: the field may call a
+            verified path too close, and the accepted knots stay feasible.
+        tol_du: stationarity tolerance (None: the solvers' defaults, 1e-6 for SQP, 1e-7 for IPOPT). With a
+            learned field the cost settles within ~10 iterations and then creeps along the constraint surface
+            for hundreds; 1e-2 stops there. Feasibility keeps its tolerance (1e-6). IPOPT also stops after 3
+            iterations in a row below 10 ``tol_du`` (its "acceptable" level).
         solver_options: extra CasADi ``nlpsol`` options.
     """
 
@@ -64,11 +113,48 @@ class TrajoptOptions:
     ipopt_hessian: str = "exact"
     sqp_hessian: str = "exact"
     init: np.ndarray | None = None
+    init_path: str = "line"
+    seed_solver: str = "osqp"
+    exact_rounds: int = 0
+    exact_margin: float = 0.005
+    exact_slots: int = 64
+    tol_du: float | None = None
+    trust_radius: float | None = None
     solver_options: dict = field(default_factory=dict)
 
     @classmethod
     def names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls))
+
+
+_SEED_CACHE: dict = {}
+"""The last reactive seed run: key -> (weak reference to the field, seed result). One entry: a benchmark unit runs
+every solver on one problem in a row."""
+
+
+def _length(path: np.ndarray) -> float:
+    """Joint-space arc length of a (K, 7) path, rad."""
+    return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+
+
+@dataclass
+class _Seed:
+    result: PlanResult  # the reactive run
+    knots: np.ndarray  # (N, 7) initial knots
+    knots_free: bool  # the knot path passes the dense check
+    time_s: float  # the reactive run, the shortcut and the knots' check
+    n_vertices: int  # vertices of the shortcut path (0: not shortcut)
+    reused: bool = False
+
+
+@dataclass
+class _Solve:
+    X: np.ndarray
+    status: str = ""
+    iterations: int = 0
+    ok: bool = False
+    failure: str | None = None
+    time_s: float = 0.0
 
 
 class TrajoptPlanner:
@@ -94,63 +180,94 @@ class TrajoptPlanner:
         o = self.opt = options
         if o.n_knots < 3 or o.between < 0:
             raise ValueError("n_knots must be >= 3 and between >= 0")
+        if o.init_path not in INIT_PATHS:
+            raise ValueError(f"unknown init_path {o.init_path!r}; valid: {', '.join(INIT_PATHS)}")
+        check_solver_name(o.seed_solver)
+        if o.exact_rounds < 0 or o.exact_slots < 1 or o.exact_margin < 0:
+            raise ValueError("exact_rounds must be >= 0, exact_slots >= 1 and exact_margin >= 0")
         self.evaluator: FieldEvaluator = as_evaluator(field)
         self.limits = get_limits(o.limits)
         self.margin = default_margin(self.evaluator.units) if o.margin is None else float(o.margin)
         N, b = o.n_knots, o.between
         self.n_int = N - 2
         # Sample positions as weights on the full knot list (N knots): interior knots, then segment points.
+        self.knot_s = np.linspace(0.0, 1.0, N)  # (N,) the knots' positions along the initial line
         taus, W = [], []
         for i in range(1, N - 1):
             w = np.zeros(N)
             w[i] = 1.0
             W.append(w)
-            taus.append(i / (N - 1))
+            taus.append(self.knot_s[i])
         for i in range(N - 1):
             for j in range(1, b + 1):
                 t = j / (b + 1)
                 w = np.zeros(N)
                 w[i], w[i + 1] = 1 - t, t
                 W.append(w)
-                taus.append((i + t) / (N - 1))
+                taus.append((1 - t) * self.knot_s[i] + t * self.knot_s[i + 1])
         self.sample_weights = np.asarray(W)  # (M, N)
         self.sample_tau = np.asarray(taus)
         self.n_samples = len(W)
-        self._build()
+        hess = "none"
+        if (self.solver == "ipopt" and o.ipopt_hessian == "exact") or (
+            self.solver != "ipopt" and o.sqp_hessian == "exact"
+        ):
+            hess = "gauss-newton"
+        self._hessian_mode = hess
+        self._callback = FieldCallback(self.evaluator, self.n_samples, hessian=hess, name="field_knots")
+        self.exact_evaluator: FieldEvaluator | None = None
+        self._exact_callbacks: dict[int, FieldCallback] = {}
+        self._nlps: dict[int, tuple] = {}
+        self._seed_planner: ReactivePlanner | None = None
+        self._build(0)
+        self._nlp = self._nlps[0][0]
 
-    def _build(self) -> None:
+    def _build(self, k: int) -> None:
+        """The solver with ``k`` exact rows (their knot weights are parameters)."""
         o = self.opt
         N = o.n_knots
         X = ca.MX.sym("X", 7, self.n_int)
         p = ca.MX.sym("p", 7, 2)  # start, goal
         Qall = ca.horzcat(p[:, 0], X, p[:, 1])  # (7, N)
         samples = ca.mtimes(Qall, ca.DM(self.sample_weights.T))  # (7, M)
-        hess = "none"
-        if (self.solver == "ipopt" and o.ipopt_hessian == "exact") or (
-            self.solver != "ipopt" and o.sqp_hessian == "exact"
-        ):
-            hess = "gauss-newton"
-        self._callback = FieldCallback(self.evaluator, self.n_samples, hessian=hess, name="field_knots")
         d1 = Qall[:, 1:] - Qall[:, :-1]
         f = o.w_len * ca.sumsqr(d1)
         if o.w_acc > 0 and N >= 3:
             f += o.w_acc * ca.sumsqr(d1[:, 1:] - d1[:, :-1])
-        nlp = {"x": ca.vec(X), "p": ca.vec(p), "f": f, "g": self._callback(samples)}
+        g = [self._callback(samples)]
+        params = [ca.vec(p)]
+        if k:
+            Wx = ca.MX.sym("W", N, k)
+            cb = FieldCallback(self.exact_evaluator, k, hessian=self._hessian_mode, name=f"exact_{k}")
+            self._exact_callbacks[k] = cb
+            g.append(cb(ca.mtimes(Qall, Wx)))
+            params.append(ca.vec(Wx))
+        nlp = {"x": ca.vec(X), "p": ca.vertcat(*params), "f": f, "g": ca.vertcat(*g)}
         extra = dict(o.solver_options)
         if self.solver == "ipopt":
+            if o.tol_du is not None:
+                extra.setdefault("ipopt.tol", float(o.tol_du))
+                extra.setdefault("ipopt.acceptable_tol", 10 * float(o.tol_du))
+                extra.setdefault("ipopt.acceptable_iter", 3)  # a nonsmooth field's error hovers, never settles
+                extra.setdefault("ipopt.constr_viol_tol", 1e-6)
             extra.setdefault("ipopt.max_iter", o.max_iter)
             if o.time_limit_s is not None:
                 extra.setdefault("ipopt.max_wall_time", float(o.time_limit_s))
             h = o.ipopt_hessian
         else:
+            if o.tol_du is not None:
+                extra.setdefault("tol_du", float(o.tol_du))
             extra.setdefault("max_iter", o.max_iter)
             h = o.sqp_hessian
-        self._abort = AbortCallback(7 * self.n_int, self.n_samples, 14, self._should_stop)
-        self._nlp = make_nlpsol(self.solver, nlp, h, extra, abort=self._abort)
+        abort = AbortCallback(7 * self.n_int, self.n_samples + k, 14 + N * k, self._should_stop)
+        self._nlps[k] = (make_nlpsol(self.solver, nlp, h, extra, abort=abort), abort)
+
+    def _evaluators(self) -> list[FieldEvaluator]:
+        return [self.evaluator] + ([self.exact_evaluator] if self.exact_evaluator is not None else [])
 
     def _should_stop(self) -> bool:
-        ev = self.evaluator
-        return ev.error is not None or (ev.deadline is not None and time.perf_counter() > ev.deadline)
+        now = time.perf_counter()
+        return any(ev.error is not None or (ev.deadline is not None and now > ev.deadline) for ev in self._evaluators())
 
     def set_field(self, field) -> None:
         """Use another field with the same solver object."""
@@ -158,94 +275,248 @@ class TrajoptPlanner:
         if self.opt.margin is None:
             self.margin = default_margin(self.evaluator.units)
 
-    def margins(self, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """(M,) per-sample margins, relaxed near the fixed start and goal."""
+    def margins(self, start: np.ndarray, goal: np.ndarray, tau: np.ndarray | None = None, margin=None) -> np.ndarray:
+        """(M,) per-sample margins, relaxed near the fixed start and goal (``tau``: positions in [0, 1] of
+        other samples; ``margin``: another full margin)."""
         L = float(np.linalg.norm(goal - start))
         r = self.opt.goal_relax_radius
-        d = np.minimum(self.sample_tau, 1 - self.sample_tau) * L
-        return self.margin * np.minimum(1.0, d / r)
+        tau = self.sample_tau if tau is None else np.asarray(tau)
+        d = np.minimum(tau, 1 - tau) * L
+        return (self.margin if margin is None else margin) * np.minimum(1.0, d / r)
 
+    # ------------------------------------------------------------------------------------------ pieces
+    def _seed(self, start: np.ndarray, goal: np.ndarray, oracle, time_left: float | None) -> _Seed:
+        """The robust reactive planner's run from ``start`` to ``goal``, shortcut and turned into knots (shared
+        by runs with the same field object, start, goal and options)."""
+        import weakref
+
+        o = self.opt
+        key = (
+            id(self.evaluator.field),
+            start.tobytes(),
+            goal.tobytes(),
+            o.seed_solver,
+            o.time_limit_s,
+            o.n_knots,
+            id(oracle),
+        )
+        hit = _SEED_CACHE.get(key)
+        if hit is not None and hit[0]() is self.evaluator.field:
+            return dataclasses.replace(hit[1], reused=True)
+        if self._seed_planner is None:
+            opts = ReactiveOptions(**{**REACTIVE_PRESETS["robust"], "limits": o.limits, "time_limit_s": time_left})
+            self._seed_planner = ReactivePlanner(FieldEvaluator(self.evaluator.field), o.seed_solver, opts)
+        else:
+            self._seed_planner.opt.time_limit_s = time_left
+        t0 = time.perf_counter()
+        res = self._seed_planner.plan(start, goal, oracle=oracle)
+        goal_c = self.limits.clip(goal)
+        n_vertices = 0
+        if res.collision_free and res.reached_goal:
+            # Shortcut the verified path, then put every vertex on a knot: the knot path is the shortcut one.
+            poly = shortcut_path(np.vstack([res.path[:-1], goal_c]), oracle)
+            n_vertices = len(poly)
+            if n_vertices <= o.n_knots:
+                knots = knots_on_polyline(poly, o.n_knots)
+            else:
+                knots = resample_path(poly, self.knot_s)
+        else:  # no verified path: its end, then straight to the goal
+            pts = res.path if res.reached_goal else np.vstack([res.path, goal_c])
+            knots = resample_path(np.vstack([start, pts[1:-1], goal_c]), self.knot_s)
+        free = colliding_samples(knots, oracle).n_colliding == 0
+        seed = _Seed(res, knots, free, time.perf_counter() - t0, n_vertices)
+        _SEED_CACHE.clear()
+        try:
+            _SEED_CACHE[key] = (weakref.ref(self.evaluator.field), seed)
+        except TypeError:  # a field that cannot be weakly referenced is not shared
+            pass
+        return seed
+
+    def _solve(
+        self,
+        X0: np.ndarray,
+        start,
+        goal,
+        W_exact: np.ndarray,
+        m_exact: np.ndarray,
+        radius: float | None = None,
+        m_field: np.ndarray | None = None,
+    ) -> _Solve:
+        """One solver run from the (N-2, 7) knots ``X0`` with the exact rows ``W_exact`` (k, N), margins (k,),
+        the knots within ``radius`` (rad per joint) of ``X0`` (None: the joint limits only), and the field rows'
+        bounds ``m_field`` (M,) (None: ``margins``)."""
+        k = len(W_exact)
+        K = 0 if k == 0 else EXACT_SLOT_CHUNK * int(np.ceil(k / EXACT_SLOT_CHUNK))
+        if K not in self._nlps:
+            self._build(K)
+        nlp = self._nlps[K][0]
+        N = self.opt.n_knots
+        W = np.zeros((N, K))
+        W[0, :] = 1.0  # inactive rows sit at the start (their bound is -inf)
+        W[:, :k] = W_exact.T
+        m_field = self.margins(start, goal) if m_field is None else m_field
+        lbg = np.concatenate([m_field, m_exact, np.full(K - k, -np.inf)])
+        lbx = np.tile(self.limits.lower, (self.n_int, 1))
+        ubx = np.tile(self.limits.upper, (self.n_int, 1))
+        if radius is not None:
+            lbx, ubx = np.maximum(lbx, X0 - radius), np.minimum(ubx, X0 + radius)
+        out = _Solve(X=X0.copy())
+        t0 = time.perf_counter()
+        try:
+            sol = nlp(
+                x0=self.limits.clip(X0).reshape(-1),  # column j of X = knot j: vec() is column-major
+                p=np.concatenate([start, goal, W.reshape(-1, order="F")]),
+                lbx=lbx.reshape(-1),
+                ubx=ubx.reshape(-1),
+                lbg=lbg,
+                ubg=np.inf,
+            )
+            stats = nlp.stats()
+            out.status = str(stats.get("return_status", ""))
+            out.iterations = iteration_count(stats)
+            out.ok = solve_ok(stats)
+            Xs = np.asarray(sol["x"], dtype=np.float64).reshape(self.n_int, 7)
+            if np.all(np.isfinite(Xs)):
+                out.X = Xs
+            else:
+                out.failure = f"{self.solver} returned non-finite knots ({out.status})"
+            ev = self.evaluator
+            past = ev.deadline is not None and time.perf_counter() > ev.deadline
+            timed_out = any(e.timed_out for e in self._evaluators())
+            if timed_out or "Maximum_WallTime_Exceeded" in out.status or (past and "User_Requested_Stop" in out.status):
+                out.failure = f"timeout after {self.opt.time_limit_s:g} s ({out.status})"
+            else:
+                err = next((e.error for e in self._evaluators() if e.error is not None), None)
+                if err is not None:
+                    out.failure = f"field evaluation failed: {type(err).__name__}: {err}"
+        except FieldDeadlineError:
+            out.failure = f"timeout after {self.opt.time_limit_s:g} s"
+        except Exception as exc:  # a solver exception ends this run, never the benchmark
+            out.failure = f"{self.solver} raised {type(exc).__name__}: {exc}"
+        out.time_s = time.perf_counter() - t0
+        return out
+
+    # ------------------------------------------------------------------------------------------ plan
     def plan(self, start: np.ndarray, goal: np.ndarray, oracle=None) -> PlanResult:
         """Optimise knots from ``start`` to ``goal``; verify the knot path with ``oracle`` if given."""
         o = self.opt
         start = np.asarray(start, dtype=np.float64).reshape(7)
         goal_in = np.asarray(goal, dtype=np.float64).reshape(7)
         goal = self.limits.clip(goal_in)
-        ev = self.evaluator
-        ev.reset_stats()
-        ev.clear_cache()
-        t_start = time.perf_counter()
-        ev.deadline = None if o.time_limit_s is None else t_start + o.time_limit_s
-        ev.soft_fail = True
-        if o.init is None:
-            init = np.linspace(start, goal, o.n_knots)
-        else:
-            init = np.asarray(o.init, dtype=np.float64).reshape(o.n_knots, 7)
-        x0 = self.limits.clip(init[1:-1]).reshape(-1)  # column j of X = knot j: vec() is column-major
-        lbx = np.tile(self.limits.lower, self.n_int)
-        ubx = np.tile(self.limits.upper, self.n_int)
-        failure = None
-        status = ""
-        iterations = 0
-        solver_ok = False
-        X = init[1:-1].copy()
-        solver_time = 0.0
-        field_in_solver = 0.0
-        try:
-            t0 = time.perf_counter()
-            sol = self._nlp(
-                x0=x0,
-                p=np.concatenate([start, goal]),
-                lbx=lbx,
-                ubx=ubx,
-                lbg=self.margins(start, goal),
-                ubg=np.inf,
+        needs_oracle = (o.init is None and o.init_path == "reactive") or o.exact_rounds > 0
+        if needs_oracle and not hasattr(oracle, "min_distance"):
+            raise ValueError(
+                "init_path='reactive' and exact_rounds > 0 need a DrakeOracle: "
+                "pass oracle=DrakeOracle.for_problem(problem), or use init_path='line', exact_rounds=0"
             )
-            solver_time = time.perf_counter() - t0
-            field_in_solver = ev.time_s
-            stats = self._nlp.stats()
-            status = str(stats.get("return_status", ""))
-            iterations = iteration_count(stats)
-            solver_ok = solve_ok(stats)
-            Xs = np.asarray(sol["x"], dtype=np.float64).reshape(self.n_int, 7)
-            if np.all(np.isfinite(Xs)):
-                X = Xs
-            else:
-                failure = f"{self.solver} returned non-finite knots ({status})"
-            past = ev.deadline is not None and time.perf_counter() > ev.deadline
-            if ev.timed_out or "Maximum_WallTime_Exceeded" in status or (past and "User_Requested_Stop" in status):
-                failure = f"timeout after {o.time_limit_s:g} s ({status})"
-            elif ev.error is not None:
-                failure = f"field evaluation failed: {type(ev.error).__name__}: {ev.error}"
-        except FieldDeadlineError:
-            failure = f"timeout after {o.time_limit_s:g} s"
-        except Exception as exc:  # a solver exception ends this run, never the benchmark
-            failure = f"{self.solver} raised {type(exc).__name__}: {exc}"
+        if o.exact_rounds > 0:
+            if self.exact_evaluator is None:
+                self.exact_evaluator = FieldEvaluator(ExactClearance(oracle))
+            elif self.exact_evaluator.field.oracle is not oracle:
+                self.exact_evaluator.rebind(ExactClearance(oracle))
+        evs = self._evaluators()
+        for ev in evs:
+            ev.reset_stats()
+            ev.clear_cache()
+        t_start = time.perf_counter()
+        extra: dict = {"n_samples": self.n_samples}
+        seed_time = seed_field_time = 0.0
+        init_free = False
+        if o.init is not None:
+            init = np.asarray(o.init, dtype=np.float64).reshape(o.n_knots, 7)
+        elif o.init_path == "reactive":
+            seed = self._seed(start, goal_in, oracle, o.time_limit_s)
+            seed_time, seed_field_time, init = seed.time_s, seed.result.field_time_s, seed.knots
+            init_free = seed.knots_free
+            extra.update(
+                seed_time_s=seed_time,
+                seed_reused=seed.reused,
+                seed_steps=seed.result.steps,
+                seed_success=seed.result.success,
+                seed_failure=seed.result.failure_reason,
+                seed_shortcut_vertices=seed.n_vertices,
+                seed_knots_free=seed.knots_free,
+            )
+        else:
+            init = start + self.knot_s[:, None] * (goal - start)
+        # A reused seed ran before this call: its time counts here as if it had run now.
+        spent_before = seed_time if extra.get("seed_reused") else 0.0
+        deadline = None if o.time_limit_s is None else t_start + o.time_limit_s - spent_before
+        for ev in evs:
+            ev.deadline = deadline
+            ev.soft_fail = True
+        X = self.limits.clip(init[1:-1])
+        W_exact = np.zeros((0, o.n_knots))
+        m_exact = np.zeros(0)
+        status, iterations, solver_ok, failure, solver_time, rounds = "", 0, False, None, 0.0, 0
+        history: list[tuple[int, int, int]] = []  # per checked round: iterations, colliding samples, stretches
+        try:
+            trust = o.trust_radius is not None and init_free
+            radius = o.trust_radius if trust else None
+            accepted = 0
+            for rnd in range(o.exact_rounds + 1):
+                m_field = None
+                if trust:  # never ask the field for more than the verified knots have: they are feasible
+                    v, _ = self.evaluator(self.sample_weights @ np.vstack([start, X, goal]))
+                    m_field = np.minimum(self.margins(start, goal), v)
+                s = self._solve(X, start, goal, W_exact, m_exact, radius, m_field)
+                iterations += s.iterations
+                solver_time += s.time_s
+                status, failure, solver_ok, rounds = s.status, s.failure, s.ok, rnd
+                if failure is not None:
+                    break
+                if rnd == o.exact_rounds and not trust:
+                    X = s.X
+                    break
+                col = colliding_samples(np.vstack([start, self.limits.clip(s.X), goal]), oracle, knot_s=self.knot_s)
+                history.append((s.iterations, col.n_colliding, len(col.weights)))
+                if col.n_colliding == 0:
+                    moved = float(np.abs(s.X - X).max())
+                    X = s.X
+                    accepted += 1
+                    if not trust or moved < 1e-3:
+                        break
+                    radius *= 2.0
+                    continue
+                if not trust:
+                    X = s.X
+                else:
+                    radius *= 0.5
+                room = o.exact_slots - len(W_exact)
+                if room <= 0:
+                    break
+                W_exact = np.vstack([W_exact, col.weights[:room]])
+                m_exact = np.concatenate([m_exact, self.margins(start, goal, col.tau[:room], o.exact_margin)])
+            if trust:
+                extra.update(trust_accepted=accepted, trust_radius_end=radius)
         finally:
-            ev.deadline = None
-            ev.soft_fail = False
-            if solver_time == 0.0:
-                solver_time = time.perf_counter() - t_start
-                field_in_solver = ev.time_s
-        plan_time = time.perf_counter() - t_start
+            for ev in evs:
+                ev.deadline = None
+                ev.soft_fail = False
+        field_time = sum(ev.time_s for ev in evs)
+        plan_time = spent_before + (time.perf_counter() - t_start)
         path = np.vstack([start, self.limits.clip(X), goal])
+        extra.update(solver_ok=solver_ok, exact_rounds_used=rounds, n_exact_rows=len(W_exact), rounds=history)
+        extra.update(init_length_rad=_length(init), length_rad=_length(path))
+        if self.exact_evaluator is not None:
+            extra["exact_time_s"] = self.exact_evaluator.time_s
         res = PlanResult.unverified(
             path,
             goal_in,
             o.goal_tol,
             plan_time_s=plan_time,
-            field_time_s=ev.time_s,
-            solver_time_s=solver_time - field_in_solver,
+            field_time_s=field_time + seed_field_time,
+            solver_time_s=solver_time - field_time,
             steps=iterations,
             iterations=iterations,
             failure_reason=failure,
             planner=self.planner_name,
             solver=self.solver,
-            field_name=ev.name,
-            n_field_calls=ev.n_calls,
-            n_field_configs=ev.n_configs,
+            field_name=self.evaluator.name,
+            n_field_calls=self.evaluator.n_calls,
+            n_field_configs=self.evaluator.n_configs,
             solver_status=status,
-            extra={"solver_ok": solver_ok, "n_samples": self.n_samples},
+            extra=extra,
         )
         if failure is None and not res.reached_goal:
             res.failure_reason = f"goal outside the joint limits: {res.track_error_rad:.3g} rad from the clipped goal"

@@ -1,0 +1,167 @@
+"""Pieces of the trajectory optimiser's robust mode: a seed path, and exact rows where the dense check fails.
+
+- :func:`resample_path`: a (K, 7) path as knots at given fractions of its joint-space arc length.
+- :func:`shortcut_path`: greedy shortcutting of a collision-free path, every new segment dense-checked by Drake.
+- :func:`knots_on_polyline`: N knots on a polyline with every vertex a knot, so the knot path is the polyline.
+- :class:`ExactClearance`: Drake's exact minimum distance (robot vs scene and robot vs itself, the pairs the
+  dense check judges by), as a field in metres with its joint-space gradient.
+- :func:`colliding_samples`: where a knot path collides under the dense check, as interpolation weights on
+  the knots, at the ends and the middle of each colliding stretch: the places a lazy exact constraint is added (constraint generation,
+  as TrajOpt adds contacts only where they occur).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..fields.base import FieldResult, Scene, SceneField, check_q
+from ..oracle import densify
+from .result import DENSE_STEP_RAD
+
+
+def resample_path(path: np.ndarray, n: int | np.ndarray) -> np.ndarray:
+    """Knots along the polyline ``path`` (K, 7), rad, ends kept: ``n`` (int) evenly spaced by arc length, or at
+    the arc-length fractions ``n`` ((n,) increasing, from 0 to 1)."""
+    path = check_q(path)
+    frac = np.linspace(0.0, 1.0, n) if np.ndim(n) == 0 else np.asarray(n, dtype=np.float64)
+    if len(frac) < 2 or abs(frac[0]) > 1e-9 or abs(frac[-1] - 1) > 1e-9 or np.any(np.diff(frac) < 0):
+        raise ValueError(f"need n >= 2 knots, or increasing fractions from 0 to 1; got {n}")
+    n = len(frac)
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0.0:
+        return np.repeat(path[:1], n, axis=0)
+    keep = np.concatenate([[True], seg > 0])  # np.interp needs increasing abscissae
+    target = frac * s[-1]
+    out = np.stack([np.interp(target, s[keep], path[keep, j]) for j in range(7)], axis=1)
+    out[0], out[-1] = path[0], path[-1]
+    return out
+
+
+def segment_free(oracle, q0: np.ndarray, q1: np.ndarray, max_step: float = DENSE_STEP_RAD, chunk: int = 32) -> bool:
+    """The segment ``q0 -> q1`` is collision-free under the dense check (checked in chunks, stopping early)."""
+    dense, _ = densify(np.stack([q0, q1]), max_step)
+    return not any(np.any(oracle.in_collision(dense[k : k + chunk])) for k in range(0, len(dense), chunk))
+
+
+def shortcut_path(path: np.ndarray, oracle, max_step: float = DENSE_STEP_RAD) -> np.ndarray:
+    """Greedy shortcuts of a collision-free (K, 7) path: from each kept vertex, the farthest later vertex
+    found by doubling then bisecting whose straight segment passes the dense check.
+
+    Every returned segment was checked (consecutive input vertices are assumed free, as the robust reactive
+    planner's steps are). Returns (V, 7), V <= K, the same ends.
+    """
+    path = check_q(path)
+    out = [path[0]]
+    i, last = 0, len(path) - 1
+    while i < last:
+        good, step = i + 1, 1
+        while good + step <= last and segment_free(oracle, path[i], path[good + step], max_step):
+            good += step
+            step *= 2
+        lo, hi = good, min(good + step, last + 1)  # lo is free; every index >= hi untested or not free
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if segment_free(oracle, path[i], path[mid], max_step):
+                lo = mid
+            else:
+                hi = mid
+        out.append(path[lo])
+        i = lo
+    return np.asarray(out)
+
+
+def knots_on_polyline(poly: np.ndarray, n: int) -> np.ndarray:
+    """(n, 7) knots on the polyline ``poly`` (V, 7) with every vertex a knot (``n >= V``): the extra knots go
+    to the longest segments (largest remainder of ``n - 1`` segments shared by length), evenly inside each."""
+    poly = check_q(poly)
+    V = len(poly)
+    if n < V:
+        raise ValueError(f"{n} knots cannot hold a polyline of {V} vertices")
+    if V == 1:
+        return np.repeat(poly, n, axis=0)
+    seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
+    share = (n - 1) * seg / max(seg.sum(), 1e-300)
+    parts = np.maximum(1, np.floor(share).astype(int))
+    while parts.sum() > n - 1:  # the floor of 1 per segment can overshoot: take from the most generous
+        parts[np.argmax(np.where(parts > 1, parts - share, -np.inf))] -= 1
+    while parts.sum() < n - 1:
+        parts[np.argmax(share - parts)] += 1
+    knots = [poly[0]]
+    for a, b, k in zip(poly[:-1], poly[1:], parts, strict=True):
+        t = np.arange(1, k + 1)[:, None] / k
+        knots.extend(a + t * (b - a))
+    return np.asarray(knots)
+
+
+class ExactClearance(SceneField):
+    """Drake's exact clearance from a ``DrakeOracle``: min signed distance over robot-scene and robot-self
+    pairs (m), capped at ``max_distance``, with its gradient (m/rad)."""
+
+    name = "exact"
+    units = "m"
+
+    def __init__(self, oracle, max_distance: float = 0.1) -> None:
+        super().__init__(Scene())
+        if not hasattr(oracle, "min_distance"):
+            raise ValueError(
+                f"exact rows need a DrakeOracle (min_distance); got {type(oracle).__name__}: "
+                "pass oracle=DrakeOracle.for_problem(problem)"
+            )
+        self.oracle = oracle
+        self.max_distance = float(max_distance)
+
+    def _evaluate(self, q: np.ndarray, per_point: bool) -> FieldResult:
+        r = self.oracle.min_distance(q, max_distance=self.max_distance, include_self=True)
+        return FieldResult(r.distance, r.grad)
+
+
+@dataclass
+class CollidingSamples:
+    """Colliding stretches of a knot path under the dense check.
+
+    Attributes:
+        weights: (S, N) interpolation weights on the N knots of the first, middle and last dense
+            configurations of each colliding stretch (a stretch that spans several segments is split at the
+            knots); ``weights @ knots`` gives the (S, 7) configurations, in path order.
+        tau: (S,) their positions along the path in [0, 1] (the knots at ``knot_s``).
+        n_colliding: colliding dense configurations in all.
+    """
+
+    weights: np.ndarray
+    tau: np.ndarray
+    n_colliding: int
+
+
+def colliding_samples(
+    path: np.ndarray, oracle, max_step: float = DENSE_STEP_RAD, knot_s: np.ndarray | None = None
+) -> CollidingSamples:
+    """Every colliding stretch of the (N, 7) knot ``path`` at the dense check's resolution (``max_step`` rad
+    per joint), checked with ``oracle.in_collision`` (the whole path, not only up to the first collision).
+    ``knot_s``: (N,) the knots' positions in [0, 1] for ``tau`` (None: evenly spaced)."""
+    path = check_q(path)
+    N = len(path)
+    knot_s = np.linspace(0.0, 1.0, N) if knot_s is None else np.asarray(knot_s, dtype=np.float64)
+    dense, owner = densify(path, max_step)
+    hit = np.asarray(oracle.in_collision(dense), dtype=bool)
+    if not hit.any():
+        return CollidingSamples(np.zeros((0, N)), np.zeros(0), 0)
+    # Runs of colliding samples within one segment: one row per colliding stretch of each segment.
+    seg_of = np.minimum(owner, N - 2)
+    same_prev = np.concatenate([[False], hit[:-1] & (seg_of[1:] == seg_of[:-1])])
+    same_next = np.concatenate([hit[1:] & (seg_of[1:] == seg_of[:-1]), [False]])
+    starts = np.flatnonzero(hit & ~same_prev)
+    ends = np.flatnonzero(hit & ~same_next) + 1  # [start, end) of each run
+    # Each stretch's first, middle and last samples (one or two when it is that short).
+    mids = np.unique(np.concatenate([starts, (starts + ends - 1) // 2, ends - 1]))
+    seg = seg_of[mids]
+    d = path[seg + 1] - path[seg]
+    t = np.einsum("ij,ij->i", dense[mids] - path[seg], d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300)
+    t = np.clip(t, 0.0, 1.0)
+    W = np.zeros((len(mids), N))
+    W[np.arange(len(mids)), seg] = 1.0 - t
+    W[np.arange(len(mids)), seg + 1] += t
+    tau = (1 - t) * knot_s[seg] + t * knot_s[seg + 1]
+    return CollidingSamples(W, tau, int(hit.sum()))

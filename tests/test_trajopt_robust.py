@@ -1,0 +1,173 @@
+"""The trajectory optimiser's robust mode: reactive seed, exact rows at the dense check's collisions (real MBM
+scenes, Drake-verified), and its pieces (path resampling, colliding stretches, the exact clearance field)."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from cdflow_drake.fields import JointSpaceBallField
+from cdflow_drake.planners import TRAJOPT_PRESETS, FieldOracle, TrajoptOptions, TrajoptPlanner, plan
+from cdflow_drake.planners.refine import (
+    ExactClearance,
+    colliding_samples,
+    knots_on_polyline,
+    resample_path,
+    segment_free,
+    shortcut_path,
+)
+
+
+def _case(set_name: str, index: int, field_name: str | None = None):
+    from cdflow_drake.fields import Scene, make_field
+    from cdflow_drake.limits import MBM
+    from cdflow_drake.oracle import DrakeOracle
+    from motionbenchmaker_data import load_problem
+
+    problem = load_problem(set_name, index)
+    field = None if field_name is None else make_field(field_name, Scene.from_problem(problem))
+    return problem, DrakeOracle.for_problem(problem, limits=MBM), field
+
+
+@pytest.fixture(scope="module")
+def box4():
+    return _case("box_panda", 4)
+
+
+def blind_field() -> JointSpaceBallField:
+    """A field that knows nothing of the scene: one tiny ball far from every path here."""
+    return JointSpaceBallField([[2.8, 1.7, 2.8, -0.1, 2.8, 3.7, 2.8]], [0.01])
+
+
+# ----------------------------------------------------------------------------------------------- pieces
+def test_resample_path_spaces_knots_evenly_by_arc_length():
+    e0, e1 = np.eye(7)[0], np.eye(7)[1]
+    path = np.stack([np.zeros(7), e0, e0, e0 + e1])  # an L of two unit legs, with a repeated point
+    out = resample_path(path, 5)
+    np.testing.assert_allclose(out, np.stack([0 * e0, 0.5 * e0, e0, e0 + 0.5 * e1, e0 + e1]), atol=1e-12)
+    np.testing.assert_allclose(resample_path(path[:1].repeat(3, 0), 4), np.zeros((4, 7)))
+    with pytest.raises(ValueError, match="need n >= 2 knots"):
+        resample_path(path, 1)
+
+
+def test_knots_on_polyline_keep_every_vertex():
+    e0, e1 = np.eye(7)[0], np.eye(7)[1]
+    poly = np.stack([np.zeros(7), e0, e0 + 3 * e1])  # legs of length 1 and 3: 8 segments split 2 + 6
+    knots = knots_on_polyline(poly, 9)
+    assert knots.shape == (9, 7)
+    np.testing.assert_allclose(knots[[0, 2, 8]], poly)
+    np.testing.assert_allclose(np.linalg.norm(np.diff(knots, axis=0), axis=1), [0.5] * 8)
+    with pytest.raises(ValueError, match="cannot hold"):
+        knots_on_polyline(poly, 2)
+
+
+def test_shortcut_path_keeps_the_ends_and_checks_every_segment(box4):
+    problem, oracle, _ = box4
+    rng = np.random.default_rng(0)
+    # a free zigzag near the start: 30 small steps
+    path = problem.start + np.cumsum(rng.uniform(-0.01, 0.01, (30, 7)), axis=0)
+    path[0] = problem.start
+    assert not oracle.in_collision(path).any()
+    out = shortcut_path(path, oracle)
+    assert 2 <= len(out) < len(path)
+    np.testing.assert_allclose(out[[0, -1]], path[[0, -1]])
+    assert all(segment_free(oracle, a, b) for a, b in itertools.pairwise(out))
+    line = np.linspace(problem.start, problem.goal, 3)  # the straight line collides: kept vertex by vertex
+    assert not segment_free(oracle, problem.start, problem.goal)
+    np.testing.assert_allclose(shortcut_path(line, oracle), line)
+
+
+def test_colliding_samples_are_in_collision_and_on_their_segments(box4):
+    problem, oracle, _ = box4
+    path = np.linspace(problem.start, problem.goal, 8)
+    col = colliding_samples(path, oracle)
+    assert col.n_colliding > 0 and len(col.weights) >= 1
+    np.testing.assert_allclose(col.weights.sum(axis=1), 1.0)
+    for w in col.weights:  # weight on one segment's two knots only
+        nz = np.flatnonzero(w)
+        assert len(nz) <= 2 and (len(nz) == 1 or nz[1] == nz[0] + 1)
+    q = col.weights @ path
+    assert oracle.in_collision(q).all()
+    assert np.all(np.diff(col.tau) >= 0) and col.tau.min() >= 0 and col.tau.max() <= 1
+    free = colliding_samples(np.stack([problem.start, problem.start + 0.01]), oracle)
+    assert free.n_colliding == 0 and free.weights.shape == (0, 2)
+
+
+def test_exact_clearance_matches_the_oracle_and_finite_differences(box4):
+    problem, oracle, _ = box4
+    field = ExactClearance(oracle)
+    q = np.stack([problem.start, 0.5 * (problem.start + problem.goal)])
+    r = field.evaluate(q)
+    ref = oracle.min_distance(q, max_distance=0.1, include_self=True)
+    np.testing.assert_allclose(r.value, ref.distance)
+    h = 1e-6
+    q0 = problem.start
+    fd = np.array([(field(q0 + h * e)[0] - field(q0 - h * e)[0]) / (2 * h) for e in np.eye(7)])
+    np.testing.assert_allclose(r.grad[0], fd, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="DrakeOracle"):
+        ExactClearance(FieldOracle(blind_field()))
+
+
+# ----------------------------------------------------------------------------------------------- planner
+@pytest.mark.parametrize("solver", ["osqp", "ipopt"])
+def test_exact_rows_alone_clear_the_collisions_drake_verified(box4, solver):
+    """box_panda/0004 with a field that knows nothing of the box: the knots stay on the straight line, which
+    collides; the exact rows placed where the dense check collides move the path out, Drake-verified."""
+    problem, oracle, _ = box4
+    kw = dict(n_knots=12, tol_du=1e-2, max_iter=50)
+    blind = plan(problem, blind_field(), solver=solver, planner="trajopt", oracle=oracle, **kw)
+    assert not blind.collision_free and blind.extra["n_exact_rows"] == 0
+    r = plan(problem, blind_field(), solver=solver, planner="trajopt", oracle=oracle, exact_rounds=8, **kw)
+    assert r.success, (r.failure_reason, r.extra["rounds"])
+    assert r.verified_by == "drake" and r.collision_free and r.track_error_rad == 0.0
+    assert r.extra["n_exact_rows"] > 0 and r.extra["exact_time_s"] > 0
+    assert r.extra["rounds"][-1][1] == 0  # the last check found no collision
+    assert r.field_time_s >= r.extra["exact_time_s"]
+
+
+def test_robust_trajopt_with_cdflow_and_a_shared_seed():
+    """box_panda/0001 with the shipped CDFlow: seeded by the robust reactive planner; a second solver on the same
+    field object reuses that seed run and reports its time."""
+    problem, oracle, field = _case("box_panda", 1, "cdflow")
+    a = plan(problem, field, solver="osqp", planner="trajopt", oracle=oracle, **TRAJOPT_PRESETS["robust"])
+    assert a.success, (a.failure_reason, a.extra)
+    assert a.verified_by == "drake" and a.extra["seed_success"] and not a.extra["seed_reused"]
+    assert a.plan_time_s >= a.extra["seed_time_s"] > 0
+    assert a.extra["seed_steps"] > len(a.path)  # the seed's many small steps became the knots
+    assert a.extra["seed_knots_free"] and 2 <= a.extra["seed_shortcut_vertices"] <= len(a.path)
+    assert a.extra["trust_accepted"] >= 1 and a.extra["length_rad"] <= a.extra["init_length_rad"] + 1e-9
+    b = plan(problem, field, solver="qpoases", planner="trajopt", oracle=oracle, **TRAJOPT_PRESETS["robust"])
+    assert b.extra["seed_reused"] and b.extra["seed_time_s"] == a.extra["seed_time_s"]
+    assert b.plan_time_s >= b.extra["seed_time_s"]
+
+
+def test_robust_options_need_a_drake_oracle_and_valid_names():
+    field = blind_field()
+    start, goal = np.zeros(7), np.full(7, 0.1)
+    for kw in ({"init_path": "reactive"}, {"exact_rounds": 2}):
+        with pytest.raises(ValueError, match="need a DrakeOracle"):
+            TrajoptPlanner(field, "osqp", **kw).plan(start, goal, oracle=FieldOracle(field))
+    with pytest.raises(ValueError, match="valid: line, reactive"):
+        TrajoptPlanner(field, "osqp", init_path="rrt")
+    with pytest.raises(ValueError, match="valid solvers"):
+        TrajoptPlanner(field, "osqp", seed_solver="gurobi")
+    with pytest.raises(ValueError, match="exact_rounds must be >= 0"):
+        TrajoptPlanner(field, "osqp", exact_rounds=-1)
+    assert TRAJOPT_PRESETS["paper"] == {}
+    for opts in TRAJOPT_PRESETS.values():
+        TrajoptOptions(**opts)
+
+
+def test_tol_du_stops_earlier_with_the_same_answer():
+    """The known-answer ball problem of test_planners: a looser stationarity tolerance ends sooner, still around."""
+    from test_planners import AROUND, GOAL, START, ball_field, deviation_from_line
+
+    field = ball_field()
+    tight = plan((START, GOAL), field, solver="osqp", planner="trajopt", oracle=FieldOracle(field))
+    loose = plan((START, GOAL), field, solver="osqp", planner="trajopt", oracle=FieldOracle(field), tol_du=1e-2)
+    assert tight.success and loose.success
+    assert loose.steps <= tight.steps
+    assert deviation_from_line(loose.path) > AROUND
+    np.testing.assert_allclose(loose.path, tight.path, atol=0.05)
