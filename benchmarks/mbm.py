@@ -8,7 +8,8 @@ One line of ``results.jsonl`` per (set, index, solver, field, planner) with exac
 each line is flushed and fsync'ed as soon as its problem finishes, so a killed run loses only the problems in
 flight, and ``--resume`` runs only the missing lines (a truncated last line is cut off). ``run.json`` records
 versions, git commit, machine, command line and start/end time (earlier invocations under ``history``).
-At the end Table II (rows: solvers; for each field: Succ. %, Track. rad, Opt Steps) and a per-set breakdown
+``extras.jsonl`` has each line's diagnostics (time split, solver status, the planner's ``extra``: e.g.
+trajopt's seed time and path lengths), keyed the same way. At the end Table II (rows: solvers; for each field: Succ. %, Track. rad, Opt Steps) and a per-set breakdown
 are printed and saved as ``table2.csv``, ``per_set.csv`` and ``summary.csv`` (every aggregate, incl. times).
 
 Work unit: one problem with one (planner, field): the worker loads the problem, builds its Drake oracle (the
@@ -51,6 +52,7 @@ from benchmarks.common import (
 )
 from benchmarks.runner import (
     EXECUTORS,
+    EXTRA_KEY,
     ResultLog,
     check_config,
     load_config,
@@ -58,6 +60,9 @@ from benchmarks.runner import (
     run_metadata,
     update_run_json,
 )
+
+EXTRAS_FILE = "extras.jsonl"
+"""Per-line diagnostics beside ``results.jsonl`` (``result_extras``; the last line of a key is the current one)."""
 
 RESULT_KEYS: tuple[str, ...] = (
     "set",
@@ -265,6 +270,26 @@ def result_row(unit: dict, solver: str, res) -> dict:
     )
 
 
+def result_extras(res) -> dict:
+    """A run's diagnostics beyond the result keys (for ``extras.jsonl``): the time split, solver iterations and
+    status, field calls and the planner's ``extra`` (e.g. trajopt's seed time, path lengths, exact rounds)."""
+    return {
+        "iterations": int(res.iterations),
+        "solver_time_s": res.solver_time_s,
+        "other_time_s": res.other_time_s,
+        "check_time_s": res.check_time_s,
+        "n_field_calls": int(res.n_field_calls),
+        "n_field_configs": int(res.n_field_configs),
+        "solver_status": res.solver_status,
+        **res.extra,
+    }
+
+
+def _with_extras(row: dict, res) -> dict:
+    row[EXTRA_KEY] = result_extras(res)
+    return row
+
+
 def failure_rows(unit: dict, reason: str, track: float | None = None) -> list[dict]:
     """One failed line per solver of ``unit``."""
     if track is None:
@@ -292,7 +317,7 @@ def run_unit(unit: dict) -> list[dict]:
 
         try:
             res = KtoPlanner(oracle, KtoOptions(**opts)).plan(problem.start, problem.goal)
-            rows.append(result_row(unit, KTO_SOLVER, res))
+            rows.append(_with_extras(result_row(unit, KTO_SOLVER, res), res))
         except Exception as exc:
             rows.extend(failure_rows(unit, f"error: drake-kto: {type(exc).__name__}: {exc}", track0))
         return rows
@@ -310,7 +335,7 @@ def run_unit(unit: dict) -> list[dict]:
     for solver in unit["solvers"]:
         try:
             res = plan(problem, field, solver=solver, planner=unit["planner"], oracle=oracle, **opts)
-            rows.append(result_row(unit, solver, res))
+            rows.append(_with_extras(result_row(unit, solver, res), res))
         except Exception as exc:
             rows.append(
                 _row(unit, solver, track_error_rad=track0, failure_reason=f"error: {type(exc).__name__}: {exc}")
@@ -503,6 +528,7 @@ def _main(args, argv) -> int:
         if not args.overwrite:
             raise UsageError(f"{results} exists: pass --resume to continue that run or --overwrite to start over")
         results.unlink()
+        (out / EXTRAS_FILE).unlink(missing_ok=True)
     raised: list[str] = []
     retry = args.retry_failed is not None
     if retry and not (args.resume and results.exists()):
@@ -597,7 +623,9 @@ def _main(args, argv) -> int:
         file=sys.stderr,
     )
 
-    status = run_and_log(units, "benchmarks.mbm", log, n_lines, args, failure_rows, "mbm", "lines")
+    status = run_and_log(
+        units, "benchmarks.mbm", log, n_lines, args, failure_rows, "mbm", "lines", extras=out / EXTRAS_FILE
+    )
     rows = selected_rows(list(log.rows.values()), problems, planners, fields, solvers)
     meta["end_time"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
     meta["wall_s"] = round(time.perf_counter() - t_run, 3)

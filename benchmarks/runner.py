@@ -606,11 +606,26 @@ def probe_task(task: Any) -> list[dict]:
     return [{"task": task, "pid": os.getpid()}]
 
 
+EXTRA_KEY = "_extra"
+"""A row may carry its run's diagnostics under this key: ``run_and_log`` moves them to the extras file."""
+
+
 def run_and_log(
-    units: list, worker_module: str, log: ResultLog, n_lines: int, args, failure_rows, label: str, noun: str = "lines"
+    units: list,
+    worker_module: str,
+    log: ResultLog,
+    n_lines: int,
+    args,
+    failure_rows,
+    label: str,
+    noun: str = "lines",
+    extras: Path | None = None,
 ) -> str:
     """Run ``units`` with ``worker_module.run_unit`` on the executor ``args`` asks for, writing each row to ``log``.
 
+    A row's ``EXTRA_KEY`` entry (diagnostics beyond the result keys) is removed from it and appended to the
+    ``extras`` file (JSON lines: the key fields plus the diagnostics; a rerun's line comes later, and the last
+    line of a key is the current one), or dropped when ``extras`` is None.
     A progress bar counts rows and successes; SIGTERM or Ctrl-C stop cleanly (what was written stays, ``--resume``
     finishes). Returns ``complete`` or ``interrupted``.
     """
@@ -626,9 +641,14 @@ def run_and_log(
     bar = progress_bar(n_lines, label, enabled=not args.no_progress)
     counts = {"ok": 0, "n": 0}
 
+    extras_fh = None if extras is None else open(extras, "a", encoding="utf-8")
+
     def on_rows(unit, rows):
         for r in rows:
-            log.write(r)
+            extra = r.pop(EXTRA_KEY, None)
+            if log.write(r) and extras_fh is not None and extra is not None:
+                extras_fh.write(ResultLog._line({**{k: r[k] for k in log.key_fields}, **extra}))
+                extras_fh.flush()
         counts["n"] += len(rows)
         counts["ok"] += sum(bool(r["success"]) for r in rows)
         bar.update(len(rows))
@@ -650,6 +670,8 @@ def run_and_log(
     finally:
         signal.signal(signal.SIGTERM, old)
         log.close()
+        if extras_fh is not None:
+            extras_fh.close()
         bar.close()
         executor.shutdown(kill=status != "complete")
     return status

@@ -173,6 +173,14 @@ def test_results_jsonl_keys_and_run_json(tmp_path, capsys):
     assert "Table II" in out and "OSQP" in out
     for name in ("table2.csv", "per_set.csv", "summary.csv"):
         assert (tmp_path / name).is_file()
+    (extra,) = _lines(tmp_path / mbm.EXTRAS_FILE)  # the same line's diagnostics, keyed like results.jsonl
+    assert (extra["set"], extra["index"], extra["solver"], extra["field"], extra["planner"]) == (
+        *EASY,
+        "osqp",
+        "sdf",
+        "reactive",
+    )
+    assert extra["iterations"] >= 1 and extra["solver_time_s"] >= 0 and "n_escapes" in extra
 
 
 def test_failures_inside_a_problem_become_lines(monkeypatch):
@@ -545,6 +553,8 @@ def test_drake_kto_row_in_the_benchmark():
         "options": {},
     }
     (row,) = mbm.run_unit(unit)
+    extra = row.pop(mbm.EXTRA_KEY)
+    assert {"iterations", "solver_time_s", "solver_status"} <= set(extra)
     assert (row["planner"], row["field"], row["solver"]) == ("drake-kto", "exact", "ipopt")
     assert tuple(row) == mbm.RESULT_KEYS
     assert row["success"] or row["failure_reason"]
