@@ -143,6 +143,18 @@ def test_robust_trajopt_with_cdflow_and_a_shared_seed():
     assert b.plan_time_s >= b.extra["seed_time_s"]
 
 
+def test_trust_region_is_anytime_at_the_time_limit():
+    """One iteration per solve and endless rounds: the optimiser runs into the time limit and, with a verified
+    seed, returns the last accepted knots (which pass the dense check) within the limit, not a timeout."""
+    problem, oracle, field = _case("box_panda", 1, "cdflow")
+    opts = {**TRAJOPT_PRESETS["robust"], "max_iter": 1, "tol_du": 1e-14, "exact_rounds": 100_000, "time_limit_s": 15.0}
+    r = plan(problem, field, solver="ipopt", planner="trajopt", oracle=oracle, **opts)
+    assert r.success, (r.failure_reason, r.extra.get("rounds"))
+    assert r.extra["stopped_by_time"] and r.extra["seed_knots_free"]
+    assert r.plan_time_s <= 15.0
+    assert len(r.extra["rounds"]) > 1
+
+
 def test_robust_options_need_a_drake_oracle_and_valid_names():
     field = blind_field()
     start, goal = np.zeros(7), np.full(7, 0.1)

@@ -58,6 +58,10 @@ the field alone); ``robust`` = knots from the shortcut robust reactive path, up 
 rows where the dense check collides, a 0.1 rad trust region, a stationarity tolerance of 1e-2 and 20
 iterations per solve."""
 
+ANYTIME_FRACTION = 0.9
+"""With a trust region (accepted knots always pass the dense check) the solves stop at this fraction of
+``time_limit_s`` and the last accepted knots are returned."""
+
 EXACT_SLOT_CHUNK = 8
 """Exact rows are added in solver objects built for multiples of this many rows (unused rows are inactive)."""
 
@@ -81,18 +85,22 @@ class TrajoptOptions:
         sqp_hessian: ``exact`` (cost curvature only; convex QPs) or ``limited-memory`` (BFGS).
         init: (N, 7) initial knots (None: ``init_path``).
         init_path: the initial knots when ``init`` is None: ``line`` (the straight line) or ``reactive`` (the
-            robust reactive planner's path with the same field, resampled; needs a ``DrakeOracle``).
+            robust reactive planner's path with the same field; a verified one shortcut by Drake with its
+            vertices as knots, else resampled by arc length; needs a ``DrakeOracle``).
         seed_solver: the reactive seed's solver.
-        exact_rounds: rounds of exact rows at the dense check's collisions, each followed by a re-solve
-            (0: none; needs a ``DrakeOracle``).
+        exact_rounds: re-solves after the first, each after a dense check (exact rows at its collisions;
+            with ``trust_radius`` also after a passing check, to go on from there). 0: one solve, no check.
+            Needs a ``DrakeOracle``. ``extra["rounds"]``: (iterations, colliding samples, stretches) per check.
         exact_margin: clearance the exact rows ask for, m (shrinks near start and goal like ``margin``).
         exact_slots: exact rows at most, over all rounds.
         trust_radius: a trust region, rad per joint (None: none). Each solve keeps the knots within this of
-            the last accepted knots; a result that passes the dense check is accepted (the region doubles),
-            one that does not gets exact rows and the region halves. Only when the initial knots pass the
+            the last accepted knots; a result that passes the dense check and does not raise the cost is
+            accepted (the region doubles); one that collides gets exact rows, and the region halves. Only when the initial knots pass the
             check (a shortcut reactive seed): the returned knots are then the last accepted ones, which pass.
             The field rows then ask for ``min(margin, C(accepted knots' samples))``: the field may call a
-            verified path too close, and the accepted knots stay feasible.
+            verified path too close, and the accepted knots stay feasible. The optimiser is then anytime: at
+            ``ANYTIME_FRACTION`` of ``time_limit_s`` it stops and returns the accepted knots
+            (``extra["stopped_by_time"]``).
         tol_du: stationarity tolerance (None: the solvers' defaults, 1e-6 for SQP, 1e-7 for IPOPT). With a
             learned field the cost settles within ~10 iterations and then creeps along the constraint surface
             for hundreds; 1e-2 stops there. Feasibility keeps its tolerance (1e-6). IPOPT also stops after 3
@@ -332,6 +340,14 @@ class TrajoptPlanner:
             pass
         return seed
 
+    def cost(self, X: np.ndarray, start: np.ndarray, goal: np.ndarray) -> float:
+        """The objective at the (N-2, 7) interior knots ``X`` (rad^2)."""
+        d1 = np.diff(np.vstack([start, X, goal]), axis=0)
+        f = self.opt.w_len * float(np.sum(d1**2))
+        if self.opt.w_acc > 0:
+            f += self.opt.w_acc * float(np.sum(np.diff(d1, axis=0) ** 2))
+        return f
+
     def _solve(
         self,
         X0: np.ndarray,
@@ -441,7 +457,11 @@ class TrajoptPlanner:
             init = start + self.knot_s[:, None] * (goal - start)
         # A reused seed ran before this call: its time counts here as if it had run now.
         spent_before = seed_time if extra.get("seed_reused") else 0.0
-        deadline = None if o.time_limit_s is None else t_start + o.time_limit_s - spent_before
+        trust = o.trust_radius is not None and init_free
+        # With a trust region the accepted knots always pass the check, so the optimiser is anytime: it stops
+        # at ANYTIME_FRACTION of the limit and returns them (a solve then cut short is no failure).
+        budget = None if o.time_limit_s is None else o.time_limit_s * (ANYTIME_FRACTION if trust else 1.0)
+        deadline = None if budget is None else t_start + budget - spent_before
         for ev in evs:
             ev.deadline = deadline
             ev.soft_fail = True
@@ -451,7 +471,6 @@ class TrajoptPlanner:
         status, iterations, solver_ok, failure, solver_time, rounds = "", 0, False, None, 0.0, 0
         history: list[tuple[int, int, int]] = []  # per checked round: iterations, colliding samples, stretches
         try:
-            trust = o.trust_radius is not None and init_free
             radius = o.trust_radius if trust else None
             accepted = 0
             for rnd in range(o.exact_rounds + 1):
@@ -463,6 +482,10 @@ class TrajoptPlanner:
                 iterations += s.iterations
                 solver_time += s.time_s
                 status, failure, solver_ok, rounds = s.status, s.failure, s.ok, rnd
+                if trust and failure is not None and failure.startswith("timeout"):
+                    extra["stopped_by_time"] = True  # the last accepted knots stand
+                    failure = None
+                    break
                 if failure is not None:
                     break
                 if rnd == o.exact_rounds and not trust:
@@ -470,11 +493,14 @@ class TrajoptPlanner:
                     break
                 col = colliding_samples(np.vstack([start, self.limits.clip(s.X), goal]), oracle, knot_s=self.knot_s)
                 history.append((s.iterations, col.n_colliding, len(col.weights)))
+                if col.n_colliding == 0 and trust and self.cost(s.X, start, goal) > self.cost(X, start, goal) + 1e-12:
+                    radius *= 0.5  # free but no better (an interior-point step cut short): not accepted
+                    continue
                 if col.n_colliding == 0:
                     moved = float(np.abs(s.X - X).max())
                     X = s.X
                     accepted += 1
-                    if not trust or moved < 1e-3:
+                    if not trust or (s.ok and moved < 1e-3):  # converged where it stands
                         break
                     radius *= 2.0
                     continue
@@ -484,6 +510,8 @@ class TrajoptPlanner:
                     radius *= 0.5
                 room = o.exact_slots - len(W_exact)
                 if room <= 0:
+                    if trust:  # no more rows: the region still halves
+                        continue
                     break
                 W_exact = np.vstack([W_exact, col.weights[:room]])
                 m_exact = np.concatenate([m_exact, self.margins(start, goal, col.tau[:room], o.exact_margin)])
