@@ -1,6 +1,6 @@
 """Pieces of the trajectory optimiser's robust mode: a seed path, and exact rows where the dense check fails.
 
-- :func:`resample_path`: a (K, 7) path as knots at given fractions of its joint-space arc length.
+- :func:`resample_path`: a (K, 7) path as ``n`` knots evenly spaced by joint-space arc length.
 - :func:`shortcut_path`: greedy shortcutting of a collision-free path, every new segment dense-checked by Drake.
 - :func:`knots_on_polyline`: N knots on a polyline with every vertex a knot, so the knot path is the polyline.
 - :class:`ExactClearance`: Drake's exact minimum distance (robot vs scene and robot vs itself, the pairs the
@@ -21,29 +21,27 @@ from ..oracle import densify
 from .result import DENSE_STEP_RAD
 
 
-def resample_path(path: np.ndarray, n: int | np.ndarray) -> np.ndarray:
-    """Knots along the polyline ``path`` (K, 7), rad, ends kept: ``n`` (int) evenly spaced by arc length, or at
-    the arc-length fractions ``n`` ((n,) increasing, from 0 to 1)."""
+def resample_path(path: np.ndarray, n: int) -> np.ndarray:
+    """(n, 7) knots along the polyline ``path`` (K, 7), rad, evenly spaced by arc length; ends kept."""
     path = check_q(path)
-    frac = np.linspace(0.0, 1.0, n) if np.ndim(n) == 0 else np.asarray(n, dtype=np.float64)
-    if len(frac) < 2 or abs(frac[0]) > 1e-9 or abs(frac[-1] - 1) > 1e-9 or np.any(np.diff(frac) < 0):
-        raise ValueError(f"need n >= 2 knots, or increasing fractions from 0 to 1; got {n}")
-    n = len(frac)
+    if n < 2:
+        raise ValueError(f"need n >= 2 knots, got {n}")
     seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     if s[-1] <= 0.0:
         return np.repeat(path[:1], n, axis=0)
     keep = np.concatenate([[True], seg > 0])  # np.interp needs increasing abscissae
-    target = frac * s[-1]
+    target = np.linspace(0.0, s[-1], n)
     out = np.stack([np.interp(target, s[keep], path[keep, j]) for j in range(7)], axis=1)
     out[0], out[-1] = path[0], path[-1]
     return out
 
 
 def segment_free(oracle, q0: np.ndarray, q1: np.ndarray, max_step: float = DENSE_STEP_RAD, chunk: int = 32) -> bool:
-    """The segment ``q0 -> q1`` is collision-free under the dense check (checked in chunks, stopping early)."""
+    """The segment ``q0 -> q1`` (rad) is collision-free at the dense check's resolution (``q0`` assumed free;
+    checked in chunks, stopping at the first colliding one)."""
     dense, _ = densify(np.stack([q0, q1]), max_step)
-    return not any(np.any(oracle.in_collision(dense[k : k + chunk])) for k in range(0, len(dense), chunk))
+    return not any(np.any(oracle.in_collision(dense[k : k + chunk])) for k in range(1, len(dense), chunk))
 
 
 def shortcut_path(path: np.ndarray, oracle, max_step: float = DENSE_STEP_RAD) -> np.ndarray:
@@ -126,7 +124,7 @@ class CollidingSamples:
         weights: (S, N) interpolation weights on the N knots of the first, middle and last dense
             configurations of each colliding stretch (a stretch that spans several segments is split at the
             knots); ``weights @ knots`` gives the (S, 7) configurations, in path order.
-        tau: (S,) their positions along the path in [0, 1] (the knots at ``knot_s``).
+        tau: (S,) their positions along the path, in [0, 1] of the knot index range.
         n_colliding: colliding dense configurations in all.
     """
 
@@ -135,15 +133,11 @@ class CollidingSamples:
     n_colliding: int
 
 
-def colliding_samples(
-    path: np.ndarray, oracle, max_step: float = DENSE_STEP_RAD, knot_s: np.ndarray | None = None
-) -> CollidingSamples:
+def colliding_samples(path: np.ndarray, oracle, max_step: float = DENSE_STEP_RAD) -> CollidingSamples:
     """Every colliding stretch of the (N, 7) knot ``path`` at the dense check's resolution (``max_step`` rad
-    per joint), checked with ``oracle.in_collision`` (the whole path, not only up to the first collision).
-    ``knot_s``: (N,) the knots' positions in [0, 1] for ``tau`` (None: evenly spaced)."""
+    per joint), checked with ``oracle.in_collision`` (the whole path, not only up to the first collision)."""
     path = check_q(path)
     N = len(path)
-    knot_s = np.linspace(0.0, 1.0, N) if knot_s is None else np.asarray(knot_s, dtype=np.float64)
     dense, owner = densify(path, max_step)
     hit = np.asarray(oracle.in_collision(dense), dtype=bool)
     if not hit.any():
@@ -163,5 +157,4 @@ def colliding_samples(
     W = np.zeros((len(mids), N))
     W[np.arange(len(mids)), seg] = 1.0 - t
     W[np.arange(len(mids)), seg + 1] += t
-    tau = (1 - t) * knot_s[seg] + t * knot_s[seg + 1]
-    return CollidingSamples(W, tau, int(hit.sum()))
+    return CollidingSamples(W, (seg + t) / (N - 1), int(hit.sum()))

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..oracle import densify
+from .refine import segment_free
 from .result import DENSE_STEP_RAD
 
 
@@ -68,8 +68,7 @@ class SafetyFilter:
 
     def segment_free(self, q0: np.ndarray, q1: np.ndarray) -> bool:
         """The segment ``q0 -> q1`` (rad) is collision-free at the dense check's resolution (``q0`` assumed free)."""
-        dense, _ = densify(np.stack([q0, q1]), DENSE_STEP_RAD)
-        return not bool(np.any(self.oracle.in_collision(dense[1:])))
+        return segment_free(self.oracle, q0, q1, DENSE_STEP_RAD)
 
     def backtrack(self, q: np.ndarray, u: np.ndarray, dt: float, clip) -> np.ndarray:
         """The longest of ``u, u/2, u/4, ...`` whose segment from ``q`` is free (0 if none), rad/s."""

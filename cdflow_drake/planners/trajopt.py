@@ -199,20 +199,19 @@ class TrajoptPlanner:
         N, b = o.n_knots, o.between
         self.n_int = N - 2
         # Sample positions as weights on the full knot list (N knots): interior knots, then segment points.
-        self.knot_s = np.linspace(0.0, 1.0, N)  # (N,) the knots' positions along the initial line
         taus, W = [], []
         for i in range(1, N - 1):
             w = np.zeros(N)
             w[i] = 1.0
             W.append(w)
-            taus.append(self.knot_s[i])
+            taus.append(i / (N - 1))
         for i in range(N - 1):
             for j in range(1, b + 1):
                 t = j / (b + 1)
                 w = np.zeros(N)
                 w[i], w[i + 1] = 1 - t, t
                 W.append(w)
-                taus.append((1 - t) * self.knot_s[i] + t * self.knot_s[i + 1])
+                taus.append((i + t) / (N - 1))
         self.sample_weights = np.asarray(W)  # (M, N)
         self.sample_tau = np.asarray(taus)
         self.n_samples = len(W)
@@ -327,10 +326,10 @@ class TrajoptPlanner:
             if n_vertices <= o.n_knots:
                 knots = knots_on_polyline(poly, o.n_knots)
             else:
-                knots = resample_path(poly, self.knot_s)
+                knots = resample_path(poly, o.n_knots)
         else:  # no verified path: its end, then straight to the goal
             pts = res.path if res.reached_goal else np.vstack([res.path, goal_c])
-            knots = resample_path(np.vstack([start, pts[1:-1], goal_c]), self.knot_s)
+            knots = resample_path(np.vstack([start, pts[1:-1], goal_c]), o.n_knots)
         free = colliding_samples(knots, oracle).n_colliding == 0
         seed = _Seed(res, knots, free, time.perf_counter() - t0, n_vertices)
         _SEED_CACHE.clear()
@@ -454,7 +453,7 @@ class TrajoptPlanner:
                 seed_knots_free=seed.knots_free,
             )
         else:
-            init = start + self.knot_s[:, None] * (goal - start)
+            init = np.linspace(start, goal, o.n_knots)
         # A reused seed ran before this call: its time counts here as if it had run now.
         spent_before = seed_time if extra.get("seed_reused") else 0.0
         trust = o.trust_radius is not None and init_free
@@ -491,7 +490,7 @@ class TrajoptPlanner:
                 if rnd == o.exact_rounds and not trust:
                     X = s.X
                     break
-                col = colliding_samples(np.vstack([start, self.limits.clip(s.X), goal]), oracle, knot_s=self.knot_s)
+                col = colliding_samples(np.vstack([start, self.limits.clip(s.X), goal]), oracle)
                 history.append((s.iterations, col.n_colliding, len(col.weights)))
                 if col.n_colliding == 0 and trust and self.cost(s.X, start, goal) > self.cost(X, start, goal) + 1e-12:
                     radius *= 0.5  # free but no better (an interior-point step cut short): not accepted
