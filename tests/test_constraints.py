@@ -58,6 +58,41 @@ def test_evaluator_caches_and_counts():
     assert as_evaluator(ev) is ev
 
 
+class _NanBall(JointSpaceBallField):
+    """The ball field, NaN beyond q[0] > 1 (a broken network's output)."""
+
+    def _evaluate(self, q, per_point):
+        r = super()._evaluate(q, per_point)
+        r.value[q[:, 0] > 1.0] = np.nan
+        return r
+
+
+def test_evaluator_names_nan_output_and_soft_fails():
+    ev = FieldEvaluator(_NanBall([CENTER], [RADIUS]))
+    q = sample_configs(4)
+    q[:, 0] = 0.0
+    q[1:3, 0] = 2.0
+    with pytest.raises(FloatingPointError, match=r"returned NaN for 2 of 4 configurations"):
+        ev(q)
+    ev.reset_stats()
+    ev.soft_fail = True
+    v, g = ev(q)
+    assert np.isnan(v).all() and np.isnan(g).all() and isinstance(ev.error, FloatingPointError)
+    calls = ev.n_calls
+    v, _ = ev(q[:1])  # once failed, every later call returns NaN at once, without a field call
+    assert np.isnan(v).all() and ev.n_calls == calls
+
+
+def test_nlp_with_nan_field_reports_the_field():
+    """A field's NaN reaches the planner's failure reason, not an unexplained solver status."""
+    from cdflow_drake.planners import plan
+
+    start = CENTER + np.array([1.5, 0, 0, 0, 0, 0, 0]) - 1.0
+    goal = start + np.array([2.0, 0, 0, 0, 0, 0, 0])
+    r = plan((start, goal), _NanBall([CENTER], [RADIUS]), solver="ipopt", planner="trajopt", oracle=False, n_knots=5)
+    assert not r.success and "FloatingPointError" in r.failure_reason and "NaN" in r.failure_reason
+
+
 def test_evaluator_rejects_non_fields():
     with pytest.raises(TypeError, match="SceneField"):
         FieldEvaluator(42)

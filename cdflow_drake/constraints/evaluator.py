@@ -129,7 +129,8 @@ class FieldEvaluator:
         n_calls: field calls made (cache hits excluded); ``n_configs``: configurations evaluated;
         n_hits: cache hits. ``deadline``: ``time.perf_counter()`` value after which a call does not
         evaluate the field (None: no deadline); ``timed_out`` records that it happened. ``error``: the
-        exception a field call raised (or ``FieldDeadlineError``).
+        exception a field call raised (or ``FieldDeadlineError``, or ``FloatingPointError`` when the field
+        returned NaN).
         ``soft_fail``: False (default): a field exception or the deadline raises. True (set by the planners
         during a run): they return NaN values and gradients instead, and every later call returns NaN at
         once, so a solver stops quickly (without the long traceback CasADi prints for each failing
@@ -219,6 +220,16 @@ class FieldEvaluator:
         self.n_configs += len(q)
         v = np.asarray(v, dtype=np.float64).reshape(-1)
         g = np.asarray(g, dtype=np.float64).reshape(len(q), 7)
+        bad = np.isnan(v) | np.isnan(g).any(axis=1)
+        if bad.any():  # a NaN would otherwise reach the solver as an unexplained failure
+            i = int(np.argmax(bad))
+            self.error = FloatingPointError(
+                f"field {self.name!r} returned NaN for {int(bad.sum())} of {len(q)} configurations "
+                f"(the first: q = {np.array2string(q[i], precision=3)} rad); check its weights and scene points"
+            )
+            if self.soft_fail:
+                return np.full(len(q), np.nan), np.full((len(q), 7), np.nan)
+            raise self.error
         if self.cache:
             self._last_q = np.array(q, dtype=np.float64, copy=True)
             self._last = (v, g)

@@ -146,6 +146,9 @@ def make_nlpsol(solver: str, nlp: dict, hessian: str, extra: dict | None = None,
     extra = dict(extra or {})
     if abort is not None:
         extra["iteration_callback"] = abort
+    # NaN from a field callback is how a ``FieldEvaluator`` in soft-fail mode stops the solver (deadline, field
+    # error, NaN output); the planner reports why, so CasADi's per-evaluation warnings are noise.
+    extra.setdefault("show_eval_warnings", False)
     with quiet_stdout():
         if solver == "ipopt":
             return ca.nlpsol("nlp_ipopt", "ipopt", nlp, ipopt_options(hessian, extra))
