@@ -195,13 +195,10 @@ class FieldEvaluator:
             self.n_hits += 1
             return self._last
         if self.soft_fail and self.error is not None:
-            return np.full(len(q), np.nan), np.full((len(q), 7), np.nan)
+            return _nan_result(len(q))
         if self.deadline is not None and time.perf_counter() > self.deadline:
             self.timed_out = True
-            self.error = FieldDeadlineError("time limit reached")
-            if self.soft_fail:
-                return np.full(len(q), np.nan), np.full((len(q), 7), np.nan)
-            raise self.error
+            return self._fail(FieldDeadlineError("time limit reached"), len(q))
         t0 = time.perf_counter()
         try:
             if self._fast is not None:
@@ -210,10 +207,7 @@ class FieldEvaluator:
                 r = self.field.evaluate(q)
                 v, g = r.value, r.grad
         except Exception as exc:
-            self.error = exc
-            if self.soft_fail:
-                return np.full(len(q), np.nan), np.full((len(q), 7), np.nan)
-            raise
+            return self._fail(exc, len(q))
         finally:
             self.time_s += time.perf_counter() - t0
         self.n_calls += 1
@@ -223,17 +217,26 @@ class FieldEvaluator:
         bad = np.isnan(v) | np.isnan(g).any(axis=1)
         if bad.any():  # a NaN would otherwise reach the solver as an unexplained failure
             i = int(np.argmax(bad))
-            self.error = FloatingPointError(
+            msg = (
                 f"field {self.name!r} returned NaN for {int(bad.sum())} of {len(q)} configurations "
                 f"(the first: q = {np.array2string(q[i], precision=3)} rad); check its weights and scene points"
             )
-            if self.soft_fail:
-                return np.full(len(q), np.nan), np.full((len(q), 7), np.nan)
-            raise self.error
+            return self._fail(FloatingPointError(msg), len(q))
         if self.cache:
             self._last_q = np.array(q, dtype=np.float64, copy=True)
             self._last = (v, g)
         return v, g
+
+    def _fail(self, exc: BaseException, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Record ``exc``; NaN results for ``n`` configurations in soft-fail mode, else raise it."""
+        self.error = exc
+        if self.soft_fail:
+            return _nan_result(n)
+        raise exc
+
+
+def _nan_result(n: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.full(n, np.nan), np.full((n, 7), np.nan)
 
 
 def as_evaluator(field) -> FieldEvaluator:
