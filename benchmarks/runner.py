@@ -8,8 +8,8 @@
   hands each task's rows to a callback as soon as that task ends, so finished work is written at once.
 - Robustness: a task that raises gives failure rows (``on_error``), never an end of the run. A worker process
   that dies (segfault, OOM kill) breaks a process pool; the pool is rebuilt and the tasks that were in flight are
-  retried once; a task in flight during two such crashes is recorded as failed. Workers exit by themselves when
-  the main process dies (a watchdog thread polls the parent pid), so a SIGKILL of the run leaves no orphans.
+  retried once, each alone, so that a task in flight during two crashes (the culprit) is recorded as failed and
+  the tasks it took down with it are not blamed. Workers exit by themselves when the main process dies (a watchdog thread polls the parent pid), so a SIGKILL of the run leaves no orphans.
 - ``run_metadata``: versions, git commit, machine, command line, start time (``run.json``).
 """
 
@@ -530,16 +530,22 @@ def execute(
     """Run ``fn(task)`` for every task on ``executor``; ``on_rows(task, rows)`` as each one finishes.
 
     An exception in a task gives ``on_error(task, reason)``'s rows instead; a worker crash retries the tasks that
-    were in flight, up to ``max_crashes`` crashes per task (then ``on_error``). Ctrl-C stops the workers and
-    re-raises ``KeyboardInterrupt`` (what is written stays written).
+    were in flight, each one alone, up to ``max_crashes`` crashes per task (then ``on_error``): the culprit
+    crashes again by itself, the tasks it took down with it run normally. Ctrl-C stops the workers and re-raises
+    ``KeyboardInterrupt`` (what is written stays written).
     """
     pending = deque(enumerate(tasks))
     inflight: dict = {}
     crashes: dict[int, int] = {}
+    suspects: set[int] = set()  # tasks in flight during a crash: rerun alone, so only the culprit is blamed
     hkey = _handle_key
     try:
         while pending or inflight:
             while pending and len(inflight) < executor.max_in_flight:
+                if any(v[1] in suspects for v in inflight.values()):
+                    break  # a suspect runs alone
+                if pending[0][0] in suspects and inflight:
+                    break  # wait for the others to finish first
                 i, task = pending.popleft()
                 h = executor.submit(fn, task)
                 inflight[hkey(h)] = (h, i, task)
@@ -560,6 +566,7 @@ def execute(
                     rows = on_error(task, f"error: worker died {crashes[i]} times while running this task ({exc})")
                 except Exception as exc:
                     rows = on_error(task, f"error: {type(exc).__name__}: {exc}")
+                suspects.discard(i)
                 on_rows(task, rows)
             if retry:
                 # every task still in flight on a broken pool is lost too: retry those as well
@@ -572,10 +579,12 @@ def execute(
                             if crashes[i] < max_crashes:
                                 retry.append((i, task))
                             else:
+                                suspects.discard(i)
                                 on_rows(
                                     task,
                                     on_error(task, f"error: worker died {crashes[i]} times while running this task"),
                                 )
+                suspects.update(i for i, _ in retry)
                 pending.extendleft(reversed(retry))
     except KeyboardInterrupt:
         executor.shutdown(kill=True)
@@ -598,7 +607,10 @@ def progress_bar(total: int, desc: str, enabled: bool = True):
 
 
 def probe_task(task: Any) -> list[dict]:
-    """A task for testing executors: ``"crash"`` kills its worker, ``"raise"`` raises, anything else is echoed."""
+    """A task for testing executors: ``"crash"`` kills its worker, ``"raise"`` raises, ``"slow"`` sleeps 2 s, and
+    anything else is echoed."""
+    if task == "slow":
+        time.sleep(2.0)
     if task == "crash":
         os._exit(3)
     if task == "raise":

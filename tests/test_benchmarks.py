@@ -341,6 +341,26 @@ def test_process_executor_survives_exceptions_and_crashes():
     assert got["c"][0]["task"] == "c" and "error" not in got["c"][0]
 
 
+def test_a_crash_blames_its_culprit_not_the_task_beside_it():
+    """``slow`` is in flight on the other worker when ``crash`` breaks the pool: the tasks in flight are retried,
+    each alone, so ``slow`` succeeds and only ``crash`` is recorded as failed, whenever the pool sees the crash."""
+    ex = ProcessExecutor(2)
+    got: dict = {}
+    try:
+        execute(
+            ["slow", "crash", "d"],
+            probe_task,
+            ex,
+            on_rows=lambda t, rows: got.setdefault(t, rows),
+            on_error=lambda t, why: [{"task": t, "error": why}],
+        )
+    finally:
+        ex.shutdown()
+    assert "error" not in got["slow"][0]
+    assert "worker died 2 times" in got["crash"][0]["error"]
+    assert "error" not in got["d"][0]
+
+
 def test_serial_executor():
     got = []
     execute(["x", "raise"], probe_task, SerialExecutor(), lambda t, r: got.extend(r), lambda t, w: [{"err": w}])
