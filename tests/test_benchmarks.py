@@ -322,12 +322,13 @@ def test_result_log_truncated_tail_and_duplicates(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------- executors
-def test_process_executor_survives_exceptions_and_crashes():
+def _run_probes(tasks: list[str]) -> dict:
+    """``probe_task`` over ``tasks`` on a 2-worker process pool: task -> its rows (or an ``error`` row)."""
     ex = ProcessExecutor(2)
     got: dict = {}
     try:
         execute(
-            ["a", "raise", "crash", "b", "c"],
+            tasks,
             probe_task,
             ex,
             on_rows=lambda t, rows: got.setdefault(t, rows),
@@ -335,6 +336,11 @@ def test_process_executor_survives_exceptions_and_crashes():
         )
     finally:
         ex.shutdown()
+    return got
+
+
+def test_process_executor_survives_exceptions_and_crashes():
+    got = _run_probes(["a", "raise", "crash", "b", "c"])
     assert set(got) == {"a", "raise", "crash", "b", "c"}
     assert got["raise"][0]["error"] == "error: RuntimeError: probe task raised"
     assert "worker died 2 times" in got["crash"][0]["error"]
@@ -344,18 +350,7 @@ def test_process_executor_survives_exceptions_and_crashes():
 def test_a_crash_blames_its_culprit_not_the_task_beside_it():
     """``slow`` is in flight on the other worker when ``crash`` breaks the pool: the tasks in flight are retried,
     each alone, so ``slow`` succeeds and only ``crash`` is recorded as failed, whenever the pool sees the crash."""
-    ex = ProcessExecutor(2)
-    got: dict = {}
-    try:
-        execute(
-            ["slow", "crash", "d"],
-            probe_task,
-            ex,
-            on_rows=lambda t, rows: got.setdefault(t, rows),
-            on_error=lambda t, why: [{"task": t, "error": why}],
-        )
-    finally:
-        ex.shutdown()
+    got = _run_probes(["slow", "crash", "d"])
     assert "error" not in got["slow"][0]
     assert "worker died 2 times" in got["crash"][0]["error"]
     assert "error" not in got["d"][0]
