@@ -9,7 +9,8 @@
 - Robustness: a task that raises gives failure rows (``on_error``), never an end of the run. A worker process
   that dies (segfault, OOM kill) breaks a process pool; the pool is rebuilt and the tasks that were in flight are
   retried once, each alone, so that a task in flight during two crashes (the culprit) is recorded as failed and
-  the tasks it took down with it are not blamed. Workers exit by themselves when the main process dies (a watchdog thread polls the parent pid), so a SIGKILL of the run leaves no orphans.
+  the tasks it took down with it are not blamed. Workers exit by themselves when the main process dies (a
+  watchdog thread polls the parent pid), so a SIGKILL of the run leaves no orphans.
 - ``run_metadata``: versions, git commit, machine, command line, start time (``run.json``).
 """
 
@@ -536,21 +537,27 @@ def execute(
     """
     pending = deque(enumerate(tasks))
     inflight: dict = {}
-    crashes: dict[int, int] = {}
-    suspects: set[int] = set()  # tasks in flight during a crash: rerun alone, so only the culprit is blamed
+    crashes: dict[int, int] = {}  # a task listed here was in flight during a crash: it is rerun alone
     hkey = _handle_key
+
+    def crashed(i: int, task: Any, retry: list, detail: str = "") -> None:
+        """Count a crash for task ``i``: retry it, or (at ``max_crashes``) record it as failed."""
+        crashes[i] = crashes.get(i, 0) + 1
+        if crashes[i] < max_crashes:
+            retry.append((i, task))
+        else:
+            on_rows(task, on_error(task, f"error: worker died {crashes[i]} times while running this task{detail}"))
+
     try:
         while pending or inflight:
             while pending and len(inflight) < executor.max_in_flight:
-                if any(v[1] in suspects for v in inflight.values()):
-                    break  # a suspect runs alone
-                if pending[0][0] in suspects and inflight:
-                    break  # wait for the others to finish first
+                if any(v[1] in crashes for v in inflight.values()) or (inflight and pending[0][0] in crashes):
+                    break  # a task retried after a crash runs alone
                 i, task = pending.popleft()
                 h = executor.submit(fn, task)
                 inflight[hkey(h)] = (h, i, task)
             done = executor.wait([v[0] for v in inflight.values()], timeout=5.0)
-            retry = []
+            retry: list = []
             for h in done:
                 entry = inflight.pop(hkey(h), None)
                 if entry is None:
@@ -559,33 +566,19 @@ def execute(
                 try:
                     rows = executor.result(h)
                 except WorkerDied as exc:
-                    crashes[i] = crashes.get(i, 0) + 1
-                    if crashes[i] < max_crashes:
-                        retry.append((i, task))
-                        continue
-                    rows = on_error(task, f"error: worker died {crashes[i]} times while running this task ({exc})")
+                    crashed(i, task, retry, f" ({exc})")
+                    continue
                 except Exception as exc:
                     rows = on_error(task, f"error: {type(exc).__name__}: {exc}")
-                suspects.discard(i)
                 on_rows(task, rows)
-            if retry:
+            if retry and getattr(executor, "name", "") == "process":
                 # every task still in flight on a broken pool is lost too: retry those as well
-                if getattr(executor, "name", "") == "process":
-                    for k in list(inflight):
-                        h, i, task = inflight[k]
-                        if h[0] != executor.generation:
-                            inflight.pop(k)
-                            crashes[i] = crashes.get(i, 0) + 1
-                            if crashes[i] < max_crashes:
-                                retry.append((i, task))
-                            else:
-                                suspects.discard(i)
-                                on_rows(
-                                    task,
-                                    on_error(task, f"error: worker died {crashes[i]} times while running this task"),
-                                )
-                suspects.update(i for i, _ in retry)
-                pending.extendleft(reversed(retry))
+                for k in list(inflight):
+                    h, i, task = inflight[k]
+                    if h[0] != executor.generation:
+                        inflight.pop(k)
+                        crashed(i, task, retry)
+            pending.extendleft(reversed(retry))
     except KeyboardInterrupt:
         executor.shutdown(kill=True)
         raise
