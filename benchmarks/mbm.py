@@ -60,6 +60,7 @@ from benchmarks.runner import (
     run_metadata,
     update_run_json,
 )
+from cdflow_drake.fields.base import DEFAULT_DENSITY
 
 EXTRAS_FILE = "extras.jsonl"
 """Per-line diagnostics beside ``results.jsonl`` (``result_extras``; the last line of a key is the current one)."""
@@ -86,7 +87,7 @@ FIELD_PLANNERS: tuple[str, ...] = ("reactive", "trajopt")
 PLANNERS: tuple[str, ...] = (*FIELD_PLANNERS, "drake-kto")
 KTO = "drake-kto"
 KTO_FIELD, KTO_SOLVER = "exact", "ipopt"
-DEFAULT_FIELDS: tuple[str, ...] = ("sdf", "cdf", "cdflow")
+DEFAULT_FIELDS: tuple[str, ...] = ("none", "sdf", "cdf", "cdflow")
 
 
 # ----------------------------------------------------------------------------------------------- names
@@ -440,7 +441,8 @@ def make_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--sets", nargs="+", default=None, help="MBM sets (default: all 10; 'box' means box_panda)")
     ap.add_argument("--problems", default=None, help="problem indices per set, e.g. 1-20 or 1,5,7 (default: all)")
-    ap.add_argument("--density", type=float, default=300.0, help="surface points per m^2 (default 300, the paper's)")
+    ap.add_argument("--density", type=float, default=DEFAULT_DENSITY,
+                    help=f"surface points per m^2 (default {DEFAULT_DENSITY:g}; the paper's is 300)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the surface point sampling (default 0)")
     ap.add_argument(
         "--limit-time", type=float, default=60.0, help="wall-time limit per planning run, s (default 60; 0: none)"

@@ -1,7 +1,7 @@
 """Query time of each field: value + gradient of one configuration against a full MBM scene point cloud.
 
     python -m benchmarks.query [--fields sdf cdf cdflow cdflow-mc] [--set bookshelf_tall_panda] [--index 1]
-                               [--density 300] [--repeats 200] [--batch 64]
+                               [--density 1500] [--repeats 200] [--batch 64]
 
 One torch thread, median over ``--repeats`` queries at random configurations, for a single configuration
 and for a batch of ``--batch`` configurations, and the time to build the field for the scene (a second
@@ -21,6 +21,7 @@ import torch
 import motionbenchmaker_data as mbm
 from benchmarks.common import UsageError, add_weights_option, use_weights
 from cdflow_drake.fields import FIELD_NAMES, Scene, check_field_name, make_field
+from cdflow_drake.fields.base import DEFAULT_DENSITY
 from cdflow_drake.limits import MBM
 
 
@@ -48,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fields", nargs="+", default=list(FIELD_NAMES))
     ap.add_argument("--set", default="bookshelf_tall_panda")
     ap.add_argument("--index", type=int, default=1)
-    ap.add_argument("--density", type=float, default=300.0)
+    ap.add_argument("--density", type=float, default=DEFAULT_DENSITY)
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)

@@ -22,8 +22,9 @@ import numpy as np
 
 SOLVER_ORDER = ("ipopt", "qrqp", "osqp", "qpoases")
 SOLVER_LABEL = {"ipopt": "IPOPT", "qrqp": "QRQP", "osqp": "OSQP", "qpoases": "qpOASES"}
-FIELD_ORDER = ("sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "exact")
+FIELD_ORDER = ("none", "sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "exact")
 FIELD_LABEL = {
+    "none": "None (null field)",
     "sdf": "SDF",
     "sdf-ee": "SDF-EE",
     "cdf": "CDF",

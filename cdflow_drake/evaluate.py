@@ -14,11 +14,16 @@ gradient (metres, so its MAE and eikonal columns do not apply).
 from __future__ import annotations
 
 import argparse
+import itertools
+import json
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
+
+from .fields.base import DEFAULT_DENSITY
 
 PROJECTION_TOL = 0.005  # m
 NEAR_BAND = 0.3  # rad
@@ -73,34 +78,278 @@ def evaluate_network(net, data, field: str, n: int = 2000, robot=None) -> dict:
     return out
 
 
+BANDS = (-1.0, -0.1, -0.02, 0.0, 0.02, 0.1, 0.3, 1.0)
+"""Edges of the distance bands (rad) of the held-out per-link metrics."""
+MARGIN = 0.02  # rad: the planners' constraint margin for configuration-space fields
+
+
+def evaluate_pool(net, held: dict, n: int = 20000, seed: int = 0) -> dict:
+    """Per-band metrics of a per-link network on held-out zero-set pairs (``sampling.pool`` test chunks).
+
+    Held-out pairs come from other seeds than the training chunks: fresh configurations and continuous
+    points. On the exact rows (label c_k known), per band of the label: count, MAE, bias (mean d - c_k) and
+    sign accuracy; the share of colliding rows (c_k < 0) the head calls free at the planners' margin; over all
+    rows, the share outside the label interval by more than 0.01 rad, each way. Plus ``robot_check``.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    m = len(held["q"])
+    idx = torch.randperm(m, generator=gen)[: min(n, m)]
+    b = {k: v[idx] for k, v in held.items()}
+    dtype = next(net.parameters()).dtype
+    q, p, grp = b["q"].to(dtype), b["p"].to(dtype), b["group"].long() - 1
+    with torch.no_grad():
+        d = net.group_distance(q, p, grp).double()
+    lo, hi, ex = b["lo"].double(), b["hi"].double(), b["exact"].bool()
+    out = {"pairs": len(d), "exact_pairs": int(ex.sum()),
+           "over_interval": float((d > hi + 0.01).double().mean()),
+           "under_interval": float((d < lo - 0.01).double().mean())}
+    y = lo[ex]
+    de = d[ex]
+    out["inside_free_at_margin"] = float((de[y < 0] >= MARGIN).double().mean())
+    out["sign_accuracy"] = float(((de > 0) == (y > 0)).double().mean())
+    out["mae_band_0.3"] = float((de - y).abs()[y.abs() <= 0.3].mean())
+    for a, c in itertools.pairwise(BANDS):
+        sel = (y > a) & (y <= c)
+        key = f"band[{a:+.2f},{c:+.2f}]"
+        if sel.any():
+            out[key] = {"n": int(sel.sum()), "mae": float((de - y)[sel].abs().mean()),
+                        "bias": float((de - y)[sel].mean()), "sign": float(((de > 0) == (y > 0))[sel].double().mean())}
+    with torch.no_grad():
+        qq = b["q"][ex].to(dtype).requires_grad_(True)
+        with torch.enable_grad():
+            dd = net.group_distance(qq, b["p"][ex].to(dtype), grp[ex])
+            (g,) = torch.autograd.grad(dd.sum(), qq)
+    out["grad_cosine"] = float(torch.nn.functional.cosine_similarity(g.double(), b["y_g"][ex].double(), dim=1).mean())
+    out.update(robot_check(net, b))
+    return out
+
+
+def robot_check(net, pairs: dict, n: int = 20000) -> dict:
+    """Whole-robot check of any network on pairs (q, p): the true signed distance of ``p`` to the whole robot
+    at ``q`` (torch mirror of Drake's hull geometry) against the network's ``distance`` (min over links).
+
+    Returns the share of colliding pairs (s < 0) the network calls free at the margin, and sign agreement.
+    """
+    from .fields.learned import _torch_panda
+
+    robot = _torch_panda(torch.float64)
+    q, p = pairs["q"][:n].double(), pairs["p"][:n].double()
+    with torch.no_grad():
+        s = _robot_sd(robot, q, p)
+        dtype = next(net.parameters()).dtype
+        d = net.distance(q.to(dtype), p.to(dtype)).double()
+    col = s < 0
+    return {"robot_pairs": len(q), "robot_colliding": int(col.sum()),
+            "robot_free_at_margin": float((d[col] >= MARGIN).double().mean()),
+            "robot_sign_agreement": float(((d > 0) == (s > 0)).double().mean())}
+
+
+def _robot_sd(robot, q, p):
+    """Whole-robot (moving links) signed distance of one point per configuration, hull geometry, (N,)."""
+    from .sampling.core import link_groups
+
+    return robot.distance_and_grad(q, p, link_groups(robot)[0], geometry="hull")[0]
+
+
+def mbm_configurations(problem, n_perturb: int = 4, sigma: float = 0.15, seed: int = 0, step: float = 0.1):
+    """An MBM problem's reference path, interpolated at ``step`` rad (largest joint change), and ``n_perturb``
+    Gaussian perturbations (``sigma`` rad) of each of its configurations, clipped to the MBM limits:
+    ((N, 7), (N,) bool, True for the perturbed ones). Deterministic in (seed, set, index)."""
+    from .limits import MBM
+    from .oracle import densify
+
+    path = problem.path if problem.path is not None else np.stack([problem.start, problem.goal])
+    path = densify(np.asarray(path, dtype=np.float64), step)[0]
+    rng = np.random.default_rng([seed, problem.index, sum(map(ord, problem.set_name))])
+    pert = np.repeat(path, n_perturb, 0) + sigma * rng.normal(size=(len(path) * n_perturb, 7))
+    Q = np.concatenate([path, MBM.clip(pert)])
+    return Q, np.r_[np.zeros(len(path), bool), np.ones(len(pert), bool)]
+
+
+def mbm_check(fields: dict, sets: list[str], problems: list[int], n_perturb: int = 4, sigma: float = 0.15,
+              seed: int = 0, density: float = DEFAULT_DENSITY, margin: float = MARGIN, progress: bool = True) -> dict:
+    """Fields judged by Drake on MBM configurations (``mbm_configurations``), every listed set and problem.
+
+    Args:
+        fields: label -> ``make(scene) -> SceneField``.
+
+    Returns per label: ``colliding`` (robot vs scene, Drake), ``free_at_margin`` (share of the colliding
+    configurations with C >= ``margin``: the planner would accept them), ``sign_agreement`` ((C > 0) equals
+    Drake's free), ``false_alarm_1cm`` (share of the configurations with >= 1 cm clearance the field calls
+    closer than the margin), and the same per set under ``by_set``.
+    """
+    from tqdm import tqdm
+
+    import motionbenchmaker_data as mbm
+
+    from .fields import Scene
+    from .oracle import DrakeOracle
+
+    acc: dict = {}
+    units = [(s, i) for s in sets for i in problems]
+    for set_name, index in tqdm(units, desc="mbm check", unit="problem", disable=not progress):
+        problem = mbm.load_problem(set_name, index)
+        Q, _ = mbm_configurations(problem, n_perturb, sigma, seed)
+        dist = DrakeOracle.for_problem(problem).min_distance(Q, max_distance=0.05).distance
+        scene = Scene.from_problem(problem, density=density)
+        for label, make in fields.items():
+            C = make(scene).evaluate(Q).value
+            for key in (label, (label, set_name)):
+                a = acc.setdefault(key, {"n": 0, "col": 0, "miss": 0, "agree": 0, "clear": 0, "alarm": 0})
+                col, clear = dist <= 0, dist >= 0.01
+                a["n"] += len(Q)
+                a["col"] += int(col.sum())
+                a["miss"] += int((C[col] >= margin).sum())
+                a["agree"] += int(((C > 0) == ~col).sum())
+                a["clear"] += int(clear.sum())
+                a["alarm"] += int((C[clear] < margin).sum())
+
+    def summary(a):
+        return {"configurations": a["n"], "colliding": a["col"],
+                "free_at_margin": a["miss"] / max(a["col"], 1), "sign_agreement": a["agree"] / max(a["n"], 1),
+                "false_alarm_1cm": a["alarm"] / max(a["clear"], 1)}
+
+    out = {}
+    for label in fields:
+        out[label] = summary(acc[label])
+        out[label]["by_set"] = {s: summary(acc[(label, s)]) for s in sets}
+    return out
+
+
+def _field_makers(names: list[str], weights: dict[str, str]) -> dict:
+    """label -> make(scene): shipped fields by name; ``LABEL=PATH`` weights files as extra labelled fields."""
+    from .fields import make_field
+    from .fields.learned import make_learned_field
+
+    makers = {}
+    for name in names:
+        base = "cdf" if name == "cdf" else "cdflow"
+        path = weights.get(base) if name in ("cdf", "cdflow", "cdflow-mc") else None
+        makers[name] = (lambda scene, n=name, w=path: make_learned_field(n, scene, weights=w)) if path else (
+            lambda scene, n=name: make_field(n, scene))
+    for label, path in weights.items():
+        if label in ("cdf", "cdflow"):
+            continue
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        net = "cdf" if blob.get("class") in ("CDFNet", "LinkCDFNet") else "cdflow"
+        makers[label] = lambda scene, n=net, w=path: make_learned_field(n, scene, weights=w)
+    return makers
+
+
+def _parse_weights(items: list[str]) -> dict[str, str]:
+    weights = {}
+    for item in items:
+        label, sep, path = item.partition("=")
+        if not sep or not label or not path:
+            raise ValueError(f"bad --weights {item!r}: use NET=PATH (NET: cdf or cdflow) or LABEL=PATH")
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"--weights {item}: no such file")
+        weights[label] = path
+    return weights
+
+
+def mbm_markdown(res: dict, margin: float = MARGIN) -> str:
+    """The MBM check as Markdown tables: all sets, then free@margin per set."""
+    lines = ["| field | configurations | colliding | free at margin | sign agreement | false alarms (>= 1 cm) |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for label, r in res.items():
+        lines.append(f"| {label} | {r['configurations']} | {r['colliding']} | {100 * r['free_at_margin']:.1f} % | "
+                     f"{100 * r['sign_agreement']:.1f} % | {100 * r['false_alarm_1cm']:.1f} % |")
+    sets = list(next(iter(res.values()))["by_set"])
+    lines += ["", f"Free at the {margin} rad margin, per set (share of the Drake-colliding configurations):", "",
+              "| set | " + " | ".join(res) + " |", "| --- |" + " --- |" * len(res)]
+    for s in sets:
+        lines.append(f"| {s} | " + " | ".join(f"{100 * r['by_set'][s]['free_at_margin']:.1f} %" for r in res.values())
+                     + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _print_mbm(res: dict, margin: float) -> None:
+    print(f"{'field':14s} {'configs':>8s} {'colliding':>9s} {'free@margin':>11s} {'sign agr.':>9s} {'alarm>=1cm':>10s}")
+    for label, r in res.items():
+        print(f"{label:14s} {r['configurations']:8d} {r['colliding']:9d} {100 * r['free_at_margin']:10.1f}% "
+              f"{100 * r['sign_agreement']:8.1f}% {100 * r['false_alarm_1cm']:9.1f}%")
+    print(f"(free@margin: share of Drake-colliding configurations (robot vs scene) with C >= {margin} rad, which a "
+          "planner accepts; alarm: share of configurations with >= 1 cm clearance the field calls below the margin)")
+
+
 def main(argv: list[str] | None = None) -> int:
     from .fields.learned import load_network
-    from .train import load_batch
+    from .train import load_batch, load_pool_tensors
 
     ap = argparse.ArgumentParser(prog="python -m cdflow_drake.evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=Path("data/default"))
-    ap.add_argument("--fields", nargs="+", default=["sdf", "cdf", "cdflow", "cdflow-mc"])
+    ap.add_argument("--data", type=Path, default=Path("data/default"), help="Algorithm 1 shards (the grid data)")
+    ap.add_argument("--pool", type=Path, default=None,
+                    help="a zero-set pool (sampling.pool): held-out per-band metrics of per-link networks and the "
+                         "whole-robot check of every network, on its test chunks")
+    ap.add_argument("--mbm", action="store_true", help="judge the fields by Drake on MBM configurations")
+    ap.add_argument("--sets", nargs="+", default=None, help="MBM sets (--mbm; default all)")
+    ap.add_argument("--problems", default="1-80", help="MBM problem indices, e.g. 1-80 or 1,5,9 (--mbm)")
+    ap.add_argument("--perturb", type=int, default=4, help="Gaussian perturbations per waypoint (--mbm)")
+    ap.add_argument("--sigma", type=float, default=0.15, help="perturbation std, rad (--mbm)")
+    ap.add_argument("--density", type=float, default=DEFAULT_DENSITY, help="scene points per m^2 (--mbm)")
+    ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
+    ap.add_argument("--fields", nargs="+", default=None)
     ap.add_argument("--n", type=int, default=2000)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--weights", nargs="+", default=[], metavar="NET=PATH",
-                    help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf or cdflow)")
+                    help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf or "
+                         "cdflow); any other LABEL=PATH adds that weights file as a field named LABEL")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    valid = ("sdf", "cdf", "cdflow", "cdflow-mc")
     try:
-        bad = [f for f in args.fields if f not in valid]
+        weights = _parse_weights(args.weights)
+        if args.mbm:
+            import motionbenchmaker_data as mbm
+
+            from .fields import FIELD_NAMES
+
+            names = args.fields or ["none", "cdf", "cdflow"]
+            bad = [f for f in names if f not in FIELD_NAMES]
+            if bad:
+                raise ValueError(f"unknown field(s) {bad}; valid: {', '.join(FIELD_NAMES)}")
+            sets = args.sets or mbm.list_sets()
+            unknown = [s for s in sets if s not in mbm.list_sets()]
+            if unknown:
+                raise ValueError(f"unknown set(s) {unknown}; installed: {', '.join(mbm.list_sets())}")
+            from benchmarks.common import parse_indices
+
+            available = sorted(set.intersection(*(set(mbm.list_indices(s)) for s in sets)))
+            res = mbm_check(_field_makers(names, weights), sets, parse_indices(args.problems, available), args.perturb,
+                            args.sigma, density=args.density, progress=not args.no_progress)
+            _print_mbm(res, MARGIN)
+            if args.out:
+                args.out.write_text(json.dumps({"args": vars(args) | {"out": str(args.out), "data": str(args.data),
+                                                                    "pool": str(args.pool)}, "results": res},
+                                               indent=1, default=str))
+                args.out.with_suffix(".md").write_text(mbm_markdown(res))
+                print(f"wrote {args.out} and {args.out.with_suffix('.md')}")
+            return 0
+        if args.pool:
+            held = load_pool_tensors(args.pool, "test")
+            rows = {}
+            for label, path in {**{f: None for f in (args.fields or ["cdf", "cdflow"])}, **weights}.items():
+                base = label if label in ("cdf", "cdflow") else None
+                if base is None:
+                    blob = torch.load(path, map_location="cpu", weights_only=True)
+                    base = "cdf" if blob.get("class") in ("CDFNet", "LinkCDFNet") else "cdflow"
+                net = load_network(base, path or weights.get(base))
+                rows[label] = evaluate_pool(net, held, n=args.n) if getattr(net, "per_link", False) else \
+                    robot_check(net, held, n=args.n)
+            print(json.dumps(rows, indent=1))
+            if args.out:
+                args.out.write_text(json.dumps(rows, indent=1))
+            return 0
+        valid = ("sdf", "cdf", "cdflow", "cdflow-mc")
+        fields = args.fields or list(valid)
+        bad = [f for f in fields if f not in valid]
         if bad:
             raise ValueError(f"unknown field(s) {bad}; valid: {', '.join(valid)}")
-        weights = {}
-        for item in args.weights:
-            net_name, sep, path = item.partition("=")
-            if not sep or net_name not in ("cdf", "cdflow") or not path:
-                raise ValueError(f"bad --weights {item!r}: use cdf=PATH or cdflow=PATH")
-            weights[net_name] = path
         held = load_batch(args.data, "test")
         rows = {}
-        for f in args.fields:
+        for f in fields:
             base = "cdf" if f == "cdf" else "cdflow"
             net = None if f == "sdf" else load_network(base, weights.get(base))
             rows[f] = evaluate_network(net, held, f, n=args.n)

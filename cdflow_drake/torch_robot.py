@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import torch
@@ -182,6 +183,12 @@ def _closest_on_triangles(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor, c: 
         r = torch.where(mask[..., None], vec, r)
         region = torch.where(mask, code, region)
     return r, region
+
+
+@lru_cache(maxsize=2)
+def default_panda(dtype: torch.dtype = torch.float64) -> TorchPanda:
+    """A shared ``TorchPanda`` of the default (MBM) Panda, one per dtype."""
+    return TorchPanda(dtype=dtype)
 
 
 class TorchPanda:

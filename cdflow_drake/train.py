@@ -51,6 +51,9 @@ class TrainPreset:
     target_range: tuple[float, float] | None = None  # clamp y_d into [lo, hi] rad (a truncated field)
     drop_below: float | None = None  # drop training queries with y_d < this, rad (base/unreachable points)
     dist_over: float = 1.0  # expectile weight of distance over-estimates (LossWeights.dist_over)
+    data: str = "grid"  # grid: Algorithm 1 shards (cdflow_drake.sampling); link: zero-set pool (sampling.pool)
+    hidden: tuple[int, ...] | None = None  # per-group head widths of the link model (None: LinkFieldConfig's)
+    frames: bool = False  # link model: heads read the point in their link's frame (LinkFieldConfig.frames)
 
 
 def prepare_targets(batch: CDFlowBatch, preset: TrainPreset) -> CDFlowBatch:
@@ -79,6 +82,13 @@ PRESETS: dict[str, TrainPreset] = {
     # the default recipe on the 64-wide architecture: ~10x cheaper distance path, for sub-millisecond queries
     "fast": TrainPreset(steps=12000, batch_size=256, checkpoint_every=500, model="fast", flow_objective="fm",
                         n_freqs=4, target_range=(-0.3, 1.0), drop_below=-1.0, dist_over=5.0),
+    # per-link heads (models.link_net) on the zero-set pool (sampling.pool): fresh random batches from >= 1M
+    # pairs, interval labels, over-estimates 4x dearer; CDFlow's flow by flow matching on detached features
+    "link": TrainPreset(steps=20000, batch_size=1024, checkpoint_every=500, model="link", flow_objective="fm",
+                        milestones=(0.5, 0.75, 0.9), data="link", sample_noise=0.01, dist_over=4.0, frames=True),
+    # the CDF baseline on the same pool with Li et al.'s symmetric squared error (no over-estimate weighting)
+    "link-cdf": TrainPreset(steps=20000, batch_size=1024, checkpoint_every=500, model="link", data="link",
+                            dist_over=1.0, frames=True),
     # GPU: the paper's sizes and objective
     "paper": TrainPreset(steps=50000, batch_size=4000, checkpoint_every=1000, model="paper", threads=8),
 }
@@ -104,10 +114,35 @@ def load_batch(data_dir: Path, split: str) -> CDFlowBatch:
                        t["qp"][keep].float(), t["mask"][keep].bool())
 
 
+def load_pool_tensors(data_dir: Path, split: str) -> dict[str, torch.Tensor]:
+    """A zero-set pool split (``sampling.pool``) as float32 / bool / long tensors."""
+    from .sampling.pool import load_pool
+
+    d = load_pool(data_dir, split)
+    out = {}
+    for k, v in d.items():
+        t = torch.as_tensor(v)
+        out[k] = t.float() if t.is_floating_point() else (t.long() if k == "group" else t)
+    return out
+
+
+def _take(data, idx):
+    return {k: v[idx] for k, v in data.items()} if isinstance(data, dict) else data[idx]
+
+
 def build_model(field: str, preset: TrainPreset, dtype: torch.dtype = torch.float32):
     """A fresh network for ``field`` with the preset's architecture."""
     if field not in TRAINABLE:
         raise ValueError(f"field {field!r} is not trained; trainable fields: {', '.join(TRAINABLE)}")
+    if preset.model == "link":
+        from .models.link_net import LinkCDFlowNet, LinkCDFNet, LinkFieldConfig
+
+        cfg = LinkFieldConfig(frames=preset.frames)
+        if preset.n_freqs is not None:
+            cfg = replace(cfg, n_freqs=preset.n_freqs)
+        if preset.hidden is not None:
+            cfg = replace(cfg, hidden=tuple(preset.hidden))
+        return (LinkCDFNet if field == "cdf" else LinkCDFlowNet)(cfg).to(dtype)
     cfg_cls = CDFConfig if field == "cdf" else CDFlowConfig
     cfg = {"fast": cfg_cls.fast, "paper": cfg_cls.paper, "default": cfg_cls}[preset.model]()
     if preset.n_freqs is not None:
@@ -117,6 +152,15 @@ def build_model(field: str, preset: TrainPreset, dtype: torch.dtype = torch.floa
 
 
 def _loss(field: str, net, batch: CDFlowBatch, preset: TrainPreset, gen: torch.Generator) -> dict:
+    if preset.data == "link":
+        from .models.link_net import LinkLossWeights
+
+        w = LinkLossWeights(over=preset.dist_over)
+        terms = net.field_losses(batch, w)
+        if field == "cdflow" and batch["exact"].any():
+            terms["fm"] = net.flow_loss(batch, noise=preset.sample_noise, generator=gen)
+            terms["total"] = terms["total"] + w.flow * terms["fm"]
+        return terms
     if field == "cdf":
         return cdf_loss(net, batch, LossWeights.li2024(dist_over=preset.dist_over), generator=gen)
     return net.losses(
@@ -141,10 +185,10 @@ def _plot(rows: list[dict], path: Path) -> None:
     fig, axes = plt.subplots(1, len(keys), figsize=(3.2 * len(keys), 3))
     steps = [r["step"] for r in rows]
     for ax, k in zip(np.atleast_1d(axes), keys, strict=True):
-        ax.plot(steps, [r[k] for r in rows])
+        ax.plot(steps, [r.get(k, float("nan")) for r in rows])
         ax.set_title(k)
         ax.set_xlabel("step")
-        if k != "nll" and min(r[k] for r in rows) > 0:
+        if k != "nll" and min(r.get(k, 1.0) for r in rows) > 0:
             ax.set_yscale("log")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -167,9 +211,12 @@ def train(
     """
     torch.set_num_threads(preset.threads)
     out.mkdir(parents=True, exist_ok=True)
-    data = prepare_targets(load_batch(data_dir, "train"), preset)
-    held = load_batch(data_dir, "test")
-    n = len(data)
+    if preset.data == "link":
+        data, held = load_pool_tensors(data_dir, "train"), load_pool_tensors(data_dir, "test")
+    else:
+        data = prepare_targets(load_batch(data_dir, "train"), preset)
+        held = load_batch(data_dir, "test")
+    n = len(data["q"]) if isinstance(data, dict) else len(data)
     torch.manual_seed(seed)
     net = build_model(field, preset)
     opt = torch.optim.Adam(net.parameters(), lr=preset.lr)
@@ -191,7 +238,7 @@ def train(
         for g in opt.param_groups:
             g["lr"] = _lr_at(step, preset)
         idx = torch.randint(n, (preset.batch_size,), generator=gen)
-        terms = _loss(field, net, data[idx], preset, gen)
+        terms = _loss(field, net, _take(data, idx), preset, gen)
         opt.zero_grad(set_to_none=True)
         terms["total"].backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
@@ -220,9 +267,9 @@ def train(
             w.writerows(rows)
         _plot(rows, out / "losses.png")
     net.eval()
-    from .evaluate import evaluate_network
+    from .evaluate import evaluate_network, evaluate_pool
 
-    metrics = evaluate_network(net, held, field)
+    metrics = evaluate_pool(net, held) if preset.data == "link" else evaluate_network(net, held, field)
     manifest = json.loads((Path(data_dir) / "manifest.json").read_text())
     card = {
         "field": field,
@@ -236,7 +283,8 @@ def train(
         "train_wall_s": wall,
         "train_threads": preset.threads,
         "data_dir": str(data_dir),
-        "data_manifest": {k: manifest.get(k) for k in ("preset", "seed", "config", "statistics", "versions")},
+        "data_manifest": {k: manifest.get(k) for k in ("preset", "seed", "config", "sizes", "statistics", "versions",
+                                                       "wall_seconds_runs")},
         "torch": torch.__version__,
         "final_losses": rows[-1] if rows else None,
         "heldout_metrics": metrics,
@@ -265,9 +313,16 @@ def model_card_markdown(card: dict) -> str:
         "",
         "| metric | value |",
         "| --- | --- |",
-        *[f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in m.items()],
+        *[f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in m.items()
+          if not isinstance(v, dict)],
         "",
     ]
+    bands = {k: v for k, v in m.items() if isinstance(v, dict)}
+    if bands:
+        lines += ["Per distance band of the exact held-out labels (rad; MAE, bias = mean(pred - label), sign agreement):",
+                  "", "| band | n | MAE | bias | sign |", "| --- | --- | --- | --- | --- |",
+                  *[f"| {k.removeprefix('band')} | {v['n']} | {v['mae']:.4f} | {v['bias']:+.4f} | {v['sign']:.3f} |"
+                    for k, v in bands.items()], ""]
     return "\n".join(lines)
 
 
@@ -290,6 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--steps", type=int, default=None, help="override the preset's step count")
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--hidden", type=int, nargs="+", default=None, help="override the link heads' widths")
     ap.add_argument("--install", action="store_true", help="copy the result into cdflow_drake/weights")
     args = ap.parse_args(argv)
     try:
@@ -300,10 +356,12 @@ def main(argv: list[str] | None = None) -> int:
             preset = replace(preset, steps=args.steps)
         if args.threads:
             preset = replace(preset, threads=args.threads)
+        if args.hidden:
+            preset = replace(preset, hidden=tuple(args.hidden))
         if not (args.data / "manifest.json").is_file():
-            raise FileNotFoundError(
-                f"no dataset at {args.data}; make one with `python -m cdflow_drake.sampling --preset default --out {args.data}`"
-            )
+            make = ("python -m cdflow_drake.sampling.pool" if preset.data == "link"
+                    else "python -m cdflow_drake.sampling --preset default")
+            raise FileNotFoundError(f"no dataset at {args.data}; make one with `{make} --out {args.data}`")
         out = args.out or Path("runs") / f"{args.field}-{args.preset}"
         weights = train(args.field, args.data, out, preset, seed=args.seed, resume=args.resume)
     except (ValueError, FileNotFoundError, FileExistsError) as e:

@@ -17,6 +17,7 @@ import motionbenchmaker_data as mbm_data
 from benchmarks import mbm, tables
 from benchmarks.common import choose_names
 from benchmarks.runner import ProcessExecutor, ResultLog, SerialExecutor, execute, probe_task
+from cdflow_drake.fields.base import DEFAULT_DENSITY
 
 ROOT = Path(__file__).resolve().parent.parent
 EASY = ("table_pick_panda", 1)  # the reactive planner with sdf/osqp and drake-kto both solve it quickly
@@ -169,7 +170,7 @@ def test_results_jsonl_keys_and_run_json(tmp_path, capsys):
     assert run["machine"]["cores"] >= 1 and run["machine"]["cpu_model"]
     assert "git" in run and "commit" in run["git"]
     assert run["command"].startswith("python") and "benchmarks.mbm" in run["command"]
-    assert run["start_time"] and run["end_time"] and run["config"]["density"] == 300.0
+    assert run["start_time"] and run["end_time"] and run["config"]["density"] == DEFAULT_DENSITY
     assert "Table II" in out and "OSQP" in out
     for name in ("table2.csv", "per_set.csv", "summary.csv"):
         assert (tmp_path / name).is_file()

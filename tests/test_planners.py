@@ -358,14 +358,14 @@ def cage3_case():
 
 @pytest.mark.parametrize("solver", ["osqp", "qpoases"])
 def test_safety_filter_keeps_a_learned_field_out_of_collision(cage3_case, solver):
-    """cage_panda/0003 with the shipped cdflow: the field alone does not make it (with qpOASES it reaches the goal
-    through a cage bar, which the dense check finds); with the Drake safety filter the same planner reaches the
-    goal collision-free."""
+    """cage_panda/0003 with the shipped cdflow: the field alone does not make it (the whole-robot weights reached
+    the goal through a cage bar with qpOASES, which the dense check found; the per-link ones stop in front of
+    it); with the Drake safety filter the same planner reaches the goal collision-free."""
     problem, oracle, field = cage3_case
     alone = plan(problem, field, solver=solver, oracle=oracle)
     assert not alone.success
-    if solver == "qpoases":
-        assert alone.reached_goal and alone.collision_free is False
+    if alone.reached_goal:
+        assert alone.collision_free is False
     safe = plan(problem, field, solver=solver, oracle=oracle, safety=True)
     assert safe.success, safe.failure_reason
     assert safe.verified_by == "drake" and safe.min_clearance_m > 0.0

@@ -68,7 +68,7 @@ def test_cli_errors(tmp_path, capsys):
     assert main(["--field", "sdf", "--data", str(tmp_path)]) == 2
     assert "trainable fields: cdf, cdflow" in capsys.readouterr().err
     assert main(["--field", "cdf", "--preset", "huge", "--data", str(tmp_path)]) == 2
-    assert "valid presets: tiny, default, fast, paper" in capsys.readouterr().err
+    assert "valid presets: tiny, default, fast, link, link-cdf, paper" in capsys.readouterr().err
     assert main(["--field", "cdf", "--data", str(tmp_path / "none")]) == 2
     assert "python -m cdflow_drake.sampling" in capsys.readouterr().err
 

@@ -227,6 +227,36 @@ class FieldEvaluator:
             self._last = (v, g)
         return v, g
 
+    @property
+    def has_per_link(self) -> bool:
+        """Whether the field gives per-link-group values (``links``)."""
+        return bool(getattr(self.field, "has_per_link", False))
+
+    def links(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Per-link-group values (B, G) and gradients (B, G, 7) of ``q`` (B, 7), with the deadline, timing and
+        NaN checks of ``__call__``; None after a failure (``error`` says which; soft-fail mode)."""
+        if self.soft_fail and self.error is not None:
+            return None
+        if self.deadline is not None and time.perf_counter() > self.deadline:
+            self.timed_out = True
+            self._fail(FieldDeadlineError("time limit reached"), len(q))
+            return None
+        t0 = time.perf_counter()
+        try:
+            r = self.field.evaluate(q, per_link=True)
+        except Exception as exc:
+            self._fail(exc, len(q))
+            return None
+        finally:
+            self.time_s += time.perf_counter() - t0
+        self.n_calls += 1
+        self.n_configs += len(q)
+        if np.isnan(r.links).any() or np.isnan(r.link_grads).any():
+            msg = f"field {self.name!r} returned NaN per-link values; check its weights and scene points"
+            self._fail(FloatingPointError(msg), len(q))
+            return None
+        return np.asarray(r.links, dtype=np.float64), np.asarray(r.link_grads, dtype=np.float64)
+
     def _fail(self, exc: BaseException, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Record ``exc``; NaN results for ``n`` configurations in soft-fail mode, else raise it."""
         self.error = exc

@@ -1,4 +1,4 @@
-"""Scene fields by name: ``sdf``, ``sdf-ee``, ``cdf``, ``cdflow``, ``cdflow-mc``."""
+"""Scene fields by name: ``sdf``, ``sdf-ee``, ``cdf``, ``cdflow``, ``cdflow-mc``, ``none`` (the null field)."""
 
 from .base import FieldResult, JointSpaceBallField, Scene, SceneField, check_points, check_q
 from .registry import FIELD_NAMES, check_field_name, make_field

@@ -9,6 +9,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+DEFAULT_DENSITY = 1500.0
+"""Obstacle surface points per m^2 of ``Scene.from_problem``. Mean spacing ``1 / sqrt(density)`` = 2.6 cm (the
+paper's 300: 5.8 cm). A convex link of radius ``rho`` sinks about ``h^2 / (8 rho)`` between points ``h`` apart
+on a grid (random sampling leaves larger holes): at 2.6 cm about 8 mm for a finger (``rho`` ~ 1 cm) and under
+2 mm for the 5 cm links, against 4 cm and 8 mm at 300. Measured with the per-link cdflow on MBM problems 1-2 of
+every set (``python -m cdflow_drake.evaluate --mbm``): 6.4 % of the colliding configurations called free at 300,
+1.1 % at 1500, 3.1 % at 5000 (the 64 culled candidates then cover too small a patch)."""
+
 
 @dataclass(frozen=True)
 class Scene:
@@ -23,8 +31,9 @@ class Scene:
     points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     @classmethod
-    def from_problem(cls, problem, density: float = 300.0, seed: int = 0) -> Scene:
-        """Obstacles of an MBM problem and their surface points at ``density`` points/m^2."""
+    def from_problem(cls, problem, density: float = DEFAULT_DENSITY, seed: int = 0) -> Scene:
+        """Obstacles of an MBM problem and their surface points at ``density`` points/m^2 (default
+        ``DEFAULT_DENSITY``; the paper's 300 leaves 5.8 cm between points, see ``DEFAULT_DENSITY``)."""
         from ..scene import sample_surface_points
 
         return cls(tuple(problem.obstacles), sample_surface_points(problem, density=density, seed=seed))
@@ -41,6 +50,9 @@ class FieldResult:
         time_s: wall time of the evaluation, seconds.
         samples: (B, n, 7) the flow's collision configurations q' behind a Monte-Carlo estimate
             (``cdflow-mc``: candidates touching the minimising point, rad), else None.
+        links: (B, G) per-link-group scene values ``c_k(q) = min_p c_k(q, p)`` when asked for (``per_link``;
+            groups: panda_link1..panda_link6, then link7 + hand + fingers), else None; ``value`` is their minimum.
+        link_grads: (B, G, 7) their gradients, with ``links``.
     """
 
     value: np.ndarray
@@ -48,6 +60,8 @@ class FieldResult:
     per_point: np.ndarray | None = None
     time_s: float = 0.0
     samples: np.ndarray | None = None
+    links: np.ndarray | None = None
+    link_grads: np.ndarray | None = None
 
 
 def check_q(q: np.ndarray) -> np.ndarray:
@@ -88,11 +102,24 @@ class SceneField(ABC):
     def _evaluate(self, q: np.ndarray, per_point: bool) -> FieldResult:
         """q: (B, 7) float64, already checked."""
 
-    def evaluate(self, q: np.ndarray, per_point: bool = False) -> FieldResult:
-        """C(q) and dC/dq for ``q`` (7,) or (B, 7); ``per_point`` adds the (B, M) per-point values."""
+    has_per_link: bool = False
+    """Whether ``evaluate(q, per_link=True)`` gives per-link-group values (fields that override ``_evaluate_links``)."""
+
+    def _evaluate_links(self, q: np.ndarray) -> FieldResult:
+        """Per-link-group values (``FieldResult.links``, ``link_grads``); q (B, 7), already checked."""
+        raise NotImplementedError
+
+    def evaluate(self, q: np.ndarray, per_point: bool = False, per_link: bool = False) -> FieldResult:
+        """C(q) and dC/dq for ``q`` (7,) or (B, 7); ``per_point`` adds the (B, M) per-point values, ``per_link``
+        the (B, G) per-link-group values and their gradients (fields with ``has_per_link``)."""
         qq = check_q(q)
+        if per_link and not self.has_per_link:
+            raise ValueError(f"field {self.name!r} has no per-link values; per-link-group weights of cdf/cdflow "
+                             "(python -m cdflow_drake.train --preset link) have them")
+        if per_link and per_point:
+            raise ValueError("ask for per_point or per_link, not both")
         t0 = time.perf_counter()
-        res = self._evaluate(qq, per_point)
+        res = self._evaluate_links(qq) if per_link else self._evaluate(qq, per_point)
         res.time_s = time.perf_counter() - t0
         return res
 

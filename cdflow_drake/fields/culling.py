@@ -174,6 +174,18 @@ class SphereCuller:
         self._fk_tables = self._tables()
         self._leaves = self._leaf_tables() if self.compiled else None
 
+    def restricted(self, links) -> SphereCuller:
+        """A culler over the same points that uses only the bounding spheres of ``links`` (link indices)."""
+        import copy
+
+        sub = copy.copy(self)
+        li = np.asarray(links, dtype=np.int64)
+        sub.link_slot = np.ascontiguousarray(self.link_slot[li])
+        sub.centers = np.ascontiguousarray(self.centers[li])
+        sub.radii = np.ascontiguousarray(self.radii[li])
+        sub._fk_tables = sub._tables()
+        return sub
+
     def _tables(self) -> tuple:
         S = len(self.steps)
         pslot, joint, qi = np.zeros(S, np.int64), np.zeros(S, np.bool_), np.zeros(S, np.int64)

@@ -25,6 +25,7 @@ WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 WEIGHTS_ENV = {"cdf": "CDFLOW_DRAKE_CDF_WEIGHTS", "cdflow": "CDFLOW_DRAKE_CDFLOW_WEIGHTS"}
 """Environment variables naming other weights files than the shipped ones (e.g. a training run's output)."""
 BASE_MARGIN = 0.01  # m
+PAIRS_PER_CHUNK = 32768  # (configuration, point) pairs per network call on the torch path
 
 
 @lru_cache(maxsize=2)
@@ -50,12 +51,21 @@ def load_network(field: str, path: str | None = None):
     return _load_network(field, str(p.resolve()))
 
 
-@lru_cache(maxsize=4)
+NETWORK_CLASSES = {"cdf": ("CDFNet", "LinkCDFNet"), "cdflow": ("CDFlowNet", "LinkCDFlowNet")}
+"""Network classes a weights file of each field may hold (whole-robot and per-link-group)."""
+
+
+@lru_cache(maxsize=8)
 def _load_network(field: str, path: str):
-    from ..models import CDFlowNet, CDFNet
+    from .. import models
+    from ..models import link_net
     from ..weights import check_compatible
 
-    cls = {"cdf": CDFNet, "cdflow": CDFlowNet}[field]
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    name = blob.get("class") if isinstance(blob, dict) else None
+    if name not in NETWORK_CLASSES[field]:
+        raise ValueError(f"{path} holds a {name!r} network; field {field!r} needs one of {NETWORK_CLASSES[field]}")
+    cls = getattr(models, name, None) or getattr(link_net, name)
     net, extra = cls.load_with_extra(Path(path))
     check_compatible(extra, Path(path))
     return net.eval()
@@ -121,6 +131,8 @@ class LearnedField(SceneField):
             the network (``NumpyDistanceHead``: no torch dispatch overhead, ~3-6x faster for one configuration);
             0: always torch. The copy is taken at construction: build a new field after changing the weights.
         seed: seed of the Monte-Carlo samples.
+        k_link: points per configuration and link group for the per-link values (each group culled to the
+            points nearest its own links' bounding spheres).
     """
 
     def __init__(
@@ -133,6 +145,7 @@ class LearnedField(SceneField):
         threads: int = 1,
         seed: int = 0,
         numpy_batch: int = 4,
+        k_link: int = 16,
     ) -> None:
         super().__init__(scene)
         self.name = name
@@ -148,8 +161,17 @@ class LearnedField(SceneField):
         self._gen = torch.Generator().manual_seed(seed)
         self._culler = SphereCuller(_torch_panda(torch.float64), pts)
         self._points_np = np.asarray(pts, dtype=np.float64)
-        self.numpy_batch = int(numpy_batch) if mc_samples is None else 0
+        self.has_per_link = bool(getattr(net, "per_link", False))
+        self.numpy_batch = int(numpy_batch) if mc_samples is None and not self.has_per_link else 0
+        self.k_link = k_link
+        self._group_cullers = None
         self._np_head = NumpyDistanceHead(net) if self.numpy_batch > 0 else None
+        self._np_link = None
+        if self.has_per_link and mc_samples is None and numpy_batch > 0:
+            from ..models.numpy_link_head import NumpyLinkHead
+
+            # the numpy copy is vectorised over configurations: it serves every batch up to this size
+            self._np_link, self.numpy_batch = NumpyLinkHead(net), max(int(numpy_batch), 1024)
 
     def _candidates(self, q: np.ndarray) -> torch.Tensor:
         """(B, K) indices of the points nearest to the robot's bounding spheres."""
@@ -159,6 +181,13 @@ class LearnedField(SceneField):
         return torch.from_numpy(self._culler.nearest(q, self.k_nearest))
 
     def _evaluate(self, q: np.ndarray, per_point: bool) -> FieldResult:
+        if self._np_link is not None and not per_point and len(q) <= self.numpy_batch:
+            with blas_threads(self.threads):
+                idx = self._culler.nearest(q, self.k_nearest) if self.k_nearest else None
+                P = self._points_np
+                cand = P[idx] if idx is not None else np.broadcast_to(P, (len(q), *P.shape))
+                d, g, _ = self._np_link.min_distance_and_grad(q, cand)
+            return FieldResult(d, g)
         if self._np_head is not None and not per_point and len(q) <= self.numpy_batch:
             with blas_threads(self.threads):
                 idx = self._culler.nearest(q, self.k_nearest) if self.k_nearest else None
@@ -183,7 +212,10 @@ class LearnedField(SceneField):
                 )
                 samples = qs.double().numpy()
             else:  # values of all candidates in one pass, the gradient of the minimising one only
-                d, g, _ = self.net.min_distance_and_grad(qt, cand)
+                step = max(1, PAIRS_PER_CHUNK // cand.shape[1])  # bounded memory (per-link nets use autograd)
+                parts = [self.net.min_distance_and_grad(qt[i : i + step], cand[i : i + step])
+                         for i in range(0, len(qt), step)]
+                d, g = torch.cat([x[0] for x in parts]), torch.cat([x[1] for x in parts])
             pp = None
             if per_point:
                 with torch.no_grad():
@@ -193,6 +225,34 @@ class LearnedField(SceneField):
             return FieldResult(d.detach().double().numpy(), g.detach().double().numpy(), pp, samples=samples)
         finally:
             torch.set_num_threads(prev)
+
+
+    def _evaluate_links(self, q: np.ndarray) -> FieldResult:
+        from ..sampling.core import link_groups
+
+        if self._group_cullers is None:
+            robot = _torch_panda(torch.float64)
+            self._group_cullers = [self._culler.restricted(links) for links in link_groups(robot)[1:]]
+        k = min(self.k_link, len(self._points_np))
+        idx = np.stack([c.nearest(q, k) for c in self._group_cullers])  # (G, B, k)
+        if self._np_link is not None and len(q) <= self.numpy_batch:
+            with blas_threads(self.threads):
+                vals, grads = self._np_link.group_min_and_grad(q, self._points_np[idx])
+        else:
+            prev = torch.get_num_threads()
+            torch.set_num_threads(self.threads)
+            try:
+                qt = torch.as_tensor(q, dtype=self.dtype)
+                step = max(1, PAIRS_PER_CHUNK // idx.shape[2])
+                parts = [self.net.group_min_and_grad(qt[i : i + step], self.points[torch.from_numpy(idx[:, i : i + step])])
+                         for i in range(0, len(q), step)]
+                vals = torch.cat([x[0] for x in parts]).double().numpy()
+                grads = torch.cat([x[1] for x in parts]).double().numpy()
+            finally:
+                torch.set_num_threads(prev)
+        j = vals.argmin(axis=1)
+        rows = np.arange(len(q))
+        return FieldResult(vals[rows, j], grads[rows, j], links=vals, link_grads=grads)
 
 
 def make_learned_field(name: str, scene: Scene, weights: str | None = None, **kwargs) -> LearnedField:

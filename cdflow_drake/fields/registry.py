@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 from .base import Scene, SceneField
 
-FIELD_NAMES: tuple[str, ...] = ("sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc")
+FIELD_NAMES: tuple[str, ...] = ("sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "none")
 
 
 def _sdf(scene: Scene, **kw) -> SceneField:
@@ -19,6 +19,12 @@ def _sdf_ee(scene: Scene, **kw) -> SceneField:
     from .sdf import SdfEEField
 
     return SdfEEField(scene, **kw)
+
+
+def _none(scene: Scene, **kw) -> SceneField:
+    from .null import NullField
+
+    return NullField(scene, **kw)
 
 
 def _learned(name: str) -> Callable[..., SceneField]:
@@ -36,6 +42,7 @@ _FACTORIES: dict[str, Callable[..., SceneField]] = {
     "cdf": _learned("cdf"),
     "cdflow": _learned("cdflow"),
     "cdflow-mc": _learned("cdflow-mc"),
+    "none": _none,
 }
 
 

@@ -81,6 +81,10 @@ def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> str:
     return f"field evaluation failed in step {step}: {type(ev.error).__name__}: {ev.error}"
 
 
+N_LINK_ROWS = 6
+"""Per-link rows besides the field row: one for each of the other link groups (7 groups)."""
+
+
 def default_margin(units: str) -> float:
     return DEFAULT_MARGIN.get(units, DEFAULT_MARGIN["rad"])
 
@@ -140,6 +144,11 @@ class ReactiveOptions:
         safety_margin, safety_activation: the filter's exact clearance margin and activation distance, m.
         safety_rows: at most this many exact rows (closest pairs) at ``q_k``, and as many again at the
             tentative ``q_{k+1}``.
+        link_rows: one linearised row per link group besides the scene minimum's (``c_j(q_k) + grad c_j .
+            u dt >= m_k`` for each group j within ``link_activation`` of the margin), so that another link
+            cannot enter an obstacle while the minimum switches. None: on when the field has per-link values
+            (``SceneField.has_per_link``); True needs such a field.
+        link_activation: groups whose value exceeds the margin by more than this (rad) get no row.
         solver_options: extra CasADi options for the QP (``conic``) or NLP (``nlpsol``) solver.
     """
 
@@ -170,6 +179,8 @@ class ReactiveOptions:
     safety_margin: float = 0.005
     safety_activation: float = 0.05
     safety_rows: int = 8
+    link_rows: bool | None = None
+    link_activation: float = 0.3
     solver_options: dict = field(default_factory=dict)
 
     @classmethod
@@ -191,10 +202,12 @@ class _RunState:
     n_relaxed: int = 0
     n_escapes: int = 0
     n_field_dropped: int = 0
+    n_link_dropped: int = 0
     status: str = ""
 
     def merge_counts(self, other: _RunState) -> None:
-        for name in ("solver_time", "field_in_solver", "iterations", "n_relaxed", "n_escapes", "n_field_dropped"):
+        for name in ("solver_time", "field_in_solver", "iterations", "n_relaxed", "n_escapes", "n_field_dropped",
+                     "n_link_dropped"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
 
 
@@ -241,6 +254,10 @@ class ReactivePlanner:
         if o.safety and (o.safety_rows < 1 or not 0 <= o.safety_margin < o.safety_activation):
             raise ValueError("safety: need safety_rows >= 1 and 0 <= safety_margin < safety_activation")
         self._n_safe = 2 * int(o.safety_rows) if o.safety else 0  # rows at q_k, rows at the tentative q_{k+1}
+        if o.link_rows and not self.evaluator.has_per_link:
+            raise ValueError(f"link_rows=True needs a field with per-link values; {self.evaluator.name!r} has none")
+        self.link_rows = self.evaluator.has_per_link if o.link_rows is None else bool(o.link_rows)
+        self._n_safe += N_LINK_ROWS if self.link_rows else 0
         if self.solver in QP_SOLVERS:
             n_rows = 1 + int(o.lookahead) + self._n_safe
             self._step = QPStep(self.solver, self.Q, self.R, o.dt, n_rows, o.solver_options)
@@ -289,6 +306,21 @@ class ReactivePlanner:
         need, _ = self._need(s * safety.margin - d, grad, lb, ub)
         a = dt * np.asarray(grad, dtype=np.float64)
         return a, need + (0.0 if u_at is None else float(a @ u_at))
+
+    def _link_rows(self, q, c, m_k, lb, ub) -> list[tuple[np.ndarray, float]]:
+        """Rows ``dt grad c_j . u >= gamma (m_k - c_j)`` of the link groups near the margin, except the group
+        that holds the scene minimum (the field row)."""
+        res = self.evaluator.links(q[None])
+        if res is None:
+            return []
+        vals, grads = res[0][0], res[1][0]
+        rows = []
+        for j in np.argsort(vals)[1:N_LINK_ROWS + 1]:
+            if vals[j] > m_k + self.opt.link_activation:
+                break
+            need, _ = self._need(self.opt.gamma * (m_k - vals[j]), grads[j], lb, ub)
+            rows.append((self.opt.dt * grads[j], need))
+        return rows
 
     def _solve(self, q, goal, c, need, grad, safe, lb, ub, u0) -> tuple[np.ndarray, bool, str, int]:
         """One step with the field row (``need = -inf``: without it) and the exact ``safe`` rows."""
@@ -385,13 +417,21 @@ class ReactivePlanner:
             lb, ub = self._bounds(q)
             need, relaxed = self._need(o.gamma * (m_k - c), grad, lb, ub)
             st.n_relaxed += relaxed
-            safe = []
+            safe = self._link_rows(q, c, m_k, lb, ub) if self.link_rows else []
+            n_link = len(safe)
+            if ev.error is not None:
+                return _field_failure(ev, k, o.time_limit_s)
             if safety is not None:
-                safe = [self._safety_row(di, gi, safety, d_goal, lb, ub) for di, gi in zip(*safety.distances(q))]
+                safe += [self._safety_row(di, gi, safety, d_goal, lb, ub) for di, gi in zip(*safety.distances(q))]
             u0 = np.clip(u_prev, lb, ub)
             t0 = time.perf_counter()
             f0 = ev.time_s
             u, ok, st.status, its = self._solve(q, target, c, need, grad, safe, lb, ub, u0)
+            if not ok and n_link:  # the link rows contradict each other or the box: the field row alone
+                safe = safe[n_link:]
+                u, ok, st.status, its2 = self._solve(q, target, c, need, grad, safe, lb, ub, u0)
+                its += its2
+                st.n_link_dropped += 1
             if ok and self.solver in QP_SOLVERS:
                 u, its2 = self._lookahead(q, goal, u, grad, need, safe, lb, ub, floor, target)
                 its += its2
@@ -509,6 +549,8 @@ class ReactivePlanner:
         res.extra["n_ipopt_shortcut"] = self._step.n_shortcut
         res.extra["n_escapes"] = fwd.n_escapes
         res.extra["connect_rounds"] = rounds
+        if self.link_rows:
+            res.extra["link_rows_dropped"] = fwd.n_link_dropped
         if safety is not None:
             res.extra.update(
                 safety_rows_added=safety.n_rows_added,

@@ -1,0 +1,297 @@
+"""A numpy copy of a per-link network's heads (:class:`LinkCDFNet`) for the small batches a planner sends.
+
+One planner step asks for one configuration against ~64 culled points and 7 groups: a few MFLOP in about a
+dozen stacked matrix products, where torch's per-operator dispatch costs more than the arithmetic. Values of
+every (group, point) pair by numpy in the network's dtype, then the gradient of each configuration's
+minimiser by one forward and reverse pass of that row. A snapshot of the weights when it is built; agrees with
+the torch network to float32 rounding (tested).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from ..compiled import HAVE_NUMBA, njit
+
+
+def _silu(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    s = 1.0 / (1.0 + np.exp(-a))
+    h = a * s
+    return h, h + s * (1.0 - h)
+
+
+@njit
+def _frames_compiled(q, pslot, joint, A, C, K1, K2, qi, frame_slots, joint_slots, XCM, axes):
+    """Link frames (B, G, 4, 4) and joint origins / axes (B, 7, 3) of q (B, 7) (see ``NumpyFrames``)."""
+    B = q.shape[0]
+    S = pslot.shape[0]
+    G = frame_slots.shape[0]
+    F = np.empty((B, G, 4, 4))
+    o = np.empty((B, 7, 3))
+    w = np.empty((B, 7, 3))
+    X = np.empty((S + 1, 4, 4))
+    T = np.zeros((4, 4))
+    T[3, 3] = 1.0
+    for b in range(B):
+        X[0] = np.eye(4)
+        for s in range(S):
+            P = X[pslot[s]] @ A[s]
+            if not joint[s]:
+                X[s + 1] = P
+                continue
+            th = q[b, qi[s]]
+            sn, cs = math.sin(th), 1.0 - math.cos(th)
+            for i in range(3):
+                for j in range(3):
+                    T[i, j] = (1.0 if i == j else 0.0) + sn * K1[s, i, j] + cs * K2[s, i, j]
+            X[s + 1] = (P @ T) @ C[s]
+        for g in range(G):
+            F[b, g] = X[frame_slots[g]]
+        for j in range(7):
+            M = X[joint_slots[j]] @ XCM[j]
+            for i in range(3):
+                o[b, j, i] = M[i, 3]
+                w[b, j, i] = M[i, 0] * axes[j, 0] + M[i, 1] * axes[j, 1] + M[i, 2] * axes[j, 2]
+    return F, o, w
+
+
+class NumpyFrames:
+    """Forward kinematics of the group frames (``link_net.FRAME_LINKS``) and the joint axes, in numpy (float64).
+
+    Read from a ``TorchPanda``'s kinematic tree; for the few configurations of a planner step.
+    """
+
+    def __init__(self, robot, links: list[int]) -> None:
+        self.steps = []
+        for slot, pslot, X_PF, X_MC, axis, qi, X_FM in robot._steps:
+            self.steps.append((slot, pslot, np.asarray(X_PF), np.asarray(X_MC),
+                               None if axis is None else np.asarray(axis, dtype=np.float64), qi, np.asarray(X_FM)))
+        self.n_slots = 1 + len(self.steps)
+        self.frame_slots = [robot._link_slot[i] for i in links]
+        self.joint = []  # per arm joint: (child slot, X_CM of that slot, axis in the joint frame)
+        for qi in range(7):
+            slot, _, _, _, axis, _, _ = robot._steps[robot._joint_step[qi]]
+            self.joint.append((slot, np.asarray(robot._X_CM[slot]), np.asarray(axis, dtype=np.float64)))
+
+        # the same tree as flat tables for the compiled kernel
+        S = len(self.steps)
+        self._tab = (np.zeros(S, np.int64), np.zeros(S, np.bool_), np.zeros((S, 4, 4)), np.tile(np.eye(4), (S, 1, 1)),
+                     np.zeros((S, 3, 3)), np.zeros((S, 3, 3)), np.zeros(S, np.int64))
+        pslot, joint, A, C, K1, K2, qidx = self._tab
+        for k, (_slot, ps, X_PF, X_MC, axis, qi, X_FM) in enumerate(self.steps):
+            pslot[k] = ps
+            if axis is None:
+                A[k] = X_PF @ X_FM @ X_MC
+                continue
+            K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+            joint[k], A[k], C[k], K1[k], K2[k], qidx[k] = True, X_PF, X_MC, K, K @ K, qi
+        self._fj = (np.asarray(self.frame_slots, np.int64), np.array([j[0] for j in self.joint], np.int64),
+                    np.stack([j[1] for j in self.joint]), np.stack([j[2] for j in self.joint]))
+
+    def __call__(self, q: np.ndarray):
+        """q (B, 7) -> frames R (B, G, 3, 3), t (B, G, 3); joint origins o (B, 7, 3) and unit axes w (B, 7, 3)."""
+        if HAVE_NUMBA:
+            F, o, w = _frames_compiled(np.ascontiguousarray(q, dtype=np.float64), *self._tab, *self._fj)
+            return F[..., :3, :3], F[..., :3, 3], o, w
+        B = len(q)
+        X = np.empty((self.n_slots, B, 4, 4))
+        X[0] = np.eye(4)
+        for slot, pslot, X_PF, X_MC, axis, qi, X_FM in self.steps:
+            P = X[pslot] @ X_PF
+            if axis is None:
+                X[slot] = P @ X_FM @ X_MC
+                continue
+            th = q[:, qi]
+            K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+            T = np.zeros((B, 4, 4))
+            T[:, :3, :3] = np.eye(3) + np.sin(th)[:, None, None] * K + (1 - np.cos(th))[:, None, None] * (K @ K)
+            T[:, 3, 3] = 1.0
+            X[slot] = P @ T @ X_MC
+        F = X[self.frame_slots].transpose(1, 0, 2, 3)  # (B, G, 4, 4)
+        o = np.empty((B, 7, 3))
+        w = np.empty((B, 7, 3))
+        for j, (slot, X_CM, axis) in enumerate(self.joint):
+            M = X[slot] @ X_CM
+            o[:, j] = M[:, :3, 3]
+            w[:, j] = M[:, :3, :3] @ axis
+        return F[..., :3, :3], F[..., :3, 3], o, w
+
+
+class NumpyLinkHead:
+    """Per-group values and gradients of a ``LinkCDFNet`` in numpy. Shapes as in ``LinkCDFNet``."""
+
+    def __init__(self, net) -> None:
+        if net.config.activation != "silu":
+            raise ValueError("NumpyLinkHead supports the silu activation only")
+        dt = np.float32 if next(net.parameters()).dtype.itemsize == 4 else np.float64
+        self.dtype = dt
+        self.W = [lin.weight.detach().cpu().numpy().astype(dt) for lin in net.layers]  # (G, in, out)
+        self.b = [lin.bias.detach().cpu().numpy().astype(dt) for lin in net.layers]  # (G, 1, out)
+        self.WT = [np.ascontiguousarray(w.transpose(0, 2, 1)) for w in self.W]
+        self.mask = net.mask.cpu().numpy().astype(bool)  # (G, 9)
+        self.keep = net.pe.keep.cpu().numpy()
+        self.freqs = net.pe.freqs.cpu().numpy()
+        self.G = self.mask.shape[0]
+        self.frames = None
+        if net.config.frames:
+            from .link_net import frame_fk
+
+            robot, links = frame_fk(torch.float64)
+            self.frames = NumpyFrames(robot, links)
+            # the first layer split into the point's features (per pair) and q2..q7's (per configuration)
+            nk = len(self.freqs)
+            p_rows = [0, 1, 2] + [9 + k * 9 + c for k in range(nk) for c in range(3)] + [
+                9 + 9 * nk + k * 9 + c for k in range(nk) for c in range(3)]
+            q_rows = [i for i in range(self.W[0].shape[1]) if i not in set(p_rows)]
+            self.W1p = np.ascontiguousarray(self.W[0][:, p_rows])
+            self.W1q = np.ascontiguousarray(self.W[0][:, q_rows])
+        # first layer on the unmasked encoding: a masked raw feature is 0 (its kept value and sines 0, cosines 1),
+        # so its rows are dropped from W1 and its cosine rows folded into the bias
+        nk = len(self.freqs)
+        active = np.concatenate([self.mask[:, self.keep], np.tile(self.mask, nk), np.tile(self.mask, nk)], 1)  # (G, E)
+        n_lin = len(self.keep) + nk * 9
+        cos_masked = ~active.copy()
+        cos_masked[:, :n_lin] = False
+        W1 = self.W[0] * active[:, :, None]
+        self.b1 = (self.b[0][:, 0] + (self.W[0] * cos_masked[:, :, None]).sum(1)).astype(dt)  # (G, H)
+        self.W1 = W1.astype(dt)  # (G, E, H), masked rows zero
+        self.W1_flat = np.ascontiguousarray(W1.transpose(1, 0, 2).reshape(W1.shape[1], -1))  # (E, G H)
+        self.b1_flat = self.b1.reshape(-1)
+        self.W1T = np.ascontiguousarray(W1.transpose(0, 2, 1))
+
+    @staticmethod
+    def raw(q: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Raw features [q1rel, q2..q7, r, z]: q (..., 7), p (..., 3) broadcast -> (..., 9) float64."""
+        shape = np.broadcast_shapes(q.shape[:-1], p.shape[:-1])
+        q = np.broadcast_to(q, (*shape, 7))
+        p = np.broadcast_to(p, (*shape, 3))
+        q1 = q[..., 0] - np.arctan2(p[..., 1], p[..., 0])
+        q1 = np.pi - np.remainder(np.pi - q1, 2.0 * np.pi)
+        r = np.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2)
+        return np.concatenate([q1[..., None], q[..., 1:], r[..., None], p[..., 2:3]], axis=-1)
+
+    def _pe(self, x: np.ndarray) -> np.ndarray:
+        """Unmasked encoding ``[x[keep], sin(f x), cos(f x)]``: (..., 9) -> (..., E) in the weights' dtype."""
+        fx = (x[..., None, :] * self.freqs[:, None]).reshape(*x.shape[:-1], -1)
+        return np.concatenate([x[..., self.keep], np.sin(fx), np.cos(fx)], axis=-1).astype(self.dtype)
+
+    def _hidden(self, h: np.ndarray) -> np.ndarray:
+        """Layers after the first: (G, N, H) pre-activations -> (G, N) values."""
+        n = len(self.W)
+        for i in range(1, n):
+            h = h * (1.0 / (1.0 + np.exp(-h)))
+            h = np.matmul(h, self.W[i]) + self.b[i]
+        return h[..., 0]
+
+    def _forward(self, x: np.ndarray) -> np.ndarray:
+        """Every group on shared rows: (N, 9) -> (G, N)."""
+        a = self._pe(x) @ self.W1_flat + self.b1_flat  # (N, G H)
+        return self._hidden(a.reshape(len(x), self.G, -1).transpose(1, 0, 2))
+
+    def _forward_groups(self, x: np.ndarray) -> np.ndarray:
+        """Group k on its own rows: (G, N, 9) -> (G, N)."""
+        return self._hidden(np.matmul(self._pe(x), self.W1) + self.b1[:, None, :])
+
+    def _frame_raw(self, q: np.ndarray, points: np.ndarray):
+        """Frames mode: values (G, B, K), raw features (G, B K, 9) and the FK of q (B, 7) and per-group points
+        (G, B, K, 3). The q2..q7 part of the first layer is computed once per (group, configuration)."""
+        R, t, o, w = self.frames(q)
+        G, B, K = points.shape[:3]
+        rel = points - t.transpose(1, 0, 2)[:, :, None, :]  # (G, B, K, 3)
+        pL = np.matmul(rel, R.transpose(1, 0, 2, 3))  # rows of R^T (p - t): (G, B, K, 3)
+        qm = q[None, :, 1:] * self.mask[:, None, 3:]  # (G, B, 6)
+        fq = (qm[..., None, :] * self.freqs[:, None]).reshape(G, B, -1)
+        eq = np.concatenate([qm, np.sin(fq), np.cos(fq)], -1).astype(self.dtype)
+        hq = np.matmul(eq, self.W1q) + self.b[0]  # (G, B, H)
+        pl = pL.reshape(G, B * K, 3).astype(self.dtype)
+        fp = (pl[..., None, :] * self.freqs.astype(self.dtype)[:, None]).reshape(G, B * K, -1)
+        ep = np.concatenate([pl, np.sin(fp), np.cos(fp)], -1)
+        a = (np.matmul(ep, self.W1p).reshape(G, B, K, -1) + hq[:, :, None, :]).reshape(G, B * K, -1)
+        d = self._hidden(a).reshape(G, B, K)
+        x = np.concatenate([pL, np.broadcast_to(qm[:, :, None, :], (G, B, K, 6))], -1).reshape(G, B * K, 9)
+        return d, x, (R, t, o, w)
+
+    def _frame_grad(self, x: np.ndarray, g: np.ndarray, b: np.ndarray, pts: np.ndarray, fk) -> np.ndarray:
+        """Frames mode: d c_g / d q for rows x (R, 9) of groups g (R,), configurations b (R,), points (R, 3)."""
+        gx = self._grad_raw(x, g)  # (R, 9)
+        R, _, o, w = fk
+        out = np.zeros((len(x), 7))
+        out[:, 1:] = gx[:, 3:]
+        # d p_L / d q_j = -R_k^T (w_j x (p - o_j)) for the joints j < k+1 that move frame k
+        lever = np.cross(w[b], pts[:, None, :] - o[b])  # (R, 7, 3)
+        dpl = -np.einsum("rji,rmj->rmi", R[b, g], lever)  # (R, 7, 3)
+        jm = np.arange(7)[None] <= g[:, None]
+        out += np.einsum("ri,rmi->rm", gx[:, :3], dpl) * jm
+        return out
+
+    def _grad(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """d c_g / d q for rows x (R, 9) of groups g (R,): (R, 7) float64 (raw-feature mode)."""
+        return self._grad_raw(x, g)[:, :7]
+
+    def _grad_raw(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """d c_g / d(raw features) for rows x (R, 9) of groups g (R,): (R, 9) float64."""
+        fx = x[:, None, :] * self.freqs[:, None]  # (R, K, 9)
+        h = self._pe(x)[:, None, :]  # (R, 1, E)
+        a = np.matmul(h, self.W1[g]) + self.b1[g][:, None, :]
+        n = len(self.W)
+        ds = []
+        for i in range(1, n):
+            h, da = _silu(a)
+            ds.append(da)
+            a = np.matmul(h, self.W[i][g]) + self.b[i][g]
+        gr = self.WT[n - 1][g]  # (R, 1, H)
+        for i in range(n - 2, 0, -1):
+            gr = np.matmul(gr * ds[i], self.WT[i][g])
+        gr = np.matmul(gr * ds[0], self.W1T[g])[:, 0].astype(np.float64)  # (R, E)
+        nk, F = len(self.freqs), 9
+        n_keep = len(self.keep)
+        gx = np.zeros((len(x), F))
+        gx[:, self.keep] += gr[:, :n_keep]
+        gs = gr[:, n_keep : n_keep + nk * F].reshape(-1, nk, F)
+        gc = gr[:, n_keep + nk * F :].reshape(-1, nk, F)
+        gx += (self.freqs[:, None] * (gs * np.cos(fx) - gc * np.sin(fx))).sum(1)
+        return gx * self.mask[g]
+
+    def min_distance_and_grad(self, q: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``C = min_k min_p c_k``: q (B, 7), points (B, M, 3) -> (B,), (B, 7), minimising point index (B,)."""
+        B, M = points.shape[:2]
+        if self.frames is not None:
+            d, x, fk = self._frame_raw(q, np.broadcast_to(points[None], (self.G, B, M, 3)))
+            flat = d.transpose(1, 0, 2).reshape(B, -1)
+            j = flat.argmin(axis=1)
+            k, idx = j // M, j % M
+            rows = np.arange(B)
+            g = self._frame_grad(x[k, rows * M + idx], k, rows, points[rows, idx], fk)
+            return flat[rows, j].astype(np.float64), g, idx
+        x = self.raw(q[:, None, :], points).reshape(-1, 9)
+        d = self._forward(x).reshape(self.G, B, M)
+        flat = d.transpose(1, 0, 2).reshape(B, -1)
+        j = flat.argmin(axis=1)
+        k, idx = j // M, j % M
+        rows = np.arange(B)
+        g = self._grad(x[rows * M + idx], k)
+        return flat[rows, j].astype(np.float64), g, idx
+
+    def group_min_and_grad(self, q: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each group over its own candidates: q (B, 7), points (G, B, K, 3) -> (B, G), (B, G, 7)."""
+        G, B, K = points.shape[:3]
+        if self.frames is not None:
+            d, x, fk = self._frame_raw(q, points)
+            j = d.argmin(axis=2)  # (G, B)
+            vals = np.take_along_axis(d, j[..., None], axis=2)[..., 0].T.astype(np.float64)
+            gi = np.repeat(np.arange(G), B)
+            bi = np.tile(np.arange(B), G)
+            rows = x[gi, bi * K + j.reshape(-1)]
+            pts = points[gi, bi, j.reshape(-1)]
+            g = self._frame_grad(rows, gi, bi, pts, fk).reshape(G, B, 7)
+            return vals, g.transpose(1, 0, 2)
+        x = self.raw(q[None, :, None, :], points).reshape(G, B * K, 9)
+        d = self._forward_groups(x).reshape(G, B, K)
+        j = d.argmin(axis=2)  # (G, B)
+        vals = np.take_along_axis(d, j[..., None], axis=2)[..., 0].T.astype(np.float64)
+        rows = x[np.arange(G)[:, None], np.arange(B)[None] * K + j]  # (G, B, 9)
+        g = self._grad(rows.reshape(-1, 9), np.repeat(np.arange(G), B)).reshape(G, B, 7)
+        return vals, g.transpose(1, 0, 2)

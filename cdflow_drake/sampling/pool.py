@@ -1,0 +1,161 @@
+"""A pool of per-link zero-set pairs on disk: ``python -m cdflow_drake.sampling.pool --out data/link``.
+
+Layout of ``OUT``::
+
+    manifest.json              config, seed, sizes, versions, geometry hash, statistics, wall times
+    chunks/train_NNNN.npz      ``make_pairs`` arrays of one chunk (deterministic in (seed, split, chunk))
+    chunks/test_NNNN.npz       held-out chunks: other seeds, so fresh configurations and continuous points
+
+A rerun skips the chunks already written (resume); chunks are written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from .zero_set import KINDS, ZeroSetConfig, config_dict, make_pairs
+
+
+@dataclass(frozen=True)
+class PoolPreset:
+    """Pool sizes (pairs)."""
+
+    train: int
+    test: int
+    chunk: int = 50_000
+
+
+POOL_PRESETS = {
+    "default": PoolPreset(train=1_200_000, test=100_000),
+    "tiny": PoolPreset(train=4_000, test=1_000, chunk=2_000),
+}
+
+_ROBOT = None
+
+
+def _robot():
+    global _ROBOT
+    if _ROBOT is None:
+        from ..torch_robot import TorchPanda
+
+        _ROBOT = TorchPanda()
+    return _ROBOT
+
+
+def _chunk_seed(seed: int, split: str, i: int) -> int:
+    return int(np.random.SeedSequence([seed, 0 if split == "train" else 1, i]).generate_state(1)[0])
+
+
+def _run_chunk(args) -> str:
+    import torch
+
+    torch.set_num_threads(1)
+    out, split, i, n, seed, cfg = args
+    d = make_pairs(_robot(), n, _chunk_seed(seed, split, i), cfg)
+    path = Path(out) / "chunks" / f"{split}_{i:04d}.npz"
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez(tmp, **d)
+    os.replace(tmp, path)
+    return str(path)
+
+
+def generate_pool(out: str | Path, preset: PoolPreset, seed: int = 0, workers: int = 2,
+                  cfg: ZeroSetConfig | None = None, progress: bool = True, name: str = "custom") -> dict:
+    """Write (or complete) the pool in ``out``; returns the manifest."""
+    import multiprocessing as mp
+
+    from tqdm import tqdm
+
+    from .zero_set import group_lipschitz
+
+    cfg = cfg or ZeroSetConfig()
+    out = Path(out)
+    (out / "chunks").mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    group_lipschitz(_robot())  # computed once, inherited by the forked workers
+    jobs = []
+    for split, total in (("train", preset.train), ("test", preset.test)):
+        n_chunks = int(np.ceil(total / preset.chunk))
+        for i in range(n_chunks):
+            if not (out / "chunks" / f"{split}_{i:04d}.npz").is_file():
+                jobs.append((str(out), split, i, min(preset.chunk, total - i * preset.chunk), seed, cfg))
+    n_all = int(np.ceil(preset.train / preset.chunk) + np.ceil(preset.test / preset.chunk))
+    bar = tqdm(total=n_all, initial=n_all - len(jobs), desc="pool chunks", unit="chunk", disable=not progress)
+    if workers > 1 and len(jobs) > 1:
+        with mp.get_context("fork").Pool(workers) as pool:
+            for _ in pool.imap_unordered(_run_chunk, jobs):
+                bar.update(1)
+    else:
+        for j in jobs:
+            _run_chunk(j)
+            bar.update(1)
+    bar.close()
+    prev = json.loads((out / "manifest.json").read_text()) if (out / "manifest.json").is_file() else {}
+    stats = {split: pool_statistics(load_pool(out, split)) for split in ("train", "test")}
+    from .dataset import _versions
+
+    manifest = {
+        "format": "cdflow_drake.sampling.pool/1",
+        "preset": name,
+        "sizes": {"train": preset.train, "test": preset.test, "chunk": preset.chunk},
+        "seed": seed,
+        "config": config_dict(cfg),
+        "geometry_hash": _robot().geometry_hash(),
+        "versions": _versions(),
+        "statistics": stats,
+        "wall_seconds_runs": [*prev.get("wall_seconds_runs", []), time.time() - t0],
+        "workers": workers,
+    }
+    tmp = out / "manifest.tmp"
+    tmp.write_text(json.dumps(manifest, indent=2))
+    os.replace(tmp, out / "manifest.json")
+    return manifest
+
+
+def load_pool(out: str | Path, split: str = "train") -> dict[str, np.ndarray]:
+    """All chunks of a split concatenated; a clear error when there are none."""
+    files = sorted((Path(out) / "chunks").glob(f"{split}_*.npz"))
+    files = [f for f in files if ".tmp" not in f.name]
+    if not files:
+        raise FileNotFoundError(f"{out} has no {split!r} chunks; make them with `python -m cdflow_drake.sampling.pool --out {out}`")
+    parts = [dict(np.load(f)) for f in files]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def pool_statistics(d: dict[str, np.ndarray]) -> dict:
+    """Counts per kind and group, the exact fraction and the inside fraction."""
+    return {
+        "pairs": len(d["q"]),
+        "exact": float(d["exact"].mean()),
+        "inside": float((d["s"] < 0).mean()),
+        "kinds": {KINDS[k]: int((d["kind"] == k).sum()) for k in range(len(KINDS))},
+        "exact_by_group": [float(d["exact"][d["group"] == g].mean()) for g in range(1, 8)],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m cdflow_drake.sampling.pool", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("data/link"))
+    ap.add_argument("--preset", default="default", choices=sorted(POOL_PRESETS))
+    ap.add_argument("--train", type=int, default=None, help="override the preset's training pairs")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=2)
+    a = ap.parse_args(argv)
+    preset = POOL_PRESETS[a.preset]
+    if a.train:
+        preset = replace(preset, train=a.train)
+    m = generate_pool(a.out, preset, seed=a.seed, workers=a.workers, name=a.preset)
+    print(json.dumps({"statistics": m["statistics"], "wall_seconds": m["wall_seconds_runs"]}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

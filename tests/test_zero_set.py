@@ -1,0 +1,139 @@
+"""The per-link zero-set sampler and pool: exact contacts, projection labels checked against Drake's geometry
+(the torch mirror) and against Algorithm 1, bounds, determinism and resume."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cdflow_drake.sampling.core import adaptive_refinement_sampling, link_groups
+from cdflow_drake.sampling.pool import POOL_PRESETS, generate_pool, load_pool
+from cdflow_drake.sampling.zero_set import (
+    ZeroSetConfig,
+    _group_eval,
+    group_lipschitz,
+    make_pairs,
+    project,
+    sample_zero_set,
+)
+
+
+@pytest.fixture(scope="module")
+def robot():
+    from cdflow_drake.fields.learned import _torch_panda
+
+    return _torch_panda(torch.float64)
+
+
+@pytest.fixture(scope="module")
+def pairs(robot):
+    return make_pairs(robot, 300, seed=3)
+
+
+def test_contacts_lie_on_their_groups_surface_outside_the_base(robot):
+    q0, p, group, nrm = sample_zero_set(robot, 200, np.random.default_rng(0))
+    assert len(q0) > 150 and set(np.unique(group)) <= set(range(1, 8))
+    s, _g = _group_eval(robot, torch.as_tensor(q0), torch.as_tensor(p), torch.as_tensor(group), "hull")
+    assert s.abs().max() < 1e-7  # q0 is an exact member of Z_k(p)
+    np.testing.assert_allclose(np.linalg.norm(nrm, axis=1), 1.0, atol=1e-9)
+    # the C-space normal only moves the group's joints
+    assert np.all(nrm[np.arange(7)[None] >= group[:, None]] == 0.0)
+    base = [i for i in range(robot.n_links) if robot.prefix[i] == 0]
+    sb = robot.link_distances(torch.zeros(1, 7, dtype=torch.float64), torch.as_tensor(p), links=base)[0, :, 0]
+    assert sb.min() > 0.01
+
+
+def test_projection_lands_on_the_surface_and_is_locally_closest(robot):
+    gen = np.random.default_rng(1)
+    q0, p, group, nrm = sample_zero_set(robot, 120, gen)
+    t = gen.uniform(-0.1, 0.3, len(q0))
+    q = q0 + t[:, None] * nrm
+    qt, pt, gt = torch.as_tensor(q), torch.as_tensor(p), torch.as_tensor(group)
+    x, conv, s0, _ = project(robot, qt, pt, gt)
+    assert conv.float().mean() > 0.7
+    s, _ = _group_eval(robot, x[conv], pt[conv], gt[conv], "hull")
+    assert s.abs().max() <= ZeroSetConfig().tol_s
+    d = (qt - x).norm(dim=1)[conv].numpy()
+    # mostly no farther than the known member q0 (make_pairs caps the label by |q - q0| where it is)
+    assert np.mean(d <= np.abs(t[conv.numpy()]) + 2e-3) > 0.8
+    # signs: small positive offsets along the normal are outside, negative ones inside
+    small = (np.abs(t) > 0.01) & (np.abs(t) < 0.05)
+    assert np.mean(np.sign(s0.numpy()[small]) == np.sign(t[small])) > 0.95
+
+
+def test_labels_are_consistent_intervals_and_bounds_hold(robot, pairs):
+    d = pairs
+    assert set(d) >= {"q", "p", "group", "lo", "hi", "exact", "y_g", "qp", "s", "kind"}
+    assert np.all(d["lo"] <= d["hi"] + 1e-6) and np.all(np.abs(d["hi"]) <= 1.0 + 1e-6)
+    assert np.all(d["p"][:, 1] == 0) and np.all(np.abs(d["q"][:, 0]) <= np.pi + 1e-6)
+    ex = d["exact"]
+    assert ex.mean() > 0.4 and not np.any(ex & (d["kind"] == 3))
+    np.testing.assert_allclose(d["lo"][ex], d["hi"][ex])
+    np.testing.assert_allclose(np.linalg.norm(d["y_g"][ex], axis=1), 1.0, atol=1e-5)
+    # the sign of the label is the sign of s_k(q, p)
+    assert np.all((d["lo"] >= 0) == (d["s"] >= 0))
+    # |c_k| >= |s| / L_k (the Lipschitz bound), for every row
+    L = group_lipschitz(robot)[d["group"] - 1]
+    assert np.all(np.abs(d["hi"]) >= np.minimum(np.abs(d["s"]) / L, 1.0) - 1e-4)
+    # exact rows: q' sits on group k's surface, and |q - q'| is the label
+    q, qp, p = (torch.as_tensor(d[k], dtype=torch.float64) for k in ("q", "qp", "p"))
+    s, _ = _group_eval(robot, qp[ex], p[ex], torch.as_tensor(d["group"][ex]).long(), "hull")
+    assert s.abs().max() < 1e-3
+    # (the label is min(|q - q'|, |q - q0|), within the convergence tolerance of each other)
+    np.testing.assert_allclose((q - qp).norm(dim=1)[ex].numpy(), np.abs(d["lo"][ex]), atol=2.5e-3)
+
+
+def test_exact_labels_agree_with_algorithm_1_on_a_sample(robot, pairs):
+    """Algorithm 1 (global search, whole robot restricted to the group) never finds a closer zero-set member."""
+    d = pairs
+    rows = np.nonzero(d["exact"] & (np.abs(d["lo"]) < 0.3) & (d["lo"] > 0))[0][:16]
+    q, p = d["q"][rows].astype(np.float64), d["p"][rows].astype(np.float64)
+    res = adaptive_refinement_sampling(robot, q, p, n_global=2, n_local=4, periodic_q1=True, seed=0, iters=40)
+    found = np.isfinite(res.d_min)
+    # Algorithm 1 answers for the whole robot (min over groups): it can only be <= the group's label
+    assert found.mean() > 0.8
+    assert np.all(res.d_min[found] <= np.abs(d["lo"][rows][found]) + 0.02)
+    # and on most rows it agrees with the label to 0.02 rad (the group is the closest one there)
+    close = np.abs(res.d_min[found] - np.abs(d["lo"][rows][found])) < 0.02
+    assert close.mean() > 0.5
+
+
+def test_make_pairs_is_deterministic(robot):
+    a, b = make_pairs(robot, 80, seed=11), make_pairs(robot, 80, seed=11)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    assert not np.array_equal(make_pairs(robot, 80, seed=12)["q"], a["q"])
+
+
+def test_lipschitz_bounds_the_point_speed(robot):
+    L = group_lipschitz(robot)
+    assert np.all(np.diff(L) > 0) and 0.05 < L[0] < 0.3 and L[-1] < 2.5
+    # a random joint step moves every surface point of group k by at most L_k |dq|
+    gen = np.random.default_rng(2)
+    q = torch.as_tensor(gen.uniform(-1, 1, (50, 7)))
+    dq = torch.as_tensor(gen.normal(size=(50, 7))) * 1e-4
+    for k, links in enumerate(link_groups(robot)[1:], start=1):
+        m = torch.zeros(7, dtype=torch.float64)
+        m[:k] = 1
+        X0, X1 = robot.fk(q)[:, links], robot.fk(q + dq * m)[:, links]
+        V = torch.as_tensor(robot.hulls[links[0]].vertices)
+        w0 = torch.einsum("bij,vj->bvi", X0[:, 0, :3, :3], V) + X0[:, 0, None, :3, 3]
+        w1 = torch.einsum("bij,vj->bvi", X1[:, 0, :3, :3], V) + X1[:, 0, None, :3, 3]
+        speed = (w1 - w0).norm(dim=-1).max(dim=1).values / (dq * m).norm(dim=1)
+        assert speed.max() <= L[k - 1]
+
+
+def test_pool_writes_chunks_resumes_and_loads(tmp_path):
+    preset = POOL_PRESETS["tiny"]
+    small = type(preset)(train=300, test=100, chunk=200)
+    m = generate_pool(tmp_path, small, seed=0, workers=1, progress=False)
+    assert m["statistics"]["train"]["pairs"] > 250 and m["sizes"]["train"] == 300
+    files = sorted((tmp_path / "chunks").glob("*.npz"))
+    assert [f.name for f in files] == ["test_0000.npz", "train_0000.npz", "train_0001.npz"]
+    stamp = files[1].stat().st_mtime_ns
+    generate_pool(tmp_path, small, seed=0, workers=1, progress=False)  # resume: nothing redone
+    assert files[1].stat().st_mtime_ns == stamp
+    assert len(load_pool(tmp_path, "test")["q"]) > 80
+    with pytest.raises(FileNotFoundError, match=r"sampling\.pool"):
+        load_pool(tmp_path / "nothing", "train")
