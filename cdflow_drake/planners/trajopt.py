@@ -476,6 +476,12 @@ class TrajoptPlanner:
                 m_field = None
                 if trust:  # never ask the field for more than the verified knots have: they are feasible
                     v, _ = self.evaluator(self.sample_weights @ np.vstack([start, X, goal]))
+                    if self.evaluator.timed_out:  # the deadline passed before this round: the accepted knots stand
+                        extra["stopped_by_time"] = True
+                        break
+                    if not np.all(np.isfinite(v)):
+                        failure = f"field {self.evaluator.name!r} failed: {self.evaluator.error}"
+                        break
                     m_field = np.minimum(self.margins(start, goal), v)
                 s = self._solve(X, start, goal, W_exact, m_exact, radius, m_field)
                 iterations += s.iterations
