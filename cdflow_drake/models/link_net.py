@@ -425,20 +425,21 @@ class LinkCDFlowNet(LinkCDFNet):
         d, g = expected_distance_and_grad(q, qs, None, sign)
         return (d, g, qs) if return_samples else (d, g)
 
-    def flow_loss(self, batch: dict[str, Tensor], noise: float = 0.01, generator=None) -> Tensor:
-        """Flow matching on the exact rows' displacements ``q' - q`` (plus Gaussian ``noise`` rad)."""
+    def _flow_rows(self, batch: dict[str, Tensor], noise: float, generator) -> tuple[Tensor, Tensor]:
+        """(displacements ``q' - q`` (+ Gaussian ``noise`` rad), flow context) of the batch's exact rows."""
         ex = batch["exact"]
         q, p = batch["q"][ex], batch["p"][ex]
         u = batch["qp"][ex] - q
         if noise:
             u = u + noise * torch.randn(u.shape, dtype=u.dtype, generator=generator)
-        return self.flow.flow_matching_loss(u, self.context(q, p), generator=generator)
+        return u, self.context(q, p)
+
+    def flow_loss(self, batch: dict[str, Tensor], noise: float = 0.01, generator=None) -> Tensor:
+        """Flow matching on the exact rows' displacements ``q' - q`` (plus Gaussian ``noise`` rad)."""
+        u, c = self._flow_rows(batch, noise, generator)
+        return self.flow.flow_matching_loss(u, c, generator=generator)
 
     def nll(self, batch: dict[str, Tensor], noise: float = 0.01, generator=None) -> Tensor:
         """The paper's L_NLL (change of variables) on the exact rows."""
-        ex = batch["exact"]
-        q, p = batch["q"][ex], batch["p"][ex]
-        u = batch["qp"][ex] - q
-        if noise:
-            u = u + noise * torch.randn(u.shape, dtype=u.dtype, generator=generator)
-        return -self.flow.log_prob(u, self.context(q, p), trace="hutchinson", generator=generator).mean()
+        u, c = self._flow_rows(batch, noise, generator)
+        return -self.flow.log_prob(u, c, trace="hutchinson", generator=generator).mean()

@@ -37,16 +37,10 @@ POOL_PRESETS = {
     "tiny": PoolPreset(train=4_000, test=1_000, chunk=2_000),
 }
 
-_ROBOT = None
-
-
 def _robot():
-    global _ROBOT
-    if _ROBOT is None:
-        from ..torch_robot import TorchPanda
+    from ..torch_robot import default_panda
 
-        _ROBOT = TorchPanda()
-    return _ROBOT
+    return default_panda()
 
 
 def _chunk_seed(seed: int, split: str, i: int) -> int:
