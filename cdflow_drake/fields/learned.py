@@ -181,19 +181,13 @@ class LearnedField(SceneField):
         return torch.from_numpy(self._culler.nearest(q, self.k_nearest))
 
     def _evaluate(self, q: np.ndarray, per_point: bool) -> FieldResult:
-        if self._np_link is not None and not per_point and len(q) <= self.numpy_batch:
+        head = self._np_link if self._np_link is not None else self._np_head
+        if head is not None and not per_point and len(q) <= self.numpy_batch:
             with blas_threads(self.threads):
                 idx = self._culler.nearest(q, self.k_nearest) if self.k_nearest else None
                 P = self._points_np
                 cand = P[idx] if idx is not None else np.broadcast_to(P, (len(q), *P.shape))
-                d, g, _ = self._np_link.min_distance_and_grad(q, cand)
-            return FieldResult(d, g)
-        if self._np_head is not None and not per_point and len(q) <= self.numpy_batch:
-            with blas_threads(self.threads):
-                idx = self._culler.nearest(q, self.k_nearest) if self.k_nearest else None
-                P = self._points_np
-                cand = P[idx] if idx is not None else np.broadcast_to(P, (len(q), *P.shape))
-                d, g, _ = self._np_head.min_distance_and_grad(q, cand)
+                d, g, _ = head.min_distance_and_grad(q, cand)
             return FieldResult(d, g)
         prev = torch.get_num_threads()
         torch.set_num_threads(self.threads)

@@ -196,23 +196,13 @@ class LinkCDFNet(Savable):
         """
         if self.config.frames:
             feats = self.pe(self.frame_features(q, p, groups))
-            out = feats.new_empty(feats.shape[0])
-            n = len(self.layers)
-            for k in torch.unique(groups).tolist():
-                rows = torch.nonzero(groups == k).squeeze(1)
-                h = feats[rows]
-                for i, lin in enumerate(self.layers):
-                    h = torch.addmm(lin.bias[k], h, lin.weight[k])
-                    if i < n - 1:
-                        h = self.act(h)
-                out = out.index_put((rows,), h.squeeze(-1))
-            return out
-        x = encode_inputs(q, p)
-        out = x.new_empty(x.shape[0])
+        else:
+            feats = self._features(encode_inputs(q, p), groups)
+        out = feats.new_empty(feats.shape[0])
+        n = len(self.layers)
         for k in torch.unique(groups).tolist():
             rows = torch.nonzero(groups == k).squeeze(1)
-            h = self._features(x[rows], torch.full_like(rows, k))
-            n = len(self.layers)
+            h = feats[rows]
             for i, lin in enumerate(self.layers):
                 h = torch.addmm(lin.bias[k], h, lin.weight[k])
                 if i < n - 1:
