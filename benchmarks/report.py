@@ -1,0 +1,928 @@
+"""Results documents generated from result folders, never transcribed by hand.
+
+    python -m benchmarks.report results/t2-paper-new results/t2-robust-new results/button --out docs/results.md
+    python -m benchmarks.report results/t2-paper-new results/button --readme README.md
+
+Each ``RUN_DIR`` is one of:
+
+- a ``benchmarks.mbm`` folder (``results.jsonl`` + ``run.json``): Table II in the paper's layout (rows: solvers;
+  for each field Succ. %, Track. rad, Opt Steps, the ``none`` null field included), the outcomes (reached goal,
+  collision-free) and the per-set breakdown;
+- a ``benchmarks.button`` folder (``trials.jsonl`` + ``run.json``): Table I and its per-category breakdown;
+- a ``python -m cdflow_drake.evaluate --mbm --out FILE.json`` result (the JSON file, or a folder of them):
+  the MBM check tables.
+
+The document has one section per run: a provenance line (date, commit, machine, command, wall time, problem or
+trial count, preset, planners, fields, solvers), a staleness line, the tables (computed with ``benchmarks.tables``
+from the result lines) and a PNG (``benchmarks.plots``, in ``--png-dir``, linked relatively).
+
+Staleness: a run is compared with the current code: its git commit(s) against HEAD (the files under
+``cdflow_drake/`` and ``benchmarks/`` changed since, by ``git diff --stat``), the shipped weights (the hash in
+``run.json`` if it records one, else "weights not recorded", and whether ``cdflow_drake/weights/`` changed since
+its commit) and its planner options against today's preset. A stale run gets a ``STALE: ...`` line in the
+document and on stderr.
+
+``--readme FILE`` rewrites only the text between ``<!-- BEGIN report:table2 -->`` and ``<!-- END report:table2 -->``
+(the headline Table II: the ``benchmarks.mbm`` runs with the shipped weights, one row group per preset) and
+between ``<!-- BEGIN report:table1 -->`` and ``<!-- END report:table1 -->`` (Table I); every other byte of the file
+stays as it was. Missing markers: an error, and the file is left untouched.
+
+Bad input (a folder of no known kind, no ``run.json``, an empty or truncated ``.jsonl``) is an error that names
+the file and the fix, with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import hashlib
+import json
+import os
+import shlex
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from benchmarks import tables
+from benchmarks.common import UsageError, plot_message, run_cli
+
+REPO = Path(__file__).resolve().parents[1]
+"""The checkout whose HEAD the runs are compared against."""
+WEIGHTS_DIR = REPO / "cdflow_drake" / "weights"
+LEARNED_FIELDS = {"cdf": "cdf", "cdflow": "cdflow", "cdflow-mc": "cdflow"}
+"""Field name -> the shipped weights file (``cdflow_drake/weights/<net>.pt``) it loads."""
+RENDER_ONLY = ("benchmarks/report.py", "benchmarks/plots.py", "benchmarks/tables.py")
+"""Files whose changes cannot make a run stale: the report recomputes its tables and plots with them."""
+MARKERS = ("table2", "table1")
+DEFAULT_PRESET = "paper"
+
+MBM_KEYS = ("set", "index", "solver", "field", "planner")
+BUTTON_KEYS = ("field", "trial")
+
+
+class ReportError(UsageError):
+    """Bad report input (exit code 2, the message names the file and the fix)."""
+
+
+# ----------------------------------------------------------------------------------------------- reading
+@dataclass
+class Run:
+    """One result folder (or check file), read and checked.
+
+    ``kind``: ``mbm``, ``button`` or ``check``; ``rows``: its result lines (mbm, button) or, for a check, one
+    ``{"file": Path, "doc": dict}`` per JSON file; ``meta``: its ``run.json`` ({} for a check).
+    """
+
+    path: Path
+    kind: str
+    rows: list[dict]
+    meta: dict = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    stale: list[tuple[str, str]] = field(default_factory=list)
+    current: list[str] = field(default_factory=list)
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    @property
+    def argv(self) -> list[str]:
+        argv = self.meta.get("argv")
+        if isinstance(argv, list):
+            return [str(a) for a in argv]
+        return shlex.split(str(self.meta.get("command", "")))
+
+    @property
+    def config(self) -> dict:
+        return self.meta.get("config") or {}
+
+
+def _rerun_hint(path: Path, meta: dict, module: str) -> str:
+    cmd = meta.get("command")
+    if cmd and "--resume" not in shlex.split(cmd):
+        return f"rerun its command with --resume: `{cmd} --resume`"
+    if cmd:
+        return f"rerun its command: `{cmd}`"
+    return f"rerun it with `python -m {module} ... --out {path} --resume` (the run's own options)"
+
+
+def read_jsonl(path: Path, required: tuple[str, ...], keys: tuple[str, ...], hint: str) -> tuple[list[dict], int]:
+    """The lines of a results file, strictly: (rows, number of duplicate keys dropped, the first kept).
+
+    Raises ``ReportError`` for an empty file, a line that is not JSON (a truncated last line included) and a
+    line without the ``required`` keys; ``hint`` says how to repair the run.
+    """
+    data = path.read_bytes()
+    if not data.strip():
+        raise ReportError(f"{path} is empty: the run wrote no result lines; {hint}")
+    rows: dict[tuple, dict] = {}
+    duplicates = 0
+    lines = data.split(b"\n")
+    for n, raw in enumerate(lines, 1):
+        if not raw.strip():
+            continue
+        try:
+            row = json.loads(raw)
+        except ValueError:
+            last = n == len(lines) or not any(x.strip() for x in lines[n:])
+            what = "is truncated (the run was stopped mid-write)" if last else "is not valid JSON"
+            raise ReportError(
+                f"{path} line {n} {what}: {raw[:60].decode('utf-8', 'replace')!r}...; {hint} "
+                "(--resume cuts off a truncated last line and reruns it)"
+            ) from None
+        if not isinstance(row, dict) or any(k not in row for k in required):
+            missing = [k for k in required if not isinstance(row, dict) or k not in row]
+            raise ReportError(
+                f"{path} line {n} lacks the key(s) {', '.join(missing)} (expected: {', '.join(required)}); "
+                f"the file is not a complete result log of this version: {hint}"
+            )
+        key = tuple(row[k] for k in keys)
+        if key in rows:
+            duplicates += 1
+            continue
+        rows[key] = row
+    return list(rows.values()), duplicates
+
+
+def _read_run_json(path: Path, lines_file: str, module: str) -> dict:
+    rj = path / "run.json"
+    if not rj.is_file():
+        raise ReportError(
+            f"{rj} is missing: without it the run's commit, machine and options are unknown; rerun the benchmark "
+            f"with --out {path} --resume (python -m {module} writes run.json beside {lines_file})"
+        )
+    try:
+        meta = json.loads(rj.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ReportError(f"{rj} is not valid JSON ({exc}); rerun the benchmark with --out {path} --resume") from None
+    if not isinstance(meta, dict):
+        raise ReportError(f"{rj} is not a JSON object; rerun the benchmark with --out {path} --resume")
+    return meta
+
+
+def _is_check(doc) -> bool:
+    return (
+        isinstance(doc, dict)
+        and isinstance(doc.get("args"), dict)
+        and bool(doc["args"].get("mbm"))
+        and isinstance(doc.get("results"), dict)
+    )
+
+
+def _read_check(path: Path) -> dict:
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ReportError(
+            f"{path} is not valid JSON ({exc}); rerun `python -m cdflow_drake.evaluate --mbm --out {path}`"
+        ) from None
+    return doc
+
+
+def load_run(path: Path) -> Run:
+    """Read a result folder (or an ``evaluate --mbm`` JSON file) and detect its kind; ``ReportError`` if bad."""
+    from benchmarks.button import TRIAL_KEYS
+    from benchmarks.mbm import RESULT_KEYS
+
+    path = Path(path)
+    if not path.exists():
+        raise ReportError(f"{path}: no such file or folder; pass the --out folder of a benchmark run")
+    if path.is_file():
+        doc = _read_check(path) if path.suffix == ".json" else None
+        if not _is_check(doc):
+            raise ReportError(
+                f"{path}: not a result folder or an `evaluate --mbm` JSON file; pass the --out folder of "
+                "python -m benchmarks.mbm or benchmarks.button, or the --out file of cdflow_drake.evaluate --mbm"
+            )
+        return Run(path, "check", [{"file": path, "doc": doc}])
+    if (path / "results.jsonl").is_file():
+        meta = _read_run_json(path, "results.jsonl", "benchmarks.mbm")
+        hint = _rerun_hint(path, meta, "benchmarks.mbm")
+        rows, dup = read_jsonl(path / "results.jsonl", RESULT_KEYS, MBM_KEYS, hint)
+        run = Run(path, "mbm", rows, meta)
+    elif (path / "trials.jsonl").is_file():
+        meta = _read_run_json(path, "trials.jsonl", "benchmarks.button")
+        hint = _rerun_hint(path, meta, "benchmarks.button")
+        rows, dup = read_jsonl(path / "trials.jsonl", TRIAL_KEYS, BUTTON_KEYS, hint)
+        run = Run(path, "button", rows, meta)
+    else:
+        checks = []
+        for f in sorted(path.glob("*.json")):
+            doc = _read_check(f)
+            if _is_check(doc):
+                checks.append({"file": f, "doc": doc})
+        if not checks:
+            found = ", ".join(sorted(p.name for p in path.iterdir())[:8]) or "nothing"
+            raise ReportError(
+                f"{path}: no results.jsonl (benchmarks.mbm), trials.jsonl (benchmarks.button) or "
+                f"`cdflow_drake.evaluate --mbm` JSON in it (found: {found}); pass the --out folder of a finished run"
+            )
+        return Run(path, "check", checks)
+    if dup:
+        run.notes.append(f"{dup} duplicate line(s) ignored (the first of each key counts, as in benchmarks.runner)")
+    return run
+
+
+# ----------------------------------------------------------------------------------------------- provenance
+def _git(*args: str) -> tuple[int, str]:
+    try:
+        out = subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.SubprocessError) as exc:
+        return 1, str(exc)
+    return out.returncode, out.stdout.strip()
+
+
+def head_commit() -> str | None:
+    rc, out = _git("rev-parse", "HEAD")
+    return out if rc == 0 and out else None
+
+
+def _invocations(meta: dict) -> list[dict]:
+    """Every invocation of a run, oldest first (``history`` then the last one)."""
+    return [*[h for h in meta.get("history", []) if isinstance(h, dict)], meta]
+
+
+def _time(s) -> _dt.datetime | None:
+    try:
+        return _dt.datetime.fromisoformat(str(s))
+    except ValueError:
+        return None
+
+
+def _wall_s(meta: dict) -> float | None:
+    """Wall time of every invocation, s: ``wall_s`` where recorded, else end minus start time."""
+    total, known = 0.0, False
+    for inv in _invocations(meta):
+        a, b = _time(inv.get("start_time")), _time(inv.get("end_time"))
+        if isinstance(inv.get("wall_s"), (int, float)):
+            total += float(inv["wall_s"])
+        elif a and b:
+            total += (b - a).total_seconds()
+        else:
+            continue
+        known = True
+    return total if known else None
+
+
+def _duration(s: float | None) -> str:
+    if s is None:
+        return "wall time not recorded"
+    return f"{s:.0f} s" if s < 120 else (f"{s / 60:.1f} min" if s < 7200 else f"{s / 3600:.1f} h")
+
+
+def _commits(meta: dict) -> list[tuple[str, bool]]:
+    """(commit, dirty) of each invocation, oldest first, without repeats."""
+    out: list[tuple[str, bool]] = []
+    for inv in _invocations(meta):
+        g = inv.get("git") or {}
+        c = g.get("commit")
+        if c and all(c != x for x, _ in out):
+            out.append((str(c), bool(g.get("dirty"))))
+    return out
+
+
+def _machine(meta: dict) -> str:
+    m = meta.get("machine") or {}
+    if not m:
+        return "machine not recorded"
+    parts = [str(m.get("cpu_model") or "cpu?")]
+    if m.get("affinity_cores") or m.get("cores"):
+        parts.append(f"{m.get('affinity_cores') or m.get('cores')} cores")
+    if m.get("memory_gb"):
+        parts.append(f"{m['memory_gb']:g} GB")
+    return ", ".join(parts) + (f" ({m['hostname']})" if m.get("hostname") else "")
+
+
+def _flag_values(argv: list[str], flag: str) -> list[str]:
+    """The values after ``flag`` (``--flag a b``, ``--flag=a``; repeated flags add up)."""
+    out: list[str] = []
+    for i, a in enumerate(argv):
+        if a == flag:
+            for b in argv[i + 1 :]:
+                if b.startswith("--"):
+                    break
+                out.append(b)
+        elif a.startswith(flag + "="):
+            out.append(a.split("=", 1)[1])
+    return out
+
+
+def run_preset(run: Run) -> str:
+    """The ``--preset`` of an mbm run (``paper`` when not given), with ``+opt`` when ``--opt`` changed options."""
+    vals = _flag_values(run.argv, "--preset")
+    preset = vals[-1] if vals else DEFAULT_PRESET
+    return preset + (" + --opt" if _flag_values(run.argv, "--opt") else "")
+
+
+def run_weights(run: Run) -> dict[str, str]:
+    """``--weights NET=PATH`` of the run: the weights other than the shipped ones (label -> path)."""
+    out = {}
+    items = _flag_values(run.argv, "--weights")
+    if run.kind == "check":
+        items = list(run.rows[0]["doc"]["args"].get("weights") or [])
+    for item in items:
+        label, _, p = str(item).partition("=")
+        out[label] = p
+    return out
+
+
+def _fields(run: Run) -> list[str]:
+    return tables._order({r["field"] for r in run.rows}, tables.FIELD_ORDER)
+
+
+def _solvers(run: Run) -> list[str]:
+    return tables._order({r["solver"] for r in run.rows}, tables.SOLVER_ORDER)
+
+
+def _planners(run: Run) -> list[str]:
+    return tables._order({r["planner"] for r in run.rows}, tables.PLANNER_ORDER)
+
+
+def _problems_text(run: Run) -> str:
+    problems = {(r["set"], r["index"]) for r in run.rows}
+    sets = sorted({s for s, _ in problems})
+    sel = run.meta.get("selection") or {}
+    spec = sel.get("problems") or "all"
+    return f"{len(problems)} problems ({len(sets)} set{'s' if len(sets) != 1 else ''}, problems {spec}), {len(run.rows)} lines"
+
+
+def _dates(meta: dict) -> str:
+    invs = _invocations(meta)
+    a = next((t for t in (_time(i.get("start_time")) for i in invs) if t), None)
+    b = next((t for t in (_time(i.get("end_time")) for i in reversed(invs)) if t), None)
+    if a is None:
+        return "date not recorded"
+    text = a.strftime("%Y-%m-%d %H:%M")
+    if b is not None and b.strftime("%Y-%m-%d %H:%M") != text:
+        text += "–" + (b.strftime("%H:%M") if b.date() == a.date() else b.strftime("%Y-%m-%d %H:%M"))
+    return text + " UTC"
+
+
+def provenance(run: Run) -> str:
+    """One line: date, commit, machine, command, wall time, problems/trials and the run's choices."""
+    meta = run.meta
+    if run.kind == "check":
+        return ""  # per check file, see _check_section
+    commits = _commits(meta)
+    commit = ", ".join(f"`{c[:7]}`" + (" (uncommitted changes)" if d else "") for c, d in commits) or "not recorded"
+    n_inv = len(_invocations(meta))
+    parts = [
+        _dates(meta),
+        f"commit {commit}",
+        _machine(meta),
+        f"wall {_duration(_wall_s(meta))}" + (f" over {n_inv} invocations" if n_inv > 1 else ""),
+    ]
+    if run.kind == "mbm":
+        cfg = run.config
+        parts += [
+            _problems_text(run),
+            f"preset {run_preset(run)}",
+            f"planner {', '.join(_planners(run))}",
+            f"fields {', '.join(_fields(run))}",
+            f"solvers {', '.join(_solvers(run))}",
+        ]
+        if cfg.get("density") is not None:
+            parts.append(f"{cfg['density']:g} points/m²")
+        if "limit_time" in cfg:
+            parts.append("no time limit" if cfg["limit_time"] is None else f"limit {cfg['limit_time']:g} s")
+    else:
+        from benchmarks.button import describe_options
+
+        n_trials = len({r["trial"] for r in run.rows})
+        fields = tables._order({r["field"] for r in run.rows}, tuple(tables.BUTTON_FIELD_LABEL))
+        parts += [f"{n_trials} placements, {len(run.rows)} trials", f"fields {', '.join(fields)}"]
+        opts = describe_options(run.config)
+        parts.append(f"options {opts}" if opts else "the paper's projection")
+    weights = run_weights(run)
+    if weights:
+        parts.append("weights " + ", ".join(f"{k}={v}" for k, v in weights.items()))
+    if meta.get("status") not in (None, "complete"):
+        parts.append(f"status {meta['status']}")
+    cmd = meta.get("command")
+    parts.append(f"command `{cmd}`" if cmd else "command not recorded")
+    return " · ".join(parts)
+
+
+# ----------------------------------------------------------------------------------------------- staleness
+def weights_hash(net: str) -> str | None:
+    """SHA-256 of the shipped ``cdflow_drake/weights/<net>.pt`` (None if absent)."""
+    p = WEIGHTS_DIR / f"{net}.pt"
+    if not p.is_file():
+        return None
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+def _changed_files(commit: str) -> tuple[list[str] | None, str]:
+    """Files under cdflow_drake/ and benchmarks/ changed between ``commit`` and HEAD, as ``path (+a -b)``
+    (``git diff --numstat``, the numbers of ``git diff --stat``); None and why when git cannot tell."""
+    rc, _ = _git("cat-file", "-e", f"{commit}^{{commit}}")
+    if rc != 0:
+        return None, f"commit `{commit[:7]}` is not in this repository (another clone, or a shallow history)"
+    rc, out = _git("diff", "--numstat", commit, "HEAD", "--", "cdflow_drake", "benchmarks")
+    if rc != 0:
+        return None, f"`git diff {commit[:7]} HEAD` failed"
+    files = []
+    for line in out.splitlines():
+        added, removed, name = [*line.split("\t", 2), "", "", ""][:3]
+        if name and name not in RENDER_ONLY:
+            files.append(f"{name} (binary)" if added == "-" else f"{name} (+{added} -{removed})")
+    return files, ""
+
+
+def _used_nets(run: Run) -> list[str]:
+    if run.kind == "check":
+        fields = list(run.rows[0]["doc"].get("results", {}))
+    else:
+        fields = {r["field"] for r in run.rows}
+    return sorted({LEARNED_FIELDS[f] for f in fields if f in LEARNED_FIELDS})
+
+
+def _recorded_hashes(meta: dict) -> dict[str, str]:
+    """Weights hashes a run.json records (``weights: {net: sha256}`` or ``{net: {"sha256": ...}}``)."""
+    w = meta.get("weights")
+    if not isinstance(w, dict):
+        return {}
+    out = {}
+    for net, v in w.items():
+        h = v.get("sha256") if isinstance(v, dict) else v
+        if isinstance(h, str):
+            out[net] = h
+    return out
+
+
+def _preset_diffs(run: Run) -> list[str]:
+    """Differences between the run's planner options and today's preset of the same name."""
+    from cdflow_drake.planners import REACTIVE_PRESETS, TRAJOPT_PRESETS
+
+    vals = _flag_values(run.argv, "--preset")
+    preset = vals[-1] if vals else DEFAULT_PRESET
+    overridden = {o.split("=", 1)[0].split(".")[-1] for o in _flag_values(run.argv, "--opt")}
+    opts = run.config.get("options") or {}
+    diffs = []
+    for planner, presets in (("reactive", REACTIVE_PRESETS), ("trajopt", TRAJOPT_PRESETS)):
+        if planner not in _planners(run):
+            continue
+        if preset not in presets:
+            diffs.append(f"preset {preset!r} no longer exists (valid: {', '.join(presets)})")
+            continue
+        now, had = presets[preset], opts.get(planner, {})
+        for key in sorted((set(now) | set(had)) - overridden):
+            if now.get(key) != had.get(key):
+                diffs.append(f"{planner} preset {preset!r} {key}: run {had.get(key)!r}, now {now.get(key)!r}")
+    return diffs
+
+
+def check_staleness(run: Run, head: str | None) -> None:
+    """Fill ``run.stale`` (why the results may not hold for the current code, each ``(long, short)``) and
+    ``run.current`` (what was checked and holds)."""
+    stale = run.stale
+    if run.kind == "check":
+        stale.append((
+            "no commit, date or machine recorded (cdflow_drake.evaluate --mbm writes none), so it cannot be "
+            "checked against the current code; rerun the check to be sure",
+            "no commit recorded",
+        ))
+        return
+    commits = _commits(run.meta)
+    if head is None:
+        stale.append(("the current commit is unknown (not a git checkout): cannot compare", "HEAD unknown"))
+    elif not commits:
+        stale.append(("run.json records no git commit: cannot compare with the current code", "no commit recorded"))
+    else:
+        made = ", ".join(f"`{c[:7]}`" + (" (with uncommitted changes)" if d else "") for c, d in commits)
+        old = [c for c, _ in commits if c != head]
+        if not old:
+            run.current.append(f"made at HEAD {made}")
+        else:
+            files, why = _changed_files(old[0])  # the oldest: its lines have seen every change since
+            if files is None:
+                stale.append((f"made at {made}; {why}", f"commit `{old[0][:7]}` unknown here"))
+            elif files:
+                shown = ", ".join(files[:10]) + (f" and {len(files) - 10} more" if len(files) > 10 else "")
+                stale.append((
+                    f"made at {made}, HEAD is `{head[:7]}`: {len(files)} file(s) under cdflow_drake/, benchmarks/ "
+                    f"changed since `{old[0][:7]}`: {shown}",
+                    f"{len(files)} code file(s) changed since `{old[0][:7]}`",
+                ))
+            else:
+                run.current.append(f"made at {made}: nothing under cdflow_drake/, benchmarks/ changed since")
+    other = run_weights(run)
+    recorded = _recorded_hashes(run.meta)
+    unrecorded, changed_since = [], {}
+    for net in _used_nets(run):
+        if net in other:
+            run.current.append(f"{net}: weights {other[net]} (not the shipped ones, by --weights)")
+            continue
+        now = weights_hash(net)
+        if net in recorded:
+            if recorded[net] != now:
+                stale.append((f"shipped {net}.pt changed: run {recorded[net][:12]}, now {str(now)[:12]}",
+                              f"{net}.pt changed"))
+            else:
+                run.current.append(f"{net}.pt hash {now[:12]} unchanged")
+            continue
+        unrecorded.append(net)
+        path = f"cdflow_drake/weights/{net}.pt"
+        since = [c for c, _ in commits if c != head and _git("diff", "--quiet", c, "HEAD", "--", path)[0] == 1]
+        if since:
+            changed_since[net] = since[0]
+    if changed_since:
+        first = next(iter(changed_since.values()))
+        nets = ", ".join(f"{n}.pt" for n in changed_since)
+        stale.append((f"weights not recorded, and the shipped {nets} changed since `{first[:7]}`",
+                      f"weights not recorded; {nets} changed since `{first[:7]}`"))
+    elif unrecorded:
+        run.current.append(f"{', '.join(unrecorded)}: weights not recorded (run.json has no hash)")
+    if run.kind == "mbm":
+        stale.extend((d, d) for d in _preset_diffs(run))
+
+
+def staleness_line(run: Run, short: bool = False) -> str:
+    """``STALE: ...`` (every reason; ``short``: a few words each) or ``Current: ...`` (what was checked)."""
+    if run.stale:
+        return "STALE: " + "; ".join(s[1] if short else s[0] for s in run.stale)
+    return "Current: " + ("; ".join(run.current) if run.current else "nothing to compare")
+
+
+# ----------------------------------------------------------------------------------------------- Markdown
+def _num(x, spec: str) -> str:
+    return "–" if x is None else format(x, spec)
+
+
+def md_table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+TABLE2_MD = (("Succ. %", "succ_pct", ".1f"), ("Track. rad", "track_rad", ".2f"), ("Opt Steps", "opt_steps", ".0f"))
+OUTCOMES_MD = (("Reached %", "reached_pct", ".1f"), ("Free %", "free_pct", ".1f"))
+
+
+def _wide_md(csv_rows: list[dict], fields: list[str], columns, lead: list[tuple[str, str]]) -> str:
+    """A ``tables.table2``-style wide table (CSV rows) as Markdown; ``lead``: (header, key) columns first."""
+    header = [h for h, _ in lead] + [f"{tables.FIELD_LABEL.get(f, f)} {h}" for f in fields for h, _, _ in columns]
+    body = []
+    for r in csv_rows:
+        line = [str(r.get(k, "")) for _, k in lead]
+        for f in fields:
+            line += [_num(r.get(f"{f}_{suffix}"), spec) for _, suffix, spec in columns]
+        body.append(line)
+    return md_table(header, body)
+
+
+def _lead(rows: list[dict]) -> list[tuple[str, str]]:
+    return [("Planner", "planner"), ("Solver", "solver_label")] if len({r["planner"] for r in rows}) > 1 else [
+        ("Solver", "solver_label")
+    ]
+
+
+def _label_solvers(csv_rows: list[dict]) -> list[dict]:
+    return [{**r, "solver_label": tables.SOLVER_LABEL.get(r["solver"], r["solver"])} for r in csv_rows]
+
+
+def _cell_counts_note(csv_rows: list[dict], fields: list[str]) -> str:
+    ns = {r.get(f"{f}_n") for r in csv_rows for f in fields} - {None}
+    if len(ns) > 1:
+        return f"\n\n(Cells have different numbers of runs, {min(ns)}..{max(ns)}: the run is incomplete.)"
+    return ""
+
+
+def per_set_md(rows: list[dict]) -> str:
+    """Per set success %, one table per planner: rows = sets, a column per field with every solver's value."""
+    _, long = tables.per_set(rows)
+    cell = {(r["set"], r["planner"], r["solver"], r["field"]): r for r in long}
+    blocks = []
+    for planner in tables._order({r["planner"] for r in rows}, tables.PLANNER_ORDER):
+        mine = [r for r in rows if r["planner"] == planner]
+        fields = tables._order({r["field"] for r in mine}, tables.FIELD_ORDER)
+        solvers = tables._order({r["solver"] for r in mine}, tables.SOLVER_ORDER)
+        sols = " / ".join(tables.SOLVER_LABEL.get(s, s) for s in solvers)
+        header = ["Set", "Problems", *[f"{tables.FIELD_LABEL.get(f, f)} ({sols})" for f in fields]]
+        body = []
+        for st in sorted({r["set"] for r in mine}):
+            n = len({r["index"] for r in mine if r["set"] == st})
+            line = [st, str(n)]
+            for f in fields:
+                vals = [cell.get((st, planner, s, f)) for s in solvers]
+                line.append(" / ".join("–" if v is None else f"{v['success_pct']:.0f}" for v in vals))
+            body.append(line)
+        blocks.append(f"Per set, success % ({planner} planner):\n\n" + md_table(header, body))
+    return "\n\n".join(blocks)
+
+
+def table2_md(rows: list[dict]) -> str:
+    """Table II of one run's rows in the paper's layout (rows: solvers; per field Succ. %, Track. rad, Opt Steps)."""
+    _, csv_rows = tables.table2(rows)
+    csv_rows = _label_solvers(csv_rows)
+    fields = tables._order({r["field"] for r in rows}, tables.FIELD_ORDER)
+    return _wide_md(csv_rows, fields, TABLE2_MD, _lead(rows)) + _cell_counts_note(csv_rows, fields)
+
+
+def outcomes_md(rows: list[dict]) -> str:
+    _, csv_rows = tables.outcomes(rows)
+    fields = tables._order({r["field"] for r in rows}, tables.FIELD_ORDER)
+    return _wide_md(_label_solvers(csv_rows), fields, OUTCOMES_MD, _lead(rows))
+
+
+def table1_md(rows: list[dict], settings: str = "", label_suffix: str = "") -> tuple[str, str]:
+    """Table I and its per-category table as Markdown, from button trial rows."""
+    _, t1, _, cat = tables.table1(rows, settings)
+    body = [
+        [
+            tables.BUTTON_FIELD_LABEL.get(r["field"], r["field"]) + label_suffix,
+            _num(r["success_pct"], ".1f") + " %",
+            _num(r["avg_steps"], ".2f"),
+            _num(r["query_time_ms"], ".3f"),
+            str(r["n"]),
+        ]
+        for r in t1
+    ]
+    main = md_table(["Method", "Success Rate", "Avg. Steps", "Query Time (ms)", "Trials"], body)
+    cats = [c for c in ("regular", "close", "singular") if any(r["category"] == c for r in cat)]
+    cats += sorted({r["category"] for r in cat} - set(cats))
+    by = {(r["field"], r["category"]): r for r in cat}
+    cbody = []
+    for r in t1:
+        line = [tables.BUTTON_FIELD_LABEL.get(r["field"], r["field"])]
+        for c in cats:
+            s = by.get((r["field"], c))
+            line.append("–" if s is None else f"{s['success_pct']:.1f} % ({_num(s['avg_steps'], '.2f')}), n={s['n']}")
+        cbody.append(line)
+    return main, md_table(["Method", *cats], cbody)
+
+
+def _png(run: Run, png_dir: Path, out: Path, used: set[str]) -> str:
+    """Make the run's PNG with benchmarks.plots; the Markdown line that shows it (or why there is none)."""
+    from benchmarks import plots
+
+    png_dir.mkdir(parents=True, exist_ok=True)
+    stem = run.name
+    k = 2
+    while stem in used:
+        stem, k = f"{run.name}-{k}", k + 1
+    used.add(stem)
+    if run.kind == "mbm":
+        _, ps = tables.per_set(run.rows)
+        n_problems = {p: len({(r["set"], r["index"]) for r in run.rows if r["planner"] == p}) for p in _planners(run)}
+        png = plots.save_table2_plot(tables.summary(run.rows), ps, n_problems, png_dir / f"{stem}-table2.png")
+    else:
+        _, t1, _, cat = tables.table1(run.rows)
+        png = plots.save_table1_plot(t1, cat, run.rows, png_dir / f"{stem}-table1.png")
+    if png is None:
+        return plot_message(png, len(run.rows))
+    rel = os.path.relpath(Path(png).resolve(), out.parent.resolve())
+    return f"![{run.name}]({Path(rel).as_posix()})"
+
+
+def _check_command(args: dict) -> str:
+    parts = ["python -m cdflow_drake.evaluate --mbm"]
+    for key, flag in (("sets", "--sets"), ("problems", "--problems"), ("perturb", "--perturb"), ("sigma", "--sigma"),
+                      ("density", "--density"), ("fields", "--fields"), ("weights", "--weights"), ("out", "--out")):
+        v = args.get(key)
+        if v is None or v == []:
+            continue
+        parts.append(f"{flag} {' '.join(map(str, v)) if isinstance(v, list) else v}")
+    return " ".join(parts)
+
+
+def _check_section(item: dict) -> str:
+    from cdflow_drake.evaluate import mbm_markdown
+
+    f: Path = item["file"]
+    args, res = item["doc"]["args"], item["doc"]["results"]
+    first = next(iter(res.values()))
+    mtime = _dt.datetime.fromtimestamp(f.stat().st_mtime, _dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    sets = list(first.get("by_set", {}))
+    prov = " · ".join(
+        [
+            f"file date {mtime} (no date recorded)",
+            "commit not recorded",
+            "machine not recorded",
+            f"{len(sets)} sets, problems {args.get('problems')}",
+            f"{first.get('configurations')} configurations ({args.get('perturb')} perturbations of σ "
+            f"{args.get('sigma')} rad per waypoint)",
+            f"{float(args.get('density', 0)):g} points/m²",
+            f"fields {', '.join(res)}",
+            f"command (from its args) `{_check_command(args)}`",
+        ]
+    )
+    return f"### {f.name}\n\n{prov}\n\n{mbm_markdown(res).rstrip()}"
+
+
+def run_section(run: Run, png_dir: Path, out: Path, used: set[str]) -> str:
+    """The Markdown section of one run: heading, provenance, staleness, tables, PNG."""
+    title = {"mbm": "Table II (benchmarks.mbm)", "button": "Table I (benchmarks.button)",
+             "check": "MBM check (cdflow_drake.evaluate --mbm)"}[run.kind]
+    parts = [f"## {run.name}: {title}", f"`{run.path}`"]
+    if run.kind != "check":
+        parts.append(provenance(run))
+    parts.append(("**" + staleness_line(run) + "**") if run.stale else staleness_line(run))
+    parts += [f"Note: {n}" for n in run.notes]
+    if run.kind == "mbm":
+        parts += [table2_md(run.rows), "Outcomes (Reached: final configuration within the goal tolerance; Free: the "
+                  "executed path collision-free under Drake's dense check; success needs both):", outcomes_md(run.rows),
+                  per_set_md(run.rows), _png(run, png_dir, out, used)]
+    elif run.kind == "button":
+        from benchmarks.button import describe_options
+
+        main, cats = table1_md(run.rows, describe_options(run.config))
+        parts += [main, "By placement category: success % (avg. steps of the successful trials):", cats,
+                  _png(run, png_dir, out, used)]
+    else:
+        parts += [_check_section(item) for item in run.rows]
+    return "\n\n".join(parts)
+
+
+def document(runs: list[Run], png_dir: Path, out: Path, command: str, head: str | None) -> str:
+    """The whole results document."""
+    intro = (
+        "# Results\n\n"
+        f"Generated by `{command}` at commit `{(head or 'unknown')[:7]}` from the result folders below; do not "
+        "edit it by hand, rerun the command. Metrics (from `benchmarks.tables`): Succ. % = goal reached and the "
+        "path free under Drake's dense check; Track. rad = mean ||q_final - q_goal|| over all runs; Opt Steps = "
+        "mean steps over all runs (reactive: control steps; trajopt, drake-kto: solver iterations). Table I: "
+        "success over all trials, steps over the successful ones, query time = one field evaluation."
+    )
+    stale = [f"- `{r.path}`: {staleness_line(r)}" for r in runs if r.stale]
+    summary = "Stale runs (results that may not hold for the current code):\n\n" + "\n".join(stale) if stale else (
+        "Every run matches the current code."
+    )
+    used: set[str] = set()
+    return "\n\n".join([intro, summary, *[run_section(r, png_dir, out, used) for r in runs]]) + "\n"
+
+
+# ----------------------------------------------------------------------------------------------- README
+def _headline_runs(runs: list[Run], kind: str) -> tuple[list[Run], list[str]]:
+    """The runs of ``kind`` that measure the shipped code (no ``--weights``), and notes on those left out."""
+    chosen, left = [], []
+    for r in runs:
+        if r.kind != kind:
+            continue
+        w = run_weights(r)
+        if w:
+            left.append(f"`{r.path}` left out: other weights than the shipped ones ({', '.join(f'{k}={v}' for k, v in w.items())})")
+        else:
+            chosen.append(r)
+    return chosen, left
+
+
+def _short_provenance(run: Run, details: str) -> str:
+    commits = ", ".join(f"`{c[:7]}`" for c, _ in _commits(run.meta)) or "commit not recorded"
+    mark = f" **{staleness_line(run, short=True)}** (details: {details})" if run.stale else ""
+    return f"`{run.path}`, {_dates(run.meta)}, commit {commits}, {_machine(run.meta)}, {_duration(_wall_s(run.meta))}{mark}"
+
+
+def headline_table2(runs: list[Run], details: str = "docs/results.md") -> tuple[str | None, list[str]]:
+    """The README's Table II: rows = (preset, planner, solver), one column group per field; provenance lines."""
+    chosen, notes = _headline_runs(runs, "mbm")
+    if not chosen:
+        return None, notes
+    by_preset: dict[str, list[Run]] = {}
+    for r in chosen:
+        by_preset.setdefault(run_preset(r), []).append(r)
+    presets = sorted(by_preset, key=lambda p: (p != DEFAULT_PRESET, p))
+    fields = tables._order({row["field"] for r in chosen for row in r.rows}, tables.FIELD_ORDER)
+    multi_planner = len({row["planner"] for r in chosen for row in r.rows}) > 1
+    csv_all, lines = [], []
+    for preset in presets:
+        seen: dict[tuple, dict] = {}
+        for r in by_preset[preset]:
+            for row in r.rows:
+                key = tuple(row[k] for k in MBM_KEYS)
+                if key in seen:
+                    notes.append(f"{preset}: {key} in more than one run; the first given counts")
+                    continue
+                seen[key] = row
+        rows = list(seen.values())
+        _, csv_rows = tables.table2(rows)
+        for c in _label_solvers(csv_rows):
+            csv_all.append({**c, "preset": preset})
+        n = len({(row["set"], row["index"]) for row in rows})
+        sources = "; ".join(_short_provenance(r, details) for r in by_preset[preset])
+        lines.append(f"- `{preset}`: {n} problems, {len(rows)} runs, fields {', '.join(tables._order({row['field'] for row in rows}, tables.FIELD_ORDER))}: {sources}")
+    lead = [("Preset", "preset"), *([("Planner", "planner")] if multi_planner else []), ("Solver", "solver_label")]
+    text = _wide_md(csv_all, fields, TABLE2_MD, lead) + "\n\n" + "\n".join(lines)
+    return text, notes
+
+
+def headline_table1(runs: list[Run], details: str = "docs/results.md") -> tuple[str | None, list[str]]:
+    """The README's Table I: the button runs' rows (settings in the method name), one provenance line each."""
+    from benchmarks.button import describe_options
+
+    chosen, notes = _headline_runs(runs, "button")
+    if not chosen:
+        return None, notes
+    tables_md, lines = [], []
+    for r in chosen:
+        opts = describe_options(r.config)
+        main, _ = table1_md(r.rows, opts, f" ({opts})" if opts and len(chosen) > 1 else "")
+        tables_md.append(main)
+        n_trials = len({row["trial"] for row in r.rows})
+        lines.append(f"- {n_trials} placements{', ' + opts if opts else ''}: {_short_provenance(r, details)}")
+    return "\n\n".join(tables_md) + "\n\n" + "\n".join(lines), notes
+
+
+def marker_span(text: str, name: str, path: Path) -> tuple[int, int]:
+    """(start, end) of the text between the ``name`` markers of ``text``; ``ReportError`` if absent or repeated."""
+    begin, end = f"<!-- BEGIN report:{name} -->", f"<!-- END report:{name} -->"
+    nb, ne = text.count(begin), text.count(end)
+    if nb != 1 or ne != 1 or text.index(begin) > text.index(end):
+        raise ReportError(
+            f"{path}: expected one `{begin}` followed by one `{end}` (found {nb} and {ne}); add the two marker "
+            f"lines where the table belongs; {path} was left untouched"
+        )
+    return text.index(begin) + len(begin), text.index(end)
+
+
+def fill_markers(text: str, blocks: dict[str, str], path: Path) -> str:
+    """``text`` with the text between each ``blocks`` marker pair replaced (every other byte kept)."""
+    spans = {name: marker_span(text, name, path) for name in blocks}
+    for name in sorted(blocks, key=lambda n: spans[n][0], reverse=True):
+        a, b = spans[name]
+        text = text[:a] + "\n" + blocks[name].strip("\n") + "\n" + text[b:]
+    return text
+
+
+def update_readme(path: Path, runs: list[Run], out: Path) -> list[str]:
+    """Fill the README's marker blocks from ``runs`` (linking the document ``out``); returns the notes (blocks
+    left as they were, runs left out)."""
+    if not path.is_file():
+        raise ReportError(f"--readme {path}: no such file")
+    with open(path, encoding="utf-8", newline="") as fh:
+        text = fh.read()
+    for name in MARKERS:
+        marker_span(text, name, path)
+    rel = Path(os.path.relpath(Path(out).resolve(), path.resolve().parent)).as_posix()
+    details = f"[{rel}]({rel})"
+    made = {"table2": headline_table2(runs, details), "table1": headline_table1(runs, details)}
+    blocks, notes = {}, []
+    what = {"table2": "benchmarks.mbm run with the shipped weights", "table1": "benchmarks.button run"}
+    for name, (block, n) in made.items():
+        notes += n
+        if block is None:
+            notes.append(f"{path}: report:{name} left as it was (no {what[name]} given)")
+            continue
+        blocks[name] = (
+            f"*Generated by `python -m benchmarks.report` from the result folders named below (provenance, per-set "
+            f"tables and plots: {details}); do not edit between the markers.*\n\n{block}"
+        )
+    new = fill_markers(text, blocks, path)
+    if new != text:
+        with open(path, "w", encoding="utf-8", newline="") as fh:
+            fh.write(new)
+    return notes
+
+
+# ----------------------------------------------------------------------------------------------- main
+def make_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks.report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR",
+                    help="result folders (benchmarks.mbm, benchmarks.button) or evaluate --mbm JSON files/folders")
+    ap.add_argument("--out", type=Path, default=Path("docs/results.md"), help="the Markdown document (default docs/results.md)")
+    ap.add_argument("--png-dir", type=Path, default=None,
+                    help="where the PNGs go (default: beside --out, a folder named like it: docs/results)")
+    ap.add_argument("--readme", type=Path, default=None,
+                    help="also fill this file's report:table2 / report:table1 marker blocks (nothing else changes)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_cli(make_parser(), argv, _main)
+
+
+def _main(args, argv) -> int:
+    runs = [load_run(p) for p in args.runs]
+    if args.readme is not None:
+        if not args.readme.is_file():
+            raise ReportError(f"--readme {args.readme}: no such file")
+        text = args.readme.read_text(encoding="utf-8")
+        for name in MARKERS:
+            marker_span(text, name, args.readme)
+    shown = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
+    command = " ".join(["python -m benchmarks.report", *(shlex.quote(a) for a in shown)])
+    head = head_commit()
+    for r in runs:
+        check_staleness(r, head)
+        if r.stale:
+            print(f"report: {r.path}: {staleness_line(r)}", file=sys.stderr)
+    out: Path = args.out
+    png_dir = args.png_dir if args.png_dir is not None else out.with_suffix("")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    text = document(runs, png_dir, out, command, head)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, out)
+    print(f"wrote {out} ({len(runs)} run(s), PNGs in {png_dir})", file=sys.stderr)
+    if args.readme is not None:
+        for note in update_readme(args.readme, runs, out):
+            print(f"report: {note}", file=sys.stderr)
+        print(f"filled the report markers of {args.readme}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,225 @@
+"""benchmarks.report: a real tiny MBM run -> the results document, README marker blocks, staleness, bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from benchmarks import report
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def mbm_run(tmp_path_factory) -> Path:
+    """One real benchmarks.mbm run: box_panda problem 1, fields none and sdf, OSQP, paper preset."""
+    from benchmarks import mbm
+
+    out = tmp_path_factory.mktemp("runs") / "t2-tiny"
+    argv = ["--field", "none", "sdf", "--solver", "osqp", "--problems", "1", "--sets", "box_panda",
+            "--workers", "0", "--out", str(out), "--no-progress", "--quiet"]
+    assert mbm.main(argv) == 0
+    return out
+
+
+def _button_run(path: Path) -> Path:
+    """A hand-written benchmarks.button folder: 4 placements x fields sdf-ee and cdflow."""
+    from benchmarks.button import TRIAL_KEYS
+
+    path.mkdir(parents=True)
+    trials = [
+        ("sdf-ee", 0, "regular", True, 4, 0.72), ("sdf-ee", 1, "regular", True, 14, 3.77),
+        ("sdf-ee", 2, "close", False, 100, 0.95), ("sdf-ee", 3, "singular", True, 9, 1.10),
+        ("cdflow", 0, "regular", True, 2, 5.10), ("cdflow", 1, "regular", False, 100, 5.60),
+        ("cdflow", 2, "close", True, 3, 5.02), ("cdflow", 3, "singular", True, 7, 5.31),
+    ]
+    with open(path / "trials.jsonl", "w") as f:
+        for field, trial, cat, ok, steps, ms in trials:
+            row = dict.fromkeys(TRIAL_KEYS)
+            row.update(field=field, trial=trial, category=cat, success=ok, steps=steps, query_time_ms=ms,
+                       time_s=0.05 * steps, failure_reason=None if ok else "max steps (100)")
+            f.write(json.dumps(row) + "\n")
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+    meta = {"start_time": "2026-12-17T20:38:25+00:00", "end_time": "2026-12-17T20:38:43+00:00", "wall_s": 18.0,
+            "command": f"python -m benchmarks.button --trials 4 --fields sdf-ee cdflow --out {path}",
+            "git": {"commit": head, "dirty": False}, "machine": {"cpu_model": "AMD EPYC", "cores": 2},
+            "benchmark": "button", "status": "complete",
+            "config": {"seed": 0, "trials": 4, "contact_tol": 0.005, "time_limit": 3.0, "self_margin": 0.0}}
+    (path / "run.json").write_text(json.dumps(meta))
+    return path
+
+
+def _table_rows(md: str, first_cell: str) -> list[list[str]]:
+    """The cells of every Markdown table row whose first cell is ``first_cell``."""
+    out = []
+    for line in md.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("|") and cells[0] == first_cell:
+            out.append(cells)
+    return out
+
+
+def _copy(run: Path, dest: Path) -> Path:
+    shutil.copytree(run, dest)
+    return dest
+
+
+def test_table2_numbers_from_results(mbm_run, tmp_path, capsys):
+    out = tmp_path / "docs" / "results.md"
+    assert report.main([str(mbm_run), "--out", str(out)]) == 0
+    md = out.read_text()
+    lines = [json.loads(x) for x in (mbm_run / "results.jsonl").read_text().splitlines()]
+    assert {r["field"] for r in lines} == {"none", "sdf"} and len(lines) == 2
+    expected = ["OSQP"]
+    for field in ("none", "sdf"):  # tables.FIELD_ORDER: the null field first
+        (r,) = [x for x in lines if x["field"] == field]
+        expected += [f"{100.0 * r['success']:.1f}", f"{r['track_error_rad']:.2f}", f"{r['opt_steps']:.0f}"]
+    table2, outcomes = _table_rows(md, "OSQP")
+    assert table2 == expected
+    assert outcomes[1:] == [f"{100.0 * bool(r[k]):.1f}" for r in lines for k in ("reached_goal", "collision_free")]
+    (per_set,) = _table_rows(md, "box_panda")
+    assert per_set == ["box_panda", "1", *[f"{100.0 * r['success']:.0f}" for r in lines]]
+    assert "None (null field) Succ. %" in md and "SDF Opt Steps" in md
+    # provenance line: commit, problems, preset, command
+    run = json.loads((mbm_run / "run.json").read_text())
+    assert f"commit `{run['git']['commit'][:7]}`" in md
+    assert "1 problems (1 set, problems 1), 2 lines · preset paper · planner reactive · fields none, sdf" in md
+    assert run["command"] in md
+    png = tmp_path / "docs" / "results" / "t2-tiny-table2.png"
+    assert png.is_file() and png.stat().st_size > 10_000
+    assert "![t2-tiny](results/t2-tiny-table2.png)" in md
+
+
+def test_readme_markers_replaced_and_outside_kept(mbm_run, tmp_path, capsys):
+    button = _button_run(tmp_path / "button")
+    before = "# Title\r\n\nintro ü\n<!-- BEGIN report:table2 -->\nold table\n<!-- END report:table2 -->\nmiddle\n"
+    between = "<!-- BEGIN report:table1 -->\n(placeholder)\n<!-- END report:table1 -->"
+    readme = tmp_path / "README.md"
+    readme.write_bytes((before + between + "\ntail without newline").encode())
+    out = tmp_path / "docs" / "results.md"
+    assert report.main([str(mbm_run), str(button), "--out", str(out), "--readme", str(readme)]) == 0
+    new = readme.read_bytes().decode()
+    head, rest = new.split("<!-- BEGIN report:table2 -->", 1)
+    block2, rest = rest.split("<!-- END report:table2 -->", 1)
+    mid, rest = rest.split("<!-- BEGIN report:table1 -->", 1)
+    block1, tail = rest.split("<!-- END report:table1 -->", 1)
+    assert head == "# Title\r\n\nintro ü\n" and mid == "\nmiddle\n" and tail == "\ntail without newline"
+    assert "old table" not in block2 and "(placeholder)" not in block1
+    (row,) = _table_rows(block2, "paper")
+    assert row[1] == "OSQP" and len(row) == 2 + 2 * 3
+    assert "`paper`: 1 problems, 2 runs, fields none, sdf" in block2 and "[docs/results.md](docs/results.md)" in block2
+    # Table I: success over all trials, steps over the successful ones
+    sdf_ee = _table_rows(block1, "SDF-based (EE only)")[0]
+    assert sdf_ee[1:] == ["75.0 %", f"{(4 + 14 + 9) / 3:.2f}", f"{(0.72 + 3.77 + 0.95 + 1.10) / 4:.3f}", "4"]
+    assert "4 placements:" in block1
+    # a second run gives the same file (nothing accumulates between the markers)
+    assert report.main([str(mbm_run), str(button), "--out", str(out), "--readme", str(readme)]) == 0
+    assert readme.read_bytes().decode() == new
+
+
+def test_readme_without_markers_is_left_untouched(mbm_run, tmp_path, capsys):
+    readme = tmp_path / "README.md"
+    readme.write_bytes(b"# A README\n<!-- BEGIN report:table2 -->\n<!-- END report:table2 -->\nno table1 markers\n")
+    original = readme.read_bytes()
+    out = tmp_path / "docs" / "results.md"
+    assert report.main([str(mbm_run), "--out", str(out), "--readme", str(readme)]) == 2
+    err = capsys.readouterr().err
+    assert "<!-- BEGIN report:table1 -->" in err and "left untouched" in err and "Traceback" not in err
+    assert readme.read_bytes() == original and not out.exists()
+
+
+def test_stale_commit_and_preset_flagged(mbm_run, tmp_path, capsys):
+    out = tmp_path / "results.md"
+    head0 = report.head_commit()
+    assert report.main([str(mbm_run), "--out", str(out)]) == 0
+    fresh = out.read_text()
+    if report.head_commit() == head0:  # nobody committed meanwhile: the run is HEAD's
+        assert "STALE" not in fresh and "Current: made at HEAD" in fresh
+
+    unknown = _copy(mbm_run, tmp_path / "unknown-commit")
+    meta = json.loads((unknown / "run.json").read_text())
+    meta["git"]["commit"] = "0" * 40
+    meta["config"]["options"] = {"reactive": {"safety": True}}  # not what the paper preset is today
+    (unknown / "run.json").write_text(json.dumps(meta))
+    capsys.readouterr()
+    assert report.main([str(unknown), "--out", str(out)]) == 0
+    md, err = out.read_text(), capsys.readouterr().err
+    for text in (md, err):
+        assert "STALE: made at `0000000`" in text and "not in this repository" in text
+        assert "reactive preset 'paper' safety: run True, now None" in text
+
+    git = subprocess.run(["git", "log", "-n", "1", "--format=%H", "--", "cdflow_drake"], cwd=REPO,
+                         capture_output=True, text=True).stdout.strip()
+    parent = subprocess.run(["git", "rev-parse", f"{git}~1"], cwd=REPO, capture_output=True, text=True)
+    if parent.returncode != 0:
+        pytest.skip("shallow git history: no commit before the last cdflow_drake change to compare against")
+    old = parent.stdout.strip()
+    changed = subprocess.run(["git", "diff", "--name-only", old, "HEAD", "--", "cdflow_drake", "benchmarks"],
+                             cwd=REPO, capture_output=True, text=True).stdout.split()
+    changed = [f for f in changed if f not in report.RENDER_ONLY]
+    meta["git"]["commit"] = old
+    meta["config"]["options"] = {}
+    (unknown / "run.json").write_text(json.dumps(meta))
+    assert report.main([str(unknown), "--out", str(out)]) == 0
+    md = out.read_text()
+    assert f"{len(changed)} file(s) under cdflow_drake/, benchmarks/ changed since `{old[:7]}`: {changed[0]} (" in md
+    assert "preset 'paper'" not in md
+
+
+def test_check_file_reported_as_unverifiable(tmp_path, capsys):
+    by_set = {"box_panda": {"configurations": 120, "colliding": 30, "free_at_margin": 0.1, "sign_agreement": 0.9,
+                            "false_alarm_1cm": 0.02}}
+    doc = {"args": {"mbm": True, "problems": "1", "sets": ["box_panda"], "perturb": 4, "sigma": 0.15,
+                    "density": 1500.0, "fields": ["cdflow"], "weights": []},
+           "results": {"cdflow": {**by_set["box_panda"], "by_set": by_set}}}
+    (tmp_path / "check").mkdir()
+    (tmp_path / "check" / "p1.json").write_text(json.dumps(doc))
+    out = tmp_path / "results.md"
+    assert report.main([str(tmp_path / "check"), "--out", str(out)]) == 0
+    md = out.read_text()
+    assert "| cdflow | 120 | 30 | 10.0 % | 90.0 % | 2.0 % |" in md
+    assert "STALE: no commit, date or machine recorded" in md and "--problems 1" in md
+
+
+def _error(argv: list[str], capsys) -> str:
+    assert report.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return err
+
+
+def test_bad_folders_give_clear_errors(mbm_run, tmp_path, capsys):
+    out = str(tmp_path / "results.md")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    err = _error([str(empty), "--out", out], capsys)
+    assert f"{empty}: no results.jsonl (benchmarks.mbm), trials.jsonl (benchmarks.button)" in err
+
+    err = _error([str(tmp_path / "nope"), "--out", out], capsys)
+    assert "no such file or folder" in err
+
+    no_meta = _copy(mbm_run, tmp_path / "no-meta")
+    (no_meta / "run.json").unlink()
+    err = _error([str(no_meta), "--out", out], capsys)
+    assert f"{no_meta / 'run.json'} is missing" in err and "--resume" in err
+
+    blank = _copy(mbm_run, tmp_path / "blank")
+    (blank / "results.jsonl").write_text("")
+    err = _error([str(blank), "--out", out], capsys)
+    assert f"{blank / 'results.jsonl'} is empty" in err and "--resume" in err
+
+    cut = _copy(mbm_run, tmp_path / "cut")
+    text = (cut / "results.jsonl").read_text()
+    (cut / "results.jsonl").write_text(text[: len(text) - 40])  # the last line cut short, as by a kill
+    err = _error([str(cut), "--out", out], capsys)
+    assert f"{cut / 'results.jsonl'} line 2 is truncated" in err and "--resume" in err
+
+    partial = _copy(mbm_run, tmp_path / "partial")
+    (partial / "results.jsonl").write_text(json.dumps({"set": "box_panda", "index": 1}) + "\n")
+    err = _error([str(partial), "--out", out], capsys)
+    assert "line 1 lacks the key(s) solver, field, planner" in err
+    assert not Path(out).exists()
