@@ -16,7 +16,9 @@ Work unit: one problem with one (planner, field): the worker loads the problem, 
 judge), its surface points (``--density`` points/m^2, ``--seed``) and the field once, and runs every requested
 solver on it. ``--planner drake-kto`` (Drake's KinematicTrajectoryOptimization on the exact geometry,
 ``cdflow_drake.planners.kto``) has no field and one solver: its lines have ``field="exact"``,
-``solver="ipopt"``, whatever ``--field``/``--solver`` say.
+``solver="ipopt"``, whatever ``--field``/``--solver`` say. So do the sampling-based peers ``--planner
+ompl-rrtconnect ompl-bitstar`` (OMPL's RRTConnect and BIT* with Drake's exact geometry as the collision checker,
+``cdflow_drake.planners.ompl``; need ``pip install -e '.[peers]'``): ``field="exact"``, ``solver="ompl"``.
 
 Failures never end the run: an exception inside a problem becomes a line whose ``failure_reason`` starts with
 ``error:``; a field that cannot be built at all (e.g. ``cdflow`` before its weights exist) is found before
@@ -84,9 +86,13 @@ RESULT_KEYS: tuple[str, ...] = (
 KEY_FIELDS: tuple[str, ...] = ("set", "index", "solver", "field", "planner")
 SOLVERS: tuple[str, ...] = ("ipopt", "qrqp", "osqp", "qpoases")
 FIELD_PLANNERS: tuple[str, ...] = ("reactive", "trajopt")
-PLANNERS: tuple[str, ...] = (*FIELD_PLANNERS, "drake-kto")
+OMPL_PLANNERS: tuple[str, ...] = ("ompl-rrtconnect", "ompl-bitstar")
+"""``cdflow_drake.planners.ompl.OMPL_PLANNERS`` (not imported here: that module pulls in Drake)."""
+PLANNERS: tuple[str, ...] = (*FIELD_PLANNERS, "drake-kto", *OMPL_PLANNERS)
 KTO = "drake-kto"
 KTO_FIELD, KTO_SOLVER = "exact", "ipopt"
+FIELDLESS: dict[str, tuple[str, str]] = {KTO: (KTO_FIELD, KTO_SOLVER), **{p: ("exact", "ompl") for p in OMPL_PLANNERS}}
+"""The planners without a field: planner -> the (field, solver) columns of their lines."""
 DEFAULT_FIELDS: tuple[str, ...] = ("none", "sdf", "cdf", "cdflow")
 
 
@@ -103,11 +109,16 @@ def resolve_sets(values: list[str] | None, available: list[str]) -> list[str]:
 
 
 def planner_options_class(planner: str) -> type:
-    """The options dataclass of ``planner`` (``ReactiveOptions``, ``TrajoptOptions`` or ``KtoOptions``)."""
+    """The options dataclass of ``planner`` (``ReactiveOptions``, ``TrajoptOptions``, ``KtoOptions`` or
+    ``OmplOptions``)."""
     if planner == KTO:
         from cdflow_drake.planners.kto import KtoOptions
 
         return KtoOptions
+    if planner in OMPL_PLANNERS:
+        from cdflow_drake.planners.ompl import OmplOptions
+
+        return OmplOptions
     from cdflow_drake.planners import ReactiveOptions, TrajoptOptions
 
     return {"reactive": ReactiveOptions, "trajopt": TrajoptOptions}[planner]
@@ -322,6 +333,15 @@ def run_unit(unit: dict) -> list[dict]:
         except Exception as exc:
             rows.extend(failure_rows(unit, f"error: drake-kto: {type(exc).__name__}: {exc}", track0))
         return rows
+    if unit["planner"] in OMPL_PLANNERS:
+        from cdflow_drake.planners.ompl import OmplOptions, OmplPlanner
+
+        try:
+            res = OmplPlanner(oracle, unit["planner"], OmplOptions(**opts)).plan(problem.start, problem.goal)
+            rows.append(_with_extras(result_row(unit, FIELDLESS[unit["planner"]][1], res), res))
+        except Exception as exc:
+            rows.extend(failure_rows(unit, f"error: {unit['planner']}: {type(exc).__name__}: {exc}", track0))
+        return rows
     try:
         from cdflow_drake.fields import make_field
 
@@ -360,7 +380,10 @@ def build_units(
     units = []
     for set_name, index in problems:
         for planner in planners:
-            combos = [(KTO_FIELD, [KTO_SOLVER])] if planner == KTO else [(f, solvers) for f in fields]
+            if planner in FIELDLESS:
+                combos = [(FIELDLESS[planner][0], [FIELDLESS[planner][1]])]
+            else:
+                combos = [(f, solvers) for f in fields]
             for field, sols in combos:
                 missing = [s for s in sols if (set_name, index, s, field, planner) not in done]
                 if missing:
@@ -398,7 +421,7 @@ def selected_rows(rows, problems, planners, fields, solvers) -> list[dict]:
     for r in rows:
         if (r["set"], r["index"]) not in ps or r["planner"] not in planners:
             continue
-        if r["planner"] == KTO or (r["field"] in fields and r["solver"] in solvers):
+        if r["planner"] in FIELDLESS or (r["field"] in fields and r["solver"] in solvers):
             out.append(r)
     return out
 
@@ -453,7 +476,8 @@ def make_parser() -> argparse.ArgumentParser:
         action="append",
         default=None,
         metavar="KEY=VALUE",
-        help="planner option (ReactiveOptions/TrajoptOptions/KtoOptions field), e.g. dt=0.02, reactive.margin=0.03",
+        help="planner option (ReactiveOptions/TrajoptOptions/KtoOptions/OmplOptions field), e.g. dt=0.02, "
+        "reactive.margin=0.03, ompl-bitstar.improve_time_s=10",
     )
     ap.add_argument(
         "--preset",
@@ -581,7 +605,7 @@ def _main(args, argv) -> int:
     units = build_units(problems, planners, fields, solvers, done, args.density, args.seed, limit_time, options)
     n_lines = sum(len(u["solvers"]) for u in units)
     if units:
-        field_units = [u for u in units if u["planner"] != KTO]
+        field_units = [u for u in units if u["planner"] not in FIELDLESS]
         if field_units:
             preflight_fields(
                 sorted({u["field"] for u in field_units}),
@@ -594,6 +618,13 @@ def _main(args, argv) -> int:
                 import cdflow_drake.planners.kto  # noqa: F401
             except Exception as exc:
                 raise UsageError(f"planner drake-kto is not available: {type(exc).__name__}: {exc}") from None
+        if any(u["planner"] in OMPL_PLANNERS for u in units):
+            from cdflow_drake.planners.ompl import import_ompl
+
+            try:
+                import_ompl()
+            except ImportError as exc:
+                raise UsageError(str(exc)) from None
 
     out.mkdir(parents=True, exist_ok=True)
     meta = run_metadata(["benchmarks.mbm", *(sys.argv[1:] if argv is None else argv)])
@@ -617,7 +648,8 @@ def _main(args, argv) -> int:
         meta["retried_failed"] = retried
     update_run_json(out, meta, config)
     combos = [
-        f"{p}/exact/ipopt" if p == KTO else f"{p} x ({', '.join(fields)}) x ({', '.join(solvers)})" for p in planners
+        f"{p}/{'/'.join(FIELDLESS[p])}" if p in FIELDLESS else f"{p} x ({', '.join(fields)}) x ({', '.join(solvers)})"
+        for p in planners
     ]
     print(
         f"{len(problems)} problems x {' + '.join(combos)}: "

@@ -6,7 +6,8 @@ Metric definitions (the paper does not say over which runs it averages; here, al
 - ``Track. rad``: mean ``||q_final - q_goal||`` over all runs of the cell (the paper's note: "average L2 norm of
   the joint-space error"); ``track_success_rad`` in the CSVs averages the successful runs only.
 - ``Opt Steps``: mean ``opt_steps`` over all runs (reactive: control steps; trajopt and drake-kto: solver
-  iterations); ``steps_success`` in the CSVs averages the successful runs only.
+  iterations; ompl-*: waypoints of the simplified path); ``steps_success`` in the CSVs averages the successful
+  runs only.
 
 Table I (button): success rate over all trials, average steps over the successful trials (the paper: "upon
 successful contact, the number of steps is recorded"), query time = mean wall time of one field evaluation.
@@ -20,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-SOLVER_ORDER = ("ipopt", "qrqp", "osqp", "qpoases")
-SOLVER_LABEL = {"ipopt": "IPOPT", "qrqp": "QRQP", "osqp": "OSQP", "qpoases": "qpOASES"}
+SOLVER_ORDER = ("ipopt", "qrqp", "osqp", "qpoases", "ompl")
+SOLVER_LABEL = {"ipopt": "IPOPT", "qrqp": "QRQP", "osqp": "OSQP", "qpoases": "qpOASES", "ompl": "OMPL"}
 FIELD_ORDER = ("none", "sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "exact")
 FIELD_LABEL = {
     "none": "None (null field)",
@@ -32,7 +33,7 @@ FIELD_LABEL = {
     "cdflow-mc": "CDFlow-MC",
     "exact": "Exact (Drake)",
 }
-PLANNER_ORDER = ("reactive", "trajopt", "drake-kto")
+PLANNER_ORDER = ("reactive", "trajopt", "drake-kto", "ompl-rrtconnect", "ompl-bitstar")
 BUTTON_FIELD_LABEL = {
     "sdf-ee": "SDF-based (EE only)",
     "sdf": "SDF (whole body)",

@@ -9,6 +9,7 @@ import numpy as np
 from ..fields.base import Scene, SceneField
 from ..fields.registry import check_field_name, make_field
 from ..limits import MBM
+from .ompl import OMPL_PLANNERS, OMPL_SOLVER, plan_ompl
 from .reactive import ReactiveOptions, ReactivePlanner
 from .result import PlanResult
 from .solvers import check_planner_name, check_solver_name
@@ -53,7 +54,7 @@ def _failed(planner, solver, start, goal, reason, t0, field_name="") -> PlanResu
 
 def plan(
     problem_or_start_goal,
-    field: SceneField | str,
+    field: SceneField | str | None,
     solver: str = "osqp",
     planner: str = "reactive",
     oracle=None,
@@ -65,20 +66,28 @@ def plan(
         problem_or_start_goal: an MBM ``Problem`` or a ``(start, goal)`` pair of (7,) configurations (rad).
         field: a ``SceneField`` (or torch callable), or a field name (``FIELD_NAMES``; needs a Problem, the
             field is bound to ``Scene.from_problem(problem)``).
-        solver: ``ipopt``, ``qrqp``, ``osqp`` or ``qpoases``.
-        planner: ``reactive`` (step planner) or ``trajopt`` (knot trajectory optimisation).
+            None for the OMPL planners (they check collisions with Drake's exact geometry).
+        solver: ``ipopt``, ``qrqp``, ``osqp`` or ``qpoases`` (not used by the OMPL planners, which also
+            accept ``ompl``).
+        planner: ``reactive`` (step planner), ``trajopt`` (knot trajectory optimisation), or the field-less
+            peers ``ompl-rrtconnect`` / ``ompl-bitstar`` (``planners.ompl``: need ompl, ``pip install -e
+            '.[peers]'``, and a Problem or a ``DrakeOracle``).
         oracle: what verifies the executed path: a ``DrakeOracle`` (or anything with its ``check_path``);
             None: ``DrakeOracle.for_problem(problem, limits=MBM)`` when a Problem is given, else no check;
             False: no check (``success`` is then False: nothing is collision-free without a check).
-        **options: ``ReactiveOptions`` / ``TrajoptOptions`` fields (e.g. ``dt``, ``margin``, ``n_knots``).
+        **options: ``ReactiveOptions`` / ``TrajoptOptions`` / ``OmplOptions`` fields (e.g. ``dt``, ``margin``,
+            ``n_knots``, ``seed``).
 
     Returns:
         A ``PlanResult``. Unknown solver, planner, field or option names raise ``ValueError`` (listing the
         valid ones); anything that goes wrong inside the run (solver failure or exception, field error,
         timeout) gives a ``PlanResult`` with ``failure_reason`` instead.
     """
-    check_solver_name(solver)
+    if not (planner in OMPL_PLANNERS and solver == OMPL_SOLVER):
+        check_solver_name(solver)
     check_planner_name(planner)
+    if planner in OMPL_PLANNERS:
+        return plan_ompl(problem_or_start_goal, planner, field=field, oracle=oracle, **options)
     valid = _OPTIONS[planner].names()
     bad = sorted(set(options) - set(valid))
     if bad:

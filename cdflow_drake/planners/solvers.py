@@ -8,9 +8,15 @@ import sys
 
 import casadi as ca
 
+from .ompl import OMPL_PLANNERS
+
 SOLVERS: tuple[str, ...] = ("ipopt", "qrqp", "osqp", "qpoases")
 QP_SOLVERS: tuple[str, ...] = ("qrqp", "osqp", "qpoases")
 PLANNERS: tuple[str, ...] = ("reactive", "trajopt")
+"""The planners that take a field (the collision constraint)."""
+PEER_PLANNERS: tuple[str, ...] = tuple(OMPL_PLANNERS)
+"""Field-less peers ``plan`` also runs: OMPL's RRTConnect and BIT* on Drake's exact geometry (``planners.ompl``)."""
+ALL_PLANNERS: tuple[str, ...] = PLANNERS + PEER_PLANNERS
 
 
 def check_solver_name(name: str) -> str:
@@ -21,9 +27,9 @@ def check_solver_name(name: str) -> str:
 
 
 def check_planner_name(name: str) -> str:
-    """``name`` if it is a known planner, else a ValueError listing the valid ones."""
-    if name not in PLANNERS:
-        raise ValueError(f"unknown planner {name!r}; valid planners: {', '.join(PLANNERS)}")
+    """``name`` if it is a known planner (``ALL_PLANNERS``), else a ValueError listing the valid ones."""
+    if name not in ALL_PLANNERS:
+        raise ValueError(f"unknown planner {name!r}; valid planners: {', '.join(ALL_PLANNERS)}")
     return name
 
 
