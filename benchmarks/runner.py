@@ -425,6 +425,21 @@ class ProcessExecutor:
         self._pool = None
 
 
+RAY_MISSING = "the ray executor needs ray: pip install -e '.[ray]'"
+"""The error when ``--executor ray`` is asked for without ray installed."""
+
+
+def import_ray():
+    """The ``ray`` module; without it a ``UsageError`` (exit code 2) saying how to install the ``ray`` extra."""
+    from benchmarks.common import UsageError
+
+    try:
+        import ray
+    except ImportError as exc:
+        raise UsageError(f"{RAY_MISSING} ({exc})") from None
+    return ray
+
+
 class RayExecutor:
     """``ray.remote`` tasks (one CPU each) on the Ray instance already initialised, or a new one.
 
@@ -438,11 +453,7 @@ class RayExecutor:
     name = "ray"
 
     def __init__(self, workers: int | None = None, address: str | None = None, threads: int = 1) -> None:
-        try:
-            import ray
-        except ImportError as exc:
-            raise RuntimeError(f"--executor ray needs ray: pip install 'ray>=2.40' ({exc})") from None
-        self.ray = ray
+        self.ray = ray = import_ray()
         self.threads = threads
         self._owns = False
         if not ray.is_initialized():

@@ -364,7 +364,7 @@ def test_serial_executor():
 
 
 def test_ray_executor_runs_the_benchmark(tmp_path, capsys):
-    ray = pytest.importorskip("ray", reason="ray is not installed (pip install -e '.[dev]')")
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install -e '.[ray]')")
     ray.init(num_cpus=1, include_dashboard=False, configure_logging=False, log_to_driver=False)
     try:
         args = ["--field", "sdf", "--solver", "osqp", "qrqp", "--sets", EASY[0], "--problems", "1"]
@@ -381,7 +381,7 @@ def test_ray_executor_runs_the_benchmark(tmp_path, capsys):
 @pytest.mark.slow
 def test_ray_executor_from_the_command_line(tmp_path):
     """``python -m benchmarks.mbm --executor ray`` starts its own local Ray and ships an importable task."""
-    pytest.importorskip("ray", reason="ray is not installed (pip install -e '.[dev]')")
+    pytest.importorskip("ray", reason="ray is not installed (pip install -e '.[ray]')")
     args = ["--field", "sdf", "--solver", "osqp", "--sets", EASY[0], "--problems", "1", "--executor", "ray"]
     p = _run_cli(*args, "--workers", "1", "--out", str(tmp_path), "--no-progress", "--quiet", timeout=180)
     assert p.returncode == 0, p.stderr[-3000:]
