@@ -636,10 +636,11 @@ def table1_md(rows: list[dict], settings: str = "", label_suffix: str = "") -> t
             _num(r["avg_steps"], ".2f"),
             _num(r["query_time_ms"], ".3f"),
             str(r["n"]),
+            str(r["timeouts"]),
         ]
         for r in t1
     ]
-    main = md_table(["Method", "Success Rate", "Avg. Steps", "Query Time (ms)", "Trials"], body)
+    main = md_table(["Method", "Success Rate", "Avg. Steps", "Query Time (ms)", "Trials", "Timeouts"], body)
     cats = [c for c in ("regular", "close", "singular") if any(r["category"] == c for r in cat)]
     cats += sorted({r["category"] for r in cat} - set(cats))
     by = {(r["field"], r["category"]): r for r in cat}

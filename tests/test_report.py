@@ -37,11 +37,12 @@ def _button_run(path: Path) -> Path:
         ("cdflow", 0, "regular", True, 2, 5.10), ("cdflow", 1, "regular", False, 100, 5.60),
         ("cdflow", 2, "close", True, 3, 5.02), ("cdflow", 3, "singular", True, 7, 5.31),
     ]
+    reason = {"sdf-ee": "step cap", "cdflow": "timeout"}
     with open(path / "trials.jsonl", "w") as f:
         for field, trial, cat, ok, steps, ms in trials:
             row = dict.fromkeys(TRIAL_KEYS)
             row.update(field=field, trial=trial, category=cat, success=ok, steps=steps, query_time_ms=ms,
-                       time_s=0.05 * steps, failure_reason=None if ok else "max steps (100)")
+                       time_s=0.05 * steps, failure_reason=None if ok else f"{reason[field]}: no contact")
             f.write(json.dumps(row) + "\n")
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
     meta = {"start_time": "2026-12-17T20:38:25+00:00", "end_time": "2026-12-17T20:38:43+00:00", "wall_s": 18.0,
@@ -114,7 +115,8 @@ def test_readme_markers_replaced_and_outside_kept(mbm_run, tmp_path, capsys):
     assert "`paper`: 1 problems, 2 runs, fields none, sdf" in block2 and "[docs/results.md](docs/results.md)" in block2
     # Table I: success over all trials, steps over the successful ones
     sdf_ee = _table_rows(block1, "SDF-based (EE only)")[0]
-    assert sdf_ee[1:] == ["75.0 %", f"{(4 + 14 + 9) / 3:.2f}", f"{(0.72 + 3.77 + 0.95 + 1.10) / 4:.3f}", "4"]
+    assert sdf_ee[1:] == ["75.0 %", f"{(4 + 14 + 9) / 3:.2f}", f"{(0.72 + 3.77 + 0.95 + 1.10) / 4:.3f}", "4", "0"]
+    assert _table_rows(block1, "CDFlow")[0][1:] == ["75.0 %", "4.00", f"{(5.10 + 5.60 + 5.02 + 5.31) / 4:.3f}", "4", "1"]
     assert "4 placements:" in block1
     # a second run gives the same file (nothing accumulates between the markers)
     assert report.main([str(mbm_run), str(button), "--out", str(out), "--readme", str(readme)]) == 0
