@@ -54,6 +54,21 @@ LEARNED_FIELDS = {"cdf": "cdf", "cdflow": "cdflow", "cdflow-mc": "cdflow"}
 """Field name -> the shipped weights file (``cdflow_drake/weights/<net>.pt``) it loads."""
 RENDER_ONLY = ("benchmarks/report.py", "benchmarks/plots.py", "benchmarks/tables.py")
 """Files whose changes cannot make a run stale: the report recomputes its tables and plots with them."""
+NOT_RUN = (
+    *RENDER_ONLY,
+    "benchmarks/query.py", "benchmarks/validity.py", "benchmarks/overhead.py", "benchmarks/sampling_throughput.py",
+    "cdflow_drake/train.py", "cdflow_drake/evaluate.py", "cdflow_drake/viz.py", "cdflow_drake/sampling/__main__.py",
+    "cdflow_drake/sampling/dataset.py", "cdflow_drake/sampling/pool.py", "cdflow_drake/sampling/verify.py",
+)
+"""Files no benchmark run executes (other tools, training); the weights' model cards are skipped too (the
+``.pt`` files are compared on their own)."""
+NOT_RUN_BY = {
+    "mbm": ("benchmarks/button.py",),
+    "button": ("benchmarks/mbm.py", "cdflow_drake/planners/", "cdflow_drake/constraints/"),
+}
+"""Files (or folders) one kind of run does not execute."""
+PLANNER_FILES = {"drake-kto": "kto.py", "trajopt": "trajopt.py", "ompl": "ompl.py"}
+"""Planner modules an mbm run executes only when it ran that planner (``ompl``: any ``ompl-*`` planner)."""
 MARKERS = ("table2", "table1")
 DEFAULT_PRESET = "paper"
 
@@ -413,21 +428,40 @@ def weights_hash(net: str) -> str | None:
     return hashlib.sha256(p.read_bytes()).hexdigest()
 
 
-def _changed_files(commit: str) -> tuple[list[str] | None, str]:
-    """Files under cdflow_drake/ and benchmarks/ changed between ``commit`` and HEAD, as ``path (+a -b)``
-    (``git diff --numstat``, the numbers of ``git diff --stat``); None and why when git cannot tell."""
+def matters(path: str, run: Run) -> bool:
+    """Whether a change of the repository file ``path`` can change the results of ``run``."""
+    if path in NOT_RUN or (path.startswith("cdflow_drake/weights/") and not path.endswith(".pt")):
+        return False
+    if any(path == x or (x.endswith("/") and path.startswith(x)) for x in NOT_RUN_BY.get(run.kind, ())):
+        return False
+    if run.kind == "mbm":
+        used = {p.split("-")[0] if p.startswith("ompl") else p for p in _planners(run)}
+        for planner, name in PLANNER_FILES.items():
+            if path == f"cdflow_drake/planners/{name}" and planner not in used:
+                return False
+    return True
+
+
+def changed_files(commit: str, run: Run) -> tuple[list[str] | None, int, str]:
+    """Files under cdflow_drake/ and benchmarks/ changed between ``commit`` and HEAD that can change ``run``'s
+    results, as ``path (+a -b)`` (``git diff --numstat``, the numbers of ``git diff --stat``), and how many
+    other files changed; None and why when git cannot tell."""
     rc, _ = _git("cat-file", "-e", f"{commit}^{{commit}}")
     if rc != 0:
-        return None, f"commit `{commit[:7]}` is not in this repository (another clone, or a shallow history)"
+        return None, 0, f"commit `{commit[:7]}` is not in this repository (another clone, or a shallow history)"
     rc, out = _git("diff", "--numstat", commit, "HEAD", "--", "cdflow_drake", "benchmarks")
     if rc != 0:
-        return None, f"`git diff {commit[:7]} HEAD` failed"
-    files = []
+        return None, 0, f"`git diff {commit[:7]} HEAD` failed"
+    files, others = [], 0
     for line in out.splitlines():
         added, removed, name = [*line.split("\t", 2), "", "", ""][:3]
-        if name and name not in RENDER_ONLY:
+        if not name:
+            continue
+        if not matters(name, run):
+            others += 1
+        else:
             files.append(f"{name} (binary)" if added == "-" else f"{name} (+{added} -{removed})")
-    return files, ""
+    return files, others, ""
 
 
 def _used_nets(run: Run) -> list[str]:
@@ -495,18 +529,19 @@ def check_staleness(run: Run, head: str | None) -> None:
         if not old:
             run.current.append(f"made at HEAD {made}")
         else:
-            files, why = _changed_files(old[0])  # the oldest: its lines have seen every change since
+            files, others, why = changed_files(old[0], run)  # the oldest: its lines have seen every change since
+            rest = f" ({others} other changed file(s) cannot change these results)" if others else ""
             if files is None:
                 stale.append((f"made at {made}; {why}", f"commit `{old[0][:7]}` unknown here"))
             elif files:
                 shown = ", ".join(files[:10]) + (f" and {len(files) - 10} more" if len(files) > 10 else "")
                 stale.append((
                     f"made at {made}, HEAD is `{head[:7]}`: {len(files)} file(s) under cdflow_drake/, benchmarks/ "
-                    f"changed since `{old[0][:7]}`: {shown}",
+                    f"that this run executes changed since `{old[0][:7]}`: {shown}{rest}",
                     f"{len(files)} code file(s) changed since `{old[0][:7]}`",
                 ))
             else:
-                run.current.append(f"made at {made}: nothing under cdflow_drake/, benchmarks/ changed since")
+                run.current.append(f"made at {made}: no file it executes changed since{rest}")
     other = run_weights(run)
     recorded = _recorded_hashes(run.meta)
     unrecorded, changed_since = [], {}

@@ -162,14 +162,28 @@ def test_stale_commit_and_preset_flagged(mbm_run, tmp_path, capsys):
     old = parent.stdout.strip()
     changed = subprocess.run(["git", "diff", "--name-only", old, "HEAD", "--", "cdflow_drake", "benchmarks"],
                              cwd=REPO, capture_output=True, text=True).stdout.split()
-    changed = [f for f in changed if f not in report.RENDER_ONLY]
+    changed = [f for f in changed if report.matters(f, report.load_run(unknown))]
     meta["git"]["commit"] = old
     meta["config"]["options"] = {}
     (unknown / "run.json").write_text(json.dumps(meta))
     assert report.main([str(unknown), "--out", str(out)]) == 0
     md = out.read_text()
-    assert f"{len(changed)} file(s) under cdflow_drake/, benchmarks/ changed since `{old[:7]}`: {changed[0]} (" in md
+    since = f"{len(changed)} file(s) under cdflow_drake/, benchmarks/ that this run executes changed since"
+    assert f"{since} `{old[:7]}`: {changed[0]} (" in md
     assert "preset 'paper'" not in md
+
+
+def test_only_files_a_run_executes_make_it_stale(mbm_run, tmp_path):
+    mbm_kind = report.load_run(mbm_run)  # reactive planner only
+    button = report.load_run(_button_run(tmp_path / "button"))
+    for path in ("cdflow_drake/fields/learned.py", "cdflow_drake/weights/cdflow.pt", "benchmarks/runner.py"):
+        assert report.matters(path, mbm_kind) and report.matters(path, button)
+    assert report.matters("cdflow_drake/planners/reactive.py", mbm_kind)
+    assert not report.matters("cdflow_drake/planners/reactive.py", button)
+    assert not report.matters("cdflow_drake/planners/ompl.py", mbm_kind)
+    assert not report.matters("benchmarks/button.py", mbm_kind) and report.matters("benchmarks/button.py", button)
+    for path in ("benchmarks/report.py", "benchmarks/tables.py", "cdflow_drake/train.py", "cdflow_drake/weights/cdf.md"):
+        assert not report.matters(path, mbm_kind) and not report.matters(path, button)
 
 
 def test_check_file_reported_as_unverifiable(tmp_path, capsys):
