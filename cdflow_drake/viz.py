@@ -9,7 +9,10 @@ matplotlib's painter's sort orders robot and obstacle faces together.
 ``replay_plan`` animates the path in Drake's Meshcat: the Panda diagram (``build_panda``, the oracle's
 geometry) gets a ``MeshcatVisualizer`` on the proximity (collision) geometry, the path is published as a
 recording (play it with the Animation controls in the browser), and the end-effector trace is drawn as a line.
-Meshcat serves on localhost only.
+The robot's colour is the ("phong", "diffuse") property of its geometries, which the visualizer puts into
+each mesh's material (a Meshcat "color" property on the link paths does not survive a browser connecting
+later: Meshcat replays a node's properties before its children's objects). The camera looks at the arm's
+reach along the path (``frame_camera``). Meshcat serves on localhost only.
 
 Command line (plans a problem, then writes a PNG and/or starts a replay)::
 
@@ -33,6 +36,7 @@ from motionbenchmaker_data import Box, Cylinder, MeshObstacle, Sphere
 TCP_OFFSET = 0.1034  # m along panda_hand's z axis: the point between the fingertips
 ROBOT_COLORS = {"start": (0.25, 0.45, 0.85), "goal": (0.90, 0.45, 0.10), "mid": (0.45, 0.45, 0.50)}
 OBSTACLE_COLOR = (0.72, 0.62, 0.48)
+CAMERA_FOV_DEG = 50.0  # vertical field of view of the Meshcat replay's camera (Meshcat's own default: 75)
 _LIGHT = np.array([0.35, -0.45, 0.82]) / np.linalg.norm([0.35, -0.45, 0.82])
 
 
@@ -370,6 +374,65 @@ def waypoint_times(path, speed: float = 1.0) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(step / speed)])
 
 
+def frame_camera(path, *, elevation_deg: float = 30.0, azimuth_deg: float = -120.0) -> tuple[np.ndarray, np.ndarray]:
+    """A camera (position, target), each (3,) in the world frame (m), that frames the arm along ``path``.
+
+    The target is the centre of the box around the arm's skeleton (base, joints, hand, TCP) at every waypoint;
+    the camera sits 2.2 times that box's half diagonal away (clipped to 1.5-3 m), ``elevation_deg`` above the
+    horizontal, at ``azimuth_deg`` about the z axis measured from the direction of the mean end-effector
+    position (the default -120: from the robot's right, a little behind it, looking across the arm).
+    """
+    sk = skeleton(path)  # (K, 10, 3)
+    pts = sk.reshape(-1, 3)
+    lo, hi = pts.min(0), pts.max(0)
+    target = (lo + hi) / 2
+    distance = float(np.clip(2.2 * np.linalg.norm(hi - lo) / 2, 1.5, 3.0))
+    reach = sk[:, -1, :2].mean(0)
+    az = np.arctan2(reach[1], reach[0]) + np.radians(azimuth_deg)
+    el = np.radians(elevation_deg)
+    direction = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    return target + distance * direction, target
+
+
+def _rgba(color) -> tuple[float, float, float, float]:
+    c = tuple(float(v) for v in np.ravel(np.asarray(color, dtype=np.float64)))
+    if len(c) == 3:
+        c = (*c, 1.0)
+    if len(c) != 4 or not all(0.0 <= v <= 1.0 for v in c):
+        raise ValueError(f"robot_color must be RGB or RGBA in [0, 1], e.g. (0.95, 0.55, 0.15, 1.0); got {color}")
+    return c
+
+
+def _camera_points(camera) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        eye, target = (np.asarray(v, dtype=np.float64).reshape(3) for v in camera)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(
+            f"camera must be (position, target), two (3,) points in metres, e.g. ((1.2, -1.2, 1.0), (0.4, 0, 0.4)); "
+            f"got {camera!r}"
+        ) from exc
+    if not (np.all(np.isfinite(eye)) and np.all(np.isfinite(target))) or np.linalg.norm(eye - target) < 1e-6:
+        raise ValueError(f"camera position and target must be finite and distinct points, got {camera!r}")
+    return eye, target
+
+
+def _paint_robot(system, rgba: tuple[float, float, float, float]) -> None:
+    """Set ("phong", "diffuse") = ``rgba`` on the robot's proximity geometries in ``system``'s SceneGraph model
+    (what ``MeshcatVisualizer`` reads for each geometry's material); the obstacles are left as they are."""
+    from pydrake.geometry import ProximityProperties, Rgba, RoleAssign
+
+    sg = system.scene_graph
+    inspector = sg.model_inspector()
+    source = system.plant.get_source_id()
+    for gid in system.robot_geometries:
+        props = ProximityProperties(inspector.GetProximityProperties(gid))
+        if props.HasProperty("phong", "diffuse"):
+            props.UpdateProperty("phong", "diffuse", Rgba(*rgba))
+        else:
+            props.AddProperty("phong", "diffuse", Rgba(*rgba))
+        sg.AssignRole(source, gid, props, RoleAssign.kReplace)
+
+
 def replay_plan(
     problem,
     path,
@@ -381,6 +444,7 @@ def replay_plan(
     prefix: str = "cdflow",
     show_trace: bool = True,
     robot_color: tuple[float, float, float, float] = (0.95, 0.55, 0.15, 1.0),
+    camera: tuple[Sequence[float], Sequence[float]] | None = None,
 ) -> Replay:
     """Show ``problem``'s scene in Meshcat and publish an animation of the robot along ``path``.
 
@@ -390,11 +454,14 @@ def replay_plan(
         meshcat: a ``Meshcat`` (default: ``start_meshcat()``, localhost).
         system: a ``PandaSystem`` of the scene not yet used in another diagram (default:
             ``build_panda(problem.obstacles, finger_opening=problem's)``, the geometry ``DrakeOracle`` uses).
+            Its robot geometries get ``robot_color`` as their ("phong", "diffuse") proximity property.
         speed: the fastest joint's speed in the animation, rad/s.
         fps: animation frames per second (the path is interpolated linearly between waypoints).
         prefix: Meshcat path under which everything is drawn (deleted first).
         show_trace: draw the end-effector trace as a red line and start/goal markers.
-        robot_color: RGBA set on the robot's geometry (Meshcat property), obstacles keep the default grey.
+        robot_color: RGB or RGBA (each in [0, 1]) of the robot's geometry; obstacles keep the grey default.
+        camera: (camera position, target), world frame, m (default: ``frame_camera(path)``); the field of view
+            is ``CAMERA_FOV_DEG``.
 
     Returns:
         ``Replay``; open ``replay.url`` and press "play" in the Animation panel.
@@ -406,10 +473,15 @@ def replay_plan(
     from .robot import build_panda
 
     P = _as_path(path)
+    rgba = _rgba(robot_color)
+    if camera is None:
+        camera = frame_camera(P)
+    eye, target = _camera_points(camera)
     if meshcat is None:
         meshcat = start_meshcat()
     if system is None:
         system = build_panda(problem.obstacles, finger_opening=float(problem.start_fingers[0]))
+    _paint_robot(system, rgba)
     meshcat.Delete(prefix)
     builder = DiagramBuilder()
     robot = builder.AddSystem(system.diagram)
@@ -431,15 +503,8 @@ def replay_plan(
 
     plant.SetPositions(plant_context, system.model, P[0])
     diagram.ForcedPublish(context)  # loads the geometry
-    r, g, b, a = robot_color
-    for body in (
-        "panda_link0",
-        *(f"panda_link{i}" for i in range(1, 8)),
-        "panda_hand",
-        "panda_leftfinger",
-        "panda_rightfinger",
-    ):
-        meshcat.SetProperty(f"{prefix}/scene/panda/{body}", "color", [r, g, b, a])
+    meshcat.SetCameraPose(eye, target)
+    meshcat.SetProperty("/Cameras/default/rotated/<object>", "fov", CAMERA_FOV_DEG)
 
     vis.StartRecording(set_transforms_while_recording=False)
     for t, q in zip(t_frames, Q):

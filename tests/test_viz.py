@@ -120,12 +120,46 @@ def test_cli_reference_path_png(tmp_path, capsys):
     assert "wrote" in capsys.readouterr().out
 
 
+def test_frame_camera_looks_at_the_arm(short_path):
+    eye, target = viz.frame_camera(short_path)
+    pts = viz.skeleton(short_path).reshape(-1, 3)
+    np.testing.assert_allclose(target, (pts.min(0) + pts.max(0)) / 2)
+    assert 1.5 <= np.linalg.norm(eye - target) <= 3.0
+    assert eye[2] > target[2]  # from above (30 degrees by default)
+    np.testing.assert_allclose(np.degrees(np.arcsin((eye - target)[2] / np.linalg.norm(eye - target))), 30.0)
+    # a single configuration: still a valid camera (distance clipped to 1.5 m)
+    eye1, target1 = viz.frame_camera(short_path[0], elevation_deg=10.0)
+    assert np.isclose(np.linalg.norm(eye1 - target1), 1.5)
+
+
+def test_replay_plan_bad_color_or_camera(problem, short_path):
+    with pytest.raises(ValueError, match="robot_color must be RGB or RGBA"):
+        viz.replay_plan(problem, short_path, robot_color=(1.0, 0.5, 2.0))
+    with pytest.raises(ValueError, match=r"camera must be \(position, target\)"):
+        viz.replay_plan(problem, short_path, camera=(1.0, 2.0))
+    with pytest.raises(ValueError, match="distinct"):
+        viz.replay_plan(problem, short_path, camera=((0.4, 0, 0.4), (0.4, 0, 0.4)))
+
+
 def test_replay_plan_headless(problem, short_path):
+    from pydrake.geometry import Rgba
+
+    from cdflow_drake.robot import build_panda
+
     try:
         meshcat = viz.start_meshcat()
     except Exception as exc:  # no free port / sockets not allowed
         pytest.skip(f"Meshcat could not start: {type(exc).__name__}: {exc}")
-    replay = viz.replay_plan(problem, short_path, meshcat, speed=2.0, fps=10)
+    system = build_panda(problem.obstacles, finger_opening=float(problem.start_fingers[0]))
+    color = (0.1, 0.6, 0.3)
+    replay = viz.replay_plan(problem, short_path, meshcat, system=system, speed=2.0, fps=10, robot_color=color)
+    # the colour is the robot's ("phong", "diffuse"), what MeshcatVisualizer puts in each mesh's material;
+    # the obstacles have none (MeshcatVisualizer's grey default)
+    inspector = system.scene_graph.model_inspector()
+    for gid in system.robot_geometries:
+        assert inspector.GetProximityProperties(gid).GetProperty("phong", "diffuse") == Rgba(*color, 1.0)
+    for gid in system.obstacle_geometries:
+        assert not inspector.GetProximityProperties(gid).HasProperty("phong", "diffuse")
     assert replay.url.startswith("http://localhost:")
     assert replay.times.shape == (len(short_path),) and replay.times[0] == 0.0
     np.testing.assert_allclose(replay.duration_s, replay.times[-1])
