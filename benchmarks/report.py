@@ -359,7 +359,8 @@ def _problems_text(run: Run) -> str:
     sets = sorted({s for s, _ in problems})
     sel = run.meta.get("selection") or {}
     spec = sel.get("problems") or "all"
-    return f"{len(problems)} problems ({len(sets)} set{'s' if len(sets) != 1 else ''}, problems {spec}), {len(run.rows)} lines"
+    n_sets = f"{len(sets)} set{'s' if len(sets) != 1 else ''}"
+    return f"{len(problems)} problems ({n_sets}, problems {spec}), {len(run.rows)} lines"
 
 
 def _dates(meta: dict) -> str:
@@ -781,9 +782,12 @@ def document(runs: list[Run], png_dir: Path, out: Path, command: str, head: str 
         "mean steps over all runs (reactive: control steps; trajopt, drake-kto: solver iterations). Table I: "
         "success over all trials, steps over the successful ones, query time = one field evaluation."
     )
-    stale = [f"- `{r.path}`: {staleness_line(r)}" for r in runs if r.stale]
-    summary = "Stale runs (results that may not hold for the current code):\n\n" + "\n".join(stale) if stale else (
-        "Every run matches the current code."
+    stale = [f"- `{r.path}`: {staleness_line(r, short=True)}" for r in runs if r.stale]
+    summary = (
+        "Stale runs (results that may not hold for the current code; the reasons in full in their sections):\n\n"
+        + "\n".join(stale)
+        if stale
+        else "Every run matches the current code."
     )
     used: set[str] = set()
     return "\n\n".join([intro, summary, *[run_section(r, png_dir, out, used) for r in runs]]) + "\n"
@@ -798,7 +802,8 @@ def _headline_runs(runs: list[Run], kind: str) -> tuple[list[Run], list[str]]:
             continue
         w = run_weights(r)
         if w:
-            left.append(f"`{r.path}` left out: other weights than the shipped ones ({', '.join(f'{k}={v}' for k, v in w.items())})")
+            other = ", ".join(f"{k}={v}" for k, v in w.items())
+            left.append(f"`{r.path}` left out: other weights than the shipped ones ({other})")
         else:
             chosen.append(r)
     return chosen, left
@@ -807,7 +812,8 @@ def _headline_runs(runs: list[Run], kind: str) -> tuple[list[Run], list[str]]:
 def _short_provenance(run: Run, details: str) -> str:
     commits = ", ".join(f"`{c[:7]}`" for c, _ in _commits(run.meta)) or "commit not recorded"
     mark = f" **{staleness_line(run, short=True)}** (details: {details})" if run.stale else ""
-    return f"`{run.path}`, {_dates(run.meta)}, commit {commits}, {_machine(run.meta)}, {_duration(_wall_s(run.meta))}{mark}"
+    wall = _duration(_wall_s(run.meta))
+    return f"`{run.path}`, {_dates(run.meta)}, commit {commits}, {_machine(run.meta)}, {wall}{mark}"
 
 
 def headline_table2(runs: list[Run], details: str = "docs/results.md") -> tuple[str | None, list[str]]:
@@ -837,7 +843,8 @@ def headline_table2(runs: list[Run], details: str = "docs/results.md") -> tuple[
             csv_all.append({**c, "preset": preset})
         n = len({(row["set"], row["index"]) for row in rows})
         sources = "; ".join(_short_provenance(r, details) for r in by_preset[preset])
-        lines.append(f"- `{preset}`: {n} problems, {len(rows)} runs, fields {', '.join(tables._order({row['field'] for row in rows}, tables.FIELD_ORDER))}: {sources}")
+        names = ", ".join(tables._order({row["field"] for row in rows}, tables.FIELD_ORDER))
+        lines.append(f"- `{preset}`: {n} problems, {len(rows)} runs, fields {names}: {sources}")
     lead = [("Preset", "preset"), *([("Planner", "planner")] if multi_planner else []), ("Solver", "solver_label")]
     text = _wide_md(csv_all, fields, TABLE2_MD, lead) + "\n\n" + "\n".join(lines)
     return text, notes
@@ -918,7 +925,9 @@ def make_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR",
                     help="result folders (benchmarks.mbm, benchmarks.button) or evaluate --mbm JSON files/folders")
-    ap.add_argument("--out", type=Path, default=Path("docs/results.md"), help="the Markdown document (default docs/results.md)")
+    ap.add_argument(
+        "--out", type=Path, default=Path("docs/results.md"), help="the Markdown document (default docs/results.md)"
+    )
     ap.add_argument("--png-dir", type=Path, default=None,
                     help="where the PNGs go (default: beside --out, a folder named like it: docs/results)")
     ap.add_argument("--readme", type=Path, default=None,

@@ -116,7 +116,8 @@ def test_readme_markers_replaced_and_outside_kept(mbm_run, tmp_path, capsys):
     # Table I: success over all trials, steps over the successful ones
     sdf_ee = _table_rows(block1, "SDF-based (EE only)")[0]
     assert sdf_ee[1:] == ["75.0 %", f"{(4 + 14 + 9) / 3:.2f}", f"{(0.72 + 3.77 + 0.95 + 1.10) / 4:.3f}", "4", "0"]
-    assert _table_rows(block1, "CDFlow")[0][1:] == ["75.0 %", "4.00", f"{(5.10 + 5.60 + 5.02 + 5.31) / 4:.3f}", "4", "1"]
+    cdflow = _table_rows(block1, "CDFlow")[0]
+    assert cdflow[1:] == ["75.0 %", "4.00", f"{(5.10 + 5.60 + 5.02 + 5.31) / 4:.3f}", "4", "1"]
     assert "4 placements:" in block1
     # a second run gives the same file (nothing accumulates between the markers)
     assert report.main([str(mbm_run), str(button), "--out", str(out), "--readme", str(readme)]) == 0
@@ -139,7 +140,8 @@ def test_stale_commit_and_preset_flagged(mbm_run, tmp_path, capsys):
     head0 = report.head_commit()
     assert report.main([str(mbm_run), "--out", str(out)]) == 0
     fresh = out.read_text()
-    if report.head_commit() == head0:  # nobody committed meanwhile: the run is HEAD's
+    made_at = json.loads((mbm_run / "run.json").read_text())["git"]["commit"]
+    if made_at == head0 == report.head_commit():  # nobody committed meanwhile: the run is HEAD's
         assert "STALE" not in fresh and "Current: made at HEAD" in fresh
 
     unknown = _copy(mbm_run, tmp_path / "unknown-commit")
@@ -154,11 +156,12 @@ def test_stale_commit_and_preset_flagged(mbm_run, tmp_path, capsys):
         assert "STALE: made at `0000000`" in text and "not in this repository" in text
         assert "reactive preset 'paper' safety: run True, now None" in text
 
-    git = subprocess.run(["git", "log", "-n", "1", "--format=%H", "--", "cdflow_drake"], cwd=REPO,
+    executed = ["cdflow_drake/fields", "cdflow_drake/oracle.py", "cdflow_drake/planners/reactive.py", "benchmarks/mbm.py"]
+    git = subprocess.run(["git", "log", "-n", "1", "--format=%H", "--", *executed], cwd=REPO,
                          capture_output=True, text=True).stdout.strip()
     parent = subprocess.run(["git", "rev-parse", f"{git}~1"], cwd=REPO, capture_output=True, text=True)
     if parent.returncode != 0:
-        pytest.skip("shallow git history: no commit before the last cdflow_drake change to compare against")
+        pytest.skip("shallow git history: no commit before the last change of the fields to compare against")
     old = parent.stdout.strip()
     changed = subprocess.run(["git", "diff", "--name-only", old, "HEAD", "--", "cdflow_drake", "benchmarks"],
                              cwd=REPO, capture_output=True, text=True).stdout.split()
