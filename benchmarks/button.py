@@ -28,7 +28,11 @@ Setup (the paper's, with the choices it leaves open made explicit):
   being ``--button-points`` points on the sphere's surface, default 32, a Fibonacci lattice) and projects
   ``q <- clip(q - C(q) grad C(q) / ||grad C(q)||^2)`` (``--step newton``, default: the step onto the zero level
   set of the linearised field; for a unit-gradient CDF it is the paper's "one step along the gradient")
-  or ``q <- q - C(q) grad C(q)`` (``--step gradient``). Each step is capped at ``--max-step`` rad (norm,
+  or ``q <- q - C(q) grad C(q)`` (``--step gradient``). With ``--zero-level field`` (default) the projection aims
+  at the field's own zero level ``z = SceneField.zero_level`` instead of 0 (``C(q) - z`` in place of ``C(q)``):
+  a head trained to under-estimate (safe at the planners' margin) has its zero set outside the true one, and
+  ``z`` is its median there, measured on held-out pool pairs (0 for exact and uncalibrated fields;
+  ``--zero-level 0``: the uncalibrated projection). Each step is capped at ``--max-step`` rad (norm,
   default 1.5) and clipped into the datasheet joint limits.
 - **Contact** (verified by Drake, a ``DrakeOracle`` with the button as its only obstacle): the minimum signed
   distance between the robot's collision geometry (any link) and the sphere is <= ``--contact-tol``
@@ -92,6 +96,8 @@ SINGULAR_REACH = 0.88
 CLOSE_RHO, CLOSE_Z = 0.25, 0.5
 DEFAULT_FIELDS = ("sdf-ee", "cdf", "cdflow", "cdflow-mc")
 STEP_RULES = ("newton", "gradient")
+ZERO_LEVELS = ("field", "0")
+"""``--zero-level``: the field's calibrated zero level, or 0."""
 TRIAL_KEYS = (
     "field",
     "trial",
@@ -319,6 +325,7 @@ def run_trial(
     self_margin: float = 0.0,
     verify_samples: bool = False,
     limits=None,
+    zero_level: float = 0.0,
 ) -> dict:
     """Project ``q0`` onto the button with ``field`` until Drake's ``oracle`` reports contact.
 
@@ -335,6 +342,7 @@ def run_trial(
             returns the flow's samples of collision configurations with every evaluation; Drake checks them
             all, and if one touches the button free of self-collision, the step goes there (the nearest such
             sample) instead of along the gradient. Fields without samples project as usual.
+        zero_level: the field value the projection aims at (field units; ``SceneField.zero_level``), 0: C = 0.
     Returns the trial's metrics (``TRIAL_KEYS`` less field/trial/category) and ``q`` (the last configuration).
     """
     from cdflow_drake.limits import DATASHEET
@@ -386,7 +394,7 @@ def run_trial(
         if gg < 1e-12:
             reason = f"zero field gradient ({1000 * dist:.1f} mm away)"
             break
-        dq = -value * g / gg if step_rule == "newton" else -value * g
+        dq = -(value - zero_level) * g / gg if step_rule == "newton" else -(value - zero_level) * g
         norm = float(np.linalg.norm(dq))
         if norm > max_step:
             dq *= max_step / norm
@@ -457,6 +465,7 @@ def run_unit(unit: dict) -> list[dict]:
                 creep=o.get("creep", 0.0),
                 self_margin=o.get("self_margin", 0.0),
                 verify_samples=o.get("verify_samples", False),
+                zero_level=field.zero_level if o.get("zero_level", "0") == "field" else 0.0,
             )
             rows.append(_trial_row(unit, p, **res))
         except Exception as exc:
@@ -497,6 +506,8 @@ def describe_options(config: dict) -> str:
             flags.append(f"{flag} {config[key]:g}")
     if config.get("verify_samples"):
         flags.append("--verify-samples")
+    if config.get("zero_level", "0") != "0":
+        flags.append(f"--zero-level {config['zero_level']}")
     return " ".join(flags)
 
 
@@ -555,6 +566,13 @@ def make_parser() -> argparse.ArgumentParser:
         help="flow samples per query of cdflow-mc (default: the field's, 32); more samples, fewer steps with "
         "--verify-samples",
     )
+    ap.add_argument(
+        "--zero-level",
+        default="field",
+        choices=ZERO_LEVELS,
+        help="field: project onto the field's calibrated zero level (SceneField.zero_level, from its model card); "
+        "0: onto C = 0 (default field)",
+    )
     ap.add_argument("--button-points", type=int, default=32, help="surface points of the button (0: the centre)")
     ap.add_argument("--chunk", type=int, default=10, help="trials per work unit (default 10)")
     add_execution_options(ap, EXECUTORS)
@@ -602,6 +620,7 @@ def _main(args, argv) -> int:
         "button_points": args.button_points,
         "verify_samples": args.verify_samples,
         "mc_samples": args.mc_samples,
+        "zero_level": args.zero_level,
     }
     config = {"seed": args.seed, "proportions": list(PROPORTIONS), "trials": args.trials, **options}
     if results.exists() and not args.resume:
@@ -610,7 +629,10 @@ def _main(args, argv) -> int:
         results.unlink()
     if args.resume and results.exists():
         diffs = check_config(
-            out, config, ("seed", "trials", "proportions", *options), {"verify_samples": False, "mc_samples": None}
+            out,
+            config,
+            ("seed", "trials", "proportions", *options),
+            {"verify_samples": False, "mc_samples": None, "zero_level": "0"},
         )
         if diffs:
             raise UsageError(f"--resume with settings that differ from the run in {out}: " + "; ".join(diffs))

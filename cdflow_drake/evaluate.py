@@ -108,6 +108,7 @@ def evaluate_pool(net, held: dict, n: int = 20000, seed: int = 0) -> dict:
     out["inside_free_at_margin"] = float((de[y < 0] >= MARGIN).double().mean())
     out["sign_accuracy"] = float(((de > 0) == (y > 0)).double().mean())
     out["mae_band_0.3"] = float((de - y).abs()[y.abs() <= 0.3].mean())
+    out["zero_level"] = zero_level_of(de, y)
     for a, c in itertools.pairwise(BANDS):
         sel = (y > a) & (y <= c)
         key = f"band[{a:+.2f},{c:+.2f}]"
@@ -122,6 +123,22 @@ def evaluate_pool(net, held: dict, n: int = 20000, seed: int = 0) -> dict:
     out["grad_cosine"] = float(torch.nn.functional.cosine_similarity(g.double(), b["y_g"][ex].double(), dim=1).mean())
     out.update(robot_check(net, b))
     return out
+
+
+ZERO_BAND = 0.02
+"""rad: the exact held-out labels |c_k| <= this define the zero set for ``zero_level_of``."""
+
+ZERO_QUANTILE = 0.25
+"""``zero_level_of``'s quantile of the head's error on the zero set: a projection onto this level reaches the true
+zero set (or beyond) for about 1 - ZERO_QUANTILE of the pairs."""
+
+
+def zero_level_of(d: torch.Tensor, y: torch.Tensor, quantile: float = ZERO_QUANTILE) -> float:
+    """The ``quantile`` of the head's error d - c_k (rad) on held-out exact pairs within ``ZERO_BAND`` of the zero
+    set: a level the head reaches only on or past the true zero set, for about 1 - quantile of the pairs
+    (``SceneField.zero_level``; negative for a head that under-estimates)."""
+    sel = y.abs() <= ZERO_BAND
+    return float((d[sel] - y[sel]).quantile(quantile)) if sel.any() else 0.0
 
 
 def robot_check(net, pairs: dict, n: int = 20000) -> dict:
@@ -273,6 +290,31 @@ def _print_mbm(res: dict, margin: float) -> None:
           "planner accepts; alarm: share of configurations with >= 1 cm clearance the field calls below the margin)")
 
 
+def write_zero_level(path: Path, level: float, command: str) -> None:
+    """Store ``level`` (rad) as ``zero_level`` in the weights file at ``path`` (same network, new metadata) and in
+    its model card (``.json``/``.md`` beside it, where they exist)."""
+    from .models import link_net
+
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    cls = getattr(link_net, blob.get("class", ""), None)
+    if cls is None:
+        raise ValueError(f"{path} holds a {blob.get('class')!r} network; only per-link networks have a zero level")
+    net, extra = cls.load_with_extra(path)
+    extra.update(zero_level=float(level), zero_level_command=command)
+    net.save(path, extra=extra)
+    from .fields.learned import _load_network
+
+    _load_network.cache_clear()  # loaded networks carry the old level
+    card = path.with_suffix(".json")
+    if card.is_file():
+        from .train import model_card_markdown
+
+        data = json.loads(card.read_text())
+        data.update(zero_level=float(level), zero_level_command=command)
+        card.write_text(json.dumps(data, indent=2, default=str))
+        path.with_suffix(".md").write_text(model_card_markdown(data))
+
+
 def main(argv: list[str] | None = None) -> int:
     from .fields.learned import load_network
     from .train import load_batch, load_pool_tensors
@@ -290,6 +332,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sigma", type=float, default=0.15, help="perturbation std, rad (--mbm)")
     ap.add_argument("--density", type=float, default=DEFAULT_DENSITY, help="scene points per m^2 (--mbm)")
     ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
+    ap.add_argument("--calibrate", action="store_true",
+                    help="with --pool: write each per-link network's held-out zero level (SceneField.zero_level, "
+                         "on 20,000 or --n test pairs) into its weights file and model card")
     ap.add_argument("--fields", nargs="+", default=None)
     ap.add_argument("--n", type=int, default=2000)
     ap.add_argument("--threads", type=int, default=1)
@@ -336,8 +381,16 @@ def main(argv: list[str] | None = None) -> int:
                     blob = torch.load(path, map_location="cpu", weights_only=True)
                     base = "cdf" if blob.get("class") in ("CDFNet", "LinkCDFNet") else "cdflow"
                 net = load_network(base, path or weights.get(base))
-                rows[label] = evaluate_pool(net, held, n=args.n) if getattr(net, "per_link", False) else \
-                    robot_check(net, held, n=args.n)
+                n = max(args.n, 20000) if args.calibrate else args.n
+                rows[label] = evaluate_pool(net, held, n=n) if getattr(net, "per_link", False) else \
+                    robot_check(net, held, n=n)
+                if args.calibrate and "zero_level" in rows[label]:
+                    from .fields.learned import weights_path
+
+                    target = Path(path or weights.get(base) or weights_path(base))
+                    write_zero_level(target, rows[label]["zero_level"], " ".join(["python -m cdflow_drake.evaluate",
+                                                                                  *(argv or sys.argv[1:])]))
+                    print(f"{label}: zero level {rows[label]['zero_level']:+.4f} rad written to {target}")
             print(json.dumps(rows, indent=1))
             if args.out:
                 args.out.write_text(json.dumps(rows, indent=1))

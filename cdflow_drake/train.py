@@ -288,6 +288,7 @@ def train(
         "torch": torch.__version__,
         "final_losses": rows[-1] if rows else None,
         "heldout_metrics": metrics,
+        "zero_level": metrics.get("zero_level", 0.0),
     }
     card = json.loads(json.dumps(card, default=str))  # plain JSON types: weights load with weights_only=True
     weights = out / f"{field}.pt"
@@ -308,6 +309,10 @@ def model_card_markdown(card: dict) -> str:
         f"- Training wall time: {card['train_wall_s'] / 60:.1f} min on {card['train_threads']} CPU threads, torch {card['torch']}",
         f"- Data: `{card['data_dir']}`, manifest {json.dumps(card['data_manifest'], default=str)[:600]}",
         f"- Robot geometry hash: `{card['geometry_hash']}` (checked when loading)",
+        *([f"- Zero level: {card['zero_level']:+.4f} rad (the head's held-out median on the zero set, "
+           f"`SceneField.zero_level`; the button task projects onto it)"
+           + (f", written by `{card['zero_level_command']}`" if card.get("zero_level_command") else "")]
+          if card.get("zero_level") else []),
         "",
         "## Held-out metrics",
         "",

@@ -132,6 +132,9 @@ def test_creep_reaches_contact_a_conservative_field_stops_short_of():
     guarded = button.run_trial(short, judge, judge, creep=0.02, **kw)
     assert guarded["success"], guarded["failure_reason"]
     assert 1 + 4 <= guarded["steps"] <= 1 + 6
+    # its calibrated zero level (the value it takes on the true zero set, -0.1 rad): one step onto contact
+    aimed = button.run_trial(short, judge, judge, zero_level=-0.1, **kw)
+    assert aimed["success"] and aimed["steps"] == 1, aimed
 
 
 class _Proposing(JointSpaceBallField):

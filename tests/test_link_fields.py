@@ -111,6 +111,84 @@ def test_reactive_planner_adds_link_rows(link_weights, box_problem, box_scene, s
         ReactivePlanner(NullField(), solver, ReactiveOptions(link_rows=True))
 
 
+def test_per_link_casadi_callback_rows_and_jacobian_match_fd(link_weights, box_problem, box_scene):
+    """FieldCallback(per_link=True): row jG + g is group g of configuration j; the block Jacobian is the
+    field's per-link gradient (checked against central differences; the network is float32, eps 1e-3)."""
+    import casadi as ca
+
+    from cdflow_drake.constraints.casadi import FieldCallback
+
+    f = LearnedField(box_scene, load_network("cdflow", str(link_weights)), "cdflow")
+    n = 3
+    cb = FieldCallback(f, n, per_link=True)
+    G = cb.n_rows
+    assert G == 7
+    rng = np.random.default_rng(0)
+    Q = np.asarray(box_problem.start)[None] + 0.2 * rng.standard_normal((n, 7))
+    X = ca.MX.sym("X", 7, n)
+    J = np.asarray(ca.Function("J", [X], [ca.jacobian(cb(X), X)])(Q.T))
+    v = np.asarray(cb(Q.T)).ravel()
+    r = f.evaluate(Q, per_link=True)
+    np.testing.assert_array_equal(v, r.links.reshape(-1))
+    eps = 1e-3
+    fwd, bwd = np.zeros_like(J), np.zeros_like(J)
+    for c in range(7 * n):
+        j, i = divmod(c, 7)
+        dq = np.zeros_like(Q)
+        dq[j, i] = eps
+        fwd[:, c] = (np.asarray(cb((Q + dq).T)).ravel() - v) / eps
+        bwd[:, c] = (v - np.asarray(cb((Q - dq).T)).ravel()) / eps
+    smooth = np.abs(fwd - bwd) < 1e-2  # the scene minimum of a group switches points at kinks: skip those
+    assert smooth.mean() > 0.8
+    np.testing.assert_allclose(J[smooth], (0.5 * (fwd + bwd))[smooth], atol=2e-3)
+    for j in range(n):  # block structure: configuration j's rows read configuration j only
+        off = np.delete(J[j * G : (j + 1) * G], np.s_[7 * j : 7 * j + 7], axis=1)
+        assert not off.any()
+    with pytest.raises(ValueError, match="per-link values"):
+        FieldCallback(NullField(), n, per_link=True)
+
+
+def test_trajopt_adds_one_row_per_link_group(link_weights, box_problem, box_scene):
+    from cdflow_drake.planners.trajopt import TrajoptPlanner
+
+    f = LearnedField(box_scene, load_network("cdflow", str(link_weights)), "cdflow")
+    p = TrajoptPlanner(f, "osqp", n_knots=6, max_iter=3)
+    assert p.n_link_rows == 7  # auto: on for per-link fields
+    res = p.plan(box_problem.start, box_problem.goal)
+    assert res.extra["n_link_rows"] == 7 and res.iterations >= 1
+    path = res.path[1:-1]
+    if res.failure_reason is None:  # every group of every knot keeps the margin the solver was given
+        lo = f.evaluate(path, per_link=True).links.min()
+        assert lo >= p.margins(box_problem.start, box_problem.goal)[: len(path)].min() - 1e-4
+    assert TrajoptPlanner(f, "osqp", n_knots=6, link_rows=False).n_link_rows == 1
+    with pytest.raises(ValueError, match="per-link values"):
+        TrajoptPlanner(NullField(), "osqp", n_knots=6, link_rows=True)
+
+
+def test_zero_level_is_a_quantile_of_the_zero_set_error_and_round_trips(link_weights, box_scene, tmp_path):
+    """``zero_level_of``: the quantile of d - c_k on exact labels near 0; ``write_zero_level`` stores it in the
+    weights and the field reads it (``SceneField.zero_level``), the network itself unchanged."""
+    import shutil
+
+    from cdflow_drake.evaluate import ZERO_BAND, write_zero_level, zero_level_of
+
+    y = torch.linspace(-0.5, 0.5, 1001, dtype=torch.float64)
+    d = y - 0.03 + 0.01 * torch.sin(50 * y)  # a head 3 cm short, with a wiggle
+    near = y.abs() <= ZERO_BAND
+    assert zero_level_of(d, y, 0.5) == pytest.approx(float((d - y)[near].median()), abs=1e-12)
+    assert zero_level_of(d, y, 0.25) < zero_level_of(d, y, 0.5) < 0
+    path = tmp_path / "cdflow.pt"
+    shutil.copy(link_weights, path)
+    assert make_field("cdflow", box_scene, weights=str(path)).zero_level == 0.0
+    write_zero_level(path, -0.0123, "test")
+    f = LearnedField(box_scene, load_network("cdflow", str(path)), "cdflow")
+    assert f.zero_level == pytest.approx(-0.0123)
+    q = np.zeros((2, 7))
+    g = LearnedField(box_scene, load_network("cdflow", str(link_weights)), "cdflow")
+    np.testing.assert_array_equal(f.evaluate(q).value, g.evaluate(q).value)
+    assert make_field("sdf", box_scene).zero_level == 0.0
+
+
 def test_train_link_preset_writes_weights_with_band_metrics(tmp_path):
     from cdflow_drake.sampling.pool import PoolPreset, generate_pool
     from cdflow_drake.train import PRESETS, train

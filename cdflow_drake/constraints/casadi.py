@@ -40,11 +40,14 @@ from .evaluator import FieldEvaluator, as_evaluator
 HESSIAN_MODES = ("none", "gauss-newton")
 
 
-def _block_diag_sparsity(n: int) -> ca.Sparsity:
-    """(n, 7n): row j has nonzeros in columns 7j..7j+6 (column-major nonzero order = g.ravel() of (n, 7))."""
-    cols = np.arange(7 * n)
-    rows = np.repeat(np.arange(n), 7)
-    return ca.Sparsity.triplet(n, 7 * n, rows.tolist(), cols.tolist())
+def _block_diag_sparsity(n: int, rows_per: int = 1) -> ca.Sparsity:
+    """(n r, 7n) with r = ``rows_per``: rows jr..jr+r-1 have nonzeros in columns 7j..7j+6. Column-major nonzero
+    order: for r = 1 that is g.ravel() of the (n, 7) gradients; in general g.transpose(0, 2, 1).ravel() of
+    (n, r, 7)."""
+    r = int(rows_per)
+    cols = np.repeat(np.arange(7 * n), r)
+    rows = (np.repeat(np.arange(n), 7 * r) * r) + np.tile(np.arange(r), 7 * n)
+    return ca.Sparsity.triplet(n * r, 7 * n, rows.tolist(), cols.tolist())
 
 
 def _as_configs(arg: ca.DM, n: int) -> np.ndarray:
@@ -58,7 +61,7 @@ class _FieldJacobian(ca.Callback):
     def __init__(self, parent: FieldCallback, name: str, opts: dict) -> None:
         ca.Callback.__init__(self)
         self.parent = parent
-        self._sp_out = _block_diag_sparsity(parent.n)
+        self._sp_out = _block_diag_sparsity(parent.n, parent.n_rows)
         self.construct(name, opts)
 
     def get_n_in(self) -> int:
@@ -68,13 +71,15 @@ class _FieldJacobian(ca.Callback):
         return 1
 
     def get_sparsity_in(self, i: int) -> ca.Sparsity:
-        return self.parent.sparsity_q if i == 0 else ca.Sparsity.dense(self.parent.n, 1)
+        return self.parent.sparsity_q if i == 0 else ca.Sparsity.dense(self.parent.n * self.parent.n_rows, 1)
 
     def get_sparsity_out(self, i: int) -> ca.Sparsity:
         return self._sp_out
 
     def eval(self, arg):
-        _, g = self.parent.evaluator(_as_configs(arg[0], self.parent.n))
+        _, g = self.parent.values(_as_configs(arg[0], self.parent.n))
+        if self.parent.per_link:
+            g = g.transpose(0, 2, 1)  # (n, G, 7) -> (n, 7, G): the column-major nonzero order
         return [ca.DM(self._sp_out, g.reshape(-1))]
 
     def has_jacobian(self) -> bool:
@@ -82,14 +87,14 @@ class _FieldJacobian(ca.Callback):
 
     def get_jacobian(self, name, inames, onames, opts):
         # Structurally zero second derivatives: the field's curvature is dropped from the Hessian.
-        n = self.parent.n
+        n, m = self.parent.n, self.parent.n * self.parent.n_rows
         numel = self._sp_out.numel()
         ins = [
             ca.MX.sym(inames[0], self.parent.sparsity_q),
-            ca.MX.sym(inames[1], n, 1),
+            ca.MX.sym(inames[1], m, 1),
             ca.MX.sym(inames[2], self._sp_out),
         ]
-        outs = [ca.MX(ca.Sparsity(numel, 7 * n)), ca.MX(ca.Sparsity(numel, n))]
+        outs = [ca.MX(ca.Sparsity(numel, 7 * n)), ca.MX(ca.Sparsity(numel, m))]
         self._zero = ca.Function(name, ins, outs, inames, onames, opts)  # kept alive with self
         return self._zero
 
@@ -99,8 +104,10 @@ class FieldCallback(ca.Callback):
 
     Args:
         field: a ``SceneField``, ``TorchField``, torch callable, or ``FieldEvaluator`` (shared statistics).
-        n: configurations per call (the batch); output (n, 1).
+        n: configurations per call (the batch); output (n, 1), or (n G, 1) with ``per_link``.
         vector_input: input (7n, 1) instead of (7, n).
+        per_link: one row per link group and configuration (row jG + g: group g of configuration j; fields
+            with per-link values, ``FieldEvaluator.has_per_link``) instead of the minimum over groups.
         hessian: ``"none"`` (Jacobian only; use limited-memory Hessians) or ``"gauss-newton"`` (zero field
             curvature, so an exact Hessian of the Lagrangian is the cost's).
         name: the CasADi function's name.
@@ -118,6 +125,7 @@ class FieldCallback(ca.Callback):
         hessian: str = "none",
         name: str = "field",
         opts: dict | None = None,
+        per_link: bool = False,
     ) -> None:
         ca.Callback.__init__(self)
         if hessian not in HESSIAN_MODES:
@@ -127,6 +135,16 @@ class FieldCallback(ca.Callback):
         self.evaluator: FieldEvaluator = as_evaluator(field)
         self.n = int(n)
         self.hessian = hessian
+        self.per_link = bool(per_link)
+        self.n_rows = 1
+        if self.per_link:
+            if not self.evaluator.has_per_link:
+                raise ValueError(
+                    f"per_link=True needs a field with per-link values; {self.evaluator.name!r} has none "
+                    "(use per_link=False, or a per-link cdf/cdflow)"
+                )
+            self.n_rows = int(self.evaluator.links(np.zeros((1, 7)))[0].shape[1])
+            self.evaluator.clear_cache()
         self.sparsity_q = ca.Sparsity.dense(7 * self.n, 1) if vector_input else ca.Sparsity.dense(7, self.n)
         self._jacs: list[_FieldJacobian] = []  # CasADi holds raw pointers: keep every Jacobian alive
         self.construct(name, dict(opts or {}))
@@ -147,18 +165,27 @@ class FieldCallback(ca.Callback):
         return self.sparsity_q
 
     def get_sparsity_out(self, i: int) -> ca.Sparsity:
-        return ca.Sparsity.dense(self.n, 1)
+        return ca.Sparsity.dense(self.n * self.n_rows, 1)
+
+    def values(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n,) values and (n, 7) gradients, or with ``per_link`` (n, G) and (n, G, 7); NaN after a failure."""
+        if not self.per_link:
+            return self.evaluator(q)
+        out = self.evaluator.links(q)
+        if out is None:  # soft-fail: NaN stops the solver, the planner reads evaluator.error
+            return np.full((self.n, self.n_rows), np.nan), np.full((self.n, self.n_rows, 7), np.nan)
+        return out
 
     def eval(self, arg):
-        v, _ = self.evaluator(_as_configs(arg[0], self.n))
-        return [ca.DM(v)]
+        v, _ = self.values(_as_configs(arg[0], self.n))
+        return [ca.DM(v.reshape(-1))]
 
     def has_jac_sparsity(self, oind: int, iind: int) -> bool:
         return True
 
     def get_jac_sparsity(self, oind: int, iind: int, symmetric: bool) -> ca.Sparsity:
         # Row j depends on configuration j only: CasADi keeps the block-diagonal structure through MX graphs.
-        return _block_diag_sparsity(self.n)
+        return _block_diag_sparsity(self.n, self.n_rows)
 
     def has_jacobian(self) -> bool:
         return True

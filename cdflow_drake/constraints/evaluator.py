@@ -151,6 +151,8 @@ class FieldEvaluator:
         self._fast = field.value_and_grad_fast if isinstance(field, TorchField) else None
         self._last_q: np.ndarray | None = None
         self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self._last_links_q: np.ndarray | None = None
+        self._last_links: tuple[np.ndarray, np.ndarray] | None = None
         self.deadline: float | None = None
         self.soft_fail = False
         self.timed_out = False
@@ -183,6 +185,8 @@ class FieldEvaluator:
     def clear_cache(self) -> None:
         self._last_q = None
         self._last = None
+        self._last_links_q = None
+        self._last_links = None
 
     def __call__(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Values (B,) and gradients (B, 7) of ``q`` (B, 7) float64. The returned arrays must not be modified."""
@@ -234,7 +238,16 @@ class FieldEvaluator:
 
     def links(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Per-link-group values (B, G) and gradients (B, G, 7) of ``q`` (B, 7), with the deadline, timing and
-        NaN checks of ``__call__``; None after a failure (``error`` says which; soft-fail mode)."""
+        NaN checks of ``__call__``; None after a failure (``error`` says which; soft-fail mode). The last
+        result is cached like ``__call__``'s (a solver's value and Jacobian callbacks at one point: one call)."""
+        if (
+            self.cache
+            and self._last_links_q is not None
+            and q.shape == self._last_links_q.shape
+            and np.array_equal(q, self._last_links_q)
+        ):
+            self.n_hits += 1
+            return self._last_links
         if self.soft_fail and self.error is not None:
             return None
         if self.deadline is not None and time.perf_counter() > self.deadline:
@@ -255,7 +268,11 @@ class FieldEvaluator:
             msg = f"field {self.name!r} returned NaN per-link values; check its weights and scene points"
             self._fail(FloatingPointError(msg), len(q))
             return None
-        return np.asarray(r.links, dtype=np.float64), np.asarray(r.link_grads, dtype=np.float64)
+        out = np.asarray(r.links, dtype=np.float64), np.asarray(r.link_grads, dtype=np.float64)
+        if self.cache:
+            self._last_links_q = np.array(q, dtype=np.float64, copy=True)
+            self._last_links = out
+        return out
 
     def _fail(self, exc: BaseException, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Record ``exc``; NaN results for ``n`` configurations in soft-fail mode, else raise it."""

@@ -102,6 +102,12 @@ class SceneField(ABC):
     def _evaluate(self, q: np.ndarray, per_point: bool) -> FieldResult:
         """q: (B, 7) float64, already checked."""
 
+    zero_level: float = 0.0
+    """The value the field takes, on average, where the true distance is zero (field units). 0 for exact
+    fields; a learned field trained to under-estimate (safe at the planners' margin) reports its held-out
+    median offset on the zero set (``cdflow_drake.evaluate --calibrate``), so that a projection onto contact
+    (the button task) can aim at this level instead of 0."""
+
     has_per_link: bool = False
     """Whether ``evaluate(q, per_link=True)`` gives per-link-group values (fields that override ``_evaluate_links``)."""
 

@@ -68,6 +68,7 @@ def _load_network(field: str, path: str):
     cls = getattr(models, name, None) or getattr(link_net, name)
     net, extra = cls.load_with_extra(Path(path))
     check_compatible(extra, Path(path))
+    net.zero_level = float(extra.get("zero_level") or 0.0)  # rad; see SceneField.zero_level
     return net.eval()
 
 
@@ -162,6 +163,7 @@ class LearnedField(SceneField):
         self._culler = SphereCuller(_torch_panda(torch.float64), pts)
         self._points_np = np.asarray(pts, dtype=np.float64)
         self.has_per_link = bool(getattr(net, "per_link", False))
+        self.zero_level = float(getattr(net, "zero_level", 0.0))
         self.numpy_batch = int(numpy_batch) if mc_samples is None and not self.has_per_link else 0
         self.k_link = k_link
         self._group_cullers = None

@@ -105,6 +105,9 @@ class TrajoptOptions:
             learned field the cost settles within ~10 iterations and then creeps along the constraint surface
             for hundreds; 1e-2 stops there. Feasibility keeps its tolerance (1e-6). IPOPT also stops after 3
             iterations in a row below 10 ``tol_du`` (its "acceptable" level).
+        link_rows: one field row per link group at every sample (``c_k(q) >= margin`` for each group k), so
+            that the rows stay smooth where the scene minimum switches from one link to another. None
+            (default): on for fields with per-link values (``SceneField.has_per_link``), off otherwise.
         solver_options: extra CasADi ``nlpsol`` options.
     """
 
@@ -128,6 +131,7 @@ class TrajoptOptions:
     exact_slots: int = 64
     tol_du: float | None = None
     trust_radius: float | None = None
+    link_rows: bool | None = None
     solver_options: dict = field(default_factory=dict)
 
     @classmethod
@@ -221,7 +225,16 @@ class TrajoptPlanner:
         ):
             hess = "gauss-newton"
         self._hessian_mode = hess
-        self._callback = FieldCallback(self.evaluator, self.n_samples, hessian=hess, name="field_knots")
+        per_link = self.evaluator.has_per_link if o.link_rows is None else bool(o.link_rows)
+        if per_link and not self.evaluator.has_per_link:
+            raise ValueError(
+                f"link_rows=True needs a field with per-link values; {self.evaluator.name!r} has none "
+                "(use link_rows=None or False)"
+            )
+        self._callback = FieldCallback(
+            self.evaluator, self.n_samples, hessian=hess, name="field_knots", per_link=per_link
+        )
+        self.n_link_rows = self._callback.n_rows  # field rows per sample: 1, or the link groups (link_rows)
         self.exact_evaluator: FieldEvaluator | None = None
         self._exact_callbacks: dict[int, FieldCallback] = {}
         self._nlps: dict[int, tuple] = {}
@@ -266,7 +279,7 @@ class TrajoptPlanner:
                 extra.setdefault("tol_du", float(o.tol_du))
             extra.setdefault("max_iter", o.max_iter)
             h = o.sqp_hessian
-        abort = AbortCallback(7 * self.n_int, self.n_samples + k, 14 + N * k, self._should_stop)
+        abort = AbortCallback(7 * self.n_int, self.n_samples * self.n_link_rows + k, 14 + N * k, self._should_stop)
         self._nlps[k] = (make_nlpsol(self.solver, nlp, h, extra, abort=abort), abort)
 
     def _evaluators(self) -> list[FieldEvaluator]:
@@ -277,7 +290,9 @@ class TrajoptPlanner:
         return any(ev.error is not None or (ev.deadline is not None and now > ev.deadline) for ev in self._evaluators())
 
     def set_field(self, field) -> None:
-        """Use another field with the same solver object."""
+        """Use another field with the same solver object (with ``link_rows``: another per-link field)."""
+        if self._callback.per_link and not bool(getattr(as_evaluator(field).field, "has_per_link", False)):
+            raise ValueError("this planner was built with per-link rows; the new field has no per-link values")
         self.evaluator.rebind(field)
         if self.opt.margin is None:
             self.margin = default_margin(self.evaluator.units)
@@ -359,7 +374,7 @@ class TrajoptPlanner:
     ) -> _Solve:
         """One solver run from the (N-2, 7) knots ``X0`` with the exact rows ``W_exact`` (k, N), margins (k,),
         the knots within ``radius`` (rad per joint) of ``X0`` (None: the joint limits only), and the field rows'
-        bounds ``m_field`` (M,) (None: ``margins``)."""
+        bounds ``m_field`` (M,) or, with per-link rows, (M, G) (None: ``margins``)."""
         k = len(W_exact)
         K = 0 if k == 0 else EXACT_SLOT_CHUNK * int(np.ceil(k / EXACT_SLOT_CHUNK))
         if K not in self._nlps:
@@ -369,8 +384,10 @@ class TrajoptPlanner:
         W = np.zeros((N, K))
         W[0, :] = 1.0  # inactive rows sit at the start (their bound is -inf)
         W[:, :k] = W_exact.T
-        m_field = self.margins(start, goal) if m_field is None else m_field
-        lbg = np.concatenate([m_field, m_exact, np.full(K - k, -np.inf)])
+        m_field = self.margins(start, goal) if m_field is None else np.asarray(m_field)
+        if m_field.ndim == 1:
+            m_field = np.repeat(m_field, self.n_link_rows)  # row jG + g: group g of sample j
+        lbg = np.concatenate([m_field.reshape(-1), m_exact, np.full(K - k, -np.inf)])
         lbx = np.tile(self.limits.lower, (self.n_int, 1))
         ubx = np.tile(self.limits.upper, (self.n_int, 1))
         if radius is not None:
@@ -434,7 +451,7 @@ class TrajoptPlanner:
             ev.reset_stats()
             ev.clear_cache()
         t_start = time.perf_counter()
-        extra: dict = {"n_samples": self.n_samples}
+        extra: dict = {"n_samples": self.n_samples, "n_link_rows": self.n_link_rows}
         seed_time = seed_field_time = 0.0
         init_free = False
         if o.init is not None:
@@ -475,14 +492,15 @@ class TrajoptPlanner:
             for rnd in range(o.exact_rounds + 1):
                 m_field = None
                 if trust:  # never ask the field for more than the verified knots have: they are feasible
-                    v, _ = self.evaluator(self.sample_weights @ np.vstack([start, X, goal]))
+                    v, _ = self._callback.values(self.sample_weights @ np.vstack([start, X, goal]))
                     if self.evaluator.timed_out:  # the deadline passed before this round: the accepted knots stand
                         extra["stopped_by_time"] = True
                         break
                     if not np.all(np.isfinite(v)):
                         failure = f"field {self.evaluator.name!r} failed: {self.evaluator.error}"
                         break
-                    m_field = np.minimum(self.margins(start, goal), v)
+                    m = self.margins(start, goal)
+                    m_field = np.minimum(m if v.ndim == 1 else m[:, None], v)
                 s = self._solve(X, start, goal, W_exact, m_exact, radius, m_field)
                 iterations += s.iterations
                 solver_time += s.time_s
