@@ -77,6 +77,7 @@ from benchmarks.runner import (
     EXECUTORS,
     ResultLog,
     check_config,
+    import_ray,
     load_config,
     run_and_log,
     run_metadata,
@@ -592,6 +593,8 @@ def _main(args, argv) -> int:
         raise UsageError(f"unknown step rule {args.step!r}; valid: {', '.join(STEP_RULES)}")
     if args.executor not in EXECUTORS:
         raise UsageError(f"unknown executor {args.executor!r}; valid executors: {', '.join(EXECUTORS)}")
+    if args.executor == "ray":
+        import_ray()  # a missing ray is a usage error before anything is written
     for name, v in (("--trials", args.trials), ("--max-steps", args.max_steps), ("--chunk", args.chunk - 1)):
         if v < 0:
             raise UsageError(f"{name} must be >= {1 if name == '--chunk' else 0}")

@@ -184,6 +184,13 @@ def _frame_indices(n: int, frames: int) -> list[int]:
 
 
 # ------------------------------------------------------------------------------------------- matplotlib
+def _require_matplotlib() -> None:
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError as exc:
+        raise ImportError(f"the plan pictures need matplotlib: pip install -e '.[notebooks]' ({exc})") from None
+
+
 def plot_plan(
     problem,
     path,
@@ -222,6 +229,7 @@ def plot_plan(
     Returns:
         The ``matplotlib.figure.Figure``.
     """
+    _require_matplotlib()
     import matplotlib.pyplot as plt
     from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
@@ -322,6 +330,7 @@ def plot_plan(
 
 def save_plan_png(problem, path, out: str | Path, *, dpi: int = 100, **kwargs) -> Path:
     """``plot_plan`` saved as a PNG (``kwargs`` go to ``plot_plan``). Returns the path written."""
+    _require_matplotlib()
     import matplotlib
 
     matplotlib.use("Agg", force=False)

@@ -13,7 +13,7 @@ from cdflow_drake.fields.learned import LearnedField, drop_base_points, load_net
 from cdflow_drake.limits import MBM
 from cdflow_drake.models import CDFConfig, CDFlowConfig, CDFlowNet, CDFNet
 
-COMPILED = [False, pytest.param(True, marks=pytest.mark.skipif(not HAVE_NUMBA, reason="needs numba"))]
+COMPILED = [False, pytest.param(True, marks=pytest.mark.skipif(not HAVE_NUMBA, reason="needs numba: pip install -e '.[fast]'"))]
 
 
 @pytest.fixture(scope="module")
@@ -148,7 +148,7 @@ def test_culler_returns_the_exact_k_nearest_to_the_spheres(box_scene, batch, rad
         _assert_k_nearest(culler.nearest(qs, k), brute, k)
 
 
-@pytest.mark.skipif(not HAVE_NUMBA, reason="needs numba")
+@pytest.mark.skipif(not HAVE_NUMBA, reason="needs numba: pip install -e '.[fast]'")
 @pytest.mark.parametrize("leaf_size", [4, 32, 10_000])
 def test_compiled_culler_returns_the_exact_k_nearest_to_the_spheres(box_scene, leaf_size, monkeypatch):
     """The leaf-bounded scan against brute force and the numpy path: many small leaves (most pruned), the

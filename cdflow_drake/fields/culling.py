@@ -157,7 +157,7 @@ class SphereCuller:
         self.tree = cKDTree(self.points)
         self.compiled = HAVE_NUMBA if compiled is None else bool(compiled)
         if self.compiled and not HAVE_NUMBA:
-            raise RuntimeError("compiled=True needs numba (pip install numba)")
+            raise RuntimeError("compiled=True needs numba: pip install -e '.[fast]'")
         self.link_slot = np.asarray(robot._link_slot, dtype=np.int64)
         self.centers = np.ascontiguousarray(robot._centers, dtype=np.float64)
         self.radii = np.ascontiguousarray(robot._radii, dtype=np.float64)

@@ -144,7 +144,7 @@ class NumpyDistanceHead:
             raise ValueError("the distance path must end in one output")
         self.compiled = HAVE_NUMBA if compiled is None else bool(compiled)
         if self.compiled and not HAVE_NUMBA:
-            raise RuntimeError("compiled=True needs numba (pip install numba)")
+            raise RuntimeError("compiled=True needs numba: pip install -e '.[fast]'")
         dt = self.dtype = np.float64 if next(net.parameters()).dtype == torch.float64 else np.float32
         self.acts = [None if act is None else (act.name, float(act.beta)) for _, act in steps]
         half = [a is not None and a[0] == "silu" for a in self.acts]
