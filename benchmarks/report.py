@@ -577,7 +577,8 @@ def check_staleness(run: Run, head: str | None) -> None:
 def staleness_line(run: Run, short: bool = False) -> str:
     """``STALE: ...`` (every reason; ``short``: a few words each) or ``Current: ...`` (what was checked)."""
     if run.stale:
-        return "STALE: " + "; ".join(s[1] if short else s[0] for s in run.stale)
+        also = f". Checked and unchanged: {'; '.join(run.current)}" if run.current and not short else ""
+        return "STALE: " + "; ".join(s[1] if short else s[0] for s in run.stale) + also
     return "Current: " + ("; ".join(run.current) if run.current else "nothing to compare")
 
 
