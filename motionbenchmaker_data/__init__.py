@@ -1,6 +1,6 @@
 """MotionBenchMaker problems as typed Python objects."""
 
-from .errors import DataNotFoundError, MalformedFileError, MBMDataError
+from .errors import CorruptedFileError, DataNotFoundError, InvalidDatasetError, MalformedFileError, MBMDataError
 from .install import install
 from .problem import FINGER_NAMES, JOINT_NAMES, Box, Cylinder, MeshObstacle, Obstacle, Pose, Problem, Sphere
 from .store import data_home, iter_problems, list_indices, list_sets, load_problem
@@ -9,8 +9,10 @@ __all__ = [
     "FINGER_NAMES",
     "JOINT_NAMES",
     "Box",
+    "CorruptedFileError",
     "Cylinder",
     "DataNotFoundError",
+    "InvalidDatasetError",
     "MBMDataError",
     "MalformedFileError",
     "MeshObstacle",

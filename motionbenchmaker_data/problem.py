@@ -8,6 +8,15 @@ import numpy as np
 
 JOINT_NAMES: tuple[str, ...] = tuple(f"panda_joint{i}" for i in range(1, 8))
 FINGER_NAMES: tuple[str, ...] = ("panda_finger_joint1", "panda_finger_joint2")
+MBM_FINGER_OPENING = 0.065
+"""Each finger's position (m) in every MBM start state (beyond the URDF's 0.04 limit); used when a file has none."""
+FINGER_RANGE = (0.0, 0.08)
+"""Finger positions (m) accepted from a file: a value outside is not MBM's metres (millimetres, say)."""
+ARM_LOWER = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
+ARM_UPPER = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
+"""Franka's datasheet limits of panda_joint1..7 (rad)."""
+ARM_TOLERANCE = 0.1
+"""rad beyond ``ARM_LOWER``/``ARM_UPPER`` a file's joint value may lie (MBM's goals pass joint 4's bound by 0.09)."""
 
 
 @dataclass(frozen=True)

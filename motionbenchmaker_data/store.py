@@ -2,18 +2,23 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 from collections.abc import Iterator
 from functools import lru_cache
 from pathlib import Path
 
-from .errors import DataNotFoundError
-from .parse import parse_path, parse_request, parse_scene
+import numpy as np
+
+from .errors import CorruptedFileError, DataNotFoundError, MalformedFileError
+from .parse import DOC, parse_path, parse_request, parse_scene
 from .problem import Problem
 
 INSTALL_HINT = "python -m motionbenchmaker_data install --source DIR|ARCHIVE|URL"
 _SCENE_RE = re.compile(r"^scene(\d{4})\.yaml$")
+MANIFEST = "INSTALL.json"
+"""Written by ``install`` into the data home: the source it installed from, when, and the per-set counts."""
 
 
 def data_home() -> Path:
@@ -56,29 +61,95 @@ def list_indices(set_name: str, root: Path | None = None) -> list[int]:
     return sorted(int(m.group(1)) for p in d.iterdir() if (m := _SCENE_RE.match(p.name)))
 
 
-@lru_cache(maxsize=256)
-def _load_cached(set_dir: str, set_name: str, index: int) -> Problem:
+def _spans(indices: list[int]) -> str:
+    """``[1, 2, 3, 7]`` -> ``"1-3, 7"``."""
+    runs: list[list[int]] = []
+    for i in sorted(indices):
+        if runs and runs[-1][1] == i - 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    return ", ".join(f"{a}-{b}" if b > a else str(a) for a, b in runs) or "none"
+
+
+def reinstall_hint(root: Path) -> str:
+    """How to repair the installation at ``root``: the install command, with the source recorded at install time."""
+    root = Path(root)
+    source = "DIR|ARCHIVE|URL"
+    try:
+        recorded = json.loads((root / MANIFEST).read_text()).get("source")
+        if isinstance(recorded, str) and recorded:
+            source = recorded
+    except (OSError, ValueError, AttributeError):
+        pass
+    dest = "" if root.resolve() == data_home().resolve() else f" --dest {root}"
+    return f"The installed data is damaged: re-run `python -m motionbenchmaker_data install --source {source}{dest}`"
+
+
+def read_problem(set_dir: Path, set_name: str, index: int) -> Problem:
+    """Parse problem ``index`` from its files in ``set_dir`` (no cache); every bad file raises ``MalformedFileError``."""
     d = Path(set_dir)
     scene, request, path = (d / f"{kind}{index:04d}.yaml" for kind in ("scene", "request", "path"))
     for f in (scene, request):
         if not f.is_file():
             raise DataNotFoundError(f"{f} is missing: problem {set_name}/{index:04d} is not installed")
-    start, goal, fingers = parse_request(request)
+
+    def parsed(parser, f: Path):
+        try:
+            return parser(f)
+        except MalformedFileError:
+            raise
+        except Exception as e:  # a parser bug must still name the file, not show a stack trace
+            raise MalformedFileError(f, DOC, f"could not be parsed ({type(e).__name__}: {e})") from None
+
+    start, goal, fingers = parsed(parse_request, request)
     return Problem(
         set_name=set_name,
         index=index,
-        obstacles=parse_scene(scene),
+        obstacles=parsed(parse_scene, scene),
         start=start,
         goal=goal,
         start_fingers=fingers,
-        path=parse_path(path) if path.is_file() else None,
+        path=parsed(parse_path, path) if path.is_file() else None,
     )
 
 
+@lru_cache(maxsize=256)
+def _load_cached(set_dir: str, set_name: str, index: int) -> Problem:
+    try:
+        return read_problem(Path(set_dir), set_name, index)
+    except MalformedFileError as e:
+        raise CorruptedFileError(e.path, e.field, e.reason, reinstall_hint(Path(set_dir).parent.parent)) from None
+
+
+def _check_index(set_name: str, index, root: Path | None) -> int:
+    if isinstance(index, bool) or not isinstance(index, (int, np.integer, str)) or not str(index).strip().isdigit():
+        raise DataNotFoundError(
+            f"problem index must be a whole number >= 1 (MBM's sceneNNNN.yaml), got {index!r}; "
+            f"installed problems of {set_name}: {_spans(list_indices(set_name, root))}"
+        )
+    i = int(str(index).strip())
+    if i < 1:
+        raise DataNotFoundError(
+            f"problem index {i}: indices start at 1 (scene0001.yaml); installed problems of {set_name}: "
+            f"{_spans(list_indices(set_name, root))}"
+        )
+    return i
+
+
 def load_problem(set_name: str, index: int, root: Path | None = None) -> Problem:
-    """Load problem ``index`` (1-based) of ``set_name``; arrays are shared with a cache, do not mutate."""
+    """Load problem ``index`` (1-based) of ``set_name``; arrays are shared with a cache, do not mutate.
+
+    Raises ``DataNotFoundError`` for an unknown set or index, ``CorruptedFileError`` for a broken installed file.
+    """
     d = _set_dir(set_name, root)
-    return _load_cached(str(d.resolve()), set_name, int(index))
+    i = _check_index(set_name, index, root)
+    try:
+        return _load_cached(str(d.resolve()), set_name, i)
+    except CorruptedFileError:
+        raise
+    except DataNotFoundError as e:
+        raise DataNotFoundError(f"{e}; installed problems of {set_name}: {_spans(list_indices(set_name, root))}") from None
 
 
 def iter_problems(set_name: str, root: Path | None = None, indices: list[int] | None = None) -> Iterator[Problem]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib
+import json
 import shutil
 from pathlib import Path
 
@@ -10,6 +12,7 @@ import pytest
 
 import motionbenchmaker_data as mbm
 from motionbenchmaker_data.__main__ import main as cli_main
+from motionbenchmaker_data.install import swap_in
 
 EXPECTED_SETS = {
     "bookshelf_small_panda", "bookshelf_tall_panda", "bookshelf_thin_panda", "box_panda", "box_panda_flipped",
@@ -144,7 +147,66 @@ def test_malformed_request_missing_joint(tmp_path):
     d.mkdir(parents=True)
     src = mbm.data_home() / "problems" / "box_panda"
     shutil.copy(src / "scene0001.yaml", d)
-    text = (src / "request0001.yaml").read_text().replace("joint_name: panda_joint7", "joint_name: panda_jointX")
+    text = (src / "request0001.yaml").read_text().replace("joint_name: panda_joint7", "joint_name: panda_finger_joint1")
     (d / "request0001.yaml").write_text(text)
-    with pytest.raises(mbm.MalformedFileError, match="panda_joint7"):
+    with pytest.raises(mbm.MalformedFileError, match=r"missing joints \['panda_joint7'\]"):
         mbm.load_problem("box_panda", 1, root=tmp_path)
+
+
+def test_reinstall_replaces_sets_keeps_others_and_force_drops_them(tmp_path):
+    home = tmp_path / "home"
+    assert mbm.install(_copy_set(tmp_path / "a", "cage_panda", 3), home) == {"cage_panda": 3}
+    assert mbm.install(_copy_set(tmp_path / "b", "box_panda", 1), home) == {"box_panda": 1, "cage_panda": 3}
+    assert mbm.install(_copy_set(tmp_path / "c", "cage_panda", 2), home) == {"box_panda": 1, "cage_panda": 2}
+    assert mbm.list_indices("cage_panda", home) == [1, 2]  # the set was replaced, not merged
+    manifest = json.loads((home / mbm.store.MANIFEST).read_text())
+    assert manifest["source"] == str((tmp_path / "c" / "src").resolve())
+    assert manifest["sets"] == {"box_panda": 1, "cage_panda": 2}
+    assert mbm.install(_copy_set(tmp_path / "d", "cage_panda", 1), home, force=True) == {"cage_panda": 1}
+    assert mbm.list_sets(home) == ["cage_panda"]
+    assert sorted(p.name for p in home.iterdir()) == ["INSTALL.json", "problems"]  # no staging folder left
+
+
+@pytest.mark.parametrize("exchange", [True, False], ids=["renameat2", "two renames"])
+def test_swap_in_exchanges_folders(tmp_path, monkeypatch, exchange):
+    if not exchange:  # a system without renameat2(RENAME_EXCHANGE)
+        monkeypatch.setattr(importlib.import_module("motionbenchmaker_data.install"), "_exchange", lambda a, b: False)
+    new, target = tmp_path / "new", tmp_path / "target"
+    new.mkdir()
+    (new / "a").write_text("new")
+    swap_in(new, target)  # nothing there yet: a plain rename
+    assert (target / "a").read_text() == "new" and not new.exists()
+    new.mkdir()
+    (new / "a").write_text("newer")
+    swap_in(new, target)
+    assert (target / "a").read_text() == "newer" and (new / "a").read_text() == "new"
+
+
+def test_mesh_file_resource_is_loaded_and_scaled(tmp_path):
+    """robowflex's ``resource`` meshes: a path relative to the scene file, scaled by ``dimensions``."""
+    import trimesh
+
+    src = _copy_set(tmp_path, "box_panda", 1)
+    d = src / "problems" / "box_panda"
+    (d / "meshes").mkdir()
+    trimesh.creation.box(extents=[1.0, 1.0, 1.0]).export(d / "meshes" / "cube.stl")
+    obj = ("  collision_objects:\n    - id: cube\n      meshes:\n        - resource: meshes/cube.stl\n"
+           "          dimensions: [0.1, 0.2, 0.3]\n      mesh_poses:\n        - position: [0.5, 0, 0.5]\n"
+           "          orientation: [0, 0, 0, 1]\n")
+    scene = d / "scene0001.yaml"
+    scene.write_text(scene.read_text().replace("  collision_objects:\n", obj, 1))
+    assert mbm.install(src, dest=tmp_path / "home") == {"box_panda": 1}
+    cube = next(o for o in mbm.load_problem("box_panda", 1, root=tmp_path / "home").obstacles if o.name == "cube")
+    assert isinstance(cube, mbm.MeshObstacle) and cube.triangles.shape == (12, 3)
+    np.testing.assert_allclose(cube.vertices.max(axis=0) - cube.vertices.min(axis=0), [0.1, 0.2, 0.3])
+
+
+def test_check_cli_reads_every_installed_file(tmp_path, capsys):
+    mbm.install(_copy_set(tmp_path, "cage_panda", 2), dest=tmp_path / "home")
+    assert cli_main(["check", "--root", str(tmp_path / "home")]) == 0
+    assert "all 2 problems of 1 sets read without error" in capsys.readouterr().out
+    scene = tmp_path / "home" / "problems" / "cage_panda" / "scene0002.yaml"
+    scene.write_text(scene.read_text().replace("type: box", "type: boxx", 1))
+    assert cli_main(["check", "--root", str(tmp_path / "home")]) == 2
+    assert f"cage_panda problem 2: {scene}: field 'world.collision_objects[0].primitives[0].type': unknown primitive 'boxx'" \
+        in capsys.readouterr().err

@@ -6,13 +6,48 @@ version; loading checks both.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 WEIGHTS_FORMAT = 1
+_FIX = (
+    "restore the shipped file (`git checkout cdflow_drake/weights` or reinstall the package), pass weights=PATH "
+    "of a training run's <out>/<net>.pt, or retrain with `python -m cdflow_drake.train`"
+)
 
 
 class IncompatibleWeightsError(RuntimeError):
     """Weights trained for another robot geometry or weights format."""
+
+
+class WeightsFileError(ValueError):
+    """A weights file that is damaged, truncated or not a ``cdflow_drake`` model file at all."""
+
+
+def read_weights(path: Path | str) -> dict:
+    """The dict a weights file holds (``torch.load(weights_only=True)``), checked to be a ``cdflow_drake`` model file.
+
+    A missing file raises ``FileNotFoundError``; an unreadable or foreign one ``WeightsFileError`` naming the file
+    and the fix (never torch's advice to load it with ``weights_only=False``).
+    """
+    import torch
+
+    from ..models.serialization import FILE_FORMAT
+
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"no weights file at {path}; {_FIX}")
+    try:
+        blob = torch.load(os.fspath(path), map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises UnpicklingError, RuntimeError, EOFError, ... for a bad file
+        first = (str(e).strip().splitlines() or [""])[0].split(". ")[0][:120]
+        what = type(e).__name__ + ("" if "weights_only" in first or not first else f": {first}")
+        raise WeightsFileError(
+            f"{path}: not a readable weights file ({what}); it is damaged, truncated or not "
+            f"a cdflow_drake model file: {_FIX}"
+        ) from None
+    if not isinstance(blob, dict) or blob.get("format") != FILE_FORMAT or not isinstance(blob.get("class"), str):
+        raise WeightsFileError(f"{path}: a torch file, but not a {FILE_FORMAT} model file (no format/class entries): {_FIX}")
+    return blob
 
 
 def robot_geometry_hash() -> str:
