@@ -10,7 +10,7 @@ A B-spline path ``q(s)``, ``s`` in [0, 1], scaled to a duration ``T``:
 on the ``DrakeOracle``'s own plant and scene graph (the exact scene geometry, robot self pairs with the
 SRDF filters included). Initial guess: the straight line from start to goal (control points evenly spaced on
 it). Solver: IPOPT (Drake's ``IpoptSolver``). Refinement (``refine_rounds``, default 3): Drake's constraint only
-sees its samples, and a spline that is free there often collides between them (DESIGN.md section 6: ~40 % of
+sees its samples, and a spline that is free there often collides between them (docs/design.md, "Measured facts": ~40 % of
 the solver's successes); so while time is left, the constraint is added where the sampled spline collides and
 the problem re-solved from the last solution. The result is judged like every other planner: the spline is
 sampled so that no joint moves more than ``DENSE_STEP_RAD`` between samples and that path goes through the

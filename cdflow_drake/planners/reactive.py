@@ -1,4 +1,4 @@
-"""The reactive step planner (DESIGN.md section 4; the CDF authors' public QP planner).
+"""The reactive step planner (docs/design.md, "The reactive step (paper preset)"; the CDF authors' public QP planner).
 
 Single integrator ``q_{k+1} = q_k + u dt``. Each step solves
 
@@ -111,7 +111,7 @@ class ReactiveOptions:
         R: velocity weight (scalar, (7,) or (7, 7)).
         margin: constraint margin in field units (None: 0.01 m for ``sdf``, 0.02 rad otherwise).
         goal_relax_radius: the margin shrinks linearly to 0 within this joint distance of the goal, rad.
-        gamma: 1 = hard linear constraint (DESIGN.md); < 1 = discrete control-barrier form.
+        gamma: 1 = hard linear constraint (docs/design.md, "The reactive step (paper preset)"); < 1 = discrete control-barrier form.
         goal_tol: goal tolerance on ``||q - q_goal||``, rad.
         max_steps: step cap.
         stuck_window, stuck_tol: stop when the best distance to the goal has not improved by ``stuck_tol``
@@ -122,7 +122,7 @@ class ReactiveOptions:
         ipopt_shortcut: skip IPOPT's nonlinear solve where it cannot change the answer: the field row is
             inactive at the linearised step and the true constraint holds there (one field call instead of
             IPOPT's ~9; ``extra["n_ipopt_shortcut"]`` counts them). False: always solve (the reference).
-        lookahead: QP solvers only; 0 = DESIGN.md's single linearisation. k > 0: after solving, evaluate the
+        lookahead: QP solvers only; 0 = the single linearisation of docs/design.md, "The reactive step (paper preset)". k > 0: after solving, evaluate the
             field at the tentative next configuration and, if it falls short of the margin (the minimum
             switched to another obstacle or link), add that linearisation as a second row and re-solve, up
             to k times (one extra field call per step, reused by the next step).

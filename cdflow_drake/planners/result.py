@@ -1,4 +1,4 @@
-"""What a planner returns, and how its path is verified (Drake dense check, DESIGN.md section 4)."""
+"""What a planner returns, and how its path is verified (Drake dense check, docs/design.md, "Success and the dense check")."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from ..limits import JointLimits
 from ..oracle import PathCheck, densify
 
 DENSE_STEP_RAD = 0.01
-"""Joint step (rad, per joint) between the configurations of the dense path check (DESIGN.md section 4)."""
+"""Joint step (rad, per joint) between the configurations of the dense path check (docs/design.md, "Success and the dense check")."""
 
 
 @dataclass
@@ -20,7 +20,7 @@ class PlanResult:
     """One planning run.
 
     Attributes:
-        success: ``reached_goal`` and ``collision_free`` (DESIGN.md's definition: final configuration within
+        success: ``reached_goal`` and ``collision_free`` (the definition in docs/design.md, "Success and the dense check": final configuration within
             the goal tolerance and the whole executed path collision-free under the dense check).
         reached_goal: ``track_error_rad <= goal_tol``.
         collision_free: the dense check of ``path`` found no collision; None if no check was run.
@@ -126,7 +126,7 @@ class FieldOracle:
     """A stand-in for ``DrakeOracle`` for analytic test fields: "collision" means ``C(q) <= threshold``.
 
     Only for fields with no Drake scene (e.g. ``JointSpaceBallField``); a real scene's paths are verified by
-    ``DrakeOracle``, nothing else (DESIGN.md section 3).
+    ``DrakeOracle``, nothing else (docs/design.md, "Ground truth").
     """
 
     verified_by = "field"

@@ -1,4 +1,4 @@
-"""Trajectory optimisation over N knots (DESIGN.md section 4).
+"""Trajectory optimisation over N knots (docs/design.md, "Trajectory optimisation").
 
 Decision variables: the N-2 interior knots (start and goal are fixed). Cost:
 ``w_len * sum_i ||q_{i+1} - q_i||^2 + w_acc * sum_i ||q_{i+1} - 2 q_i + q_{i-1}||^2`` (squared length, which

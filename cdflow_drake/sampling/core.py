@@ -3,7 +3,7 @@
 Everything runs on ``TorchPanda`` (the torch mirror of the Drake robot, exact point distance) in float64,
 thousands of problems at once, with the analytic gradient ``ds/dq`` (no autograd graph).
 
-Structure used (DESIGN.md section 1):
+Structure used (docs/design.md, "Definitions"):
 
 - **Link prefix.** ``ds/dq_j`` is zero for the joints after the closest link, so the SQP step below only moves
   ``q_1..q_k`` when the contact is on link ``k`` and keeps ``q'_{k+1..7} = q_{k+1..7}``; the local
