@@ -91,7 +91,8 @@ def test_evaluator_links_checks_nan_and_the_deadline(link_weights, box_scene):
     vals, grads = ev.links(np.zeros((1, 7)))
     assert vals.shape == (1, 7) and grads.shape == (1, 7, 7)
     ev.soft_fail, ev.deadline = True, 0.0
-    assert ev.links(np.zeros((1, 7))) is None and ev.timed_out
+    assert ev.links(np.zeros((1, 7)))[0] is vals and ev.n_hits == 1  # the same point: cached, no evaluation
+    assert ev.links(np.ones((1, 7))) is None and ev.timed_out
     assert not FieldEvaluator(NullField()).has_per_link
 
 

@@ -13,12 +13,13 @@ import math
 
 import numpy as np
 import torch
+from scipy.special import expit
 
 from ..compiled import HAVE_NUMBA, njit
 
 
 def _silu(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    s = 1.0 / (1.0 + np.exp(-a))
+    s = expit(a)  # no overflow warning for large negative pre-activations
     h = a * s
     return h, h + s * (1.0 - h)
 
@@ -182,7 +183,7 @@ class NumpyLinkHead:
         """Layers after the first: (G, N, H) pre-activations -> (G, N) values."""
         n = len(self.W)
         for i in range(1, n):
-            h = h * (1.0 / (1.0 + np.exp(-h)))
+            h = h * expit(h)
             h = np.matmul(h, self.W[i]) + self.b[i]
         return h[..., 0]
 
