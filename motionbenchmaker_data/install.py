@@ -1,7 +1,8 @@
 """Install a MotionBenchMaker dataset (folder, archive or URL) into the data home, all files checked first.
 
-Nothing is half-installed: the source is checked completely, copied into a staging folder inside the data home
-and swapped in with one rename; if anything fails before that, the previous installation is untouched.
+Nothing is half-installed: the source is copied into a staging folder inside the data home, every file of the
+copy is checked, and the copy is swapped in with one rename; if anything fails before that, the previous
+installation is untouched.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from .errors import DataNotFoundError, InvalidDatasetError, MBMDataError
-from .store import MANIFEST, data_home
+from .store import MANIFEST, data_home, list_indices, recorded_source
 from .validate import check_dataset, problem_sets
 
 EXTRAS = ("LICENSE", "README.md")
@@ -129,9 +130,10 @@ def install(
 ) -> dict[str, int]:
     """Check, then install a dataset from a folder, a .zip/.tar(.gz) archive or an http(s) URL into ``dest``.
 
-    Every scene, request and path file is parsed first; one bad file and nothing is installed
-    (``InvalidDatasetError`` lists every bad file). A set of the source replaces the installed set of that name;
-    other installed sets are kept, unless ``force`` (then the installation holds exactly the source's sets).
+    The source's ``problems/`` is copied into a staging folder inside ``dest`` and every scene, request and path
+    file of the copy is parsed; one bad file and nothing is installed (``InvalidDatasetError`` lists every bad
+    file, named by its path in the source). A set of the source replaces the installed set of that name; other
+    installed sets are kept, unless ``force`` (then the installation holds exactly the source's sets).
 
     Returns the per-set problem counts of the installation.
     """
@@ -140,14 +142,13 @@ def install(
     with tempfile.TemporaryDirectory(prefix="mbm-source-") as tmp:
         folder, archive = _source_folder(src, Path(tmp))
         root = find_problems_root(folder)
+        if archive is None:
+            label, shown = str(Path(src).expanduser().resolve()), str(root) + os.sep
+        else:
+            inner = root.relative_to(folder).as_posix()
+            label, shown = archive, f"{archive}!" + ("" if inner == "." else inner + "/")
         try:
-            counts = check_dataset(root, progress)
-        except InvalidDatasetError as e:
-            if archive is None:
-                raise
-            raise InvalidDatasetError(archive, e.problems, shown_as=(str(folder) + os.sep, f"{archive}!")) from None
-        try:
-            return _stage_and_swap(root, counts, dest, force, str(Path(src).resolve()) if archive is None else archive)
+            return _stage_check_swap(root, dest, force, label, shown, progress)
         except OSError as e:
             raise MBMDataError(
                 f"cannot install into {dest}: {e.strerror or e} ({e.filename or dest}); the previous installation, if "
@@ -156,16 +157,29 @@ def install(
             ) from None
 
 
-def _stage_and_swap(root: Path, counts: dict[str, int], dest: Path, force: bool, source: str) -> dict[str, int]:
+def _stage_check_swap(
+    root: Path, dest: Path, force: bool, source: str, shown: str, progress: Callable[[str], None] | None
+) -> dict[str, int]:
+    """Copy ``root/problems`` into a staging folder in ``dest``, check the copy, swap it in; ``shown``: how error
+    messages name the staging folder (the source folder, or ``ARCHIVE!``)."""
     created = not dest.exists()
     dest.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=".install-", dir=dest))
     try:
         staged = staging / "problems"
-        staged.mkdir()
-        for set_dir in problem_sets(root / "problems"):
-            shutil.copytree(set_dir, staged / set_dir.name, copy_function=_writable_copy)
-            os.chmod(staged / set_dir.name, 0o755)
+        shutil.copytree(root / "problems", staged, copy_function=_writable_copy)
+        for d in (staged, *staged.rglob("*")):
+            if d.is_dir():
+                os.chmod(d, 0o755)
+        try:
+            counts = check_dataset(staging, progress)
+        except InvalidDatasetError as e:
+            raise InvalidDatasetError(source, e.problems, shown_as=(str(staging) + os.sep, shown)) from None
+        except MBMDataError as e:
+            raise MBMDataError(str(e).replace(str(staging) + os.sep, shown)) from None
+        for d in problem_sets(staged):
+            if d.name not in counts:  # another robot's set
+                _remove_tree(d)
         target = dest / "problems"
         if target.is_dir() and not force:
             for old in target.iterdir():
@@ -174,18 +188,20 @@ def _stage_and_swap(root: Path, counts: dict[str, int], dest: Path, force: bool,
         for name in EXTRAS:
             if (root / name).is_file():
                 _writable_copy(str(root / name), str(staging / name))
-        all_counts = {**{d.name: sum(1 for _ in d.glob("scene[0-9][0-9][0-9][0-9].yaml")) for d in staged.iterdir()}, **counts}
+        all_counts = {d.name: len(list_indices(d.name, staging)) for d in problem_sets(staged)}
+        if Path(source) == dest.resolve():  # reinstalled from the data home itself: keep the original source
+            source = recorded_source(dest) or source
         manifest = {
             "source": source,
             "installed_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-            "sets": dict(sorted(all_counts.items())),
+            "sets": all_counts,
         }
         (staging / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
         swap_in(staged, target)
         for name in (*EXTRAS, MANIFEST):
             if (staging / name).is_file():
                 os.replace(staging / name, dest / name)
-        return dict(sorted(all_counts.items()))
+        return all_counts
     except BaseException:
         if created:
             _remove_tree(staging)

@@ -125,7 +125,7 @@ def _describe(value: Any) -> str:
     kind = {dict: "a mapping", list: "a list", str: "a string", bool: "a boolean", type(None): "nothing"}.get(type(value))
     if kind is None:
         kind = "an array" if isinstance(value, np.ndarray) else "a number" if isinstance(value, (int, float)) else "a value"
-    text = repr(value.tolist() if isinstance(value, np.ndarray) else value)
+    text = repr(value[:8].tolist() if isinstance(value, np.ndarray) else value)
     return f"{kind} {text[:60] + '...' if len(text) > 60 else text}" if value is not None else kind
 
 

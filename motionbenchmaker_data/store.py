@@ -72,16 +72,19 @@ def _spans(indices: list[int]) -> str:
     return ", ".join(f"{a}-{b}" if b > a else str(a) for a, b in runs) or "none"
 
 
+def recorded_source(root: Path) -> str | None:
+    """The ``--source`` the installation at ``root`` was made from (None if it has no readable manifest)."""
+    try:
+        source = json.loads((Path(root) / MANIFEST).read_text()).get("source")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return source if isinstance(source, str) and source else None
+
+
 def reinstall_hint(root: Path) -> str:
     """How to repair the installation at ``root``: the install command, with the source recorded at install time."""
     root = Path(root)
-    source = "DIR|ARCHIVE|URL"
-    try:
-        recorded = json.loads((root / MANIFEST).read_text()).get("source")
-        if isinstance(recorded, str) and recorded:
-            source = recorded
-    except (OSError, ValueError, AttributeError):
-        pass
+    source = recorded_source(root) or "DIR|ARCHIVE|URL"
     dest = "" if root.resolve() == data_home().resolve() else f" --dest {root}"
     return f"The installed data is damaged: re-run `python -m motionbenchmaker_data install --source {source}{dest}`"
 

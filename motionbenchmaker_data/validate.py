@@ -11,6 +11,17 @@ from .store import read_problem
 
 PROBLEM_FILE = re.compile(r"^(scene|request|path)(\d{4})\.yaml$")
 """The files of problem NNNN of a set; other files (``config.yaml``) are copied but not read."""
+_ROBOT = re.compile(r"^robot_model_name:[ \t]*[\"']?([^\s\"']+)", re.M)
+
+
+def set_robot(set_dir: Path) -> str:
+    """The ``robot_model_name`` of a set's first scene ("panda" if it names none or cannot be read)."""
+    scenes = sorted(Path(set_dir).glob("scene[0-9][0-9][0-9][0-9].yaml"))
+    try:
+        m = _ROBOT.search(scenes[0].read_text(errors="replace")) if scenes else None
+    except OSError:
+        m = None
+    return m.group(1) if m else "panda"
 
 
 def problem_sets(problems: Path) -> list[Path]:
@@ -38,6 +49,7 @@ def check_layout(set_dir: Path) -> tuple[list[int], list[tuple[int, MBMDataError
 def check_dataset(root: Path, progress: Callable[[str], None] | None = None) -> dict[str, int]:
     """Parse every scene, request and path file under ``root/problems``; return ``{set: problem count}``.
 
+    Sets of another robot (MBM's ``*_fetch`` sets: their scenes name it) are skipped, with a ``progress`` note.
     Raises ``InvalidDatasetError`` naming each bad file (set, problem index, path, reason) after reading them all.
     """
     problems = Path(root) / "problems"
@@ -47,6 +59,11 @@ def check_dataset(root: Path, progress: Callable[[str], None] | None = None) -> 
     counts: dict[str, int] = {}
     errors: list[tuple[str, int, MBMDataError]] = []
     for set_dir in sets:
+        robot = set_robot(set_dir)
+        if robot != "panda":
+            if progress:
+                progress(f"skipped {set_dir.name}: a {robot!r} set (this package reads Franka Panda problems only)")
+            continue
         indices, layout_errors = check_layout(set_dir)
         bad = [(set_dir.name, i, e) for i, e in layout_errors]
         for i in indices:
@@ -60,4 +77,6 @@ def check_dataset(root: Path, progress: Callable[[str], None] | None = None) -> 
             progress(f"checked {set_dir.name}: {len(indices)} problems" + (f", {len(bad)} bad file(s)" if bad else ""))
     if errors:
         raise InvalidDatasetError(str(root), errors)
+    if not counts:
+        raise DataNotFoundError(f"{problems}: no Franka Panda problem sets (only sets of other robots)")
     return counts

@@ -83,8 +83,6 @@ BAD_FILES = {
                           ["field 'world.collision_objects[0].meshes[0].resource'", "mesh file 'meshes/gone.stl' not found"]),
     "mesh file that does not load": ("box_panda", "scene", "  collision_objects:\n", SCENE_OBJECT_MESH.format(res="junk.stl"),
                                      ["junk.stl does not load"]),
-    "another robot": ("box_panda", "scene", "robot_model_name: panda", "robot_model_name: fetch",
-                      ["robot 'fetch': this package reads Franka Panda problems only"]),
 }
 
 
@@ -116,6 +114,25 @@ def test_every_bad_file_is_listed(home, tmp_path, capsys):
     assert "2 bad file(s)" in err
     assert f"box_panda problem 1: {d / 'scene0001.yaml'}: field '<document>': invalid YAML" in err
     assert f"box_panda problem 2: {d / 'request0002.yaml'} is missing (every problem needs a sceneNNNN.yaml" in err
+
+
+def test_other_robots_sets_are_skipped_but_not_their_scenes_in_panda_sets(home, tmp_path, capsys):
+    src = tmp_path / "src"
+    fetch = _copy_problem(src, "box_panda")
+    _edit(fetch / "scene0001.yaml", "robot_model_name: panda", "robot_model_name: fetch")
+    fetch.rename(fetch.with_name("box_fetch"))  # an upstream MBM checkout has *_fetch sets beside the *_panda ones
+    d = _copy_problem(src, "cage_panda")
+    capsys.readouterr()
+    assert data_cli(["install", "--source", str(src)]) == 0
+    assert "skipped box_fetch: a 'fetch' set (this package reads Franka Panda problems only)" in capsys.readouterr().err
+    assert mbm.list_sets() == ["cage_panda"]
+    _copy_problem(src / "x", "cage_panda", 2)
+    for kind in ("scene", "request"):
+        shutil.copy(src / "x" / "problems" / "cage_panda" / f"{kind}0001.yaml", d / f"{kind}0002.yaml")
+    _edit(d / "scene0002.yaml", "robot_model_name: panda", "robot_model_name: fetch")
+    err = _install_fails(src, capsys)
+    assert f"cage_panda problem 2: {d / 'scene0002.yaml'}: field 'robot_model_name': robot 'fetch': this package reads " \
+        "Franka Panda problems only" in err
 
 
 def test_bad_file_in_archive_is_named_inside_it(home, tmp_path, capsys):

@@ -183,19 +183,21 @@ def test_swap_in_exchanges_folders(tmp_path, monkeypatch, exchange):
 
 
 def test_mesh_file_resource_is_loaded_and_scaled(tmp_path):
-    """robowflex's ``resource`` meshes: a path relative to the scene file, scaled by ``dimensions``."""
+    """robowflex's ``resource`` meshes: a path relative to the scene file, scaled by ``dimensions``; files beside the
+    sets under problems/ are installed with them."""
     import trimesh
 
     src = _copy_set(tmp_path, "box_panda", 1)
     d = src / "problems" / "box_panda"
-    (d / "meshes").mkdir()
-    trimesh.creation.box(extents=[1.0, 1.0, 1.0]).export(d / "meshes" / "cube.stl")
-    obj = ("  collision_objects:\n    - id: cube\n      meshes:\n        - resource: meshes/cube.stl\n"
+    (d.parent / "meshes").mkdir()
+    trimesh.creation.box(extents=[1.0, 1.0, 1.0]).export(d.parent / "meshes" / "cube.stl")
+    obj = ("  collision_objects:\n    - id: cube\n      meshes:\n        - resource: ../meshes/cube.stl\n"
            "          dimensions: [0.1, 0.2, 0.3]\n      mesh_poses:\n        - position: [0.5, 0, 0.5]\n"
            "          orientation: [0, 0, 0, 1]\n")
     scene = d / "scene0001.yaml"
     scene.write_text(scene.read_text().replace("  collision_objects:\n", obj, 1))
     assert mbm.install(src, dest=tmp_path / "home") == {"box_panda": 1}
+    shutil.rmtree(src)  # the installed scene reads the installed mesh
     cube = next(o for o in mbm.load_problem("box_panda", 1, root=tmp_path / "home").obstacles if o.name == "cube")
     assert isinstance(cube, mbm.MeshObstacle) and cube.triangles.shape == (12, 3)
     np.testing.assert_allclose(cube.vertices.max(axis=0) - cube.vertices.min(axis=0), [0.1, 0.2, 0.3])
