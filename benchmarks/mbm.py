@@ -17,7 +17,8 @@ judge), its surface points (``--density`` points/m^2, ``--seed``) and the field 
 solver on it. ``--planner drake-kto`` (Drake's KinematicTrajectoryOptimization on the exact geometry,
 ``cdflow_drake.planners.kto``) has no field and one solver: its lines have ``field="exact"``,
 ``solver="ipopt"``, whatever ``--field``/``--solver`` say. So do the sampling-based peers ``--planner
-ompl-rrtconnect ompl-bitstar`` (OMPL's RRTConnect and BIT* with Drake's exact geometry as the collision checker,
+ompl-rrtconnect ompl-bitstar ompl-aorrtc`` (OMPL's RRTConnect, BIT* and AORRTC with Drake's exact geometry as the
+collision checker,
 ``cdflow_drake.planners.ompl``; need ``pip install -e '.[peers]'``): ``field="exact"``, ``solver="ompl"``.
 
 Failures never end the run: an exception inside a problem becomes a line whose ``failure_reason`` starts with
@@ -86,7 +87,7 @@ RESULT_KEYS: tuple[str, ...] = (
 KEY_FIELDS: tuple[str, ...] = ("set", "index", "solver", "field", "planner")
 SOLVERS: tuple[str, ...] = ("ipopt", "qrqp", "osqp", "qpoases")
 FIELD_PLANNERS: tuple[str, ...] = ("reactive", "trajopt")
-OMPL_PLANNERS: tuple[str, ...] = ("ompl-rrtconnect", "ompl-bitstar")
+OMPL_PLANNERS: tuple[str, ...] = ("ompl-rrtconnect", "ompl-bitstar", "ompl-aorrtc")
 """``cdflow_drake.planners.ompl.OMPL_PLANNERS`` (not imported here: that module pulls in Drake)."""
 PLANNERS: tuple[str, ...] = (*FIELD_PLANNERS, "drake-kto", *OMPL_PLANNERS)
 KTO = "drake-kto"

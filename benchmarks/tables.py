@@ -33,7 +33,7 @@ FIELD_LABEL = {
     "cdflow-mc": "CDFlow-MC",
     "exact": "Exact (Drake)",
 }
-PLANNER_ORDER = ("reactive", "trajopt", "drake-kto", "ompl-rrtconnect", "ompl-bitstar")
+PLANNER_ORDER = ("reactive", "trajopt", "drake-kto", "ompl-rrtconnect", "ompl-bitstar", "ompl-aorrtc")
 BUTTON_FIELD_LABEL = {
     "sdf-ee": "SDF-based (EE only)",
     "sdf": "SDF (whole body)",

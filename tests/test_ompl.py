@@ -1,4 +1,4 @@
-"""The OMPL peers (ompl-rrtconnect, ompl-bitstar) on real MBM problems, judged by Drake's dense check."""
+"""The OMPL peers (ompl-rrtconnect, ompl-bitstar, ompl-aorrtc) on real MBM problems, judged by Drake's dense check."""
 
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ from cdflow_drake.planners.ompl import (
     OMPL_FIELD,
     OMPL_PLANNERS,
     OMPL_SOLVER,
+    OPTIMIZING_PLANNERS,
     OmplPlanner,
     coarse_to_fine,
     import_ompl,
@@ -43,13 +44,13 @@ def box():
 
 
 def test_the_registry_lists_the_ompl_planners():
-    assert set(OMPL_PLANNERS) == {"ompl-rrtconnect", "ompl-bitstar"}
+    assert set(OMPL_PLANNERS) == {"ompl-rrtconnect", "ompl-bitstar", "ompl-aorrtc"}
     assert PEER_PLANNERS == tuple(OMPL_PLANNERS)
     assert set(PEER_PLANNERS) <= set(ALL_PLANNERS) and set(PEER_PLANNERS) <= set(mbm.PLANNERS)
     assert mbm.OMPL_PLANNERS == tuple(OMPL_PLANNERS)  # the benchmark's copy of the names (it avoids the import)
     assert all(mbm.FIELDLESS[p] == (OMPL_FIELD, OMPL_SOLVER) for p in OMPL_PLANNERS)
-    assert {"ompl-rrtconnect", "ompl-bitstar"} <= set(tables.PLANNER_ORDER)
-    with pytest.raises(ValueError, match="valid planners: reactive, trajopt, ompl-rrtconnect, ompl-bitstar"):
+    assert set(OMPL_PLANNERS) <= set(tables.PLANNER_ORDER)
+    with pytest.raises(ValueError, match="valid planners: reactive, trajopt, ompl-rrtconnect, ompl-bitstar, ompl-aorrtc"):
         check_planner_name("rrt")
 
 
@@ -67,12 +68,15 @@ def test_straight_line_problem_gives_the_straight_line(line_free):
     assert res.plan_time_s > 0 and res.extra["n_motion_checks"] > 0
 
 
-def test_bitstar_proves_the_straight_line_optimal(line_free):
+@pytest.mark.parametrize("planner", OPTIMIZING_PLANNERS)
+def test_optimizing_planners_prove_the_straight_line_optimal(line_free, planner):
     problem, oracle = line_free
-    res = plan(problem, None, planner="ompl-bitstar", oracle=oracle, improve_time_s=3.0)
+    res = plan(problem, None, planner=planner, oracle=oracle, improve_time_s=3.0)
     assert res.success, res.failure_reason
-    assert res.path.shape == (2, 7)  # its first solution is the line: cost = the heuristic, so BIT* stops at once
-    assert res.extra["solve_time_s"] < 3.0 and res.iterations >= 1
+    # Their first solution is the line: its cost equals the heuristic's lower bound, so they stop at once
+    # instead of spending the improvement budget.
+    assert res.path.shape == (2, 7) and res.extra["solve_time_s"] < 3.0
+    assert res.extra["first_solution_s"] == pytest.approx(res.extra["solve_time_s"], abs=0.5)
 
 
 def test_rrtconnect_solves_a_box_problem_and_is_deterministic(box):
@@ -109,7 +113,7 @@ def test_bad_input_raises_with_the_fix(line_free):
         plan(problem, None, planner="ompl-rrtconnect", oracle=oracle, dt=0.1)
     with pytest.raises(ValueError, match="seed must be a positive int"):
         OmplPlanner(oracle, "ompl-rrtconnect", seed=0)
-    with pytest.raises(ValueError, match="valid: ompl-rrtconnect, ompl-bitstar"):
+    with pytest.raises(ValueError, match="valid: ompl-rrtconnect, ompl-bitstar, ompl-aorrtc"):
         OmplPlanner(oracle, "ompl-prm")
     with pytest.raises(ValueError, match="never stops"):
         OmplPlanner(oracle, "ompl-bitstar", time_limit_s=None, improve_time_s=None)

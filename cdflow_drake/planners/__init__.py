@@ -2,7 +2,7 @@
 
 ``plan(problem_or_start_goal, field, solver=..., planner=...) -> PlanResult``; solvers: ``SOLVERS``
 (ipopt, qrqp, osqp, qpoases); planners: ``PLANNERS`` (reactive, trajopt), and the field-less peers
-``PEER_PLANNERS`` (ompl-rrtconnect, ompl-bitstar: OMPL on Drake's exact geometry, ``field=None``);
+``PEER_PLANNERS`` (ompl-rrtconnect, ompl-bitstar, ompl-aorrtc: OMPL on Drake's exact geometry, ``field=None``);
 ``ALL_PLANNERS`` is both.
 """
 

@@ -70,7 +70,7 @@ def plan(
         solver: ``ipopt``, ``qrqp``, ``osqp`` or ``qpoases`` (not used by the OMPL planners, which also
             accept ``ompl``).
         planner: ``reactive`` (step planner), ``trajopt`` (knot trajectory optimisation), or the field-less
-            peers ``ompl-rrtconnect`` / ``ompl-bitstar`` (``planners.ompl``: need ompl, ``pip install -e
+            peers ``ompl-rrtconnect`` / ``ompl-bitstar`` / ``ompl-aorrtc`` (``planners.ompl``: need ompl, ``pip install -e
             '.[peers]'``, and a Problem or a ``DrakeOracle``).
         oracle: what verifies the executed path: a ``DrakeOracle`` (or anything with its ``check_path``);
             None: ``DrakeOracle.for_problem(problem, limits=MBM)`` when a Problem is given, else no check;

@@ -1,4 +1,5 @@
-"""The sampling-based peers: OMPL's RRTConnect and BIT* on Drake's exact geometry (``ompl-rrtconnect``, ``ompl-bitstar``).
+"""The sampling-based peers: OMPL's RRTConnect, BIT* and AORRTC on Drake's exact geometry (``ompl-rrtconnect``,
+``ompl-bitstar``, ``ompl-aorrtc``).
 
 What a MotionBenchMaker user would try first: a sampling planner with a collision checker. OMPL's own types
 throughout: a 7-D ``RealVectorStateSpace`` bounded by the planner's joint limits (default ``MBM``), a
@@ -12,18 +13,19 @@ throughout: a 7-D ``RealVectorStateSpace`` bounded by the planner's joint limits
   collision. So every segment OMPL accepts is free at the judge's resolution, and the judge
   (``verify``: the same dense Drake check as every other planner) decides ``success``.
 
-``ompl-bitstar`` is asymptotically optimal (path length, ``PathLengthOptimizationObjective``): it keeps
-improving after its first solution, for ``improve_time_s`` (or until the time limit). Planning may use all of
+``ompl-bitstar`` (BIT*) and ``ompl-aorrtc`` (AORRTC, the asymptotically optimal RRT-Connect, new in OMPL 2)
+are asymptotically optimal (path length, ``PathLengthOptimizationObjective``): they keep improving after their
+first solution, for ``improve_time_s`` (or until the time limit). Planning may use all of
 ``time_limit_s``; the simplification gets what is left of it, at most ``simplify_time_s`` (none if nothing is
 left: the raw path is judged). OMPL's simplification ends by itself once a pass no longer shortens the path
 (1-2 s on MBM problems here); its budget only caps it, and it ends within one pass of the cap.
 
 Seeded: ``ompl.util.RNG.setSeed(seed)`` before any OMPL object of the run is made, so the same seed gives the
 same path (within one process too) as long as no clock stops a stage early: RRTConnect stops at its first
-solution, and the simplification converges well within the default budget; BIT*'s ``improve_time_s`` is a
-clock, so its path depends on the machine's speed. Benchmark columns:
+solution, and the simplification converges well within the default budget; ``improve_time_s`` of the
+optimising planners is a clock, so their paths depend on the machine's speed. Benchmark columns:
 ``field = "exact"`` (Drake's geometry, no field), ``solver = "ompl"``; ``steps`` = waypoints of the final path,
-``iterations`` = BIT*'s iterations (0 for RRTConnect), ``plan_time_s`` = setup + planning + simplification
+``iterations`` = BIT*'s iterations (0 for the others), ``plan_time_s`` = setup + planning + simplification
 (the oracle's first, warm-up query is not timed). OMPL is an optional dependency (``pip install -e '.[peers]'``).
 """
 
@@ -40,9 +42,9 @@ from ..limits import MBM, JointLimits, get_limits
 from ..oracle import densify
 from .result import DENSE_STEP_RAD, PlanResult, verify
 
-OMPL_PLANNERS: dict[str, str] = {"ompl-rrtconnect": "RRTConnect", "ompl-bitstar": "BITstar"}
+OMPL_PLANNERS: dict[str, str] = {"ompl-rrtconnect": "RRTConnect", "ompl-bitstar": "BITstar", "ompl-aorrtc": "AORRTC"}
 """Planner name -> OMPL geometric planner class."""
-OPTIMIZING_PLANNERS: tuple[str, ...] = ("ompl-bitstar",)
+OPTIMIZING_PLANNERS: tuple[str, ...] = ("ompl-bitstar", "ompl-aorrtc")
 """The asymptotically optimal ones (they minimise path length and run on after a first solution)."""
 OMPL_FIELD = "exact"
 """The ``field`` column of OMPL rows: Drake's exact geometry, no field."""
@@ -73,11 +75,11 @@ class OmplOptions:
 
     Attributes:
         time_limit_s: wall-time limit of the run: planning may use all of it, the simplification gets what is
-            left (None: plan until a solution; ``ompl-bitstar`` then needs ``improve_time_s``).
+            left (None: plan until a solution; the optimising planners then need ``improve_time_s``).
         simplify_time_s: the most time OMPL's ``simplifySolution`` gets (0: skip it). It usually ends by itself
             (1-2 s here); a budget that cuts it short makes the path depend on timing.
-        improve_time_s: ``ompl-bitstar`` only: how long it keeps improving after its first solution (None:
-            until the time limit).
+        improve_time_s: the optimising planners (``OPTIMIZING_PLANNERS``) only: how long they keep improving
+            after their first solution (None: until the time limit).
         seed: OMPL's global seed (``ompl.util.RNG.setSeed``), > 0.
         goal_tol: goal tolerance on ``||path[-1] - goal||`` (the path ends at the goal itself; a goal outside
             the joint limits is clipped into them, and the tolerance judges that), rad.
@@ -173,7 +175,7 @@ class OmplPlanner:
 
     Args:
         oracle: the problem's ``DrakeOracle`` (state and motion validity, and the judge's dense check).
-        planner: ``ompl-rrtconnect`` or ``ompl-bitstar`` (``OMPL_PLANNERS``).
+        planner: ``ompl-rrtconnect``, ``ompl-bitstar`` or ``ompl-aorrtc`` (``OMPL_PLANNERS``).
         options: ``OmplOptions`` (or keyword arguments with the same names).
     """
 
@@ -259,13 +261,15 @@ class OmplPlanner:
             ss, keep = self._setup(start, goal, check, counts)
             solve_deadline = None if o.time_limit_s is None else t_start + o.time_limit_s
             first = []
-            optimizing = self.planner_name in OPTIMIZING_PLANNERS
+            # The planner as the stop test sees it; emptied after the solve, since a planner may keep its
+            # termination condition, and a cycle through C++ would never be freed.
+            watched = [keep[-1]] if self.planner_name in OPTIMIZING_PLANNERS else []
 
             def stop() -> bool:
                 now = time.perf_counter()
                 if solve_deadline is not None and now >= solve_deadline:
                     return True
-                if optimizing and math.isfinite(keep[-1].bestCost().value()):
+                if watched and math.isfinite(watched[0].bestCost().value()):
                     if not first:
                         first.append(now)
                     return o.improve_time_s is not None and now - first[0] >= o.improve_time_s
@@ -274,8 +278,9 @@ class OmplPlanner:
             t_solve = time.perf_counter()
             st = ss.solve(ob.PlannerTerminationCondition(stop))
             solve_time = time.perf_counter() - t_solve
+            watched.clear()
             status = st.asString()
-            if optimizing:
+            if hasattr(keep[-1], "numIterations"):  # BIT*'s count (RRTConnect has none)
                 iterations = int(keep[-1].numIterations())
             if first:
                 extra["first_solution_s"] = first[0] - t_start

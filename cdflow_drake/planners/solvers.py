@@ -15,7 +15,7 @@ QP_SOLVERS: tuple[str, ...] = ("qrqp", "osqp", "qpoases")
 PLANNERS: tuple[str, ...] = ("reactive", "trajopt")
 """The planners that take a field (the collision constraint)."""
 PEER_PLANNERS: tuple[str, ...] = tuple(OMPL_PLANNERS)
-"""Field-less peers ``plan`` also runs: OMPL's RRTConnect and BIT* on Drake's exact geometry (``planners.ompl``)."""
+"""Field-less peers ``plan`` also runs: OMPL's RRTConnect, BIT* and AORRTC on Drake's exact geometry (``planners.ompl``)."""
 ALL_PLANNERS: tuple[str, ...] = PLANNERS + PEER_PLANNERS
 
 
