@@ -228,7 +228,7 @@ def cpu_model() -> str:
 def run_metadata(argv: Sequence[str] | None = None) -> dict:
     """Versions, git commit, machine, command line and start time of this invocation."""
     argv = list(sys.argv if argv is None else argv)
-    status = _git("status", "--porcelain")
+    status = _git("status", "--porcelain", "--", "cdflow_drake", "benchmarks", "motionbenchmaker_data")
     return {
         "start_time": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "command": " ".join([Path(sys.executable).name, "-m", *argv[:1], *argv[1:]]) if argv else "",
@@ -239,6 +239,7 @@ def run_metadata(argv: Sequence[str] | None = None) -> dict:
             **{k: _version(k) for k in ("drake", "torch", "casadi", "numpy", "scipy", "osqp", "ray", "cdflow-drake")},
         },
         "git": {"commit": _git("rev-parse", "HEAD"), "dirty": bool(status) if status is not None else None},
+        "weights": weights_metadata(),
         "machine": {
             "hostname": socket.gethostname(),
             "platform": platform.platform(),
@@ -248,6 +249,19 @@ def run_metadata(argv: Sequence[str] | None = None) -> dict:
             "memory_gb": _memory_gb(),
         },
     }
+
+
+def weights_metadata() -> dict:
+    """Path and SHA-256 of the weights each learned network loads now (``--weights`` honoured); None if absent."""
+    import hashlib
+
+    from cdflow_drake.fields.learned import WEIGHTS_ENV, weights_path
+
+    out = {}
+    for net in WEIGHTS_ENV:
+        p = weights_path(net)
+        out[net] = {"path": str(p), "sha256": hashlib.sha256(p.read_bytes()).hexdigest()} if p.is_file() else None
+    return out
 
 
 def _memory_gb() -> float | None:

@@ -14,6 +14,7 @@ gradient (metres, so its MAE and eikonal columns do not apply).
 from __future__ import annotations
 
 import argparse
+import datetime
 import itertools
 import json
 import sys
@@ -184,17 +185,22 @@ def mbm_configurations(problem, n_perturb: int = 4, sigma: float = 0.15, seed: i
 
 
 def mbm_check(fields: dict, sets: list[str], problems: list[int], n_perturb: int = 4, sigma: float = 0.15,
-              seed: int = 0, density: float = DEFAULT_DENSITY, margin: float = MARGIN, progress: bool = True) -> dict:
+              seed: int = 0, density: float = DEFAULT_DENSITY, margin: float = MARGIN, progress: bool = True,
+              log: Path | None = None) -> dict:
     """Fields judged by Drake on MBM configurations (``mbm_configurations``), every listed set and problem.
 
     Args:
         fields: label -> ``make(scene) -> SceneField``.
+        log: a JSON-lines file of per-(problem, field) counts, appended (and fsync'ed) as each problem finishes;
+            the problems it already holds for every label are not run again (resume).
 
     Returns per label: ``colliding`` (robot vs scene, Drake), ``free_at_margin`` (share of the colliding
     configurations with C >= ``margin``: the planner would accept them), ``sign_agreement`` ((C > 0) equals
     Drake's free), ``false_alarm_1cm`` (share of the configurations with >= 1 cm clearance the field calls
     closer than the margin), and the same per set under ``by_set``.
     """
+    import os
+
     from tqdm import tqdm
 
     import motionbenchmaker_data as mbm
@@ -202,34 +208,57 @@ def mbm_check(fields: dict, sets: list[str], problems: list[int], n_perturb: int
     from .fields import Scene
     from .oracle import DrakeOracle
 
-    acc: dict = {}
-    units = [(s, i) for s in sets for i in problems]
-    for set_name, index in tqdm(units, desc="mbm check", unit="problem", disable=not progress):
-        problem = mbm.load_problem(set_name, index)
-        Q, _ = mbm_configurations(problem, n_perturb, sigma, seed)
-        dist = DrakeOracle.for_problem(problem).min_distance(Q, max_distance=0.05).distance
-        scene = Scene.from_problem(problem, density=density)
-        for label, make in fields.items():
-            C = make(scene).evaluate(Q).value
-            for key in (label, (label, set_name)):
-                a = acc.setdefault(key, {"n": 0, "col": 0, "miss": 0, "agree": 0, "clear": 0, "alarm": 0})
-                col, clear = dist <= 0, dist >= 0.01
-                a["n"] += len(Q)
-                a["col"] += int(col.sum())
-                a["miss"] += int((C[col] >= margin).sum())
-                a["agree"] += int(((C > 0) == ~col).sum())
-                a["clear"] += int(clear.sum())
-                a["alarm"] += int((C[clear] < margin).sum())
+    counts: dict[tuple[str, int, str], dict] = {}
+    if log is not None and log.is_file():
+        text = log.read_text()
+        if text and not text.endswith("\n"):  # cut off the last line of a killed run: that problem runs again
+            text = text[: text.rfind("\n") + 1]
+            log.write_text(text)
+        for line in text.splitlines():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:  # a damaged line: that problem runs again
+                continue
+            counts[(r["set"], r["index"], r["field"])] = r
+    units = [(s, i) for s in sets for i in problems if any((s, i, f) not in counts for f in fields)]
+    fh = open(log, "a") if log is not None else None
+    try:
+        for set_name, index in tqdm(units, desc="mbm check", unit="problem", disable=not progress):
+            problem = mbm.load_problem(set_name, index)
+            Q, _ = mbm_configurations(problem, n_perturb, sigma, seed)
+            dist = DrakeOracle.for_problem(problem).min_distance(Q, max_distance=0.05).distance
+            scene = Scene.from_problem(problem, density=density)
+            col, clear = dist <= 0, dist >= 0.01
+            for label, make in fields.items():
+                if (set_name, index, label) in counts:
+                    continue
+                C = make(scene).evaluate(Q).value
+                r = {"set": set_name, "index": index, "field": label, "n": len(Q), "col": int(col.sum()),
+                     "miss": int((C[col] >= margin).sum()), "agree": int(((C > 0) == ~col).sum()),
+                     "clear": int(clear.sum()), "alarm": int((C[clear] < margin).sum())}
+                counts[(set_name, index, label)] = r
+                if fh is not None:
+                    fh.write(json.dumps(r) + "\n")
+            if fh is not None:
+                fh.flush()
+                os.fsync(fh.fileno())
+    finally:
+        if fh is not None:
+            fh.close()
 
-    def summary(a):
+    keys = ("n", "col", "miss", "agree", "clear", "alarm")
+
+    def summary(rows):
+        a = {k: sum(r[k] for r in rows) for k in keys}
         return {"configurations": a["n"], "colliding": a["col"],
                 "free_at_margin": a["miss"] / max(a["col"], 1), "sign_agreement": a["agree"] / max(a["n"], 1),
                 "false_alarm_1cm": a["alarm"] / max(a["clear"], 1)}
 
     out = {}
     for label in fields:
-        out[label] = summary(acc[label])
-        out[label]["by_set"] = {s: summary(acc[(label, s)]) for s in sets}
+        rows = [counts[(s, i, label)] for s in sets for i in problems]
+        out[label] = summary(rows)
+        out[label]["by_set"] = {s: summary([counts[(s, i, label)] for i in problems]) for s in sets}
     return out
 
 
@@ -331,7 +360,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--perturb", type=int, default=4, help="Gaussian perturbations per waypoint (--mbm)")
     ap.add_argument("--sigma", type=float, default=0.15, help="perturbation std, rad (--mbm)")
     ap.add_argument("--density", type=float, default=DEFAULT_DENSITY, help="scene points per m^2 (--mbm)")
-    ap.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="write the results as JSON here (--mbm: and per-problem counts, as they finish, beside it "
+                         "as .jsonl)")
+    ap.add_argument("--resume", action="store_true", help="--mbm: continue the check in --out's .jsonl")
     ap.add_argument("--calibrate", action="store_true",
                     help="with --pool: write each per-link network's held-out zero level (SceneField.zero_level, "
                          "on 20,000 or --n test pairs) into its weights file and model card")
@@ -343,6 +375,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="other weights than the shipped ones, e.g. cdflow=runs/cdflow/cdflow.pt (NET: cdf or "
                          "cdflow); any other LABEL=PATH adds that weights file as a field named LABEL")
     args = ap.parse_args(argv)
+    t_run = time.perf_counter()
     torch.set_num_threads(args.threads)
     try:
         weights = _parse_weights(args.weights)
@@ -362,13 +395,21 @@ def main(argv: list[str] | None = None) -> int:
             from benchmarks.common import parse_indices
 
             available = sorted(set.intersection(*(set(mbm.list_indices(s)) for s in sets)))
+            log = args.out.with_suffix(".jsonl") if args.out else None
+            if log is not None and log.is_file() and not args.resume:
+                raise ValueError(f"{log} exists: pass --resume to continue that check, or remove it to start over")
             res = mbm_check(_field_makers(names, weights), sets, parse_indices(args.problems, available), args.perturb,
-                            args.sigma, density=args.density, progress=not args.no_progress)
+                            args.sigma, density=args.density, progress=not args.no_progress, log=log)
             _print_mbm(res, MARGIN)
             if args.out:
+                from benchmarks.runner import run_metadata
+
+                meta = run_metadata(["cdflow_drake.evaluate", *(sys.argv[1:] if argv is None else argv)])
+                meta.update(end_time=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                            wall_s=time.perf_counter() - t_run)
                 args.out.write_text(json.dumps({"args": vars(args) | {"out": str(args.out), "data": str(args.data),
-                                                                    "pool": str(args.pool)}, "results": res},
-                                               indent=1, default=str))
+                                                                    "pool": str(args.pool)}, "meta": meta,
+                                                "results": res}, indent=1, default=str))
                 args.out.with_suffix(".md").write_text(mbm_markdown(res))
                 print(f"wrote {args.out} and {args.out.with_suffix('.md')}")
             return 0

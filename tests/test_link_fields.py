@@ -215,5 +215,18 @@ def test_mbm_check_cli(tmp_path, capsys):
     assert res["none"]["free_at_margin"] == 1.0 or res["none"]["colliding"] == 0
     assert res["sdf"]["free_at_margin"] == 0.0 and res["sdf"]["configurations"] > 10
     assert "free@margin" in capsys.readouterr().out
+    doc = json.loads(out.read_text())
+    assert doc["meta"]["git"]["commit"] and doc["meta"]["weights"]["cdflow"]["sha256"]
+    # per-problem counts as they finish: a rerun without --resume refuses, with --resume runs nothing again
+    lines = out.with_suffix(".jsonl").read_text().splitlines()
+    assert [json.loads(x)["field"] for x in lines] == ["none", "sdf"]
+    args = ["--mbm", "--sets", "box_panda", "--problems", "1", "--fields", "none", "sdf", "--perturb", "2",
+            "--no-progress", "--out", str(out)]
+    assert main(args) == 2 and "--resume" in capsys.readouterr().err
+    out.with_suffix(".jsonl").write_text(lines[0] + "\n" + lines[1][:10])  # a line cut off by a killed run
+    assert main([*args, "--resume"]) == 0
+    assert json.loads(out.read_text())["results"] == res
+    again = out.with_suffix(".jsonl").read_text().splitlines()
+    assert again[0] == lines[0] and json.loads(again[1]) == json.loads(lines[1])  # the cut line went, sdf ran again
     assert main(["--mbm", "--fields", "nope"]) == 2
     assert main(["--mbm", "--sets", "nowhere"]) == 2
