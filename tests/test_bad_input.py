@@ -234,7 +234,6 @@ def test_corrupt_weights_file(content, words, tmp_path):
     assert "restore the shipped file" in msg and "python -m cdflow_drake.train" in msg
 
 
-@pytest.mark.xfail(strict=True, reason="fields/learned.py still calls torch.load itself; it should call read_weights")
 def test_corrupt_weights_via_make_field(scene, tmp_path):
     from cdflow_drake.fields import make_field
     from cdflow_drake.weights import WeightsFileError

@@ -59,9 +59,9 @@ NETWORK_CLASSES = {"cdf": ("CDFNet", "LinkCDFNet"), "cdflow": ("CDFlowNet", "Lin
 def _load_network(field: str, path: str):
     from .. import models
     from ..models import link_net
-    from ..weights import check_compatible
+    from ..weights import check_compatible, read_weights
 
-    blob = torch.load(path, map_location="cpu", weights_only=True)
+    blob = read_weights(path)
     name = blob.get("class") if isinstance(blob, dict) else None
     if name not in NETWORK_CLASSES[field]:
         raise ValueError(f"{path} holds a {name!r} network; field {field!r} needs one of {NETWORK_CLASSES[field]}")
