@@ -432,3 +432,25 @@ def test_reactive_presets_are_valid_options():
     assert REACTIVE_PRESETS["paper"] == {}
     for opts in REACTIVE_PRESETS.values():
         ReactiveOptions(**opts)
+
+
+def test_the_judge_checks_finer_than_the_planners_own_filter():
+    """A C-space obstacle between the guard's samples: the planners' segment check (GUARD_STEP_RAD) passes the
+    segment, the judge (verify, DENSE_STEP_RAD) finds the collision. No planner passes by construction."""
+    from cdflow_drake.limits import DATASHEET
+    from cdflow_drake.planners import DENSE_STEP_RAD, GUARD_STEP_RAD, FieldOracle, PlanResult, verify
+    from cdflow_drake.planners.refine import segment_free
+
+    assert GUARD_STEP_RAD >= 2 * DENSE_STEP_RAD
+    q0 = np.array([0.0, 0.0, 0.0, -1.5, 0.0, 1.5, 0.0])
+    q1 = q0 + np.array([2 * GUARD_STEP_RAD, 0, 0, 0, 0, 0, 0])
+    ball = JointSpaceBallField([q0 + np.array([1.5 * GUARD_STEP_RAD, 0, 0, 0, 0, 0, 0])], [0.2 * DENSE_STEP_RAD])
+
+    class _Guarded(FieldOracle):
+        def in_collision(self, q):
+            return self.field.evaluate(np.atleast_2d(q)).value <= 0
+
+    oracle = _Guarded(ball)
+    assert segment_free(oracle, q0, q1)  # the guard's samples 0, 0.01, 0.02 all miss the ball
+    res = verify(PlanResult.unverified(np.stack([q0, q1]), q1, 0.01, plan_time_s=0.0, steps=1), oracle, DATASHEET)
+    assert res.collision_free is False and not res.success and "dense check" in res.failure_reason

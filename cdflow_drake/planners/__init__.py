@@ -9,7 +9,7 @@
 from .api import plan
 from .ompl import OMPL_PLANNERS, OmplOptions, OmplPlanner, plan_ompl
 from .reactive import CDF_Q, DEFAULT_MARGIN, REACTIVE_PRESETS, ReactiveOptions, ReactivePlanner
-from .result import DENSE_STEP_RAD, FieldOracle, PlanResult, verify
+from .result import DENSE_STEP_RAD, GUARD_STEP_RAD, FieldOracle, PlanResult, verify
 from .solvers import ALL_PLANNERS, PEER_PLANNERS, PLANNERS, QP_SOLVERS, SOLVERS, check_planner_name, check_solver_name
 from .trajopt import TRAJOPT_PRESETS, TrajoptOptions, TrajoptPlanner
 
@@ -18,6 +18,7 @@ __all__ = [
     "CDF_Q",
     "DEFAULT_MARGIN",
     "DENSE_STEP_RAD",
+    "GUARD_STEP_RAD",
     "OMPL_PLANNERS",
     "PEER_PLANNERS",
     "PLANNERS",

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..fields.base import FieldResult, Scene, SceneField, check_q
 from ..oracle import densify
-from .result import DENSE_STEP_RAD
+from .result import GUARD_STEP_RAD
 
 
 def resample_path(path: np.ndarray, n: int) -> np.ndarray:
@@ -37,14 +37,14 @@ def resample_path(path: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-def segment_free(oracle, q0: np.ndarray, q1: np.ndarray, max_step: float = DENSE_STEP_RAD, chunk: int = 32) -> bool:
+def segment_free(oracle, q0: np.ndarray, q1: np.ndarray, max_step: float = GUARD_STEP_RAD, chunk: int = 32) -> bool:
     """The segment ``q0 -> q1`` (rad) is collision-free at the dense check's resolution (``q0`` assumed free;
     checked in chunks, stopping at the first colliding one)."""
     dense, _ = densify(np.stack([q0, q1]), max_step)
     return not any(np.any(oracle.in_collision(dense[k : k + chunk])) for k in range(1, len(dense), chunk))
 
 
-def shortcut_path(path: np.ndarray, oracle, max_step: float = DENSE_STEP_RAD) -> np.ndarray:
+def shortcut_path(path: np.ndarray, oracle, max_step: float = GUARD_STEP_RAD) -> np.ndarray:
     """Greedy shortcuts of a collision-free (K, 7) path: from each kept vertex, the farthest later vertex
     found by doubling then bisecting whose straight segment passes the dense check.
 
@@ -133,7 +133,7 @@ class CollidingSamples:
     n_colliding: int
 
 
-def colliding_samples(path: np.ndarray, oracle, max_step: float = DENSE_STEP_RAD) -> CollidingSamples:
+def colliding_samples(path: np.ndarray, oracle, max_step: float = GUARD_STEP_RAD) -> CollidingSamples:
     """Every colliding stretch of the (N, 7) knot ``path`` at the dense check's resolution (``max_step`` rad
     per joint), checked with ``oracle.in_collision`` (the whole path, not only up to the first collision)."""
     path = check_q(path)

@@ -11,8 +11,14 @@ from ..fields.base import SceneField
 from ..limits import JointLimits
 from ..oracle import PathCheck, densify
 
-DENSE_STEP_RAD = 0.01
-"""Joint step (rad, per joint) between the configurations of the dense path check (docs/design.md, "Success and the dense check")."""
+DENSE_STEP_RAD = 0.005
+"""Joint step (rad, per joint) between the configurations of the dense path check, the judge (docs/design.md,
+"Success and the dense check"). Until 2026-12-17 it was 0.01, the planners' own step (``GUARD_STEP_RAD``)."""
+
+GUARD_STEP_RAD = 0.01
+"""Joint step (rad) of the planners' own collision filters: the safety filter's backtracking and connect
+checks, the shortcut and the colliding-sample search of trajopt's exact rows (``planners.refine``). Twice the
+judge's, so that no planner passes the dense check by construction."""
 
 
 @dataclass
