@@ -668,6 +668,8 @@ def _main(args, argv) -> int:
     meta["summary"] = {"lines": len(rows), "successes": sum(bool(r["success"]) for r in rows)}
     _rewrite_run_json(out, meta, config)
     report(rows, out, args.quiet)
+    print(f"results: {out / 'results.jsonl'} (run.json, tables and plots beside it)\n"
+          f"report:  python -m benchmarks.report {out} --out docs/results.md")
     return 0 if status == "complete" else 130
 
 
