@@ -22,7 +22,8 @@ collision checker,
 ``cdflow_drake.planners.ompl``; need ``pip install -e '.[peers]'``): ``field="exact"``, ``solver="ompl"``.
 
 Failures never end the run: an exception inside a problem becomes a line whose ``failure_reason`` starts with
-``error:``; a field that cannot be built at all (e.g. ``cdflow`` before its weights exist) is found before
+``error:`` (its ``extras.jsonl`` line: ``status`` ``error`` and where it was raised); every line's ``status`` (a
+``PlanStatus``) is in ``extras.jsonl`` (the keys of ``results.jsonl`` stay as they are); a field that cannot be built at all (e.g. ``cdflow`` before its weights exist) is found before
 any work starts and reported as a clean error (exit code 2, nothing written). ``--report`` prints and saves
 the tables of an existing ``results.jsonl`` without running anything.
 """
@@ -58,6 +59,7 @@ from benchmarks.runner import (
     EXTRA_KEY,
     ResultLog,
     check_config,
+    error_extras,
     load_config,
     run_and_log,
     run_metadata,
@@ -287,6 +289,7 @@ def result_extras(res) -> dict:
     """A run's diagnostics beyond the result keys (for ``extras.jsonl``): the time split, solver iterations and
     status, field calls and the planner's ``extra`` (e.g. trajopt's seed time, path lengths, exact rounds)."""
     return {
+        "status": None if res.status is None else str(res.status),
         "iterations": int(res.iterations),
         "solver_time_s": res.solver_time_s,
         "other_time_s": res.other_time_s,
@@ -303,23 +306,32 @@ def _with_extras(row: dict, res) -> dict:
     return row
 
 
-def failure_rows(unit: dict, reason: str, track: float | None = None) -> list[dict]:
-    """One failed line per solver of ``unit``."""
+def failure_rows(
+    unit: dict, reason: str, track: float | None = None, exc: BaseException | None = None, solvers=None
+) -> list[dict]:
+    """One failed line per solver of ``unit`` (or of ``solvers``), status ``error`` (with where ``exc`` was
+    raised) in its extras. ``reason`` starts with ``error:``."""
     if track is None:
         try:
             p = mbm.load_problem(unit["set"], unit["index"])
             track = float(np.linalg.norm(np.asarray(p.start) - np.asarray(p.goal)))
         except Exception:
             track = None
-    return [_row(unit, s, track_error_rad=track, failure_reason=reason) for s in unit["solvers"]]
+    return [
+        {**_row(unit, s, track_error_rad=track, failure_reason=reason), EXTRA_KEY: error_extras(exc)}
+        for s in (unit["solvers"] if solvers is None else solvers)
+    ]
 
 
 def run_unit(unit: dict) -> list[dict]:
-    """Run one problem with one (planner, field) and every solver of ``unit``; never raises."""
+    """Run one problem with one (planner, field) and every solver of ``unit``; never raises (the benchmark's
+    boundary: an exception becomes an ``error`` line)."""
     try:
         problem, oracle = _problem_and_oracle(unit["set"], unit["index"])
     except Exception as exc:
-        return failure_rows(unit, f"error: loading the problem or its Drake scene: {type(exc).__name__}: {exc}")
+        return failure_rows(
+            unit, f"error: loading the problem or its Drake scene: {type(exc).__name__}: {exc}", exc=exc
+        )
     track0 = float(np.linalg.norm(np.asarray(problem.start) - np.asarray(problem.goal)))
     opts = dict(unit.get("options") or {})
     if unit.get("limit_time") is not None:
@@ -332,7 +344,7 @@ def run_unit(unit: dict) -> list[dict]:
             res = KtoPlanner(oracle, KtoOptions(**opts)).plan(problem.start, problem.goal)
             rows.append(_with_extras(result_row(unit, KTO_SOLVER, res), res))
         except Exception as exc:
-            rows.extend(failure_rows(unit, f"error: drake-kto: {type(exc).__name__}: {exc}", track0))
+            rows.extend(failure_rows(unit, f"error: drake-kto: {type(exc).__name__}: {exc}", track0, exc))
         return rows
     if unit["planner"] in OMPL_PLANNERS:
         from cdflow_drake.planners.ompl import OmplOptions, OmplPlanner
@@ -341,7 +353,7 @@ def run_unit(unit: dict) -> list[dict]:
             res = OmplPlanner(oracle, unit["planner"], OmplOptions(**opts)).plan(problem.start, problem.goal)
             rows.append(_with_extras(result_row(unit, FIELDLESS[unit["planner"]][1], res), res))
         except Exception as exc:
-            rows.extend(failure_rows(unit, f"error: {unit['planner']}: {type(exc).__name__}: {exc}", track0))
+            rows.extend(failure_rows(unit, f"error: {unit['planner']}: {type(exc).__name__}: {exc}", track0, exc))
         return rows
     try:
         from cdflow_drake.fields import make_field
@@ -350,7 +362,7 @@ def run_unit(unit: dict) -> list[dict]:
         warm_up(unit["field"], field, problem.start)
     except Exception as exc:
         return failure_rows(
-            unit, f"error: field {unit['field']!r} could not be built: {type(exc).__name__}: {exc}", track0
+            unit, f"error: field {unit['field']!r} could not be built: {type(exc).__name__}: {exc}", track0, exc
         )
     from cdflow_drake.planners import plan
 
@@ -359,9 +371,7 @@ def run_unit(unit: dict) -> list[dict]:
             res = plan(problem, field, solver=solver, planner=unit["planner"], oracle=oracle, **opts)
             rows.append(_with_extras(result_row(unit, solver, res), res))
         except Exception as exc:
-            rows.append(
-                _row(unit, solver, track_error_rad=track0, failure_reason=f"error: {type(exc).__name__}: {exc}")
-            )
+            rows.extend(failure_rows(unit, f"error: {type(exc).__name__}: {exc}", track0, exc, [solver]))
     return rows
 
 
@@ -427,8 +437,36 @@ def selected_rows(rows, problems, planners, fields, solvers) -> list[dict]:
     return out
 
 
+def load_statuses(path: Path) -> dict[tuple, str]:
+    """The ``status`` of each line in an ``extras.jsonl`` (key fields -> status; the last line of a key counts).
+    Lines written before statuses were recorded have none."""
+    import json
+
+    out: dict[tuple, str] = {}
+    try:
+        lines = Path(path).read_text(encoding="utf-8").splitlines()
+    except OSError:
+        return out
+    for line in lines:
+        try:
+            d = json.loads(line)
+            key = tuple(d[k] for k in KEY_FIELDS)
+        except (ValueError, KeyError, TypeError):
+            continue
+        if d.get("status"):
+            out[key] = d["status"]
+    return out
+
+
+def with_statuses(rows: list[dict], extras: Path) -> list[dict]:
+    """``rows`` with the ``status`` recorded in ``extras`` (copies; rows without one are left as they are)."""
+    statuses = load_statuses(extras)
+    return [{**r, "status": statuses[k]} if (k := tuple(r[f] for f in KEY_FIELDS)) in statuses else r for r in rows]
+
+
 def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
     """Print Table II and the per-set breakdown; save table2.csv, per_set.csv, summary.csv in ``out``."""
+    rows = with_statuses(rows, out / EXTRAS_FILE)
     text, t2 = tables.table2(rows)
     otext, oc = tables.outcomes(rows)
     ptext, ps = tables.per_set(rows)

@@ -640,6 +640,21 @@ EXTRA_KEY = "_extra"
 """A row may carry its run's diagnostics under this key: ``run_and_log`` moves them to the extras file."""
 
 
+def error_extras(exc: BaseException | None) -> dict:
+    """The extras of a line that an exception ended, caught at the benchmark boundary: ``status`` ``error``,
+    the traceback's last line (``error``) and its innermost frame (``error_at``: ``file:line in function``)."""
+    import traceback
+
+    out: dict = {"status": "error"}
+    if exc is not None:
+        out["error"] = traceback.format_exception_only(type(exc), exc)[-1].strip()
+        frames = traceback.extract_tb(exc.__traceback__)
+        if frames:
+            f = frames[-1]
+            out["error_at"] = f"{f.filename}:{f.lineno} in {f.name}"
+    return out
+
+
 def run_and_log(
     units: list,
     worker_module: str,

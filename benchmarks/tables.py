@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cdflow_drake.planners.status import PlanStatus, row_status
+
 SOLVER_ORDER = ("ipopt", "qrqp", "osqp", "qpoases", "ompl")
 SOLVER_LABEL = {"ipopt": "IPOPT", "qrqp": "QRQP", "osqp": "OSQP", "qpoases": "qpOASES", "ompl": "OMPL"}
 FIELD_ORDER = ("none", "sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "exact")
@@ -74,7 +76,7 @@ def cell_stats(rows: Sequence[dict]) -> dict:
         "plan_time_median_s": _median(r.get("plan_time_s") for r in rows),
         "plan_time_mean_s": _mean(r.get("plan_time_s") for r in rows),
         "field_time_mean_s": _mean(r.get("field_time_s") for r in rows),
-        "errors": sum(str(r.get("failure_reason") or "").startswith("error:") for r in rows),
+        "errors": sum(row_status(r) is PlanStatus.ERROR for r in rows),
     }
 
 
@@ -242,8 +244,8 @@ def button_stats(rows: Sequence[dict]) -> dict:
         "avg_steps_all": _mean(r.get("steps") for r in rows),
         "query_time_ms": _mean(r.get("query_time_ms") for r in rows),
         "trial_time_mean_s": _mean(r.get("time_s") for r in rows),
-        "timeouts": sum(str(r.get("failure_reason") or "").startswith("timeout") for r in rows),
-        "errors": sum(str(r.get("failure_reason") or "").startswith("error:") for r in rows),
+        "timeouts": sum(row_status(r) is PlanStatus.TIMEOUT for r in rows),
+        "errors": sum(row_status(r) is PlanStatus.ERROR for r in rows),
     }
 
 

@@ -18,6 +18,7 @@ from benchmarks import mbm, tables
 from benchmarks.common import choose_names
 from benchmarks.runner import ProcessExecutor, ResultLog, SerialExecutor, execute, probe_task
 from cdflow_drake.fields.base import DEFAULT_DENSITY
+from cdflow_drake.planners.status import PlanStatus, row_status, status_from_reason
 
 ROOT = Path(__file__).resolve().parent.parent
 EASY = ("table_pick_panda", 1)  # the reactive planner with sdf/osqp and drake-kto both solve it quickly
@@ -165,6 +166,8 @@ def test_results_jsonl_keys_and_run_json(tmp_path, capsys):
     assert isinstance(row["success"], bool) and isinstance(row["opt_steps"], int) and row["opt_steps"] > 0
     assert row["success"] == (row["reached_goal"] and row["collision_free"] is True)
     assert (row["failure_reason"] is None) == row["success"]
+    (extra,) = _lines(tmp_path / mbm.EXTRAS_FILE)
+    assert extra["status"] == ("succeeded" if row["success"] else row_status({**row, "status": None}).value)
     run = json.loads((tmp_path / "run.json").read_text())
     assert {"drake", "torch", "casadi", "numpy"} <= set(run["versions"])
     assert run["machine"]["cores"] >= 1 and run["machine"]["cpu_model"]
@@ -206,8 +209,11 @@ def test_failures_inside_a_problem_become_lines(monkeypatch):
     monkeypatch.setattr(planners, "plan", boom)
     rows = mbm.run_unit(unit)
     assert [r["solver"] for r in rows] == ["osqp", "qrqp"]
+    extras = [r.pop(mbm.EXTRA_KEY) for r in rows]
     assert all(r["failure_reason"] == "error: RuntimeError: solver exploded" and not r["success"] for r in rows)
     assert all(tuple(r) == mbm.RESULT_KEYS and r["track_error_rad"] > 0 for r in rows)
+    assert all(e["status"] == "error" and e["error"] == "RuntimeError: solver exploded" for e in extras)
+    assert all(" in boom" in e["error_at"] and "test_benchmarks.py:" in e["error_at"] for e in extras)
 
     monkeypatch.setattr(fields, "make_field", boom)
     rows = mbm.run_unit(unit)
@@ -248,6 +254,41 @@ def _synthetic_rows() -> list[dict]:
                 )
             )
     return rows
+
+
+def test_statuses_of_old_lines_are_read_from_their_reasons():
+    """Lines written before statuses existed (no ``status``) get theirs from the reason text, in one place."""
+    cases = {
+        "error: RuntimeError: boom": PlanStatus.ERROR,
+        "timeout after 60 s (120 steps)": PlanStatus.TIMEOUT,
+        "stuck: no progress towards the goal in 40 steps (local minimum), 0.3 rad away": PlanStatus.STUCK,
+        "field evaluation failed in step 3: RuntimeError: x": PlanStatus.FIELD_ERROR,
+        "step cap of 300 reached, 0.2 rad from the goal": PlanStatus.GOAL_NOT_REACHED,
+        "path collides (segment 4, dense check)": PlanStatus.COLLIDES,
+        "path not verified (no oracle)": PlanStatus.UNVERIFIED,
+        "osqp failed in step 7: primal infeasible": PlanStatus.SOLVER_FAILED,
+    }
+    for reason, status in cases.items():
+        assert status_from_reason(reason, False) is status, reason
+        assert row_status({"success": False, "failure_reason": reason}) is status
+    assert row_status({"success": True, "failure_reason": None}) is PlanStatus.SUCCEEDED
+    # a recorded status wins over the text
+    assert row_status({"success": False, "failure_reason": "error: x", "status": "timeout"}) is PlanStatus.TIMEOUT
+
+
+def test_tables_count_errors_by_status(tmp_path):
+    rows = _synthetic_rows()[:3]
+    rows[0] = {**rows[0], "success": False, "failure_reason": "error: RuntimeError: boom"}  # an old line
+    assert tables.cell_stats(rows)["errors"] == 1
+    rows[1] = {**rows[1], "success": False, "status": "error", "failure_reason": "error: TypeError: bug"}
+    assert tables.cell_stats(rows)["errors"] == 2
+    # mbm's report reads the statuses from extras.jsonl (last line of a key counts)
+    key = {k: rows[2][k] for k in mbm.KEY_FIELDS}
+    (tmp_path / mbm.EXTRAS_FILE).write_text(
+        json.dumps({**key, "status": "succeeded"}) + "\n" + json.dumps({**key, "status": "error"}) + "\n"
+    )
+    merged = mbm.with_statuses(rows, tmp_path / mbm.EXTRAS_FILE)
+    assert merged[2]["status"] == "error" and "status" not in rows[2] and tables.cell_stats(merged)["errors"] == 3
 
 
 def test_table2_layout_from_synthetic_rows():

@@ -13,7 +13,7 @@ import motionbenchmaker_data as mbm_data
 from benchmarks import mbm, tables
 from cdflow_drake.limits import MBM
 from cdflow_drake.oracle import DrakeOracle
-from cdflow_drake.planners import ALL_PLANNERS, PEER_PLANNERS, PlanResult, check_planner_name, plan
+from cdflow_drake.planners import ALL_PLANNERS, PEER_PLANNERS, PlanResult, PlanStatus, check_planner_name, plan
 from cdflow_drake.planners.ompl import (
     MISSING_OMPL,
     OMPL_FIELD,
@@ -99,6 +99,7 @@ def test_a_time_limit_too_short_is_a_timeout(box):
     problem, oracle = box
     res = plan(problem, None, planner="ompl-rrtconnect", oracle=oracle, time_limit_s=0.05)
     assert not res.success and res.failure_reason.startswith("timeout after 0.05 s")
+    assert res.status is PlanStatus.TIMEOUT
     assert res.path.shape == (1, 7) and res.plan_time_s < 1.0
     assert res.track_error_rad == pytest.approx(np.linalg.norm(problem.goal - problem.start))
 

@@ -16,6 +16,7 @@ from cdflow_drake.planners import (
     SOLVERS,
     FieldOracle,
     PlanResult,
+    PlanStatus,
     ReactivePlanner,
     TrajoptPlanner,
     plan,
@@ -52,7 +53,7 @@ def test_reactive_goes_around_the_ball(solver):
     r = plan((START, GOAL), field, solver=solver, planner="reactive", oracle=FieldOracle(field))
     assert r.success, r.failure_reason
     assert r.reached_goal and r.collision_free and r.verified_by == "field"
-    assert r.track_error_rad <= 0.01 and r.failure_reason is None
+    assert r.track_error_rad <= 0.01 and r.failure_reason is None and r.status is PlanStatus.SUCCEEDED
     assert np.allclose(r.path[0], START)
     assert 20 < r.steps < 300 and len(r.path) == r.steps + 1
     assert deviation_from_line(r.path) > AROUND  # it went around, not through
@@ -168,7 +169,7 @@ class BrokenField(JointSpaceBallField):
 def test_field_exception_gives_a_failed_result(planner, solver):
     r = plan((START, GOAL), BrokenField(), solver=solver, planner=planner, oracle=False)
     assert isinstance(r, PlanResult) and not r.success
-    assert "network exploded" in r.failure_reason
+    assert "network exploded" in r.failure_reason and r.status is PlanStatus.FIELD_ERROR
 
 
 def test_solver_exception_gives_a_failed_result():
@@ -179,7 +180,19 @@ def test_solver_exception_gives_a_failed_result():
 
     p._step.qp = boom
     r = p.plan(START, GOAL)
-    assert not r.success and "solver crashed" in r.failure_reason
+    assert not r.success and "solver crashed" in r.failure_reason and r.status is PlanStatus.SOLVER_FAILED
+
+
+def test_a_bug_inside_the_planner_raises():
+    """Only the solvers' own errors become failed runs; a bug (here a TypeError) is raised, not hidden in a row."""
+    p = ReactivePlanner(ball_field(), "osqp")
+
+    def bug(**kwargs):
+        raise TypeError("a bug")
+
+    p._step.qp = bug
+    with pytest.raises(TypeError, match="a bug"):
+        p.plan(START, GOAL)
 
 
 def test_solver_failure_is_reported():
@@ -189,6 +202,7 @@ def test_solver_failure_is_reported():
     p.relax_fraction = 2.0  # disable the feasibility relaxation: the QP is then infeasible
     r = p.plan(START, GOAL)
     assert not r.success and "qpoases failed in step 0" in r.failure_reason
+    assert r.status is PlanStatus.SOLVER_FAILED
 
 
 class SlowField(JointSpaceBallField):
@@ -201,14 +215,14 @@ class SlowField(JointSpaceBallField):
 def test_timeout_gives_a_failed_result(planner, solver):
     field = SlowField([CENTER], [RADIUS])
     r = plan((START, GOAL), field, solver=solver, planner=planner, oracle=False, time_limit_s=0.15)
-    assert not r.success and r.failure_reason.startswith("timeout")
+    assert not r.success and r.failure_reason.startswith("timeout") and r.status is PlanStatus.TIMEOUT
     assert r.plan_time_s < 2.0
 
 
 def test_no_oracle_means_not_verified():
     r = plan((START, GOAL), ball_field(), solver="osqp", oracle=False)
     assert r.reached_goal and r.collision_free is None and not r.success
-    assert r.failure_reason == "path not verified (no oracle)"
+    assert r.failure_reason == "path not verified (no oracle)" and r.status is PlanStatus.UNVERIFIED
     d = r.to_dict()
     assert d["path"] is None and d["success"] is False
 
@@ -340,9 +354,10 @@ def test_ipopt_shortcut_keeps_the_plan():
 
 
 def test_safety_filter_needs_a_drake_oracle():
+    """A wrong oracle is bad input: a clear error, not a failed run."""
     field = ball_field()
-    r = plan((START, GOAL), field, solver="osqp", oracle=FieldOracle(field), safety=True)
-    assert not r.success and "DrakeOracle" in r.failure_reason
+    with pytest.raises(ValueError, match=r"pass oracle=DrakeOracle\.for_problem"):
+        plan((START, GOAL), field, solver="osqp", oracle=FieldOracle(field), safety=True)
 
 
 @pytest.fixture(scope="module")
@@ -378,7 +393,7 @@ def test_escapes_leave_a_local_minimum():
     center = 0.5 * (START + GOAL)
     field = JointSpaceBallField([center], [RADIUS])
     stuck = plan((START, GOAL), field, solver="osqp", oracle=FieldOracle(field))
-    assert not stuck.success and stuck.failure_reason.startswith("stuck")
+    assert not stuck.success and stuck.failure_reason.startswith("stuck") and stuck.status is PlanStatus.STUCK
     r = plan((START, GOAL), field, solver="osqp", oracle=FieldOracle(field), escapes=5, max_steps=600)
     assert r.success, r.failure_reason
     assert r.extra["n_escapes"] >= 1 and field(r.path).min() > 0.0
@@ -454,3 +469,4 @@ def test_the_judge_checks_finer_than_the_planners_own_filter():
     assert segment_free(oracle, q0, q1)  # the guard's samples 0, 0.01, 0.02 all miss the ball
     res = verify(PlanResult.unverified(np.stack([q0, q1]), q1, 0.01, plan_time_s=0.0, steps=1), oracle, DATASHEET)
     assert res.collision_free is False and not res.success and "dense check" in res.failure_reason
+    assert res.status is PlanStatus.COLLIDES

@@ -3,40 +3,56 @@
 ``plan(problem_or_start_goal, field, solver=..., planner=...) -> PlanResult``; solvers: ``SOLVERS``
 (ipopt, qrqp, osqp, qpoases); planners: ``PLANNERS`` (reactive, trajopt), and the field-less peers
 ``PEER_PLANNERS`` (ompl-rrtconnect, ompl-bitstar, ompl-aorrtc: OMPL on Drake's exact geometry, ``field=None``);
-``ALL_PLANNERS`` is both.
+``ALL_PLANNERS`` is both. ``PlanResult.status`` is a ``PlanStatus``.
+
+The names are imported on first use (PEP 562), so ``import cdflow_drake.planners.status`` (or ``.registry``)
+stays light: no CasADi, Drake or torch until a planner is used.
 """
 
-from .api import plan
-from .ompl import OMPL_PLANNERS, OmplOptions, OmplPlanner, plan_ompl
-from .reactive import CDF_Q, DEFAULT_MARGIN, REACTIVE_PRESETS, ReactiveOptions, ReactivePlanner
-from .result import DENSE_STEP_RAD, GUARD_STEP_RAD, FieldOracle, PlanResult, verify
-from .solvers import ALL_PLANNERS, PEER_PLANNERS, PLANNERS, QP_SOLVERS, SOLVERS, check_planner_name, check_solver_name
-from .trajopt import TRAJOPT_PRESETS, TrajoptOptions, TrajoptPlanner
+from __future__ import annotations
 
-__all__ = [
-    "ALL_PLANNERS",
-    "CDF_Q",
-    "DEFAULT_MARGIN",
-    "DENSE_STEP_RAD",
-    "GUARD_STEP_RAD",
-    "OMPL_PLANNERS",
-    "PEER_PLANNERS",
-    "PLANNERS",
-    "QP_SOLVERS",
-    "REACTIVE_PRESETS",
-    "SOLVERS",
-    "TRAJOPT_PRESETS",
-    "FieldOracle",
-    "OmplOptions",
-    "OmplPlanner",
-    "PlanResult",
-    "ReactiveOptions",
-    "ReactivePlanner",
-    "TrajoptOptions",
-    "TrajoptPlanner",
-    "check_planner_name",
-    "check_solver_name",
-    "plan",
-    "plan_ompl",
-    "verify",
-]
+import importlib
+
+_EXPORTS: dict[str, str] = {
+    "plan": "api",
+    "OMPL_PLANNERS": "ompl",
+    "OmplOptions": "ompl",
+    "OmplPlanner": "ompl",
+    "plan_ompl": "ompl",
+    "CDF_Q": "reactive",
+    "DEFAULT_MARGIN": "reactive",
+    "REACTIVE_PRESETS": "reactive",
+    "ReactiveOptions": "reactive",
+    "ReactivePlanner": "reactive",
+    "DENSE_STEP_RAD": "result",
+    "GUARD_STEP_RAD": "result",
+    "FieldOracle": "result",
+    "PlanResult": "result",
+    "verify": "result",
+    "PlanStatus": "status",
+    "ALL_PLANNERS": "solvers",
+    "PEER_PLANNERS": "solvers",
+    "PLANNERS": "solvers",
+    "QP_SOLVERS": "solvers",
+    "SOLVERS": "solvers",
+    "check_planner_name": "solvers",
+    "check_solver_name": "solvers",
+    "TRAJOPT_PRESETS": "trajopt",
+    "TrajoptOptions": "trajopt",
+    "TrajoptPlanner": "trajopt",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

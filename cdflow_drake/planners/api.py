@@ -12,7 +12,8 @@ from ..limits import MBM
 from .ompl import OMPL_PLANNERS, OMPL_SOLVER, plan_ompl
 from .reactive import ReactiveOptions, ReactivePlanner
 from .result import PlanResult
-from .solvers import check_planner_name, check_solver_name
+from .solvers import SOLVER_ERRORS, check_planner_name, check_solver_name
+from .status import PlanStatus
 from .trajopt import TrajoptOptions, TrajoptPlanner
 
 _OPTIONS = {"reactive": ReactiveOptions, "trajopt": TrajoptOptions}
@@ -34,7 +35,12 @@ def _start_goal(problem_or_start_goal):
     return None, start, goal
 
 
-def _failed(planner, solver, start, goal, reason, t0, field_name="") -> PlanResult:
+FIELD_BUILD_ERRORS: tuple[type[BaseException], ...] = (RuntimeError, ValueError, OSError)
+"""What building a field by name may raise for a field that cannot be had (missing or damaged weights, a scene
+it cannot use): the run fails with ``PlanStatus.FIELD_ERROR``."""
+
+
+def _failed(planner, solver, start, goal, reason, t0, status: PlanStatus, field_name="") -> PlanResult:
     path = np.asarray(start, dtype=np.float64).reshape(1, 7)
     return PlanResult(
         success=False,
@@ -46,6 +52,7 @@ def _failed(planner, solver, start, goal, reason, t0, field_name="") -> PlanResu
         plan_time_s=time.perf_counter() - t0,
         other_time_s=time.perf_counter() - t0,
         failure_reason=reason,
+        status=status,
         planner=planner,
         solver=solver,
         field_name=field_name,
@@ -79,9 +86,11 @@ def plan(
             ``n_knots``, ``seed``).
 
     Returns:
-        A ``PlanResult``. Unknown solver, planner, field or option names raise ``ValueError`` (listing the
-        valid ones); anything that goes wrong inside the run (solver failure or exception, field error,
-        timeout) gives a ``PlanResult`` with ``failure_reason`` instead.
+        A ``PlanResult``. Unknown solver, planner, field or option names, and bad option values, raise
+        ``ValueError`` (naming the valid ones); what goes wrong inside the run (a solver failure or a solver's
+        exception, a field that cannot be built or evaluated, the time limit) gives a ``PlanResult`` with its
+        ``status`` and ``failure_reason`` instead. Any other exception is a bug and is raised (the benchmark
+        records it as ``PlanStatus.ERROR``).
     """
     if not (planner in OMPL_PLANNERS and solver == OMPL_SOLVER):
         check_solver_name(solver)
@@ -99,18 +108,23 @@ def plan(
             raise ValueError(f"field {field!r} by name needs an MBM Problem (its scene); pass a SceneField instead")
     t0 = time.perf_counter()
     field_name = field if isinstance(field, str) else getattr(field, "name", type(field).__name__)
-    try:
-        if isinstance(field, str):
+    if isinstance(field, str):
+        try:
             field = make_field(field, Scene.from_problem(problem))
-        if oracle is None and problem is not None:
-            from ..oracle import DrakeOracle
+        except FIELD_BUILD_ERRORS as exc:
+            return _failed(planner, solver, start, goal, f"{type(exc).__name__}: {exc}", t0, PlanStatus.FIELD_ERROR,
+                           field_name)
+    if oracle is None and problem is not None:
+        from ..oracle import DrakeOracle
 
-            oracle = DrakeOracle.for_problem(problem, limits=MBM)
-        t_build = time.perf_counter()
+        oracle = DrakeOracle.for_problem(problem, limits=MBM)
+    t_build = time.perf_counter()
+    try:
         runner = _PLANNERS[planner](field, solver, _OPTIONS[planner](**options))
-        build = time.perf_counter() - t_build
-        result = runner.plan(start, goal, oracle=oracle or None)
-        result.extra["build_time_s"] = build  # solver construction, not in plan_time_s (reuse a planner to skip it)
-        return result
-    except Exception as exc:  # never end a benchmark run
-        return _failed(planner, solver, start, goal, f"{type(exc).__name__}: {exc}", t0, field_name)
+    except SOLVER_ERRORS as exc:  # CasADi could not build the solver
+        return _failed(planner, solver, start, goal, f"{type(exc).__name__}: {exc}", t0, PlanStatus.SOLVER_FAILED,
+                       field_name)
+    build = time.perf_counter() - t_build
+    result = runner.plan(start, goal, oracle=oracle or None)
+    result.extra["build_time_s"] = build  # solver construction, not in plan_time_s (reuse a planner to skip it)
+    return result

@@ -39,6 +39,11 @@ import numpy as np
 
 from ..limits import MBM, JointLimits, get_limits
 from .result import DENSE_STEP_RAD, PlanResult, verify
+from .status import PlanStatus
+
+DRAKE_ERRORS: tuple[type[BaseException], ...] = (RuntimeError, ValueError)
+"""What Drake raises for a failure inside its C++ code (pybind11: std::runtime_error / logic_error as
+RuntimeError, std::invalid_argument as ValueError); the run then fails (``PlanStatus.SOLVER_FAILED``)."""
 
 KTO_FIELD = "exact"
 """The ``field`` column of drake-kto rows: Drake's exact geometry, no field."""
@@ -228,6 +233,7 @@ class KtoPlanner:
         path = np.stack([start, start])
         solve_time = 0.0
         n_refined = 0
+        failed_as = None
         try:
             kto = KinematicTrajectoryOptimization(7, o.num_control_points, o.spline_order, 1.0)
             prog = kto.get_mutable_prog()
@@ -257,6 +263,7 @@ class KtoPlanner:
                 path = sample_spline(traj)
                 if not np.all(np.isfinite(path)):
                     failure = f"ipopt returned a non-finite trajectory ({status})"
+                    failed_as = PlanStatus.SOLVER_FAILED
                     path = np.stack([start, start])
                     break
                 if rounds >= o.refine_rounds or "wall time" in status.lower():
@@ -273,8 +280,9 @@ class KtoPlanner:
                     kto.AddPathPositionConstraint(self._constraint(self._bound_at(s_new, *e_ends)), float(s_new))
                 kto.SetInitialGuess(traj)
             n_refined = rounds
-        except Exception as exc:  # never end a benchmark run
+        except DRAKE_ERRORS as exc:  # Drake's failure ends this run, never the benchmark
             failure = f"drake-kto raised {type(exc).__name__}: {exc}"
+            failed_as = PlanStatus.SOLVER_FAILED
         plan_time = time.perf_counter() - t_start
         res = PlanResult.unverified(
             path,
@@ -285,6 +293,7 @@ class KtoPlanner:
             steps=iterations,
             iterations=iterations,
             failure_reason=failure,
+            status=failed_as,
             planner=KTO_PLANNER,
             solver=KTO_SOLVER,
             field_name=KTO_FIELD,
@@ -296,6 +305,7 @@ class KtoPlanner:
         res = verify(res, self.oracle, self.limits)
         if not res.success and "wall time" in status.lower():
             res.failure_reason = f"timeout after {o.time_limit_s:g} s (ipopt: {status}); {res.failure_reason}"
+            res.status = PlanStatus.TIMEOUT
         return res
 
 

@@ -41,6 +41,7 @@ import numpy as np
 from ..limits import MBM, JointLimits, get_limits
 from ..oracle import densify
 from .result import DENSE_STEP_RAD, PlanResult, verify
+from .status import Failure, PlanStatus
 
 OMPL_PLANNERS: dict[str, str] = {"ompl-rrtconnect": "RRTConnect", "ompl-bitstar": "BITstar", "ompl-aorrtc": "AORRTC"}
 """Planner name -> OMPL geometric planner class."""
@@ -158,16 +159,16 @@ def _to_numpy(state) -> np.ndarray:
     return np.array(state[0:7], dtype=np.float64)
 
 
-def _status_failure(status: str, time_limit: float | None) -> str:
-    """A ``failure_reason`` for an OMPL status without an exact solution."""
+def _status_failure(status: str, time_limit: float | None) -> Failure:
+    """The failure (status, ``failure_reason``) for an OMPL status without an exact solution."""
     low = status.lower()
     if "invalid start" in low:
-        return f"start in collision or outside the joint limits (ompl: {status})"
+        return Failure(PlanStatus.SOLVER_FAILED, f"start in collision or outside the joint limits (ompl: {status})")
     if "invalid goal" in low:
-        return f"goal in collision or outside the joint limits (ompl: {status})"
+        return Failure(PlanStatus.SOLVER_FAILED, f"goal in collision or outside the joint limits (ompl: {status})")
     if time_limit is not None and ("timeout" in low or "approximate" in low):
-        return f"timeout after {time_limit:g} s (ompl: {status})"
-    return f"no path found (ompl: {status})"
+        return Failure(PlanStatus.TIMEOUT, f"timeout after {time_limit:g} s (ompl: {status})")
+    return Failure(PlanStatus.SOLVER_FAILED, f"no path found (ompl: {status})")
 
 
 class OmplPlanner:
@@ -300,8 +301,8 @@ class OmplPlanner:
             else:
                 failure = _status_failure(status, o.time_limit_s)
             ss.clear()
-        except Exception as exc:  # never end a benchmark run
-            failure = f"{self.planner_name} raised {type(exc).__name__}: {exc}"
+        except RuntimeError as exc:  # OMPL's (and Drake's, in the checks) C++ errors end this run, never the benchmark
+            failure = Failure(PlanStatus.SOLVER_FAILED, f"{self.planner_name} raised {type(exc).__name__}: {exc}")
             path = start.reshape(1, 7)
         finally:
             ou.setLogLevel(level)
@@ -323,7 +324,8 @@ class OmplPlanner:
             solver_time_s=solve_time + simplify_time,
             steps=len(path),
             iterations=iterations,
-            failure_reason=failure,
+            failure_reason=None if failure is None else failure.reason,
+            status=None if failure is None else failure.status,
             planner=self.planner_name,
             solver=OMPL_SOLVER,
             field_name=OMPL_FIELD,

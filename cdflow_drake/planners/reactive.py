@@ -56,7 +56,8 @@ from ..constraints.evaluator import FieldDeadlineError, FieldEvaluator, as_evalu
 from ..limits import MBM, JointLimits, get_limits
 from .result import PlanResult, verify
 from .safety import SafetyFilter
-from .solvers import QP_SOLVERS, check_solver_name
+from .solvers import QP_SOLVERS, SOLVER_ERRORS, check_solver_name
+from .status import Failure, PlanStatus
 from .step import IpoptStep, QPStep
 
 CDF_Q = (150.0, 190.0, 80.0, 70.0, 70.0, 90.0, 100.0)
@@ -75,10 +76,16 @@ REACTIVE_PRESETS: dict[str, dict] = {
 steps for all drives together (1500 before 2026-12-16: raising it changes only the runs that reached it)."""
 
 
-def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> str:
+def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> Failure:
     if ev.timed_out or isinstance(ev.error, FieldDeadlineError):
-        return f"timeout after {limit:g} s ({step} steps)"
-    return f"field evaluation failed in step {step}: {type(ev.error).__name__}: {ev.error}"
+        return Failure(PlanStatus.TIMEOUT, f"timeout after {limit:g} s ({step} steps)")
+    return Failure(
+        PlanStatus.FIELD_ERROR, f"field evaluation failed in step {step}: {type(ev.error).__name__}: {ev.error}"
+    )
+
+
+STEP_CAP = Failure(PlanStatus.GOAL_NOT_REACHED, "step cap")
+"""A drive that used up ``max_steps`` (``plan`` writes the full reason)."""
 
 
 N_LINK_ROWS = 6
@@ -377,8 +384,8 @@ class ReactivePlanner:
         s = min(1.0, d / self.opt.goal_relax_radius)
         return s * self.margin + (1.0 - s) * floor
 
-    def _drive(self, q: np.ndarray, aim: np.ndarray, goal: np.ndarray, floor: float, st: _RunState) -> str | None:
-        """Step from ``q`` towards ``aim`` until within ``goal_tol`` of it (None) or a failure (its reason);
+    def _drive(self, q: np.ndarray, aim: np.ndarray, goal: np.ndarray, floor: float, st: _RunState) -> Failure | None:
+        """Step from ``q`` towards ``aim`` until within ``goal_tol`` of it (None) or a failure (its status and reason);
         appends the configurations to ``st.path``. Margins use the distance to the real ``goal``."""
         o, ev, dt = self.opt, self.evaluator, self.opt.dt
         safety = st.safety
@@ -392,7 +399,7 @@ class ReactivePlanner:
             if d <= o.goal_tol:
                 return None
             if ev.deadline is not None and time.perf_counter() > ev.deadline:
-                return f"timeout after {o.time_limit_s:g} s ({k} steps)"
+                return Failure(PlanStatus.TIMEOUT, f"timeout after {o.time_limit_s:g} s ({k} steps)")
             if target is not aim:  # escaping: until the waypoint is reached or escape_steps have passed
                 if np.linalg.norm(q - target) <= o.goal_tol or k - esc_k >= o.escape_steps * esc_scale:
                     target, best, best_k = aim, d, k
@@ -400,9 +407,10 @@ class ReactivePlanner:
                 best, best_k = d, k
             elif k - best_k >= o.stuck_window:
                 if n_esc >= o.escapes:
-                    return (
+                    return Failure(
+                        PlanStatus.STUCK,
                         f"stuck: no progress towards the goal in {o.stuck_window} steps (local minimum), "
-                        f"{d:.3g} rad away" + (f", after {n_esc} escapes" if n_esc else "")
+                        f"{d:.3g} rad away" + (f", after {n_esc} escapes" if n_esc else ""),
                     )
                 esc_scale = 1.0 + o.escape_growth * n_esc
                 target, esc_k = self._escape_waypoint(q, st.rng, esc_scale), k
@@ -455,9 +463,11 @@ class ReactivePlanner:
                 return _field_failure(ev, k, o.time_limit_s)
             if not ok or not np.all(np.isfinite(u)):
                 if ev.deadline is not None and time.perf_counter() > ev.deadline:
-                    return f"timeout after {o.time_limit_s:g} s ({k} steps; {self.solver}: {st.status})"
+                    return Failure(
+                        PlanStatus.TIMEOUT, f"timeout after {o.time_limit_s:g} s ({k} steps; {self.solver}: {st.status})"
+                    )
                 if safety is None:
-                    return f"{self.solver} failed in step {k}: {st.status}"
+                    return Failure(PlanStatus.SOLVER_FAILED, f"{self.solver} failed in step {k}: {st.status}")
                 # The field row and the exact rows contradict each other: the exact rows win; if even they
                 # cannot be met, stay (the stuck test and the escapes take over).
                 u, ok, _, its2 = self._solve(q, target, c, -np.inf, grad, safe, lb, ub, u0)
@@ -471,7 +481,7 @@ class ReactivePlanner:
             st.path.append(q.copy())
             st.k += 1
             u_prev = u
-        return None if float(np.linalg.norm(q - aim)) <= o.goal_tol else "step cap"
+        return None if float(np.linalg.norm(q - aim)) <= o.goal_tol else STEP_CAP
 
     def plan(self, start: np.ndarray, goal: np.ndarray, oracle=None) -> PlanResult:
         """Run from ``start`` to ``goal`` ((7,) rad); verify the executed path with ``oracle`` if given."""
@@ -497,7 +507,7 @@ class ReactivePlanner:
             vg, _ = ev(goal[None])
             floor = min(0.0, float(vg[0])) if ev.error is None and np.isfinite(vg[0]) else 0.0
             failure = self._drive(start.copy(), goal, goal, floor, fwd)
-            if failure is not None and failure.startswith("stuck") and o.connect > 0:
+            if failure is not None and failure.status is PlanStatus.STUCK and o.connect > 0:
                 # Bidirectional: alternately drive from the goal's end towards the start's end and back.
                 bwd = _RunState(path=[goal.copy()], rng=np.random.default_rng(o.seed + 1), safety=safety, k=fwd.k)
                 for rounds in range(1, o.connect + 1):
@@ -515,15 +525,15 @@ class ReactivePlanner:
                             fwd.path += bwd.path[::-1]
                             failure = None
                             break
-                        why = "the two ends met but the joining segment collides"
+                        why = Failure(PlanStatus.GOAL_NOT_REACHED, "the two ends met but the joining segment collides")
                     failure = why
-                    if not why.startswith("stuck"):
+                    if why.status is not PlanStatus.STUCK:
                         break
                 fwd.merge_counts(bwd)
         except FieldDeadlineError:
-            failure = f"timeout after {o.time_limit_s:g} s"
-        except Exception as exc:  # a solver exception ends this run, never the benchmark
-            failure = f"{self.solver} raised {type(exc).__name__}: {exc}"
+            failure = Failure(PlanStatus.TIMEOUT, f"timeout after {o.time_limit_s:g} s")
+        except SOLVER_ERRORS as exc:  # a solver exception ends this run, never the benchmark
+            failure = Failure(PlanStatus.SOLVER_FAILED, f"{self.solver} raised {type(exc).__name__}: {exc}")
         finally:
             ev.deadline = None
             ev.soft_fail = False
@@ -557,10 +567,11 @@ class ReactivePlanner:
                 safety_halvings=safety.n_halvings,
                 field_row_dropped=fwd.n_field_dropped,
             )
-        if res.reached_goal:
-            res.failure_reason = None
-        else:
-            if failure in (None, "step cap"):
-                failure = f"step cap of {o.max_steps} reached, {res.track_error_rad:.3g} rad from the goal"
-            res.failure_reason = failure
+        if not res.reached_goal:
+            if failure is None or failure is STEP_CAP:
+                failure = Failure(
+                    PlanStatus.GOAL_NOT_REACHED,
+                    f"step cap of {o.max_steps} reached, {res.track_error_rad:.3g} rad from the goal",
+                )
+            res.failure_reason, res.status = failure.reason, failure.status
         return verify(res, oracle, self.limits)

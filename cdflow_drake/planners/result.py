@@ -10,6 +10,9 @@ import numpy as np
 from ..fields.base import SceneField
 from ..limits import JointLimits
 from ..oracle import PathCheck, densify
+from .status import PlanStatus
+
+__all__ = ["DENSE_STEP_RAD", "GUARD_STEP_RAD", "FieldOracle", "PlanResult", "PlanStatus", "verify"]
 
 DENSE_STEP_RAD = 0.005
 """Joint step (rad, per joint) between the configurations of the dense path check, the judge (docs/design.md,
@@ -43,7 +46,7 @@ class PlanResult:
         check_time_s: wall time of the dense check.
         min_clearance_m: minimum robot-vs-scene distance along the checked path (m, capped at 5 cm by
             ``DrakeOracle.check_path``); for a ``FieldOracle`` the minimum field value (field units).
-        failure_reason: why it is not a success (None on success).
+        failure_reason: why it is not a success (None on success): the detail beside ``status``.
         planner, solver, field_name: what ran.
         goal_tol: the tolerance used.
         n_field_calls / n_field_configs: field calls made and configurations evaluated.
@@ -52,6 +55,7 @@ class PlanResult:
         first_collision: index of the first colliding path segment (None if free or unchecked).
         verified_by: ``"drake"``, ``"field"`` (``FieldOracle``, analytic test fields) or None.
         n_relaxed: reactive steps whose constraint was relaxed because one step could not reach the margin.
+        status: how the run ended (``PlanStatus``), set where that is decided (the planner, or ``verify``).
     """
 
     success: bool
@@ -80,6 +84,7 @@ class PlanResult:
     verified_by: str | None = None
     n_relaxed: int = 0
     extra: dict = field(default_factory=dict)
+    status: PlanStatus | None = None
 
     @classmethod
     def unverified(
@@ -121,11 +126,16 @@ class PlanResult:
         return d
 
     def __repr__(self) -> str:
-        why = "" if self.success else f", failure_reason={self.failure_reason!r}"
+        why = "" if self.success else f", status={self.status}, failure_reason={self.failure_reason!r}"
         return (
             f"PlanResult({self.planner}/{self.solver}/{self.field_name}: success={self.success}, "
             f"steps={self.steps}, track={self.track_error_rad:.4g} rad, plan={self.plan_time_s * 1e3:.1f} ms{why})"
         )
+
+
+CHECK_ERRORS: tuple[type[BaseException], ...] = (RuntimeError, ValueError, FloatingPointError)
+"""What a dense check may raise for a path it cannot judge (Drake's C++ errors reach Python as RuntimeError or
+ValueError; a field oracle's evaluation as ValueError or FloatingPointError). Anything else is a bug and raises."""
 
 
 class FieldOracle:
@@ -152,7 +162,8 @@ class FieldOracle:
 
 
 def verify(result: PlanResult, oracle, limits: JointLimits, max_step: float = DENSE_STEP_RAD) -> PlanResult:
-    """Fill in the dense check of ``result.path`` with ``oracle`` (None: unchecked) and the success flag."""
+    """Fill in the dense check of ``result.path`` with ``oracle`` (None: unchecked), the success flag and the
+    status (a failure the planner decided keeps its own status)."""
     t0 = time.perf_counter()
     result.within_limits = bool(np.all(limits.contains(result.path, tol=1e-6)))
     if oracle is not None:
@@ -162,20 +173,27 @@ def verify(result: PlanResult, oracle, limits: JointLimits, max_step: float = DE
             result.min_clearance_m = float(chk.min_clearance)
             result.first_collision = chk.first_collision
             result.verified_by = getattr(oracle, "verified_by", "drake")
-        except Exception as exc:  # a broken check must not end a benchmark run
+        except CHECK_ERRORS as exc:  # a broken check is an unverified path, not the end of a benchmark run
             result.collision_free = None
-            result.failure_reason = result.failure_reason or f"path check failed: {type(exc).__name__}: {exc}"
+            if result.failure_reason is None:
+                result.failure_reason = f"path check failed: {type(exc).__name__}: {exc}"
+                result.status = PlanStatus.UNVERIFIED
     result.check_time_s = time.perf_counter() - t0
     result.success = bool(result.reached_goal and result.collision_free is True and result.failure_reason is None)
-    if not result.success and result.failure_reason is None:
+    if result.success:
+        result.status = PlanStatus.SUCCEEDED
+    elif result.failure_reason is None:
         if not result.reached_goal:
             result.failure_reason = (
                 f"goal not reached: track error {result.track_error_rad:.4g} rad > {result.goal_tol:g}"
             )
+            result.status = PlanStatus.GOAL_NOT_REACHED
         elif result.collision_free is None:
             result.failure_reason = "path not verified (no oracle)"
+            result.status = PlanStatus.UNVERIFIED
         else:
             result.failure_reason = f"path collides (segment {result.first_collision}, dense check)"
+            result.status = PlanStatus.COLLIDES
         if result.solver_status and result.extra.get("solver_ok") is False:
             result.failure_reason += f" [solver: {result.solver_status}]"
     return result

@@ -18,6 +18,10 @@ PEER_PLANNERS: tuple[str, ...] = tuple(OMPL_PLANNERS)
 """Field-less peers ``plan`` also runs: OMPL's RRTConnect, BIT* and AORRTC on Drake's exact geometry (``planners.ompl``)."""
 ALL_PLANNERS: tuple[str, ...] = PLANNERS + PEER_PLANNERS
 
+SOLVER_ERRORS: tuple[type[BaseException], ...] = (RuntimeError,)
+"""What a solver raises for a failure inside it (CasADi's and Drake's C++ errors reach Python as RuntimeError):
+the planners turn these into a failed run (``PlanStatus.SOLVER_FAILED``); anything else is a bug and raises."""
+
 
 def check_solver_name(name: str) -> str:
     """``name`` if it is a known solver, else a ValueError listing the valid ones."""

@@ -45,7 +45,8 @@ from ..limits import MBM, JointLimits, get_limits
 from .reactive import REACTIVE_PRESETS, ReactiveOptions, ReactivePlanner, default_margin
 from .refine import ExactClearance, colliding_samples, knots_on_polyline, resample_path, shortcut_path
 from .result import PlanResult, verify
-from .solvers import AbortCallback, check_solver_name, iteration_count, make_nlpsol, solve_ok
+from .solvers import SOLVER_ERRORS, AbortCallback, check_solver_name, iteration_count, make_nlpsol, solve_ok
+from .status import Failure, PlanStatus
 
 INIT_PATHS: tuple[str, ...] = ("line", "reactive")
 
@@ -165,7 +166,7 @@ class _Solve:
     status: str = ""
     iterations: int = 0
     ok: bool = False
-    failure: str | None = None
+    failure: Failure | None = None
     time_s: float = 0.0
 
 
@@ -411,20 +412,24 @@ class TrajoptPlanner:
             if np.all(np.isfinite(Xs)):
                 out.X = Xs
             else:
-                out.failure = f"{self.solver} returned non-finite knots ({out.status})"
+                out.failure = Failure(
+                    PlanStatus.SOLVER_FAILED, f"{self.solver} returned non-finite knots ({out.status})"
+                )
             ev = self.evaluator
             past = ev.deadline is not None and time.perf_counter() > ev.deadline
             timed_out = any(e.timed_out for e in self._evaluators())
             if timed_out or "Maximum_WallTime_Exceeded" in out.status or (past and "User_Requested_Stop" in out.status):
-                out.failure = f"timeout after {self.opt.time_limit_s:g} s ({out.status})"
+                out.failure = Failure(PlanStatus.TIMEOUT, f"timeout after {self.opt.time_limit_s:g} s ({out.status})")
             else:
                 err = next((e.error for e in self._evaluators() if e.error is not None), None)
                 if err is not None:
-                    out.failure = f"field evaluation failed: {type(err).__name__}: {err}"
+                    out.failure = Failure(
+                        PlanStatus.FIELD_ERROR, f"field evaluation failed: {type(err).__name__}: {err}"
+                    )
         except FieldDeadlineError:
-            out.failure = f"timeout after {self.opt.time_limit_s:g} s"
-        except Exception as exc:  # a solver exception ends this run, never the benchmark
-            out.failure = f"{self.solver} raised {type(exc).__name__}: {exc}"
+            out.failure = Failure(PlanStatus.TIMEOUT, f"timeout after {self.opt.time_limit_s:g} s")
+        except SOLVER_ERRORS as exc:  # a solver exception ends this run, never the benchmark
+            out.failure = Failure(PlanStatus.SOLVER_FAILED, f"{self.solver} raised {type(exc).__name__}: {exc}")
         out.time_s = time.perf_counter() - t0
         return out
 
@@ -497,7 +502,9 @@ class TrajoptPlanner:
                         extra["stopped_by_time"] = True
                         break
                     if not np.all(np.isfinite(v)):
-                        failure = f"field {self.evaluator.name!r} failed: {self.evaluator.error}"
+                        failure = Failure(
+                            PlanStatus.FIELD_ERROR, f"field {self.evaluator.name!r} failed: {self.evaluator.error}"
+                        )
                         break
                     m = self.margins(start, goal)
                     m_field = np.minimum(m if v.ndim == 1 else m[:, None], v)
@@ -505,7 +512,7 @@ class TrajoptPlanner:
                 iterations += s.iterations
                 solver_time += s.time_s
                 status, failure, solver_ok, rounds = s.status, s.failure, s.ok, rnd
-                if trust and failure is not None and failure.startswith("timeout"):
+                if trust and failure is not None and failure.status is PlanStatus.TIMEOUT:
                     extra["stopped_by_time"] = True  # the last accepted knots stand
                     failure = None
                     break
@@ -560,7 +567,8 @@ class TrajoptPlanner:
             solver_time_s=solver_time - field_time,
             steps=iterations,
             iterations=iterations,
-            failure_reason=failure,
+            failure_reason=None if failure is None else failure.reason,
+            status=None if failure is None else failure.status,
             planner=self.planner_name,
             solver=self.solver,
             field_name=self.evaluator.name,
@@ -571,4 +579,5 @@ class TrajoptPlanner:
         )
         if failure is None and not res.reached_goal:
             res.failure_reason = f"goal outside the joint limits: {res.track_error_rad:.3g} rad from the clipped goal"
+            res.status = PlanStatus.GOAL_NOT_REACHED
         return verify(res, oracle, self.limits)
