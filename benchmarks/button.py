@@ -151,16 +151,11 @@ class _Witness:
 
     def hand_tip(self, q: np.ndarray) -> np.ndarray:
         """World position of the point between the fingertips (hand frame z = 0.1034 + 0.05 m)."""
-        plant = self.system.plant
-        plant.SetPositions(self.o._plant_context, self.system.model, q)
-        X = plant.EvalBodyPoseInWorld(self.o._plant_context, plant.GetBodyByName("panda_hand"))
-        return X.multiply(np.array([0.0, 0.0, 0.1534]))
+        return self.o.body_pose(q, "panda_hand").multiply(np.array([0.0, 0.0, 0.1534]))
 
     def nearest(self, q: np.ndarray, p: np.ndarray, bodies: tuple[str, ...] | None):
         """(distance, witness point (3,), unit normal (3,), body) of the nearest allowed robot geometry."""
-        plant_context = self.o._plant_context
-        self.system.plant.SetPositions(plant_context, self.system.model, q)
-        qo = self.system.scene_graph.get_query_output_port().Eval(self.o._sg_context)
+        qo = self.o.query_object(q)
         best = None
         for r in qo.ComputeSignedDistanceToPoint(np.asarray(p, dtype=np.float64), np.inf):
             body = self.body_of.get(r.id_G)

@@ -42,9 +42,9 @@ def _value_and_grad(field: str, net, robot, q: torch.Tensor, p: torch.Tensor):
 
 def evaluate_network(net, data, field: str, n: int = 2000, robot=None) -> dict:
     """Metrics of ``net`` (None for ``sdf``) on up to ``n`` held-out queries of ``data`` (a CDFlowBatch)."""
-    from .fields.learned import _torch_panda
+    from .torch_robot import default_panda
 
-    robot = robot or _torch_panda(torch.float64)
+    robot = robot or default_panda(torch.float64)
     b = data[: min(n, len(data))]
     dtype = torch.float64 if net is None else next(net.parameters()).dtype
     q, p = b.q.to(dtype), b.p.to(dtype)
@@ -148,9 +148,9 @@ def robot_check(net, pairs: dict, n: int = 20000) -> dict:
 
     Returns the share of colliding pairs (s < 0) the network calls free at the margin, and sign agreement.
     """
-    from .fields.learned import _torch_panda
+    from .torch_robot import default_panda
 
-    robot = _torch_panda(torch.float64)
+    robot = default_panda(torch.float64)
     q, p = pairs["q"][:n].double(), pairs["p"][:n].double()
     with torch.no_grad():
         s = _robot_sd(robot, q, p)
@@ -331,12 +331,12 @@ def write_zero_level(path: Path, level: float, command: str) -> None:
     net, extra = cls.load_with_extra(path)
     extra.update(zero_level=float(level), zero_level_command=command)
     net.save(path, extra=extra)
-    from .fields.learned import _load_network
+    from .fields.learned import forget_loaded_networks
 
-    _load_network.cache_clear()  # loaded networks carry the old level
+    forget_loaded_networks()  # loaded networks carry the old level
     card = path.with_suffix(".json")
     if card.is_file():
-        from .train import model_card_markdown
+        from .train_io import model_card_markdown
 
         data = json.loads(card.read_text())
         data.update(zero_level=float(level), zero_level_command=command)
@@ -346,7 +346,7 @@ def write_zero_level(path: Path, level: float, command: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     from .fields.learned import load_network
-    from .train import load_batch, load_pool_tensors
+    from .train_io import load_batch, load_pool_tensors
 
     ap = argparse.ArgumentParser(prog="python -m cdflow_drake.evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)

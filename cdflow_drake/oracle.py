@@ -13,7 +13,7 @@ import numpy as np
 from pydrake.multibody.tree import JacobianWrtVariable
 
 from .assets import MBM_FINGER_OPENING
-from .fields.base import check_points, check_q
+from .inputs import check_points, check_q
 from .limits import DATASHEET, JointLimits
 from .robot import PandaSystem, build_panda
 
@@ -120,6 +120,17 @@ class DrakeOracle:
     def _query(self, q: np.ndarray):
         self.system.plant.SetPositions(self._plant_context, self.system.model, q)
         return self.system.scene_graph.get_query_output_port().Eval(self._sg_context)
+
+    def query_object(self, q: np.ndarray):
+        """Drake's ``QueryObject`` of the scene with the arm at (7,) ``q`` (rad), for queries this class does not
+        wrap (e.g. ``ComputeSignedDistanceToPoint``). Valid until the oracle's next query."""
+        return self._query(check_q(q)[0])
+
+    def body_pose(self, q: np.ndarray, body: str):
+        """World pose (``RigidTransform``) of the plant body named ``body`` with the arm at (7,) ``q`` (rad)."""
+        plant = self.system.plant
+        plant.SetPositions(self._plant_context, self.system.model, check_q(q)[0])
+        return plant.EvalBodyPoseInWorld(self._plant_context, plant.GetBodyByName(body))
 
     def _point_jacobian(self, geometry, p_GC: np.ndarray) -> np.ndarray:
         """(3, 7) translational Jacobian of a point fixed on a robot geometry."""

@@ -27,6 +27,7 @@ import torch
 from tqdm import tqdm
 
 from .models import CDFConfig, CDFlowBatch, CDFlowConfig, CDFlowNet, CDFNet, LossWeights, cdf_loss
+from .train_io import load_batch, load_pool_tensors, model_card_markdown
 from .weights import WEIGHTS_FORMAT, robot_geometry_hash
 
 TRAINABLE = ("cdf", "cdflow")
@@ -99,31 +100,6 @@ def get_preset(name: str) -> TrainPreset:
         return PRESETS[name]
     except KeyError:
         raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}") from None
-
-
-def load_batch(data_dir: Path, split: str) -> CDFlowBatch:
-    """A dataset split (``cdflow_drake.sampling`` shards) as one float32 ``CDFlowBatch``."""
-    from .sampling.dataset import load_split
-
-    d = load_split(data_dir, split)
-    if not d:
-        raise FileNotFoundError(f"{data_dir} has no {split!r} shards; run `python -m cdflow_drake.sampling`")
-    t = {k: torch.as_tensor(v) for k, v in d.items() if k in ("q", "p", "y_d", "y_g", "qp", "mask")}
-    keep = torch.isfinite(t["y_d"]) & torch.isfinite(t["y_g"]).all(1) & t["mask"].any(1)
-    return CDFlowBatch(t["q"][keep].float(), t["p"][keep].float(), t["y_d"][keep].float(), t["y_g"][keep].float(),
-                       t["qp"][keep].float(), t["mask"][keep].bool())
-
-
-def load_pool_tensors(data_dir: Path, split: str) -> dict[str, torch.Tensor]:
-    """A zero-set pool split (``sampling.pool``) as float32 / bool / long tensors."""
-    from .sampling.pool import load_pool
-
-    d = load_pool(data_dir, split)
-    out = {}
-    for k, v in d.items():
-        t = torch.as_tensor(v)
-        out[k] = t.float() if t.is_floating_point() else (t.long() if k == "group" else t)
-    return out
 
 
 def _take(data, idx):
@@ -296,39 +272,6 @@ def train(
     (out / f"{field}.json").write_text(json.dumps(card, indent=2, default=str))
     (out / f"{field}.md").write_text(model_card_markdown(card))
     return weights
-
-
-def model_card_markdown(card: dict) -> str:
-    """A human-readable model card."""
-    m = card.get("heldout_metrics") or {}
-    lines = [
-        f"# Model card: `{card['field']}`",
-        "",
-        f"- Command: `{card.get('command')}` (seed {card['seed']}, preset `{card['preset']}`)",
-        f"- Parameters: {card['n_parameters']:,}; architecture: `{card['model_config']}`",
-        f"- Training wall time: {card['train_wall_s'] / 60:.1f} min on {card['train_threads']} CPU threads, torch {card['torch']}",
-        f"- Data: `{card['data_dir']}`, manifest {json.dumps(card['data_manifest'], default=str)[:600]}",
-        f"- Robot geometry hash: `{card['geometry_hash']}` (checked when loading)",
-        *([f"- Zero level: {card['zero_level']:+.4f} rad (the head's held-out median on the zero set, "
-           f"`SceneField.zero_level`; the button task projects onto it)"
-           + (f", written by `{card['zero_level_command']}`" if card.get("zero_level_command") else "")]
-          if card.get("zero_level") else []),
-        "",
-        "## Held-out metrics",
-        "",
-        "| metric | value |",
-        "| --- | --- |",
-        *[f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in m.items()
-          if not isinstance(v, dict)],
-        "",
-    ]
-    bands = {k: v for k, v in m.items() if isinstance(v, dict)}
-    if bands:
-        lines += ["Per distance band of the exact held-out labels (rad; MAE, bias = mean(pred - label), sign agreement):",
-                  "", "| band | n | MAE | bias | sign |", "| --- | --- | --- | --- | --- |",
-                  *[f"| {k.removeprefix('band')} | {v['n']} | {v['mae']:.4f} | {v['bias']:+.4f} | {v['sign']:.3f} |"
-                    for k, v in bands.items()], ""]
-    return "\n".join(lines)
 
 
 def install_weights(out: Path, field: str) -> None:

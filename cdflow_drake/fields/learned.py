@@ -28,11 +28,10 @@ BASE_MARGIN = 0.01  # m
 PAIRS_PER_CHUNK = 32768  # (configuration, point) pairs per network call on the torch path
 
 
-@lru_cache(maxsize=2)
 def _torch_panda(dtype: torch.dtype):
-    from ..torch_robot import TorchPanda
+    from ..torch_robot import default_panda
 
-    return TorchPanda(dtype=dtype)
+    return default_panda(dtype)  # the one shared instance (also the weights' geometry hash)
 
 
 def weights_path(field: str) -> Path:
@@ -49,6 +48,11 @@ def load_network(field: str, path: str | None = None):
             f"`python -m cdflow_drake.train --field {field} --preset default` (or pass weights=PATH)"
         )
     return _load_network(field, str(p.resolve()))
+
+
+def forget_loaded_networks() -> None:
+    """Drop the networks loaded so far (after a weights file changed on disk; the next load reads it again)."""
+    _load_network.cache_clear()
 
 
 NETWORK_CLASSES = {"cdf": ("CDFNet", "LinkCDFNet"), "cdflow": ("CDFlowNet", "LinkCDFlowNet")}

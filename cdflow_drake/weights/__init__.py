@@ -54,9 +54,9 @@ def robot_geometry_hash() -> str:
     """Hash of the Panda collision geometry the fields are learned for (TorchPanda's, read from Drake)."""
     import torch
 
-    from ..fields.learned import _torch_panda
+    from ..torch_robot import default_panda
 
-    return _torch_panda(torch.float64).geometry_hash()
+    return default_panda(torch.float64).geometry_hash()
 
 
 def check_compatible(extra: dict, path: Path | str) -> None:
