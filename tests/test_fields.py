@@ -168,6 +168,29 @@ def test_compiled_culler_returns_the_exact_k_nearest_to_the_spheres(box_scene, l
     assert culler.nearest(qs[:2], len(pts) + 5).shape == (2, len(pts))
 
 
+@pytest.mark.skipif(not HAVE_NUMBA, reason="needs numba: pip install -e '.[fast]'")
+@pytest.mark.parametrize("leaf_size", [4, 32, 10_000])
+def test_grouped_culler_is_each_groups_own_k_nearest(box_scene, leaf_size, monkeypatch):
+    """``nearest_groups`` (one fused compiled pass, no sort of all leaves) against each group's own restricted
+    culler on the numpy path and brute force, for every link group."""
+    from cdflow_drake.fields.learned import _torch_panda
+    from cdflow_drake.sampling.core import link_groups
+
+    monkeypatch.setattr(SphereCuller, "leaf_size", leaf_size)
+    tp = _torch_panda(torch.float64)
+    pts = np.asarray(box_scene.points)
+    culler = SphereCuller(tp, pts, compiled=True)
+    groups = link_groups(tp)[1:]
+    qs = np.concatenate([MBM.sample(20, np.random.default_rng(5)), np.zeros((1, 7))])
+    for k in (1, 16, 40):
+        got = culler.nearest_groups(qs, groups, k)
+        assert got.shape == (len(groups), len(qs), k)
+        for g, links in enumerate(groups):
+            ref = SphereCuller(tp, pts, compiled=False).restricted(links)
+            _assert_k_nearest(got[g], _brute_scores(ref, pts, qs), k)
+            np.testing.assert_array_equal(np.sort(got[g], axis=1), np.sort(ref.nearest(qs, k), axis=1))
+
+
 def test_mc_field_is_seeded(box_problem, box_scene):
     torch.manual_seed(0)
     net = CDFlowNet(CDFlowConfig.fast()).double().eval()

@@ -120,6 +120,94 @@ def _nearest_compiled(pts, perm, c_start, c_end, c_centre, c_radius, cent, radii
     return out
 
 
+@njit
+def _scan_leaf(pts, j0, j1, cent, radii, b, s0, s1, best_s, best_i, n, k, thr, imax):
+    """Offer the points j0..j1 scored against spheres s0..s1 to a top-k list; returns (n, thr, imax)."""
+    for j in range(j0, j1):
+        s = np.inf
+        for l_ in range(s0, s1):
+            dx = pts[j, 0] - cent[b, l_, 0]
+            dy = pts[j, 1] - cent[b, l_, 1]
+            dz = pts[j, 2] - cent[b, l_, 2]
+            d2 = dx * dx + dy * dy + dz * dz
+            t = min(thr, s) + radii[l_]
+            if t <= 0.0 or d2 >= t * t:
+                continue
+            s = math.sqrt(d2) - radii[l_]
+        if n < k:
+            best_s[n] = s
+            best_i[n] = j
+            n += 1
+            if n == k:
+                imax = np.argmax(best_s[:k])
+                thr = best_s[imax]
+        elif s < thr:
+            best_s[imax] = s
+            best_i[imax] = j
+            imax = np.argmax(best_s[:k])
+            thr = best_s[imax]
+    return n, thr, imax
+
+
+@njit
+def _nearest_groups_compiled(pts, perm, c_start, c_end, c_centre, c_radius, cent, radii, g_start, g_end, k, n_seed):
+    """(G, B, k) original indices of the k points nearest to each group's spheres (spheres g_start[g]..g_end[g]
+    of ``cent``), sorted by score. Exact: the ``n_seed`` leaves of smallest lower bound are scanned first, then
+    every leaf whose lower bound beats the running k-th best score (no sort of all leaves)."""
+    B = cent.shape[0]
+    G = g_start.shape[0]
+    n_leaves = c_start.shape[0]
+    out = np.empty((G, B, k), dtype=np.int64)
+    lb = np.empty(n_leaves)
+    seed = np.empty(n_seed, dtype=np.int64)
+    seed_lb = np.empty(n_seed)
+    best_s = np.empty(k)
+    best_i = np.empty(k, dtype=np.int64)
+    for b in range(B):
+        for g in range(G):
+            s0, s1 = g_start[g], g_end[g]
+            m_seed = 0
+            for c in range(n_leaves):
+                m = np.inf
+                for l_ in range(s0, s1):
+                    dx = c_centre[c, 0] - cent[b, l_, 0]
+                    dy = c_centre[c, 1] - cent[b, l_, 1]
+                    dz = c_centre[c, 2] - cent[b, l_, 2]
+                    v = math.sqrt(dx * dx + dy * dy + dz * dz) - radii[l_]
+                    if v < m:
+                        m = v
+                v = m - c_radius[c]
+                lb[c] = v
+                # keep the n_seed smallest lower bounds (insertion into a short sorted list)
+                if m_seed < n_seed or v < seed_lb[m_seed - 1]:
+                    i = m_seed if m_seed < n_seed else n_seed - 1
+                    while i > 0 and seed_lb[i - 1] > v:
+                        seed_lb[i] = seed_lb[i - 1]
+                        seed[i] = seed[i - 1]
+                        i -= 1
+                    seed_lb[i] = v
+                    seed[i] = c
+                    if m_seed < n_seed:
+                        m_seed += 1
+            n, thr, imax = 0, np.inf, 0
+            for t_ in range(m_seed):
+                c = seed[t_]
+                n, thr, imax = _scan_leaf(pts, c_start[c], c_end[c], cent, radii, b, s0, s1, best_s, best_i, n, k,
+                                          thr, imax)
+                lb[c] = np.inf  # scanned
+            for c in range(n_leaves):
+                if n == k and lb[c] >= thr:
+                    continue
+                if lb[c] == np.inf:
+                    continue
+                n, thr, imax = _scan_leaf(pts, c_start[c], c_end[c], cent, radii, b, s0, s1, best_s, best_i, n, k,
+                                          thr, imax)
+            o = np.argsort(best_s[:k])
+            for t_ in range(k):
+                out[g, b, t_] = perm[best_i[o[t_]]]
+    return out
+
+
 def _kdtree_leaves(tree) -> list[tuple[int, int]]:
     """(start, end) ranges of ``tree.indices`` held by each leaf of a scipy ``cKDTree``."""
     leaves, stack = [], [tree.tree]
@@ -185,6 +273,24 @@ class SphereCuller:
         sub.radii = np.ascontiguousarray(self.radii[li])
         sub._fk_tables = sub._tables()
         return sub
+
+    def nearest_groups(self, q: np.ndarray, groups: list[list[int]], k: int) -> np.ndarray:
+        """(G, B, k) indices of the k points nearest to each group's spheres (``groups``: link indices per group),
+        best first; the same selection as ``restricted(links).nearest(q, k)`` per group, in one pass (compiled:
+        one forward kinematics and no sort of all leaves)."""
+        k = min(k, len(self.points))
+        if not self.compiled:
+            return np.stack([self.restricted(links).nearest(q, k) for links in groups])
+        key = tuple(tuple(int(i) for i in links) for links in groups)
+        cache = self.__dict__.setdefault("_group_tables", {})
+        if key not in cache:
+            order = np.concatenate([np.asarray(links, dtype=np.int64) for links in groups])
+            sizes = np.array([len(links) for links in groups], dtype=np.int64)
+            g_end = np.cumsum(sizes)
+            cache[key] = (self.restricted(order), g_end - sizes, g_end)  # spheres ordered group by group
+        sub, g_start, g_end = cache[key]
+        n_seed = max(1, -(-k // self.leaf_size) + 1)
+        return _nearest_groups_compiled(*self._leaves, sub.sphere_centres(q), sub.radii, g_start, g_end, k, n_seed)
 
     def _tables(self) -> tuple:
         S = len(self.steps)

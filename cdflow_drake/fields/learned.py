@@ -138,6 +138,9 @@ class LearnedField(SceneField):
         seed: seed of the Monte-Carlo samples.
         k_link: points per configuration and link group for the per-link values (each group culled to the
             points nearest its own links' bounding spheres).
+        cull: per-link networks' values on the numpy path: ``groups`` (default) = each group over its own
+            ``k_link`` nearest points (the per-link values' own candidates, so ``C`` = their minimum);
+            ``union`` = every group over the ``k_nearest`` points nearest to any link (before 2026-12-17).
     """
 
     def __init__(
@@ -151,6 +154,7 @@ class LearnedField(SceneField):
         seed: int = 0,
         numpy_batch: int = 4,
         k_link: int = 16,
+        cull: str = "groups",
     ) -> None:
         super().__init__(scene)
         self.name = name
@@ -170,7 +174,10 @@ class LearnedField(SceneField):
         self.zero_level = float(getattr(net, "zero_level", 0.0))
         self.numpy_batch = int(numpy_batch) if mc_samples is None and not self.has_per_link else 0
         self.k_link = k_link
-        self._group_cullers = None
+        if cull not in CULL_MODES:
+            raise ValueError(f"unknown cull mode {cull!r}; valid: {', '.join(CULL_MODES)}")
+        self.cull = cull
+        self._groups = None
         self._np_head = NumpyDistanceHead(net) if self.numpy_batch > 0 else None
         self._np_link = None
         if self.has_per_link and mc_samples is None and numpy_batch > 0:
@@ -186,8 +193,23 @@ class LearnedField(SceneField):
             return torch.arange(M).expand(len(q), M)
         return torch.from_numpy(self._culler.nearest(q, self.k_nearest))
 
+    def _group_candidates(self, q: np.ndarray) -> np.ndarray:
+        """(G, B, k_link) indices: each link group's points nearest its own bounding spheres (one fused pass)."""
+        if self._groups is None:
+            from ..sampling.core import link_groups
+
+            self._groups = link_groups(_torch_panda(torch.float64))[1:]
+        return self._culler.nearest_groups(q, self._groups, min(self.k_link, len(self._points_np)))
+
     def _evaluate(self, q: np.ndarray, per_point: bool) -> FieldResult:
         head = self._np_link if self._np_link is not None else self._np_head
+        if self.has_per_link and self.cull == "groups" and not per_point and not self.mc_samples:
+            if self._np_link is not None and len(q) <= self.numpy_batch:
+                with blas_threads(self.threads):
+                    d, g = self._np_link.min_over_groups_and_grad(q, self._points_np[self._group_candidates(q)])
+                return FieldResult(d, g)
+            r = self._evaluate_links(q)  # the torch path: the same candidates, the same minimum
+            return FieldResult(r.value, r.grad)
         if head is not None and not per_point and len(q) <= self.numpy_batch:
             with blas_threads(self.threads):
                 idx = self._culler.nearest(q, self.k_nearest) if self.k_nearest else None
@@ -228,13 +250,7 @@ class LearnedField(SceneField):
 
 
     def _evaluate_links(self, q: np.ndarray) -> FieldResult:
-        from ..sampling.core import link_groups
-
-        if self._group_cullers is None:
-            robot = _torch_panda(torch.float64)
-            self._group_cullers = [self._culler.restricted(links) for links in link_groups(robot)[1:]]
-        k = min(self.k_link, len(self._points_np))
-        idx = np.stack([c.nearest(q, k) for c in self._group_cullers])  # (G, B, k)
+        idx = self._group_candidates(q)  # (G, B, k)
         if self._np_link is not None and len(q) <= self.numpy_batch:
             with blas_threads(self.threads):
                 vals, grads = self._np_link.group_min_and_grad(q, self._points_np[idx])
@@ -253,6 +269,10 @@ class LearnedField(SceneField):
         j = vals.argmin(axis=1)
         rows = np.arange(len(q))
         return FieldResult(vals[rows, j], grads[rows, j], links=vals, link_grads=grads)
+
+
+CULL_MODES = ("groups", "union")
+"""``LearnedField(cull=...)``: the candidate points of a per-link network's values."""
 
 
 def make_learned_field(name: str, scene: Scene, weights: str | None = None, **kwargs) -> LearnedField:

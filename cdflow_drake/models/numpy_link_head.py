@@ -13,13 +13,17 @@ import math
 
 import numpy as np
 import torch
-from scipy.special import expit
 
 from ..compiled import HAVE_NUMBA, njit
 
 
+def _sigmoid(a: np.ndarray) -> np.ndarray:
+    with np.errstate(over="ignore"):  # exp(-a) overflows to inf for large negative a: sigmoid 0, as it should be
+        return 1.0 / (1.0 + np.exp(-a))
+
+
 def _silu(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    s = expit(a)  # no overflow warning for large negative pre-activations
+    s = _sigmoid(a)
     h = a * s
     return h, h + s * (1.0 - h)
 
@@ -57,6 +61,78 @@ def _frames_compiled(q, pslot, joint, A, C, K1, K2, qi, frame_slots, joint_slots
                 o[b, j, i] = M[i, 3]
                 w[b, j, i] = M[i, 0] * axes[j, 0] + M[i, 1] * axes[j, 1] + M[i, 2] * axes[j, 2]
     return F, o, w
+
+
+@njit
+def _grad_rows_compiled(x, g, keep, freqs, W1, b1, Wmid, bmid, wlast, mask):
+    """d c_g / d(raw features) (R, 9) of rows x (R, 9) of groups g (R,) through the encoding and a SiLU MLP with
+    equal hidden widths: W1 (G, E, H) (masked rows zero), b1 (G, H), Wmid (L, G, H, H), bmid (L, G, H),
+    wlast (G, H) (the output layer's weights); float64 arithmetic."""
+    R = x.shape[0]
+    nk = freqs.shape[0]
+    nkeep = keep.shape[0]
+    E = W1.shape[1]
+    H = W1.shape[2]
+    L = Wmid.shape[0]
+    out = np.zeros((R, 9))
+    e = np.empty(E)
+    a = np.empty(H)
+    hs = np.empty(H)
+    ds = np.empty((L + 1, H))
+    gr = np.empty(H)
+    ge = np.empty(E)
+    for r in range(R):
+        k = g[r]
+        for i in range(nkeep):
+            e[i] = x[r, keep[i]]
+        for f in range(nk):
+            for c in range(9):
+                v = freqs[f] * x[r, c]
+                e[nkeep + f * 9 + c] = math.sin(v)
+                e[nkeep + nk * 9 + f * 9 + c] = math.cos(v)
+        for j in range(H):
+            acc = b1[k, j]
+            for i in range(E):
+                acc += e[i] * W1[k, i, j]
+            a[j] = acc
+        for layer in range(L + 1):
+            for j in range(H):
+                sg = 1.0 / (1.0 + math.exp(-a[j])) if a[j] > -60.0 else 0.0
+                h = a[j] * sg
+                hs[j] = h
+                ds[layer, j] = h + sg * (1.0 - h)
+            if layer == L:
+                break
+            for j in range(H):
+                acc = bmid[layer, k, j]
+                for i in range(H):
+                    acc += hs[i] * Wmid[layer, k, i, j]
+                a[j] = acc
+        for j in range(H):
+            gr[j] = wlast[k, j] * ds[L, j]
+        for layer in range(L - 1, -1, -1):
+            for i in range(H):
+                acc = 0.0
+                for j in range(H):
+                    acc += Wmid[layer, k, i, j] * gr[j]
+                hs[i] = acc * ds[layer, i]
+            for i in range(H):
+                gr[i] = hs[i]
+        for i in range(E):
+            acc = 0.0
+            for j in range(H):
+                acc += W1[k, i, j] * gr[j]
+            ge[i] = acc
+        for i in range(nkeep):
+            out[r, keep[i]] += ge[i]
+        for f in range(nk):
+            for c in range(9):
+                v = freqs[f] * x[r, c]
+                out[r, c] += freqs[f] * (ge[nkeep + f * 9 + c] * math.cos(v) - ge[nkeep + nk * 9 + f * 9 + c] * math.sin(v))
+        for c in range(9):
+            if not mask[k, c]:
+                out[r, c] = 0.0
+    return out
 
 
 class NumpyFrames:
@@ -162,6 +238,17 @@ class NumpyLinkHead:
         self.W1_flat = np.ascontiguousarray(W1.transpose(1, 0, 2).reshape(W1.shape[1], -1))  # (E, G H)
         self.b1_flat = self.b1.reshape(-1)
         self.W1T = np.ascontiguousarray(W1.transpose(0, 2, 1))
+        # the compiled single-row gradient (numba; equal hidden widths): float64 copies of the weights
+        self._compiled_grad = None
+        widths = {w.shape[2] for w in self.W[:-1]}
+        if HAVE_NUMBA and len(widths) == 1 and len(self.W) >= 2:
+            f64 = np.float64
+            Wmid = np.stack([w.astype(f64) for w in self.W[1:-1]]) if len(self.W) > 2 else np.zeros((0, self.G, 1, 1))
+            bmid = np.stack([b[:, 0].astype(f64) for b in self.b[1:-1]]) if len(self.W) > 2 else np.zeros((0, self.G, 1))
+            self._compiled_grad = (np.asarray(self.keep, np.int64), np.asarray(self.freqs, f64),
+                                   np.ascontiguousarray(W1.astype(f64)), self.b1.astype(f64), np.ascontiguousarray(Wmid),
+                                   np.ascontiguousarray(bmid), np.ascontiguousarray(self.W[-1][:, :, 0].astype(f64)),
+                                   self.mask)
 
     @staticmethod
     def raw(q: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -183,7 +270,7 @@ class NumpyLinkHead:
         """Layers after the first: (G, N, H) pre-activations -> (G, N) values."""
         n = len(self.W)
         for i in range(1, n):
-            h = h * expit(h)
+            h = h * _sigmoid(h)
             h = np.matmul(h, self.W[i]) + self.b[i]
         return h[..., 0]
 
@@ -221,11 +308,15 @@ class NumpyLinkHead:
         R, _, o, w = fk
         out = np.zeros((len(x), 7))
         out[:, 1:] = gx[:, 3:]
-        # d p_L / d q_j = -R_k^T (w_j x (p - o_j)) for the joints j < k+1 that move frame k
-        lever = np.cross(w[b], pts[:, None, :] - o[b])  # (R, 7, 3)
-        dpl = -np.einsum("rji,rmj->rmi", R[b, g], lever)  # (R, 7, 3)
+        # d c / d q_j = gx_p . d p_L / d q_j,  d p_L / d q_j = -R_k^T (w_j x (p - o_j)) for the joints j <= k
+        # that move frame k; gx_p . (R^T v) = (R gx_p) . v and u . (w x r) = (r x u) . w
+        u = np.matmul(R[b, g], gx[:, :3, None])[:, :, 0]  # (R, 3): R gx_p
+        r = pts[:, None, :] - o[b]  # (R, 7, 3)
+        u = u[:, None, :]
+        rxu = np.stack([r[..., 1] * u[..., 2] - r[..., 2] * u[..., 1], r[..., 2] * u[..., 0] - r[..., 0] * u[..., 2],
+                        r[..., 0] * u[..., 1] - r[..., 1] * u[..., 0]], axis=-1)
         jm = np.arange(7)[None] <= g[:, None]
-        out += np.einsum("ri,rmi->rm", gx[:, :3], dpl) * jm
+        out -= (rxu * w[b]).sum(-1) * jm
         return out
 
     def _grad(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
@@ -234,6 +325,9 @@ class NumpyLinkHead:
 
     def _grad_raw(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
         """d c_g / d(raw features) for rows x (R, 9) of groups g (R,): (R, 9) float64."""
+        if self._compiled_grad is not None and len(x) <= 64:
+            return _grad_rows_compiled(np.ascontiguousarray(x, dtype=np.float64), np.asarray(g, dtype=np.int64),
+                                       *self._compiled_grad)
         fx = x[:, None, :] * self.freqs[:, None]  # (R, K, 9)
         h = self._pe(x)[:, None, :]  # (R, 1, E)
         a = np.matmul(h, self.W1[g]) + self.b1[g][:, None, :]
@@ -275,6 +369,23 @@ class NumpyLinkHead:
         rows = np.arange(B)
         g = self._grad(x[rows * M + idx], k)
         return flat[rows, j].astype(np.float64), g, idx
+
+    def min_over_groups_and_grad(self, q: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``C = min_k min_p c_k`` with each group over its own candidates: q (B, 7), points (G, B, K, 3) ->
+        (B,), (B, 7); the gradient of the minimising (group, point) only (frames mode)."""
+        if self.frames is None:
+            vals, grads = self.group_min_and_grad(q, points)
+            j = vals.argmin(axis=1)
+            rows = np.arange(len(q))
+            return vals[rows, j], grads[rows, j]
+        _, B, K = points.shape[:3]
+        d, x, fk = self._frame_raw(q, points)  # (G, B, K)
+        flat = d.transpose(1, 0, 2).reshape(B, -1)
+        j = flat.argmin(axis=1)
+        k, idx = j // K, j % K
+        rows = np.arange(B)
+        g = self._frame_grad(x[k, rows * K + idx], k, rows, points[k, rows, idx], fk)
+        return flat[rows, j].astype(np.float64), g
 
     def group_min_and_grad(self, q: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Each group over its own candidates: q (B, 7), points (G, B, K, 3) -> (B, G), (B, G, 7)."""
