@@ -66,6 +66,7 @@ from benchmarks.runner import (
     update_run_json,
 )
 from cdflow_drake.fields.base import DEFAULT_DENSITY
+from cdflow_drake.planners import registry
 
 EXTRAS_FILE = "extras.jsonl"
 """Per-line diagnostics beside ``results.jsonl`` (``result_extras``; the last line of a key is the current one)."""
@@ -87,15 +88,13 @@ RESULT_KEYS: tuple[str, ...] = (
     "failure_reason",
 )
 KEY_FIELDS: tuple[str, ...] = ("set", "index", "solver", "field", "planner")
-SOLVERS: tuple[str, ...] = ("ipopt", "qrqp", "osqp", "qpoases")
-FIELD_PLANNERS: tuple[str, ...] = ("reactive", "trajopt")
-OMPL_PLANNERS: tuple[str, ...] = ("ompl-rrtconnect", "ompl-bitstar", "ompl-aorrtc")
-"""``cdflow_drake.planners.ompl.OMPL_PLANNERS`` (not imported here: that module pulls in Drake)."""
-PLANNERS: tuple[str, ...] = (*FIELD_PLANNERS, "drake-kto", *OMPL_PLANNERS)
-KTO = "drake-kto"
-KTO_FIELD, KTO_SOLVER = "exact", "ipopt"
-FIELDLESS: dict[str, tuple[str, str]] = {KTO: (KTO_FIELD, KTO_SOLVER), **{p: ("exact", "ompl") for p in OMPL_PLANNERS}}
+SOLVERS: tuple[str, ...] = registry.SOLVERS
+PLANNERS: tuple[str, ...] = registry.planner_names()
+"""Every registered planner (``cdflow_drake.planners.registry``: light, it imports no planner module)."""
+FIELD_PLANNERS: tuple[str, ...] = registry.planner_names(takes_field=True)
+FIELDLESS: dict[str, tuple[str, str]] = registry.fieldless_columns()
 """The planners without a field: planner -> the (field, solver) columns of their lines."""
+OMPL_PLANNERS: tuple[str, ...] = tuple(p for p in FIELDLESS if registry.get_planner(p).module == "ompl")
 DEFAULT_FIELDS: tuple[str, ...] = ("none", "sdf", "cdf", "cdflow")
 
 
@@ -112,23 +111,12 @@ def resolve_sets(values: list[str] | None, available: list[str]) -> list[str]:
 
 
 def planner_options_class(planner: str) -> type:
-    """The options dataclass of ``planner`` (``ReactiveOptions``, ``TrajoptOptions``, ``KtoOptions`` or
-    ``OmplOptions``)."""
-    if planner == KTO:
-        from cdflow_drake.planners.kto import KtoOptions
-
-        return KtoOptions
-    if planner in OMPL_PLANNERS:
-        from cdflow_drake.planners.ompl import OmplOptions
-
-        return OmplOptions
-    from cdflow_drake.planners import ReactiveOptions, TrajoptOptions
-
-    return {"reactive": ReactiveOptions, "trajopt": TrajoptOptions}[planner]
+    """The options dataclass of ``planner`` (from the registry; imports the planner's module)."""
+    return registry.get_planner(planner).options_class()
 
 
 def planner_option_names(planner: str) -> tuple[str, ...]:
-    return planner_options_class(planner).names()
+    return registry.option_names(planner_options_class(planner))
 
 
 _TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
@@ -188,10 +176,11 @@ def parse_options(items: list[str] | None, planners: list[str]) -> dict[str, dic
     return out
 
 
-RAISABLE_OPTIONS: dict[str, tuple[str, ...]] = {"reactive": ("max_steps", "escapes", "connect")}
-"""Budgets that act only once a run has used up the old value (the step cap, the escapes per drive, the
-connect rounds): raising one cannot change a line that succeeded, as the planner is deterministic, so
-``--retry-failed`` may raise them (plus ``--limit-time``) and rerun only the failed lines."""
+RAISABLE_OPTIONS: dict[str, tuple[str, ...]] = registry.raisable_options()
+"""Budgets that act only once a run has used up the old value (reactive: the step cap, the escapes per drive,
+the connect rounds; ``PlannerSpec.raisable``): raising one cannot change a line that succeeded, as the planner
+is deterministic, so ``--retry-failed`` may raise them (plus ``--limit-time``) and rerun only the failed lines."""
+RAISABLE_TEXT = ", ".join(f"{p}.{k}" for p, keys in RAISABLE_OPTIONS.items() for k in keys)
 
 
 def retry_config_diffs(old: dict, new: dict) -> tuple[list[str], list[str]]:
@@ -337,21 +326,13 @@ def run_unit(unit: dict) -> list[dict]:
     if unit.get("limit_time") is not None:
         opts["time_limit_s"] = float(unit["limit_time"])
     rows = []
-    if unit["planner"] == KTO:
-        from cdflow_drake.planners.kto import KtoOptions, KtoPlanner
+    if unit["planner"] in FIELDLESS:  # Drake's exact geometry, one solver column
+        from cdflow_drake.planners import plan
 
+        solver = FIELDLESS[unit["planner"]][1]
         try:
-            res = KtoPlanner(oracle, KtoOptions(**opts)).plan(problem.start, problem.goal)
-            rows.append(_with_extras(result_row(unit, KTO_SOLVER, res), res))
-        except Exception as exc:
-            rows.extend(failure_rows(unit, f"error: drake-kto: {type(exc).__name__}: {exc}", track0, exc))
-        return rows
-    if unit["planner"] in OMPL_PLANNERS:
-        from cdflow_drake.planners.ompl import OmplOptions, OmplPlanner
-
-        try:
-            res = OmplPlanner(oracle, unit["planner"], OmplOptions(**opts)).plan(problem.start, problem.goal)
-            rows.append(_with_extras(result_row(unit, FIELDLESS[unit["planner"]][1], res), res))
+            res = plan(problem, None, solver=solver, planner=unit["planner"], oracle=oracle, **opts)
+            rows.append(_with_extras(result_row(unit, solver, res), res))
         except Exception as exc:
             rows.extend(failure_rows(unit, f"error: {unit['planner']}: {type(exc).__name__}: {exc}", track0, exc))
         return rows
@@ -490,8 +471,33 @@ def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
         print(plot_message(png, len(rows)))
 
 
+def planners_help() -> str:
+    """The registered planners, their solvers and options with defaults (``--help``; imports the planners)."""
+    import textwrap
+
+    lines = ["", "planners (--planner; options: --opt KEY=VALUE or --opt PLANNER.KEY=VALUE):"]
+    for name in PLANNERS:
+        spec = registry.get_planner(name)
+        cols = f"field {spec.field_column}, solver {spec.solvers[0]}" if not spec.takes_field else (
+            f"solvers {' '.join(spec.solvers)}")
+        lines.append(f"  {name}: {spec.summary} ({cols})")
+        try:
+            opts = f"{spec.options}: {spec.describe_options()}"
+        except ImportError as exc:
+            opts = f"{spec.options}: (not importable here: {exc})"
+        lines += textwrap.wrap(opts, 116, initial_indent="      ", subsequent_indent="        ")
+    return "\n".join(lines) + "\n"
+
+
+class _Parser(argparse.ArgumentParser):
+    """``--help`` ends with the planners' options, read from the registry only when help is printed."""
+
+    def format_help(self) -> str:
+        return super().format_help() + planners_help()
+
+
 def make_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = _Parser(
         prog="python -m benchmarks.mbm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--solver", "--solvers", nargs="+", default=None, help=f"{' '.join(SOLVERS)} or all (default: all)")
@@ -515,8 +521,8 @@ def make_parser() -> argparse.ArgumentParser:
         action="append",
         default=None,
         metavar="KEY=VALUE",
-        help="planner option (ReactiveOptions/TrajoptOptions/KtoOptions/OmplOptions field), e.g. dt=0.02, "
-        "reactive.margin=0.03, ompl-bitstar.improve_time_s=10",
+        help=f"planner option ({'/'.join(dict.fromkeys(registry.get_planner(p).options for p in PLANNERS))} "
+        "field; listed below), e.g. dt=0.02, reactive.margin=0.03, ompl-bitstar.improve_time_s=10",
     )
     ap.add_argument(
         "--preset",
@@ -533,7 +539,7 @@ def make_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="REASON",
         help="with --resume: rerun the selected lines that failed (moved to results.retried-TIME.jsonl first), "
-        f"e.g. after raising a budget (--opt {', '.join(RAISABLE_OPTIONS['reactive'])}, --limit-time); other "
+        f"e.g. after raising a budget (--opt {RAISABLE_TEXT}, --limit-time); other "
         "settings must be the run's own. REASON: only the failures whose failure_reason contains it (e.g. "
         "'timeout', to re-measure runs stopped by the time limit on a busy machine)",
     )
@@ -564,13 +570,13 @@ def _main(args, argv) -> int:
     if args.workers is not None and args.workers < 0:
         raise UsageError("--workers must be >= 0")
     options = parse_options(args.opt, planners)
-    from cdflow_drake.planners import REACTIVE_PRESETS, TRAJOPT_PRESETS
-
-    if args.preset not in REACTIVE_PRESETS:
-        raise UsageError(f"unknown preset {args.preset!r}; valid presets: {', '.join(REACTIVE_PRESETS)}")
-    for name, presets in (("reactive", REACTIVE_PRESETS), ("trajopt", TRAJOPT_PRESETS)):
-        if name in options:
-            options[name] = {**presets[args.preset], **options[name]}
+    with_presets = [registry.get_planner(p) for p in PLANNERS if registry.get_planner(p).presets]
+    valid_presets = tuple(dict.fromkeys(n for spec in with_presets for n in spec.preset_names()))
+    if args.preset not in valid_presets:
+        raise UsageError(f"unknown preset {args.preset!r}; valid presets: {', '.join(valid_presets)}")
+    for spec in with_presets:
+        if spec.name in options and args.preset in spec.preset_names():
+            options[spec.name] = {**spec.preset(args.preset), **options[spec.name]}
     limit_time = None if args.limit_time is None or args.limit_time <= 0 else float(args.limit_time)
     out: Path = args.out
     results = out / "results.jsonl"
@@ -606,7 +612,7 @@ def _main(args, argv) -> int:
             if diffs:
                 raise UsageError(
                     f"--retry-failed with settings that differ from the run in {out} (beyond raising "
-                    f"{', '.join(RAISABLE_OPTIONS['reactive'])} or --limit-time): " + "; ".join(diffs)
+                    f"{RAISABLE_TEXT} or --limit-time): " + "; ".join(diffs)
                 )
         else:
             diffs = check_config(out, config, ("density", "seed", "options"))
@@ -652,18 +658,13 @@ def _main(args, argv) -> int:
                 args.density,
                 args.seed,
             )
-        if any(u["planner"] == KTO for u in units):
+        for name in dict.fromkeys(u["planner"] for u in units if u["planner"] in FIELDLESS):
             try:
-                import cdflow_drake.planners.kto  # noqa: F401
-            except Exception as exc:
-                raise UsageError(f"planner drake-kto is not available: {type(exc).__name__}: {exc}") from None
-        if any(u["planner"] in OMPL_PLANNERS for u in units):
-            from cdflow_drake.planners.ompl import import_ompl
-
-            try:
-                import_ompl()
+                registry.get_planner(name).check_available()
             except ImportError as exc:
                 raise UsageError(str(exc)) from None
+            except Exception as exc:
+                raise UsageError(f"planner {name} is not available: {type(exc).__name__}: {exc}") from None
 
     out.mkdir(parents=True, exist_ok=True)
     meta = run_metadata(["benchmarks.mbm", *(sys.argv[1:] if argv is None else argv)])

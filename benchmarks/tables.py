@@ -21,9 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
+from cdflow_drake.planners.registry import SOLVERS, get_planner, planner_names
 from cdflow_drake.planners.status import PlanStatus, row_status
 
-SOLVER_ORDER = ("ipopt", "qrqp", "osqp", "qpoases", "ompl")
+SOLVER_ORDER = tuple(dict.fromkeys([*SOLVERS, *(s for p in planner_names() for s in get_planner(p).solvers)]))
+"""The registry's solvers, then the field-less planners' solver columns (``ompl``)."""
 SOLVER_LABEL = {"ipopt": "IPOPT", "qrqp": "QRQP", "osqp": "OSQP", "qpoases": "qpOASES", "ompl": "OMPL"}
 FIELD_ORDER = ("none", "sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "exact")
 FIELD_LABEL = {
@@ -35,7 +37,8 @@ FIELD_LABEL = {
     "cdflow-mc": "CDFlow-MC",
     "exact": "Exact (Drake)",
 }
-PLANNER_ORDER = ("reactive", "trajopt", "drake-kto", "ompl-rrtconnect", "ompl-bitstar", "ompl-aorrtc")
+PLANNER_ORDER = planner_names()
+"""The registered planners, in registration order (``cdflow_drake.planners.registry``)."""
 BUTTON_FIELD_LABEL = {
     "sdf-ee": "SDF-based (EE only)",
     "sdf": "SDF (whole body)",

@@ -663,3 +663,24 @@ def test_query_benchmark_prints_query_and_build_times(capsys):
     assert "build ms" in out and "cdflow single-query median:" in out
     cols = next(line for line in out.splitlines() if line.startswith("cdflow ")).split()
     assert len(cols) == 5 and all(float(c) > 0 for c in cols[1:])
+
+
+def test_the_cli_reads_the_planner_registry(capsys):
+    """--planner choices, field-less columns, raisable budgets, table order and --help come from one registry."""
+    from cdflow_drake.planners import ALL_PLANNERS, registry
+
+    names = registry.planner_names()
+    assert mbm.PLANNERS == names == tables.PLANNER_ORDER == ALL_PLANNERS
+    assert mbm.FIELDLESS == {p: (registry.get_planner(p).field_column, registry.get_planner(p).solvers[0])
+                             for p in names if not registry.get_planner(p).takes_field}
+    assert mbm.RAISABLE_OPTIONS == {"reactive": ("max_steps", "escapes", "connect")}
+    with pytest.raises(SystemExit):
+        mbm.main(["--help"])
+    text = capsys.readouterr().out
+    for p in names:
+        spec = registry.get_planner(p)
+        assert f"  {p}: {spec.summary}" in text
+        assert f"{spec.options}: " in text
+    assert "max_steps=300" in text and "n_knots=24" in text and "refine_rounds=3" in text
+    with pytest.raises(ValueError, match=r"unknown trajopt option\(s\) \['dt'\]; valid: n_knots"):
+        registry.get_planner("trajopt").make_options({"dt": 0.1})

@@ -45,12 +45,12 @@ def box():
 
 def test_the_registry_lists_the_ompl_planners():
     assert set(OMPL_PLANNERS) == {"ompl-rrtconnect", "ompl-bitstar", "ompl-aorrtc"}
-    assert PEER_PLANNERS == tuple(OMPL_PLANNERS)
+    assert PEER_PLANNERS == ("drake-kto", *OMPL_PLANNERS)
     assert set(PEER_PLANNERS) <= set(ALL_PLANNERS) and set(PEER_PLANNERS) <= set(mbm.PLANNERS)
-    assert mbm.OMPL_PLANNERS == tuple(OMPL_PLANNERS)  # the benchmark's copy of the names (it avoids the import)
+    assert mbm.OMPL_PLANNERS == tuple(OMPL_PLANNERS)  # read from the registry (which imports no planner)
     assert all(mbm.FIELDLESS[p] == (OMPL_FIELD, OMPL_SOLVER) for p in OMPL_PLANNERS)
     assert set(OMPL_PLANNERS) <= set(tables.PLANNER_ORDER)
-    with pytest.raises(ValueError, match="valid planners: reactive, trajopt, ompl-rrtconnect, ompl-bitstar, ompl-aorrtc"):
+    with pytest.raises(ValueError, match="valid planners: reactive, trajopt, drake-kto, ompl-rrtconnect, ompl-bitstar, ompl-aorrtc"):
         check_planner_name("rrt")
 
 

@@ -1,9 +1,10 @@
-"""Planners that use a scene field as the collision constraint: reactive step planner and trajectory optimisation.
+"""Planners that use a scene field as the collision constraint (reactive step planner, trajectory optimisation)
+and their exact-geometry peers.
 
 ``plan(problem_or_start_goal, field, solver=..., planner=...) -> PlanResult``; solvers: ``SOLVERS``
-(ipopt, qrqp, osqp, qpoases); planners: ``PLANNERS`` (reactive, trajopt), and the field-less peers
-``PEER_PLANNERS`` (ompl-rrtconnect, ompl-bitstar, ompl-aorrtc: OMPL on Drake's exact geometry, ``field=None``);
-``ALL_PLANNERS`` is both. ``PlanResult.status`` is a ``PlanStatus``.
+(ipopt, qrqp, osqp, qpoases); planners (``planners.registry``, the one list): ``PLANNERS`` (reactive,
+trajopt), and the field-less peers ``PEER_PLANNERS`` (drake-kto, ompl-rrtconnect, ompl-bitstar, ompl-aorrtc:
+Drake's exact geometry, ``field=None``); ``ALL_PLANNERS`` is both. ``PlanResult.status`` is a ``PlanStatus``.
 
 The names are imported on first use (PEP 562), so ``import cdflow_drake.planners.status`` (or ``.registry``)
 stays light: no CasADi, Drake or torch until a planner is used.
@@ -30,6 +31,14 @@ _EXPORTS: dict[str, str] = {
     "PlanResult": "result",
     "verify": "result",
     "PlanStatus": "status",
+    "KtoOptions": "kto",
+    "KtoPlanner": "kto",
+    "plan_kto": "kto",
+    "Planner": "registry",
+    "PlannerSpec": "registry",
+    "get_planner": "registry",
+    "planner_names": "registry",
+    "register": "registry",
     "ALL_PLANNERS": "solvers",
     "PEER_PLANNERS": "solvers",
     "PLANNERS": "solvers",

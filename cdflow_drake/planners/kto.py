@@ -38,7 +38,8 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from ..limits import MBM, JointLimits, get_limits
-from .result import DENSE_STEP_RAD, PlanResult, verify
+from .registry import resolve_options
+from .result import DENSE_STEP_RAD, PlanResult, check_own_oracle, verify
 from .status import PlanStatus
 
 DRAKE_ERRORS: tuple[type[BaseException], ...] = (RuntimeError, ValueError)
@@ -140,14 +141,7 @@ class KtoPlanner:
     planner_name = KTO_PLANNER
 
     def __init__(self, oracle, options: KtoOptions | None = None, **kwargs) -> None:
-        if options is not None and kwargs:
-            raise ValueError("pass either options or keyword options, not both")
-        if options is None:
-            bad = sorted(set(kwargs) - set(KtoOptions.names()))
-            if bad:
-                raise ValueError(f"unknown drake-kto option(s) {bad}; valid: {', '.join(KtoOptions.names())}")
-            options = KtoOptions(**kwargs)
-        o = self.opt = options
+        o = self.opt = resolve_options(KTO_PLANNER, options, kwargs)
         if o.num_control_points < o.spline_order or o.n_collision_samples < 0 or o.margin_m < 0:
             raise ValueError("num_control_points must be >= spline_order, n_collision_samples and margin_m >= 0")
         if o.influence_distance_offset <= 0 or o.relax_s <= 0:
@@ -159,6 +153,11 @@ class KtoPlanner:
         self._context = self.system.create_context()
         self._plant_context = self.system.plant.GetMyMutableContextFromRoot(self._context)
         self._constraints: dict[float, object] = {}
+
+    @classmethod
+    def create(cls, name: str, field, solver: str, oracle, options: KtoOptions) -> KtoPlanner:
+        """The ``Planner`` protocol's constructor (no field; ``oracle``: the exact geometry and the judge)."""
+        return cls(oracle, options)
 
     def _constraint(self, bound: float):
         from pydrake.multibody.inverse_kinematics import MinimumDistanceLowerBoundConstraint
@@ -216,8 +215,10 @@ class KtoPlanner:
             os.unlink(log)
         return result, int(m.group(1)) if m else 0, dt
 
-    def plan(self, start: np.ndarray, goal: np.ndarray) -> PlanResult:
-        """Optimise a path from ``start`` to ``goal`` ((7,) rad) and judge it with the oracle's dense check."""
+    def plan(self, start: np.ndarray, goal: np.ndarray, oracle=None) -> PlanResult:
+        """Optimise a path from ``start`` to ``goal`` ((7,) rad) and judge it with the oracle's dense check
+        (``oracle``: None or this planner's own)."""
+        check_own_oracle(self.oracle, oracle)
         from pydrake.planning import KinematicTrajectoryOptimization
         from pydrake.trajectories import BsplineTrajectory
 
@@ -310,21 +311,9 @@ class KtoPlanner:
 
 
 def plan_kto(problem_or_start_goal, oracle=None, **options) -> PlanResult:
-    """One drake-kto run: an MBM ``Problem`` (its oracle is built, ``limits=MBM``), or ``(start, goal)`` with
-    an ``oracle``. Options: ``KtoOptions`` fields. Unknown option names raise; failures inside the run give a
-    ``PlanResult`` with ``failure_reason``."""
-    bad = sorted(set(options) - set(KtoOptions.names()))
-    if bad:
-        raise ValueError(f"unknown drake-kto option(s) {bad}; valid: {', '.join(KtoOptions.names())}")
-    if hasattr(problem_or_start_goal, "start") and hasattr(problem_or_start_goal, "goal"):
-        p = problem_or_start_goal
-        start, goal = np.asarray(p.start, dtype=np.float64), np.asarray(p.goal, dtype=np.float64)
-        if oracle is None:
-            from ..oracle import DrakeOracle
+    """One drake-kto run: ``plan(problem_or_start_goal, None, planner="drake-kto", oracle=oracle, **options)`` (an
+    MBM ``Problem``: its oracle is built, ``limits=MBM``; ``(start, goal)``: with an ``oracle``). Unknown option
+    names raise; failures inside the run give a ``PlanResult`` with its status and ``failure_reason``."""
+    from .api import plan
 
-            oracle = DrakeOracle.for_problem(p, limits=MBM)
-    else:
-        start, goal = (np.asarray(x, dtype=np.float64).reshape(7) for x in problem_or_start_goal)
-        if oracle is None:
-            raise ValueError("drake-kto needs a DrakeOracle (the exact geometry) when given a (start, goal) pair")
-    return KtoPlanner(oracle, KtoOptions(**options)).plan(start, goal)
+    return plan(problem_or_start_goal, None, solver=KTO_SOLVER, planner=KTO_PLANNER, oracle=oracle, **options)

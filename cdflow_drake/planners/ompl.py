@@ -40,7 +40,8 @@ import numpy as np
 
 from ..limits import MBM, JointLimits, get_limits
 from ..oracle import densify
-from .result import DENSE_STEP_RAD, PlanResult, verify
+from .registry import resolve_options
+from .result import DENSE_STEP_RAD, PlanResult, check_own_oracle, verify
 from .status import Failure, PlanStatus
 
 OMPL_PLANNERS: dict[str, str] = {"ompl-rrtconnect": "RRTConnect", "ompl-bitstar": "BITstar", "ompl-aorrtc": "AORRTC"}
@@ -182,14 +183,7 @@ class OmplPlanner:
 
     def __init__(self, oracle, planner: str = "ompl-rrtconnect", options: OmplOptions | None = None, **kwargs) -> None:
         check_ompl_planner(planner)
-        if options is not None and kwargs:
-            raise ValueError("pass either options or keyword options, not both")
-        if options is None:
-            bad = sorted(set(kwargs) - set(OmplOptions.names()))
-            if bad:
-                raise ValueError(f"unknown {planner} option(s) {bad}; valid: {', '.join(OmplOptions.names())}")
-            options = OmplOptions(**kwargs)
-        o = self.opt = options
+        o = self.opt = resolve_options(planner, options, kwargs)
         if not hasattr(oracle, "in_collision"):
             raise ValueError(
                 f"{planner} checks collisions with a DrakeOracle (in_collision); got {type(oracle).__name__}: "
@@ -207,6 +201,11 @@ class OmplPlanner:
         self.oracle = oracle
         self.planner_name = planner
         self.limits = get_limits(o.limits)
+
+    @classmethod
+    def create(cls, name: str, field, solver: str, oracle, options: OmplOptions) -> OmplPlanner:
+        """The ``Planner`` protocol's constructor (no field; ``oracle``: the collision checker and the judge)."""
+        return cls(oracle, name, options)
 
     def _setup(self, start: np.ndarray, goal: np.ndarray, check: DenseSegmentCheck, counts: dict):
         """OMPL's SimpleSetup for one run: state space, validity, motion validator, start/goal, planner."""
@@ -238,8 +237,10 @@ class OmplPlanner:
         ss.setPlanner(planner)
         return ss, (space, si, mv, valid, s, g, planner)  # kept alive while OMPL runs
 
-    def plan(self, start: np.ndarray, goal: np.ndarray) -> PlanResult:
-        """Plan from ``start`` to ``goal`` ((7,) rad), simplify, and judge with the oracle's dense check."""
+    def plan(self, start: np.ndarray, goal: np.ndarray, oracle=None) -> PlanResult:
+        """Plan from ``start`` to ``goal`` ((7,) rad), simplify, and judge with the oracle's dense check
+        (``oracle``: None or this planner's own)."""
+        check_own_oracle(self.oracle, oracle)
         ob, _, ou = import_ompl()
         o = self.opt
         start = np.asarray(start, dtype=np.float64).reshape(7)
@@ -338,35 +339,10 @@ class OmplPlanner:
 
 
 def plan_ompl(problem_or_start_goal, planner: str = "ompl-rrtconnect", field=None, oracle=None, **options) -> PlanResult:
-    """One OMPL run: an MBM ``Problem`` (its ``DrakeOracle`` is built, ``limits=MBM``, unless given), or
-    ``(start, goal)`` with an ``oracle``. ``field`` must be None (Drake's geometry is the collision checker).
+    """One OMPL run: ``plan(problem_or_start_goal, field, planner=planner, oracle=oracle, **options)`` for an OMPL
+    ``planner`` (an MBM ``Problem``: its ``DrakeOracle`` is built, ``limits=MBM``, unless given; ``(start, goal)``:
+    with an ``oracle``). ``field`` must be None (Drake's geometry is the collision checker)."""
+    from .api import plan
 
-    Unknown planner or option names, a field, a missing oracle and a missing ompl raise; failures inside the
-    run give a ``PlanResult`` with ``failure_reason``.
-    """
     check_ompl_planner(planner)
-    if field is not None:
-        raise ValueError(
-            f"{planner} checks collisions with Drake's exact geometry and takes no field: pass field=None"
-        )
-    bad = sorted(set(options) - set(OmplOptions.names()))
-    if bad:
-        raise ValueError(f"unknown {planner} option(s) {bad}; valid: {', '.join(OmplOptions.names())}")
-    if hasattr(problem_or_start_goal, "start") and hasattr(problem_or_start_goal, "goal"):
-        p = problem_or_start_goal
-        start, goal = np.asarray(p.start, dtype=np.float64), np.asarray(p.goal, dtype=np.float64)
-        if oracle is None:
-            from ..oracle import DrakeOracle
-
-            oracle = DrakeOracle.for_problem(p, limits=MBM)
-    else:
-        try:
-            start, goal = (np.asarray(x, dtype=np.float64).reshape(7) for x in problem_or_start_goal)
-        except (TypeError, ValueError):
-            raise ValueError("pass an MBM Problem or a (start, goal) pair of (7,) configurations") from None
-        if oracle is None or oracle is False:
-            raise ValueError(
-                f"{planner} needs a DrakeOracle (the collision checker) when given a (start, goal) pair: "
-                "pass oracle=DrakeOracle.for_problem(problem)"
-            )
-    return OmplPlanner(oracle, planner, OmplOptions(**options)).plan(start, goal)
+    return plan(problem_or_start_goal, field, solver=OMPL_SOLVER, planner=planner, oracle=oracle, **options)

@@ -54,6 +54,7 @@ import numpy as np
 
 from ..constraints.evaluator import FieldDeadlineError, FieldEvaluator, as_evaluator
 from ..limits import MBM, JointLimits, get_limits
+from .registry import resolve_options
 from .result import PlanResult, verify
 from .safety import SafetyFilter
 from .solvers import QP_SOLVERS, SOLVER_ERRORS, check_solver_name
@@ -233,15 +234,7 @@ class ReactivePlanner:
 
     def __init__(self, field, solver: str = "osqp", options: ReactiveOptions | None = None, **kwargs) -> None:
         self.solver = check_solver_name(solver)
-        if options is not None and kwargs:
-            raise ValueError("pass either options or keyword options, not both")
-        if options is None:
-            bad = set(kwargs) - set(ReactiveOptions.names())
-            if bad:
-                raise ValueError(
-                    f"unknown reactive option(s) {sorted(bad)}; valid: {', '.join(ReactiveOptions.names())}"
-                )
-            options = ReactiveOptions(**kwargs)
+        options = resolve_options(self.planner_name, options, kwargs)
         self.opt = options
         self.evaluator: FieldEvaluator = as_evaluator(field)
         self.limits = get_limits(options.limits)
@@ -280,6 +273,11 @@ class ReactivePlanner:
                 self._should_stop,
                 shortcut=o.ipopt_shortcut,
             )
+
+    @classmethod
+    def create(cls, name: str, field, solver: str, oracle, options: ReactiveOptions) -> ReactivePlanner:
+        """The ``Planner`` protocol's constructor (the oracle is passed to ``plan``)."""
+        return cls(field, solver, options)
 
     def _should_stop(self) -> bool:
         ev = self.evaluator

@@ -12,7 +12,7 @@ from ..limits import JointLimits
 from ..oracle import PathCheck, densify
 from .status import PlanStatus
 
-__all__ = ["DENSE_STEP_RAD", "GUARD_STEP_RAD", "FieldOracle", "PlanResult", "PlanStatus", "verify"]
+__all__ = ["DENSE_STEP_RAD", "GUARD_STEP_RAD", "FieldOracle", "PlanResult", "PlanStatus", "check_own_oracle", "verify"]
 
 DENSE_STEP_RAD = 0.005
 """Joint step (rad, per joint) between the configurations of the dense path check, the judge (docs/design.md,
@@ -159,6 +159,12 @@ class FieldOracle:
             k = int(bad[0])
             return PathCheck(False, int(owner[k]), dense[k].copy(), float(vals.min()), k + 1, True)
         return PathCheck(True, None, None, float(vals.min()), len(dense), True)
+
+
+def check_own_oracle(own, given) -> None:
+    """A planner built on an oracle (its collision checker) is judged by that one: ``given`` must be it or None."""
+    if given is not None and given is not own:
+        raise ValueError("this planner checks with the oracle it was built with; pass that one (or None)")
 
 
 def verify(result: PlanResult, oracle, limits: JointLimits, max_step: float = DENSE_STEP_RAD) -> PlanResult:

@@ -8,33 +8,24 @@ import sys
 
 import casadi as ca
 
-from .ompl import OMPL_PLANNERS
+from .registry import QP_SOLVERS, get_planner, planner_names
+from .registry import SOLVERS as SOLVERS  # the one list of solver names, re-exported
+from .registry import check_solver_name as check_solver_name
 
-SOLVERS: tuple[str, ...] = ("ipopt", "qrqp", "osqp", "qpoases")
-QP_SOLVERS: tuple[str, ...] = ("qrqp", "osqp", "qpoases")
-PLANNERS: tuple[str, ...] = ("reactive", "trajopt")
-"""The planners that take a field (the collision constraint)."""
-PEER_PLANNERS: tuple[str, ...] = tuple(OMPL_PLANNERS)
-"""Field-less peers ``plan`` also runs: OMPL's RRTConnect, BIT* and AORRTC on Drake's exact geometry (``planners.ompl``)."""
-ALL_PLANNERS: tuple[str, ...] = PLANNERS + PEER_PLANNERS
+PLANNERS: tuple[str, ...] = planner_names(takes_field=True)
+"""The planners that take a field (the collision constraint); from ``planners.registry``."""
+PEER_PLANNERS: tuple[str, ...] = planner_names(takes_field=False)
+"""Field-less peers ``plan`` also runs on Drake's exact geometry: drake-kto and OMPL's RRTConnect, BIT* and AORRTC."""
+ALL_PLANNERS: tuple[str, ...] = planner_names()
 
 SOLVER_ERRORS: tuple[type[BaseException], ...] = (RuntimeError,)
 """What a solver raises for a failure inside it (CasADi's and Drake's C++ errors reach Python as RuntimeError):
 the planners turn these into a failed run (``PlanStatus.SOLVER_FAILED``); anything else is a bug and raises."""
 
 
-def check_solver_name(name: str) -> str:
-    """``name`` if it is a known solver, else a ValueError listing the valid ones."""
-    if name not in SOLVERS:
-        raise ValueError(f"unknown solver {name!r}; valid solvers: {', '.join(SOLVERS)}")
-    return name
-
-
 def check_planner_name(name: str) -> str:
-    """``name`` if it is a known planner (``ALL_PLANNERS``), else a ValueError listing the valid ones."""
-    if name not in ALL_PLANNERS:
-        raise ValueError(f"unknown planner {name!r}; valid planners: {', '.join(ALL_PLANNERS)}")
-    return name
+    """``name`` if it is a registered planner (``ALL_PLANNERS``), else a ValueError listing the valid ones."""
+    return get_planner(name).name
 
 
 @contextlib.contextmanager

@@ -44,6 +44,7 @@ from ..constraints.evaluator import FieldDeadlineError, FieldEvaluator, as_evalu
 from ..limits import MBM, JointLimits, get_limits
 from .reactive import REACTIVE_PRESETS, ReactiveOptions, ReactivePlanner, default_margin
 from .refine import ExactClearance, colliding_samples, knots_on_polyline, resample_path, shortcut_path
+from .registry import resolve_options
 from .result import PlanResult, verify
 from .solvers import SOLVER_ERRORS, AbortCallback, check_solver_name, iteration_count, make_nlpsol, solve_ok
 from .status import Failure, PlanStatus
@@ -183,14 +184,7 @@ class TrajoptPlanner:
 
     def __init__(self, field, solver: str = "ipopt", options: TrajoptOptions | None = None, **kwargs) -> None:
         self.solver = check_solver_name(solver)
-        if options is not None and kwargs:
-            raise ValueError("pass either options or keyword options, not both")
-        if options is None:
-            bad = set(kwargs) - set(TrajoptOptions.names())
-            if bad:
-                raise ValueError(f"unknown trajopt option(s) {sorted(bad)}; valid: {', '.join(TrajoptOptions.names())}")
-            options = TrajoptOptions(**kwargs)
-        o = self.opt = options
+        o = self.opt = resolve_options(self.planner_name, options, kwargs)
         if o.n_knots < 3 or o.between < 0:
             raise ValueError("n_knots must be >= 3 and between >= 0")
         if o.init_path not in INIT_PATHS:
@@ -242,6 +236,11 @@ class TrajoptPlanner:
         self._seed_planner: ReactivePlanner | None = None
         self._build(0)
         self._nlp = self._nlps[0][0]
+
+    @classmethod
+    def create(cls, name: str, field, solver: str, oracle, options: TrajoptOptions) -> TrajoptPlanner:
+        """The ``Planner`` protocol's constructor (the oracle is passed to ``plan``)."""
+        return cls(field, solver, options)
 
     def _build(self, k: int) -> None:
         """The solver with ``k`` exact rows (their knot weights are parameters)."""

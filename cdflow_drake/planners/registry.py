@@ -1,0 +1,198 @@
+"""The one list of planners and solvers: what ``plan()``, the benchmark CLI, its tables and ``--help`` read.
+
+Light on purpose (no numpy, CasADi, Drake or torch): an entry names its planner class and options dataclass
+by module path, and they are imported only when used (``PlannerSpec.load``, ``PlannerSpec.options_class``).
+
+Every planner class follows the ``Planner`` protocol: ``create(name, field, solver, oracle, options)`` builds
+one (the CasADi or Drake objects are made once and reused), ``plan(start, goal, oracle)`` runs it and returns a
+``PlanResult`` (with its ``PlanStatus``). A new planner is its own module in ``cdflow_drake/planners/`` plus one
+``register(PlannerSpec(...))`` below; a new solver is a name in ``SOLVERS`` (and, for the QP family,
+``QP_SOLVERS``) plus its options in ``planners.solvers``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+SOLVERS: tuple[str, ...] = ("ipopt", "qrqp", "osqp", "qpoases")
+"""The solvers of the field planners: IPOPT (NLP) and the QP solvers (CasADi ``conic``/``sqpmethod``)."""
+QP_SOLVERS: tuple[str, ...] = ("qrqp", "osqp", "qpoases")
+
+
+class Planner(Protocol):
+    """What every registered planner class provides."""
+
+    planner_name: str
+
+    @classmethod
+    def create(cls, name: str, field, solver: str, oracle, options) -> Planner:
+        """The planner ``name`` with ``field`` (None for the field-less ones), ``solver``, the problem's ``oracle``
+        (a ``DrakeOracle``, a ``FieldOracle`` or None) and its options dataclass."""
+
+    def plan(self, start, goal, oracle=None):
+        """From (7,) ``start`` to (7,) ``goal`` (rad); the executed path judged by ``oracle``: a ``PlanResult``."""
+
+
+@dataclass(frozen=True)
+class PlannerSpec:
+    """One registered planner.
+
+    Attributes:
+        name: the planner's name (``plan(planner=...)``, ``--planner``, the ``planner`` column).
+        module: its module, relative to ``cdflow_drake.planners``.
+        cls: the planner class in ``module`` (a ``Planner``).
+        options: the options dataclass in ``module`` (one per planner; its fields are the ``--opt`` names).
+        summary: one line for ``--help``.
+        takes_field: the planner uses a field as its collision constraint; False: Drake's exact geometry.
+        solvers: the solvers it runs with; a field-less planner has one, its ``solver`` column.
+        field_column: the ``field`` column of a field-less planner's lines (``exact``); None for field planners.
+        presets: the name of its presets dict in ``module`` (``paper``, ``robust``, ...), None: none.
+        raisable: options that act only once a run has used up their old value (budgets): ``--retry-failed``
+            may raise them and rerun only the failed lines.
+        check: a function in ``module`` that raises ``ImportError`` (saying what to install) when the planner
+            cannot run here, None: always available.
+    """
+
+    name: str
+    module: str
+    cls: str
+    options: str
+    summary: str
+    takes_field: bool = True
+    solvers: tuple[str, ...] = SOLVERS
+    field_column: str | None = None
+    presets: str | None = None
+    raisable: tuple[str, ...] = ()
+    check: str | None = None
+
+    def _attr(self, name: str) -> Any:
+        return getattr(importlib.import_module(f"{__package__}.{self.module}"), name)
+
+    def load(self) -> type:
+        """The planner class (imports its module)."""
+        return self._attr(self.cls)
+
+    def options_class(self) -> type:
+        """The options dataclass (imports the planner's module)."""
+        return self._attr(self.options)
+
+    def preset(self, name: str) -> dict:
+        """The options of preset ``name`` ({} for a planner without presets)."""
+        return dict(self._attr(self.presets)[name]) if self.presets else {}
+
+    def preset_names(self) -> tuple[str, ...]:
+        return tuple(self._attr(self.presets)) if self.presets else ()
+
+    def check_available(self) -> None:
+        """Raise ``ImportError`` (with what to install) if the planner cannot run here."""
+        self.load()
+        if self.check:
+            self._attr(self.check)()
+
+    def make_options(self, options: dict | None = None):
+        """The options dataclass from ``options`` (name -> value): the one place unknown names are refused
+        (a ``ValueError`` listing the valid ones). Values are checked by the planner when it is built."""
+        cls = self.options_class()
+        valid = option_names(cls)
+        bad = sorted(set(options or {}) - set(valid))
+        if bad:
+            raise ValueError(f"unknown {self.name} option(s) {bad}; valid: {', '.join(valid)}")
+        return cls(**(options or {}))
+
+    def describe_options(self) -> str:
+        """``name=default`` of every option (for ``--help``; imports the planner's module)."""
+        parts = []
+        for f in dataclasses.fields(self.options_class()):
+            if f.default is not dataclasses.MISSING:
+                default = f.default
+            elif f.default_factory is not dataclasses.MISSING:
+                default = f.default_factory()
+            else:
+                default = "required"
+            parts.append(f"{f.name}={getattr(default, 'name', default)!s}")
+        return ", ".join(parts)
+
+
+_REGISTRY: dict[str, PlannerSpec] = {}
+
+
+def register(spec: PlannerSpec) -> PlannerSpec:
+    """Add a planner (its name must be new)."""
+    if spec.name in _REGISTRY:
+        raise ValueError(f"planner {spec.name!r} is already registered")
+    if not spec.takes_field and (len(spec.solvers) != 1 or spec.field_column is None):
+        raise ValueError(f"field-less planner {spec.name!r} needs one solver column and a field column")
+    _REGISTRY[spec.name] = spec
+    return spec
+
+
+def planner_names(takes_field: bool | None = None) -> tuple[str, ...]:
+    """Registered names in registration order (the tables' order); ``takes_field`` filters."""
+    return tuple(n for n, s in _REGISTRY.items() if takes_field is None or s.takes_field == takes_field)
+
+
+def get_planner(name: str) -> PlannerSpec:
+    """The entry of ``name``; an unknown name raises ``ValueError`` listing the valid ones."""
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise ValueError(f"unknown planner {name!r}; valid planners: {', '.join(_REGISTRY)}") from None
+
+
+def resolve_options(name: str, options=None, kwargs: dict | None = None):
+    """A planner constructor's options: ``options`` (its dataclass) or keyword options (``make_options``), not both."""
+    if options is not None and kwargs:
+        raise ValueError("pass either options or keyword options, not both")
+    return options if options is not None else get_planner(name).make_options(kwargs)
+
+
+def check_solver_name(name: str) -> str:
+    """``name`` if it is a known solver, else a ValueError listing the valid ones."""
+    if name not in SOLVERS:
+        raise ValueError(f"unknown solver {name!r}; valid solvers: {', '.join(SOLVERS)}")
+    return name
+
+
+def option_names(cls: type) -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(cls))
+
+
+def fieldless_columns() -> dict[str, tuple[str, str]]:
+    """Field-less planner -> the (field, solver) columns of its lines."""
+    return {n: (s.field_column, s.solvers[0]) for n, s in _REGISTRY.items() if not s.takes_field}
+
+
+def raisable_options() -> dict[str, tuple[str, ...]]:
+    """Planner -> its budgets that ``--retry-failed`` may raise (planners that have some)."""
+    return {n: s.raisable for n, s in _REGISTRY.items() if s.raisable}
+
+
+# ------------------------------------------------------------------------------------------- the planners
+register(PlannerSpec(
+    "reactive", "reactive", "ReactivePlanner", "ReactiveOptions",
+    "the reactive step planner: one QP (or IPOPT NLP) per control step, the field as its constraint",
+    presets="REACTIVE_PRESETS", raisable=("max_steps", "escapes", "connect"),
+))
+register(PlannerSpec(
+    "trajopt", "trajopt", "TrajoptPlanner", "TrajoptOptions",
+    "trajectory optimisation over knots, the field at the knots and between them",
+    presets="TRAJOPT_PRESETS",
+))
+register(PlannerSpec(
+    "drake-kto", "kto", "KtoPlanner", "KtoOptions",
+    "Drake's KinematicTrajectoryOptimization on the exact geometry (no field)",
+    takes_field=False, solvers=("ipopt",), field_column="exact",
+))
+for _name, _what in (
+    ("ompl-rrtconnect", "RRTConnect"),
+    ("ompl-bitstar", "BIT*"),
+    ("ompl-aorrtc", "AORRTC (asymptotically optimal RRT-Connect)"),
+):
+    register(PlannerSpec(
+        _name, "ompl", "OmplPlanner", "OmplOptions",
+        f"OMPL's {_what} with Drake's exact geometry as the collision checker (no field; pip install -e '.[peers]')",
+        takes_field=False, solvers=("ompl",), field_column="exact", check="import_ompl",
+    ))
