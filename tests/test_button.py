@@ -253,7 +253,7 @@ def test_button_cli_small_run_and_resume(tmp_path, capsys):
     assert sorted(r["trial"] for r in rows) == list(range(6))
     assert all(tuple(r) == button.TRIAL_KEYS and r["field"] == "sdf-ee" for r in rows)
     assert "Table I" in printed and "SDF-based (EE only)" in printed and "Query Time (ms)" in printed
-    assert "(6 placements)" in printed  # the paper's projection: no options in the title
+    assert "(6 placements, --zero-level field)" in printed  # the default options only: the calibrated zero level
     assert button.describe_options({"self_margin": 0.005, "mc_samples": 512, "verify_samples": True, "creep": 0}) == (
         "--self-margin 0.005 --mc-samples 512 --verify-samples"
     )

@@ -11,8 +11,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PKG = "cdflow_drake"
 
-KNOWN_PRIVATE_IMPORTS = {("cdflow_drake.sampling.pool", "cdflow_drake.sampling.dataset", "_versions")}
-"""Left for the sampling package's owner (``_versions`` to become public); any other private import fails."""
+KNOWN_PRIVATE_IMPORTS: set = set()
+"""Private imports allowed across modules (none): any private import fails."""
 
 
 def _module_name(path: Path) -> str:

@@ -9,6 +9,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..inputs import check_points, check_q  # noqa: F401 (re-exported: fields.base.check_q)
+
 DEFAULT_DENSITY = 1500.0
 """Obstacle surface points per m^2 of ``Scene.from_problem``. Mean spacing ``1 / sqrt(density)`` = 2.6 cm (the
 paper's 300: 5.8 cm). A convex link of radius ``rho`` sinks about ``h^2 / (8 rho)`` between points ``h`` apart
@@ -62,28 +64,6 @@ class FieldResult:
     samples: np.ndarray | None = None
     links: np.ndarray | None = None
     link_grads: np.ndarray | None = None
-
-
-def check_q(q: np.ndarray) -> np.ndarray:
-    """``q`` as a (B, 7) float64 array; a clear error for a wrong shape or a NaN/inf."""
-    arr = np.asarray(q, dtype=np.float64)
-    if arr.ndim == 1:
-        arr = arr[None]
-    if arr.ndim != 2 or arr.shape[1] != 7:
-        raise ValueError(f"q must have shape (7,) or (B, 7) (Panda arm joints, rad), got {np.shape(q)}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError("q contains NaN or inf; pass finite joint positions (rad)")
-    return arr
-
-
-def check_points(points: np.ndarray) -> np.ndarray:
-    """``points`` as a (M, 3) float64 array, finite."""
-    arr = np.asarray(points, dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"points must have shape (M, 3) (world frame, metres), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError("points contain NaN or inf")
-    return arr
 
 
 class SceneField(ABC):

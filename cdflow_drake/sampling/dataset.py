@@ -93,7 +93,7 @@ def grid_points(cfg: Config, robot) -> tuple[np.ndarray, dict]:
     return pts[keep], {"grid": len(pts), "excluded_base": int(on_base.sum()), "excluded_reach": int(far.sum())}
 
 
-def _versions() -> dict:
+def package_versions() -> dict:
     from importlib.metadata import PackageNotFoundError, version
 
     import scipy
@@ -261,7 +261,7 @@ def generate(cfg: Config, out: str | Path, seed: int = 0, workers: int = 1, pres
         "config": asdict(cfg),
         "seed": seed,
         "workers": workers,
-        "versions": _versions(),
+        "versions": package_versions(),
         "geometry_hash": robot.geometry_hash(),
         "link_names": robot.link_names,
         "points": {"kept": len(pts), **excl},

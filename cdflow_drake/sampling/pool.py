@@ -93,7 +93,7 @@ def generate_pool(out: str | Path, preset: PoolPreset, seed: int = 0, workers: i
     bar.close()
     prev = json.loads((out / "manifest.json").read_text()) if (out / "manifest.json").is_file() else {}
     stats = {split: pool_statistics(load_pool(out, split)) for split in ("train", "test")}
-    from .dataset import _versions
+    from .dataset import package_versions
 
     manifest = {
         "format": "cdflow_drake.sampling.pool/1",
@@ -102,7 +102,7 @@ def generate_pool(out: str | Path, preset: PoolPreset, seed: int = 0, workers: i
         "seed": seed,
         "config": config_dict(cfg),
         "geometry_hash": _robot().geometry_hash(),
-        "versions": _versions(),
+        "versions": package_versions(),
         "statistics": stats,
         "wall_seconds_runs": [*prev.get("wall_seconds_runs", []), time.time() - t0],
         "workers": workers,
