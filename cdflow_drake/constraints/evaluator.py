@@ -107,15 +107,15 @@ class FieldEvaluator:
         self._last_links_q = None
         self._last_links = None
 
+    def _hit(self, q: np.ndarray, last: np.ndarray | None) -> bool:
+        """Whether ``q`` is the cached call's input (counted in ``n_hits``)."""
+        hit = self.cache and last is not None and q.shape == last.shape and np.array_equal(q, last)
+        self.n_hits += int(hit)
+        return hit
+
     def __call__(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Values (B,) and gradients (B, 7) of ``q`` (B, 7) float64. The returned arrays must not be modified."""
-        if (
-            self.cache
-            and self._last_q is not None
-            and q.shape == self._last_q.shape
-            and np.array_equal(q, self._last_q)
-        ):
-            self.n_hits += 1
+        if self._hit(q, self._last_q):
             return self._last
         if self.soft_fail and self.error is not None:
             return _nan_result(len(q))
@@ -159,13 +159,7 @@ class FieldEvaluator:
         """Per-link-group values (B, G) and gradients (B, G, 7) of ``q`` (B, 7), with the deadline, timing and
         NaN checks of ``__call__``; None after a failure (``error`` says which; soft-fail mode). The last
         result is cached like ``__call__``'s (a solver's value and Jacobian callbacks at one point: one call)."""
-        if (
-            self.cache
-            and self._last_links_q is not None
-            and q.shape == self._last_links_q.shape
-            and np.array_equal(q, self._last_links_q)
-        ):
-            self.n_hits += 1
+        if self._hit(q, self._last_links_q):
             return self._last_links
         if self.soft_fail and self.error is not None:
             return None

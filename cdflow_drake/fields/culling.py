@@ -91,29 +91,7 @@ def _nearest_compiled(pts, perm, c_start, c_end, c_centre, c_radius, cent, radii
             c = order[oi]
             if n == k and lb[c] >= thr:
                 break
-            for j in range(c_start[c], c_end[c]):
-                s = np.inf
-                for l_ in range(L):
-                    dx = pts[j, 0] - cent[b, l_, 0]
-                    dy = pts[j, 1] - cent[b, l_, 1]
-                    dz = pts[j, 2] - cent[b, l_, 2]
-                    d2 = dx * dx + dy * dy + dz * dz
-                    t = min(thr, s) + radii[l_]  # only a sphere that can beat both the k-th best and s matters
-                    if t <= 0.0 or d2 >= t * t:
-                        continue
-                    s = math.sqrt(d2) - radii[l_]
-                if n < k:
-                    best_s[n] = s
-                    best_i[n] = j
-                    n += 1
-                    if n == k:
-                        imax = np.argmax(best_s)
-                        thr = best_s[imax]
-                elif s < thr:
-                    best_s[imax] = s
-                    best_i[imax] = j
-                    imax = np.argmax(best_s)
-                    thr = best_s[imax]
+            n, thr, imax = _scan_leaf(pts, c_start[c], c_end[c], cent, radii, b, 0, L, best_s, best_i, n, k, thr, imax)
         o = np.argsort(best_s)
         for t_ in range(k):
             out[b, t_] = perm[best_i[o[t_]]]
@@ -130,7 +108,7 @@ def _scan_leaf(pts, j0, j1, cent, radii, b, s0, s1, best_s, best_i, n, k, thr, i
             dy = pts[j, 1] - cent[b, l_, 1]
             dz = pts[j, 2] - cent[b, l_, 2]
             d2 = dx * dx + dy * dy + dz * dz
-            t = min(thr, s) + radii[l_]
+            t = min(thr, s) + radii[l_]  # only a sphere that can beat both the k-th best and s matters
             if t <= 0.0 or d2 >= t * t:
                 continue
             s = math.sqrt(d2) - radii[l_]
