@@ -233,7 +233,7 @@ def test_no_oracle_means_not_verified():
 MBM_PROBLEM = ("table_pick_panda", 4)
 """Straight line start -> goal collides (Drake); the reactive planner with ``sdf`` goes around (all four solvers,
 dt = 0.02 s, 57 steps). Found by scanning the first 5 problems of 6 sets: of 29 whose straight line collides, the
-paper-preset planner (docs/design.md, "The reactive step") with sdf solved 5 (others stall in local minima, or collide where the minimum switches between
+paper-preset planner (docs/design.md, "The reactive step (paper preset)") with sdf solved 5 (others stall in local minima, or collide where the minimum switches between
 obstacles within one step)."""
 
 
