@@ -65,6 +65,7 @@ NOT_RUN = (
 NOT_RUN_BY = {
     "mbm": ("benchmarks/button.py",),
     "button": ("benchmarks/mbm.py", "cdflow_drake/planners/", "cdflow_drake/constraints/"),
+    "check": ("benchmarks/", "cdflow_drake/planners/", "cdflow_drake/constraints/"),
 }
 """Files (or folders) one kind of run does not execute."""
 PLANNER_FILES = {"drake-kto": "kto.py", "trajopt": "trajopt.py", "ompl": "ompl.py"}
@@ -210,7 +211,8 @@ def load_run(path: Path) -> Run:
                 f"{path}: not a result folder or an `evaluate --mbm` JSON file; pass the --out folder of "
                 "python -m benchmarks.mbm or benchmarks.button, or the --out file of cdflow_drake.evaluate --mbm"
             )
-        return Run(path, "check", [{"file": path, "doc": doc}])
+        meta = doc.get("meta")
+        return Run(path, "check", [{"file": path, "doc": doc}], meta if isinstance(meta, dict) else {})
     if (path / "results.jsonl").is_file():
         meta = _read_run_json(path, "results.jsonl", "benchmarks.mbm")
         hint = _rerun_hint(path, meta, "benchmarks.mbm")
@@ -233,7 +235,8 @@ def load_run(path: Path) -> Run:
                 f"{path}: no results.jsonl (benchmarks.mbm), trials.jsonl (benchmarks.button) or "
                 f"`cdflow_drake.evaluate --mbm` JSON in it (found: {found}); pass the --out folder of a finished run"
             )
-        return Run(path, "check", checks)
+        meta = checks[0]["doc"].get("meta")  # evaluate --mbm records run metadata since 2026-12-17
+        return Run(path, "check", checks, meta if isinstance(meta, dict) else {})
     if dup:
         run.notes.append(f"{dup} duplicate line(s) ignored (the first of each key counts, as in benchmarks.runner)")
     return run
@@ -512,7 +515,7 @@ def check_staleness(run: Run, head: str | None) -> None:
     """Fill ``run.stale`` (why the results may not hold for the current code, each ``(long, short)``) and
     ``run.current`` (what was checked and holds)."""
     stale = run.stale
-    if run.kind == "check":
+    if run.kind == "check" and not run.meta:
         stale.append((
             "no commit, date or machine recorded (cdflow_drake.evaluate --mbm writes none), so it cannot be "
             "checked against the current code; rerun the check to be sure",
@@ -733,11 +736,16 @@ def _check_section(item: dict) -> str:
     first = next(iter(res.values()))
     mtime = _dt.datetime.fromtimestamp(f.stat().st_mtime, _dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     sets = list(first.get("by_set", {}))
+    meta = item["doc"].get("meta") if isinstance(item["doc"].get("meta"), dict) else None
+    if meta:  # recorded since 2026-12-17
+        commits = _commits(meta)
+        recorded = [_dates(meta), "commit " + (", ".join(f"`{c[:7]}`" for c, _ in commits) or "not recorded"),
+                    _machine(meta), f"wall {_duration(_wall_s(meta))}"]
+    else:
+        recorded = [f"file date {mtime} (no date recorded)", "commit not recorded", "machine not recorded"]
     prov = " · ".join(
         [
-            f"file date {mtime} (no date recorded)",
-            "commit not recorded",
-            "machine not recorded",
+            *recorded,
             f"{len(sets)} sets, problems {args.get('problems')}",
             f"{first.get('configurations')} configurations ({args.get('perturb')} perturbations of σ "
             f"{args.get('sigma')} rad per waypoint)",

@@ -189,7 +189,7 @@ def test_only_files_a_run_executes_make_it_stale(mbm_run, tmp_path):
         assert not report.matters(path, mbm_kind) and not report.matters(path, button)
 
 
-def test_check_file_reported_as_unverifiable(tmp_path, capsys):
+def test_check_file_without_metadata_is_unverifiable_with_it_is_checked(tmp_path, capsys):
     by_set = {"box_panda": {"configurations": 120, "colliding": 30, "free_at_margin": 0.1, "sign_agreement": 0.9,
                             "false_alarm_1cm": 0.02}}
     doc = {"args": {"mbm": True, "problems": "1", "sets": ["box_panda"], "perturb": 4, "sigma": 0.15,
@@ -202,6 +202,16 @@ def test_check_file_reported_as_unverifiable(tmp_path, capsys):
     md = out.read_text()
     assert "| cdflow | 120 | 30 | 10.0 % | 90.0 % | 2.0 % |" in md
     assert "STALE: no commit, date or machine recorded" in md and "--problems 1" in md
+    # a check made at HEAD with its run metadata (evaluate --mbm writes "meta"): dated, current, its weights checked
+    from benchmarks.runner import run_metadata
+
+    meta = run_metadata(["cdflow_drake.evaluate", "--mbm"])
+    meta.update(end_time=meta["start_time"], wall_s=12.0)
+    (tmp_path / "check" / "p1.json").write_text(json.dumps({**doc, "meta": meta}))
+    assert report.main([str(tmp_path / "check"), "--out", str(out)]) == 0
+    md = out.read_text()
+    assert "no commit, date or machine recorded" not in md and f"commit `{meta['git']['commit'][:7]}`" in md
+    assert "cdflow.pt hash" in md  # the recorded weights hash compared with the shipped file
 
 
 def _error(argv: list[str], capsys) -> str:
