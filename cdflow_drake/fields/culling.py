@@ -16,15 +16,7 @@ import math
 import numpy as np
 
 from ..compiled import HAVE_NUMBA, njit
-
-
-@njit
-def _mul4(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    out = np.empty((4, 4))
-    for i in range(4):
-        for j in range(4):
-            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j] + a[i, 3] * b[3, j]
-    return out
+from ..fk_kernel import fill_slots
 
 
 @njit
@@ -38,18 +30,7 @@ def _sphere_centres_compiled(q, pslot, joint, A, C, K1, K2, qi, link_slot, cente
     T = np.zeros((4, 4))
     T[3, 3] = 1.0
     for b in range(B):
-        X[0] = np.eye(4)
-        for s in range(S):
-            P = _mul4(X[pslot[s]], A[s])
-            if not joint[s]:
-                X[s + 1] = P
-                continue
-            th = q[b, qi[s]]
-            sn, cs = math.sin(th), 1.0 - math.cos(th)
-            for i in range(3):
-                for j in range(3):
-                    T[i, j] = (1.0 if i == j else 0.0) + sn * K1[s, i, j] + cs * K2[s, i, j]
-            X[s + 1] = _mul4(_mul4(P, T), C[s])
+        fill_slots(q[b], pslot, joint, A, C, K1, K2, qi, X, T)
         for l_ in range(L):
             Xl = X[link_slot[l_]]
             for i in range(3):

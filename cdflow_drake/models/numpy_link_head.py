@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from ..compiled import HAVE_NUMBA, njit
+from ..fk_kernel import fill_slots
 
 
 def _sigmoid(a: np.ndarray) -> np.ndarray:
@@ -41,18 +42,7 @@ def _frames_compiled(q, pslot, joint, A, C, K1, K2, qi, frame_slots, joint_slots
     T = np.zeros((4, 4))
     T[3, 3] = 1.0
     for b in range(B):
-        X[0] = np.eye(4)
-        for s in range(S):
-            P = X[pslot[s]] @ A[s]
-            if not joint[s]:
-                X[s + 1] = P
-                continue
-            th = q[b, qi[s]]
-            sn, cs = math.sin(th), 1.0 - math.cos(th)
-            for i in range(3):
-                for j in range(3):
-                    T[i, j] = (1.0 if i == j else 0.0) + sn * K1[s, i, j] + cs * K2[s, i, j]
-            X[s + 1] = (P @ T) @ C[s]
+        fill_slots(q[b], pslot, joint, A, C, K1, K2, qi, X, T)
         for g in range(G):
             F[b, g] = X[frame_slots[g]]
         for j in range(7):
