@@ -208,9 +208,23 @@ def _worker(args):
     return run_shard(*args)
 
 
+def run_jobs(fn, jobs: list, workers: int, bar) -> None:
+    """``fn(job)`` for every job, in a fork pool of ``workers`` processes when there are several of both (else in
+    this process), ticking the progress ``bar`` once per finished job."""
+    import multiprocessing as mp
+
+    if workers > 1 and len(jobs) > 1:
+        with mp.get_context("fork").Pool(workers) as pool:
+            for _ in pool.imap_unordered(fn, jobs):
+                bar.update(1)
+    else:
+        for j in jobs:
+            fn(j)
+            bar.update(1)
+
+
 def generate(cfg: Config, out: str | Path, seed: int = 0, workers: int = 1, preset: str = "custom") -> dict:
     """Build (or resume) the dataset in ``out``; returns the manifest."""
-    import multiprocessing as mp
 
     import torch
     from tqdm import tqdm
@@ -233,14 +247,7 @@ def generate(cfg: Config, out: str | Path, seed: int = 0, workers: int = 1, pres
         sl = slice(k * cfg.points_per_shard, (k + 1) * cfg.points_per_shard)
         jobs.append((cfg, seed, k, pts[sl], ids[sl], out))
     bar = tqdm(total=n_shards, initial=n_shards - len(jobs), desc="shards", unit="shard")
-    if workers > 1 and len(jobs) > 1:
-        with mp.get_context("fork").Pool(workers) as pool:
-            for _ in pool.imap_unordered(_worker, jobs):
-                bar.update(1)
-    else:
-        for j in jobs:
-            run_shard(*j)
-            bar.update(1)
+    run_jobs(_worker, jobs, workers, bar)
     bar.close()
     shard_stats = [json.loads((out / "shards" / f"done_{k:04d}.json").read_text()) for k in range(n_shards)]
     agg = {}

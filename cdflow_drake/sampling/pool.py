@@ -63,7 +63,6 @@ def _run_chunk(args) -> str:
 def generate_pool(out: str | Path, preset: PoolPreset, seed: int = 0, workers: int = 2,
                   cfg: ZeroSetConfig | None = None, progress: bool = True, name: str = "custom") -> dict:
     """Write (or complete) the pool in ``out``; returns the manifest."""
-    import multiprocessing as mp
 
     from tqdm import tqdm
 
@@ -82,18 +81,12 @@ def generate_pool(out: str | Path, preset: PoolPreset, seed: int = 0, workers: i
                 jobs.append((str(out), split, i, min(preset.chunk, total - i * preset.chunk), seed, cfg))
     n_all = int(np.ceil(preset.train / preset.chunk) + np.ceil(preset.test / preset.chunk))
     bar = tqdm(total=n_all, initial=n_all - len(jobs), desc="pool chunks", unit="chunk", disable=not progress)
-    if workers > 1 and len(jobs) > 1:
-        with mp.get_context("fork").Pool(workers) as pool:
-            for _ in pool.imap_unordered(_run_chunk, jobs):
-                bar.update(1)
-    else:
-        for j in jobs:
-            _run_chunk(j)
-            bar.update(1)
+    from .dataset import package_versions, run_jobs
+
+    run_jobs(_run_chunk, jobs, workers, bar)
     bar.close()
     prev = json.loads((out / "manifest.json").read_text()) if (out / "manifest.json").is_file() else {}
     stats = {split: pool_statistics(load_pool(out, split)) for split in ("train", "test")}
-    from .dataset import package_versions
 
     manifest = {
         "format": "cdflow_drake.sampling.pool/1",
