@@ -102,7 +102,8 @@ def test_reactive_planner_adds_link_rows(link_weights, box_problem, box_scene, s
     opts = ReactiveOptions(max_steps=5, link_activation=10.0)
     planner = ReactivePlanner(f, solver, opts)
     assert planner.link_rows
-    rows = planner._link_rows(box_problem.start, 0.0, 0.02, -np.ones(7), np.ones(7))
+    vals, grads = (a[0] for a in planner.evaluator.links(box_problem.start[None]))
+    rows = planner._link_rows(vals, grads, 0.02, -np.ones(7), np.ones(7))
     assert len(rows) == 6 and all(a.shape == (7,) for a, _ in rows)
     res = planner.plan(box_problem.start, box_problem.goal)
     assert res.steps >= 1

@@ -155,7 +155,8 @@ class ReactiveOptions:
         link_rows: one linearised row per link group besides the scene minimum's (``c_j(q_k) + grad c_j .
             u dt >= m_k`` for each group j within ``link_activation`` of the margin), so that another link
             cannot enter an obstacle while the minimum switches. None: on when the field has per-link values
-            (``SceneField.has_per_link``); True needs such a field.
+            (``SceneField.has_per_link``); True needs such a field. The step then reads the field once per
+            step, per link (``FieldEvaluator.links``): the field row is the minimising group's.
         link_activation: groups whose value exceeds the margin by more than this (rad) get no row.
         solver_options: extra CasADi options for the QP (``conic``) or NLP (``nlpsol``) solver.
     """
@@ -312,13 +313,9 @@ class ReactivePlanner:
         a = dt * np.asarray(grad, dtype=np.float64)
         return a, need + (0.0 if u_at is None else float(a @ u_at))
 
-    def _link_rows(self, q, c, m_k, lb, ub) -> list[tuple[np.ndarray, float]]:
+    def _link_rows(self, vals, grads, m_k, lb, ub) -> list[tuple[np.ndarray, float]]:
         """Rows ``dt grad c_j . u >= gamma (m_k - c_j)`` of the link groups near the margin, except the group
-        that holds the scene minimum (the field row)."""
-        res = self.evaluator.links(q[None])
-        if res is None:
-            return []
-        vals, grads = res[0][0], res[1][0]
+        that holds the scene minimum (the field row); ``vals`` (G,), ``grads`` (G, 7) at this step."""
         rows = []
         for j in np.argsort(vals)[1:N_LINK_ROWS + 1]:
             if vals[j] > m_k + self.opt.link_activation:
@@ -414,19 +411,25 @@ class ReactivePlanner:
                 target, esc_k = self._escape_waypoint(q, st.rng, esc_scale), k
                 st.n_escapes += 1
                 n_esc += 1
-            v, g = ev(q[None])
-            if ev.error is not None:
-                return _field_failure(ev, k, o.time_limit_s)
-            c, grad = float(v[0]), g[0]
+            if self.link_rows:  # one call: the field row is the minimising group's, the others are link rows
+                res = ev.links(q[None])
+                if res is None:
+                    return _field_failure(ev, k, o.time_limit_s)
+                vals, grads = res[0][0], res[1][0]
+                j_min = int(np.argmin(vals))
+                c, grad = float(vals[j_min]), grads[j_min]
+            else:
+                v, g = ev(q[None])
+                if ev.error is not None:
+                    return _field_failure(ev, k, o.time_limit_s)
+                c, grad = float(v[0]), g[0]
             d_goal = float(np.linalg.norm(q - goal))
             m_k = self._margin_at(d_goal, floor)
             lb, ub = self._bounds(q)
             need, relaxed = self._need(o.gamma * (m_k - c), grad, lb, ub)
             st.n_relaxed += relaxed
-            safe = self._link_rows(q, c, m_k, lb, ub) if self.link_rows else []
+            safe = self._link_rows(vals, grads, m_k, lb, ub) if self.link_rows else []
             n_link = len(safe)
-            if ev.error is not None:
-                return _field_failure(ev, k, o.time_limit_s)
             if safety is not None:
                 safe += [self._safety_row(di, gi, safety, d_goal, lb, ub) for di, gi in zip(*safety.distances(q))]
             u0 = np.clip(u_prev, lb, ub)
