@@ -21,7 +21,7 @@ from cdflow_drake.planners import (
     TrajoptPlanner,
     plan,
 )
-from cdflow_drake.planners.step import IpoptStep
+from cdflow_drake.planners.step import FieldRowValue, IpoptStep, StepProblem
 
 START = np.array([-1.0, 0.0, 0.0, -1.5, 0.0, 1.5, 0.0])
 GOAL = np.array([1.0, 0.0, 0.0, -1.5, 0.0, 1.5, 0.0])
@@ -117,11 +117,10 @@ def test_reactive_reaches_a_goal_a_conservative_field_puts_inside():
     assert np.all(conservative(r.path) >= -0.005 - 1e-6)  # never deeper than the goal itself
 
 
-def test_reactive_lookahead_and_barrier_options():
+def test_reactive_lookahead_option():
     field = ball_field()
-    for kw in ({"lookahead": 2}, {"gamma": 0.5}):
-        r = ReactivePlanner(field, "osqp", **kw).plan(START, GOAL, FieldOracle(field))
-        assert r.success, (kw, r.failure_reason)
+    r = ReactivePlanner(field, "osqp", lookahead=2).plan(START, GOAL, FieldOracle(field))
+    assert r.success, r.failure_reason
 
 
 def test_reactive_planner_is_reusable():
@@ -330,7 +329,9 @@ def test_ipopt_shortcut_returns_the_nlp_optimum(q, goal, shortcut_taken):
         step = _ipopt_step(shortcut)
         c, grad = step.evaluator(q[None])
         need = 0.02 - float(c[0])  # the next configuration must be 0.02 rad outside the ball
-        u, ok, _, _ = step.solve(q, goal, float(c[0]), need, grad[0], [], lb, ub, 0.02)
+        problem = StepProblem(q, goal, lb, ub, np.zeros(7), FieldRowValue(float(c[0]), need, grad[0]),
+                              np.zeros((0, 7)), np.zeros(0), 0.02)
+        u, ok, _, _ = step.solve(problem)
         assert ok
         assert step.n_shortcut == (1 if shortcut and shortcut_taken else 0)
         assert ball_field()(q[None] + 0.02 * u[None])[0] >= 0.02 - 1e-6

@@ -9,9 +9,10 @@ Single integrator ``q_{k+1} = q_k + u dt``. Each step solves
 
 Choices (defaults in ``ReactiveOptions``):
 
-- The constraint is the **hard linear** one above (``gamma = 1``). ``gamma < 1`` gives the discrete
-  control-barrier form ``grad C . u dt >= -gamma (C(q_k) - m_k)`` (the field may shrink by at most a fraction
-  gamma of its excess over the margin per step).
+- The constraint is the **hard linear** one above. Each step is the objective plus the union of its row
+  providers' rows (``planners.rows``: the field row, the per-link rows, the lookahead rows, the Drake safety
+  rows of ``planners.safety``) plus the velocity/joint-limit box, solved by the solver's backend
+  (``planners.backends``).
 - **Margin near the goal**: ``m_k = s margin + (1 - s) floor`` with ``s = min(1, ||q_k - q_goal|| /
   goal_relax_radius)`` and ``floor = min(0, C(q_goal))``: the full margin away from the goal, shrinking
   linearly to 0 at the goal (MBM goals may be 0.3 mm from an obstacle), or to the field's own value at the
@@ -25,7 +26,7 @@ Choices (defaults in ``ReactiveOptions``):
   with one row the robot can enter another obstacle within one step (seen on MBM with ``sdf``).
 - Stop: ``||q_k - q_goal|| <= goal_tol``, the step cap, no progress towards the goal in ``stuck_window``
   steps (a local minimum), a solver failure, or the time limit.
-- Solver handling (``planners.step``: ``QPStep``, ``IpoptStep``): each QP answer is checked against its constraints (QRQP can report success at an
+- Solver handling (``planners.backends``: ``QPStep`` and its QP backends, ``IpoptStep``): each QP answer is checked against its constraints (QRQP can report success at an
   infeasible point, CasADi issue #3141; it gets active-set warm starts and retries); qpOASES is rebuilt
   after a failed solve (its hot start needs a solved previous QP). IPOPT first solves the linearised step (a
   QP, by IPOPT, no field calls), then the true constraint warm-started from it (at most 10 iterations); an
@@ -54,12 +55,24 @@ import numpy as np
 
 from ..constraints.evaluator import FieldDeadlineError, FieldEvaluator, as_evaluator
 from ..limits import MBM, JointLimits, get_limits
+from .backends.base import FieldRowValue, StepAnswer, StepProblem
 from .registry import resolve_options
 from .result import PlanResult, verify
+from .rows import (
+    N_LINK_ROWS,
+    FieldRow,
+    FieldSample,
+    LinkRows,
+    LookaheadRow,
+    Rows,
+    StepContext,
+    no_rows,
+    read_field,
+    stack_rows,
+)
 from .safety import SafetyFilter
-from .solvers import QP_SOLVERS, SOLVER_ERRORS, check_solver_name
+from .solvers import QP_SOLVERS, SOLVER_ERRORS, check_solver_name, make_step
 from .status import Failure, PlanStatus
-from .step import IpoptStep, QPStep
 
 CDF_Q = (150.0, 190.0, 80.0, 70.0, 70.0, 90.0, 100.0)
 """Goal weights of the CDF authors' QP planner (frankaemika/qp_mp.py)."""
@@ -89,8 +102,11 @@ STEP_CAP = Failure(PlanStatus.GOAL_NOT_REACHED, "step cap")
 """A drive that used up ``max_steps`` (``plan`` writes the full reason)."""
 
 
-N_LINK_ROWS = 6
-"""Per-link rows besides the field row: one for each of the other link groups (7 groups)."""
+ESCAPE_CANDIDATES = 8
+"""Random directions an escape compares by field value (one batched call)."""
+
+SAFETY_ROWS = 8
+"""The Drake safety filter's rows at most (closest pairs) at ``q_k``, and as many again at the tentative ``q_{k+1}``."""
 
 
 def default_margin(units: str) -> float:
@@ -119,7 +135,6 @@ class ReactiveOptions:
         R: velocity weight (scalar, (7,) or (7, 7)).
         margin: constraint margin in field units (None: 0.01 m for ``sdf``, 0.02 rad otherwise).
         goal_relax_radius: the margin shrinks linearly to 0 within this joint distance of the goal, rad.
-        gamma: 1 = hard linear constraint (docs/design.md, "The reactive step (paper preset)"); < 1 = discrete control-barrier form.
         goal_tol: goal tolerance on ``||q - q_goal||``, rad.
         max_steps: step cap.
         stuck_window, stuck_tol: stop when the best distance to the goal has not improved by ``stuck_tol``
@@ -136,7 +151,7 @@ class ReactiveOptions:
             to k times (one extra field call per step, reused by the next step).
         escapes: when stuck (a local minimum), head for a random waypoint instead of failing, at most this
             many times per drive (the run from the start, and each ``connect`` round) (Barraquand and Latombe's randomized path planner; 0 = off, the paper's planner).
-            The waypoint is ``escape_radius`` rad away, the best by field value of ``escape_candidates`` random
+            The waypoint is ``escape_radius`` rad away, the best by field value of ``ESCAPE_CANDIDATES`` (8) random
             directions; it is followed (same constraints) for at most ``escape_steps`` steps, then the goal
             again with a fresh stuck window. ``escape_growth`` g: the i-th escape of a drive (i = 0, 1, ...)
             goes ``(1 + g i)`` times as far and may take as many times the steps (random walks of growing
@@ -149,9 +164,8 @@ class ReactiveOptions:
         safety: add the Drake safety filter (``planners.safety``): exact-geometry rows near contact and
             backtracking of colliding steps, so the executed path is collision-free by construction. Needs a
             ``DrakeOracle`` passed to ``plan``. Off by default (the paper's setting: the field alone).
-        safety_margin, safety_activation: the filter's exact clearance margin and activation distance, m.
-        safety_rows: at most this many exact rows (closest pairs) at ``q_k``, and as many again at the
-            tentative ``q_{k+1}``.
+        safety_margin, safety_activation: the filter's exact clearance margin and activation distance, m
+            (``SAFETY_ROWS`` closest pairs at most, at ``q_k`` and again at the tentative ``q_{k+1}``).
         link_rows: one linearised row per link group besides the scene minimum's (``c_j(q_k) + grad c_j .
             u dt >= m_k`` for each group j within ``link_activation`` of the margin), so that another link
             cannot enter an obstacle while the minimum switches. None: on when the field has per-link values
@@ -167,7 +181,6 @@ class ReactiveOptions:
     R: float | tuple = 0.01
     margin: float | None = None
     goal_relax_radius: float = 0.2
-    gamma: float = 1.0
     goal_tol: float = 0.01
     max_steps: int = 300
     stuck_window: int = 40
@@ -180,14 +193,12 @@ class ReactiveOptions:
     escapes: int = 0
     escape_radius: float = 0.5
     escape_steps: int = 25
-    escape_candidates: int = 8
     escape_growth: float = 0.0
     seed: int = 0
     connect: int = 0
     safety: bool = False
     safety_margin: float = 0.005
     safety_activation: float = 0.05
-    safety_rows: int = 8
     link_rows: bool | None = None
     link_activation: float = 0.3
     solver_options: dict = field(default_factory=dict)
@@ -240,8 +251,8 @@ class ReactivePlanner:
         self.evaluator: FieldEvaluator = as_evaluator(field)
         self.limits = get_limits(options.limits)
         o = options
-        if o.dt <= 0 or o.goal_tol <= 0 or o.goal_relax_radius <= 0 or not 0 < o.gamma <= 1:
-            raise ValueError("dt, goal_tol and goal_relax_radius must be > 0 and gamma in (0, 1]")
+        if o.dt <= 0 or o.goal_tol <= 0 or o.goal_relax_radius <= 0:
+            raise ValueError("dt, goal_tol and goal_relax_radius must be > 0")
         self.u_max = np.broadcast_to(np.asarray(o.u_max, dtype=np.float64), (7,)).copy()
         if np.any(self.u_max <= 0):
             raise ValueError("u_max must be > 0")
@@ -250,30 +261,25 @@ class ReactivePlanner:
         self.margin = default_margin(self.evaluator.units) if o.margin is None else float(o.margin)
         if o.lookahead < 0:
             raise ValueError("lookahead must be >= 0")
-        if o.escapes < 0 or o.escape_radius <= 0 or o.escape_steps < 1 or o.escape_candidates < 1:
-            raise ValueError("escapes must be >= 0, escape_radius > 0, escape_steps and escape_candidates >= 1")
-        if o.safety and (o.safety_rows < 1 or not 0 <= o.safety_margin < o.safety_activation):
-            raise ValueError("safety: need safety_rows >= 1 and 0 <= safety_margin < safety_activation")
-        self._n_safe = 2 * int(o.safety_rows) if o.safety else 0  # rows at q_k, rows at the tentative q_{k+1}
+        if o.escapes < 0 or o.escape_radius <= 0 or o.escape_steps < 1:
+            raise ValueError("escapes must be >= 0, escape_radius > 0 and escape_steps >= 1")
+        if o.safety and not 0 <= o.safety_margin < o.safety_activation:
+            raise ValueError("safety: need 0 <= safety_margin < safety_activation")
+        self._n_safe = 2 * SAFETY_ROWS if o.safety else 0  # rows at q_k, rows at the tentative q_{k+1}
         if o.link_rows and not self.evaluator.has_per_link:
             raise ValueError(f"link_rows=True needs a field with per-link values; {self.evaluator.name!r} has none")
         self.link_rows = self.evaluator.has_per_link if o.link_rows is None else bool(o.link_rows)
         self._n_safe += N_LINK_ROWS if self.link_rows else 0
-        if self.solver in QP_SOLVERS:
-            n_rows = 1 + int(o.lookahead) + self._n_safe
-            self._step = QPStep(self.solver, self.Q, self.R, o.dt, n_rows, o.solver_options)
-        else:
-            self._step = IpoptStep(
-                self.evaluator,
-                self.Q,
-                self.R,
-                o.dt,
-                self._n_safe,
-                o.ipopt_hessian,
-                o.solver_options,
-                self._should_stop,
-                shortcut=o.ipopt_shortcut,
-            )
+        self._field_row = FieldRow()
+        self._link_provider = LinkRows(o.link_activation)
+        self._lookahead_row = LookaheadRow(self.evaluator)
+        # The QP step also holds the lookahead rows; IPOPT's keeps the field row nonlinear and has no lookahead.
+        n_rows = self._n_safe + (int(o.lookahead) if self.solver in QP_SOLVERS else 0)
+        self._step = make_step(
+            self.solver, Q=self.Q, R=self.R, dt=o.dt, n_rows=n_rows, options=o.solver_options,
+            evaluator=self.evaluator, should_stop=self._should_stop, hessian=o.ipopt_hessian,
+            shortcut=o.ipopt_shortcut,
+        )
 
     @classmethod
     def create(cls, name: str, field, solver: str, oracle, options: ReactiveOptions) -> ReactivePlanner:
@@ -296,88 +302,84 @@ class ReactivePlanner:
         ub = np.maximum(np.minimum(self.u_max, (self.limits.upper - q) / dt), -self.u_max)
         return lb, np.maximum(ub, lb)
 
-    def _need(self, need: float, grad: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> tuple[float, int]:
-        """``need`` (``grad . u dt >= need``) lowered to ``relax_fraction`` of what the box can reach, and 1 if so."""
-        reach = self.opt.dt * float(np.sum(np.maximum(grad * lb, grad * ub)))
-        if need > self.relax_fraction * reach:
-            return self.relax_fraction * reach, 1
-        return need, 0
+    def _context(self, q: np.ndarray, goal: np.ndarray, floor: float, sample: FieldSample) -> StepContext:
+        """The providers' context of the step from ``q`` (margins from the real ``goal``)."""
+        lb, ub = self._bounds(q)
+        o = self.opt
+        return StepContext(
+            dt=o.dt, lb=lb, ub=ub, goal=goal, relax_radius=o.goal_relax_radius, margin=self.margin, floor=floor,
+            relax_fraction=self.relax_fraction, field=sample,
+        )
 
-    def _safety_row(self, d, grad, safety, dist_goal, lb, ub, u_at=None) -> tuple[np.ndarray, float]:
-        """Row ``a . u >= b`` from the exact distance ``d`` (m) and gradient at ``q`` (``u_at`` None) or at
-        ``q + u_at dt`` (then linearised about ``u_at``); margin relaxed near the goal and to what one step
-        can reach."""
-        dt = self.opt.dt
-        s = min(1.0, dist_goal / self.opt.goal_relax_radius)
-        need, _ = self._need(s * safety.margin - d, grad, lb, ub)
-        a = dt * np.asarray(grad, dtype=np.float64)
-        return a, need + (0.0 if u_at is None else float(a @ u_at))
+    def _solve(self, q, target, ctx: StepContext, fr: FieldRowValue, blocks: list[Rows], u0) -> StepAnswer:
+        """The step: the objective towards ``target``, the field row ``fr`` (``need = -inf``: without it), the union
+        of the providers' ``blocks`` of rows and the box."""
+        A, b = stack_rows(*blocks)
+        return self._step.solve(StepProblem(q, target, ctx.lb, ctx.ub, u0, fr, A, b, self.margin))
 
-    def _link_rows(self, vals, grads, m_k, lb, ub) -> list[tuple[np.ndarray, float]]:
-        """Rows ``dt grad c_j . u >= gamma (m_k - c_j)`` of the link groups near the margin, except the group
-        that holds the scene minimum (the field row); ``vals`` (G,), ``grads`` (G, 7) at this step."""
-        rows = []
-        for j in np.argsort(vals)[1:N_LINK_ROWS + 1]:
-            if vals[j] > m_k + self.opt.link_activation:
-                break
-            need, _ = self._need(self.opt.gamma * (m_k - vals[j]), grads[j], lb, ub)
-            rows.append((self.opt.dt * grads[j], need))
-        return rows
-
-    def _solve(self, q, goal, c, need, grad, safe, lb, ub, u0) -> tuple[np.ndarray, bool, str, int]:
-        """One step with the field row (``need = -inf``: without it) and the exact ``safe`` rows."""
-        if self.solver in QP_SOLVERS:
-            rows = ([(self.opt.dt * grad, need)] if np.isfinite(need) else []) + list(safe)
-            if not rows:
-                rows = [(np.zeros(7), -np.inf)]
-            A = np.asarray([r[0] for r in rows])
-            b = np.asarray([r[1] for r in rows], dtype=np.float64)
-            return self._step.solve(q, goal, A, b, lb, ub, u0)
-        return self._step.solve(q, goal, c, need, grad, safe, lb, ub, self.margin)
-
-    def _lookahead(self, q, goal, u, grad, need, safe, lb, ub, floor, target=None) -> tuple[np.ndarray, int]:
-        """QP solvers, ``lookahead > 0``: re-linearise the field at the tentative next configuration (module
-        docstring); returns the step and the extra iterations."""
-        ev, dt = self.evaluator, self.opt.dt
-        A, b = [dt * grad], [need]
-        its = 0
+    def _lookahead(self, q, target, ctx: StepContext, fr: FieldRowValue, blocks: list[Rows], u) -> tuple[np.ndarray, int]:
+        """QP solvers, ``lookahead > 0``: add the field row re-linearised at the tentative next configuration
+        while it falls short (module docstring), at most ``lookahead`` times; the step and the extra iterations."""
+        rows, its = no_rows(), 0
         for _ in range(self.opt.lookahead):
-            qn = self.limits.clip(q + dt * u)
-            vn, gn = ev(qn[None])
-            if ev.error is not None:
+            new = self._lookahead_row.rows_at(self.limits.clip(q + ctx.dt * u), u, ctx)
+            if not len(new[1]):
                 break
-            m_n = self._margin_at(float(np.linalg.norm(qn - goal)), floor)
-            if vn[0] >= m_n - 1e-6:
-                break
-            A.append(dt * gn[0])
-            b.append(m_n - vn[0] + float(dt * gn[0] @ u))
-            rows_a = np.asarray(A + [r[0] for r in safe])
-            rows_b = np.asarray(b + [r[1] for r in safe])
-            u2, ok2, _, its2 = self._step.solve(q, goal if target is None else target, rows_a, rows_b, lb, ub, u)
+            rows = stack_rows(rows, new)
+            u2, ok2, _, its2 = self._solve(q, target, ctx, fr, [rows, *blocks], u)
             its += its2
             if not ok2:  # the rows contradict each other: keep the last good step
                 break
             u = u2
         return u, its
 
+    def _step_velocity(self, q, target, ctx: StepContext, st: _RunState, u0) -> tuple[np.ndarray, bool, int, list[Rows]]:
+        """One step's velocity from the field row and the providers' rows: the link rows dropped if they make the
+        step infeasible, the lookahead rows (QP solvers) and the exact rows at the tentative next configuration
+        added where they fall short (one re-solve). Returns (u, ok, iterations, the blocks of rows in force)."""
+        safety = st.safety
+        fr, relaxed = self._field_row.value(q, ctx)
+        st.n_relaxed += relaxed
+        link = self._link_provider.rows(q, ctx) if self.link_rows else no_rows()
+        safe = safety.rows(q, ctx) if safety is not None else no_rows()
+        t0 = time.perf_counter()
+        f0 = self.evaluator.time_s
+        u, ok, st.status, its = self._solve(q, target, ctx, fr, [link, safe], u0)
+        if not ok and len(link[1]):  # the link rows contradict each other or the box: the field row alone
+            link = no_rows()
+            u, ok, st.status, its2 = self._solve(q, target, ctx, fr, [safe], u0)
+            its += its2
+            st.n_link_dropped += 1
+        if ok and self.solver in QP_SOLVERS:
+            u, its2 = self._lookahead(q, target, ctx, fr, [link, safe], u)
+            its += its2
+        if ok and safety is not None:
+            # Re-linearise the exact distances at the tentative next configuration; re-solve once.
+            A, b = safety.rows_at(self.limits.clip(q + ctx.dt * u), u, ctx)
+            short = [i for i in range(len(b)) if float(A[i] @ u) < b[i] - 1e-9]
+            if short:
+                extra = (A[short], b[short])
+                u2, ok2, _, its2 = self._solve(q, target, ctx, fr, [link, safe, extra], u)
+                its += its2
+                if ok2:
+                    safe = stack_rows(safe, extra)
+                    safety.n_rows_added += len(short)
+                    u = u2
+        st.solver_time += time.perf_counter() - t0
+        st.field_in_solver += self.evaluator.time_s - f0
+        return u, ok, its, [link, safe]
+
     def _escape_waypoint(self, q: np.ndarray, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
         """A random waypoint ``scale * escape_radius`` rad from ``q`` (within the joint limits): of
-        ``escape_candidates`` uniform directions, the one where the field is largest (one batched call)."""
+        ``ESCAPE_CANDIDATES`` uniform directions, the one where the field is largest (one batched call)."""
         o = self.opt
-        n = max(1, int(o.escape_candidates))
+        n = ESCAPE_CANDIDATES
         dirs = rng.standard_normal((n, 7))
         cand = self.limits.clip(q + scale * o.escape_radius * dirs / np.linalg.norm(dirs, axis=1, keepdims=True))
-        if n == 1:
-            return cand[0]
         v, _ = self.evaluator(cand)
         if self.evaluator.error is not None or not np.any(np.isfinite(v)):
             return cand[0]
         return cand[int(np.nanargmax(v))]
-
-    def _margin_at(self, d: float, floor: float) -> float:
-        """The required field value at joint distance ``d`` from the goal (see the module docstring)."""
-        s = min(1.0, d / self.opt.goal_relax_radius)
-        return s * self.margin + (1.0 - s) * floor
 
     def _drive(self, q: np.ndarray, aim: np.ndarray, goal: np.ndarray, floor: float, st: _RunState) -> Failure | None:
         """Step from ``q`` towards ``aim`` until within ``goal_tol`` of it (None) or a failure (its status and reason);
@@ -411,54 +413,13 @@ class ReactivePlanner:
                 target, esc_k = self._escape_waypoint(q, st.rng, esc_scale), k
                 st.n_escapes += 1
                 n_esc += 1
-            if self.link_rows:  # one call: the field row is the minimising group's, the others are link rows
-                res = ev.links(q[None])
-                if res is None:
-                    return _field_failure(ev, k, o.time_limit_s)
-                vals, grads = res[0][0], res[1][0]
-                j_min = int(np.argmin(vals))
-                c, grad = float(vals[j_min]), grads[j_min]
-            else:
-                v, g = ev(q[None])
-                if ev.error is not None:
-                    return _field_failure(ev, k, o.time_limit_s)
-                c, grad = float(v[0]), g[0]
-            d_goal = float(np.linalg.norm(q - goal))
-            m_k = self._margin_at(d_goal, floor)
-            lb, ub = self._bounds(q)
-            need, relaxed = self._need(o.gamma * (m_k - c), grad, lb, ub)
-            st.n_relaxed += relaxed
-            safe = self._link_rows(vals, grads, m_k, lb, ub) if self.link_rows else []
-            n_link = len(safe)
-            if safety is not None:
-                safe += [self._safety_row(di, gi, safety, d_goal, lb, ub) for di, gi in zip(*safety.distances(q))]
-            u0 = np.clip(u_prev, lb, ub)
-            t0 = time.perf_counter()
-            f0 = ev.time_s
-            u, ok, st.status, its = self._solve(q, target, c, need, grad, safe, lb, ub, u0)
-            if not ok and n_link:  # the link rows contradict each other or the box: the field row alone
-                safe = safe[n_link:]
-                u, ok, st.status, its2 = self._solve(q, target, c, need, grad, safe, lb, ub, u0)
-                its += its2
-                st.n_link_dropped += 1
-            if ok and self.solver in QP_SOLVERS:
-                u, its2 = self._lookahead(q, goal, u, grad, need, safe, lb, ub, floor, target)
-                its += its2
-            if ok and safety is not None:
-                # Re-linearise the exact distances at the tentative next configuration; re-solve once.
-                qn = self.limits.clip(q + dt * u)
-                dn_goal = float(np.linalg.norm(qn - goal))
-                extra = [self._safety_row(di, gi, safety, dn_goal, lb, ub, u) for di, gi in zip(*safety.distances(qn))]
-                extra = [r for r in extra if float(r[0] @ u) < r[1] - 1e-9]
-                if extra:
-                    u2, ok2, _, its2 = self._solve(q, target, c, need, grad, [*safe, *extra], lb, ub, u)
-                    its += its2
-                    if ok2:
-                        safe += extra
-                        safety.n_rows_added += len(extra)
-                        u = u2
-            st.solver_time += time.perf_counter() - t0
-            st.field_in_solver += ev.time_s - f0
+            # One field call: with per-link values the field row is the minimising group's, the others link rows.
+            sample = read_field(ev, q, self.link_rows)
+            if sample is None:
+                return _field_failure(ev, k, o.time_limit_s)
+            ctx = self._context(q, goal, floor, sample)
+            u0 = np.clip(u_prev, ctx.lb, ctx.ub)
+            u, ok, its, blocks = self._step_velocity(q, target, ctx, st, u0)
             st.iterations += its
             if ev.error is not None:
                 return _field_failure(ev, k, o.time_limit_s)
@@ -471,14 +432,15 @@ class ReactivePlanner:
                     return Failure(PlanStatus.SOLVER_FAILED, f"{self.solver} failed in step {k}: {st.status}")
                 # The field row and the exact rows contradict each other: the exact rows win; if even they
                 # cannot be met, stay (the stuck test and the escapes take over).
-                u, ok, _, its2 = self._solve(q, target, c, -np.inf, grad, safe, lb, ub, u0)
+                fr = FieldRowValue(sample.c, -np.inf, sample.grad)
+                u, ok, _, its2 = self._solve(q, target, ctx, fr, blocks, u0)
                 st.iterations += its2
                 st.n_field_dropped += 1
                 if not ok or not np.all(np.isfinite(u)):
                     u = np.zeros(7)
             if safety is not None:
-                u = safety.backtrack(q, np.clip(u, lb, ub), dt, self.limits.clip)
-            q = self.limits.clip(q + dt * np.clip(u, lb, ub))
+                u = safety.backtrack(q, np.clip(u, ctx.lb, ctx.ub), dt, self.limits.clip)
+            q = self.limits.clip(q + dt * np.clip(u, ctx.lb, ctx.ub))
             st.path.append(q.copy())
             st.k += 1
             u_prev = u
@@ -500,7 +462,7 @@ class ReactivePlanner:
         self._step.n_shortcut = 0
         safety = None
         if o.safety:
-            safety = SafetyFilter(oracle, margin=o.safety_margin, activation=o.safety_activation, rows=o.safety_rows)
+            safety = SafetyFilter(oracle, margin=o.safety_margin, activation=o.safety_activation, max_rows=SAFETY_ROWS)
         fwd = _RunState(path=[start.copy()], rng=np.random.default_rng(o.seed), safety=safety)
         failure = None
         rounds = 0

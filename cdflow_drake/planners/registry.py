@@ -6,8 +6,8 @@ by module path, and they are imported only when used (``PlannerSpec.load``, ``Pl
 Every planner class follows the ``Planner`` protocol: ``create(name, field, solver, oracle, options)`` builds
 one (the CasADi or Drake objects are made once and reused), ``plan(start, goal, oracle)`` runs it and returns a
 ``PlanResult`` (with its ``PlanStatus``). A new planner is its own module in ``cdflow_drake/planners/`` plus one
-``register(PlannerSpec(...))`` below; a new solver is a name in ``SOLVERS`` (and, for the QP family,
-``QP_SOLVERS``) plus its options in ``planners.solvers``.
+``register(PlannerSpec(...))`` below; a new solver is one module in ``planners/backends/`` plus one
+``register_solver`` line in ``planners.backends.base`` (``SOLVERS`` and ``QP_SOLVERS`` read that list).
 """
 
 from __future__ import annotations
@@ -17,9 +17,12 @@ import importlib
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-SOLVERS: tuple[str, ...] = ("ipopt", "qrqp", "osqp", "qpoases")
-"""The solvers of the field planners: IPOPT (NLP) and the QP solvers (CasADi ``conic``/``sqpmethod``)."""
-QP_SOLVERS: tuple[str, ...] = ("qrqp", "osqp", "qpoases")
+from .backends.base import solver_names
+
+SOLVERS: tuple[str, ...] = solver_names()
+"""The solvers of the field planners (``planners.backends``): IPOPT (NLP) and the QP solvers (CasADi
+``conic``/``sqpmethod``)."""
+QP_SOLVERS: tuple[str, ...] = solver_names("qp")
 
 
 class Planner(Protocol):

@@ -1,13 +1,20 @@
-"""Solver names and CasADi solver construction (built once per planner, reused with new data each call)."""
+"""Solver names and CasADi solver construction, by name (built once per planner, reused with new data each call).
+
+The solvers themselves are backends (``planners.backends``: one module per solver family, with its options
+and quirks); this module keeps the by-name helpers that planners and tests use, and re-exports the shared
+pieces (``quiet_stdout``, ``AbortCallback``, ``iteration_count``, ``solve_ok``).
+"""
 
 from __future__ import annotations
 
-import contextlib
-import os
-import sys
-
 import casadi as ca
 
+from .backends import get_solver, load_backend
+from .backends.common import AbortCallback as AbortCallback
+from .backends.common import iteration_count as iteration_count
+from .backends.common import nlpsol_extra
+from .backends.common import quiet_stdout as quiet_stdout
+from .backends.common import solve_ok as solve_ok
 from .registry import QP_SOLVERS, get_planner, planner_names
 from .registry import SOLVERS as SOLVERS  # the one list of solver names, re-exported
 from .registry import check_solver_name as check_solver_name
@@ -28,143 +35,41 @@ def check_planner_name(name: str) -> str:
     return get_planner(name).name
 
 
-@contextlib.contextmanager
-def quiet_stdout():
-    """Silence C-level stdout (qpOASES prints a licence banner whenever an instance is created)."""
-    try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, ValueError):  # no real file descriptor (e.g. some notebook frontends)
-        yield
-        return
-    sys.stdout.flush()
-    saved = os.dup(fd)
-    try:
-        with open(os.devnull, "w") as devnull:
-            os.dup2(devnull.fileno(), fd)
-        yield
-    finally:
-        sys.stdout.flush()
-        os.dup2(saved, fd)
-        os.close(saved)
+def _qp_backend(solver: str):
+    if solver not in QP_SOLVERS:
+        raise ValueError(f"unknown QP solver {solver!r}; valid QP solvers: {', '.join(QP_SOLVERS)}")
+    return load_backend(solver)
 
 
 def qp_options(solver: str, extra: dict | None = None) -> dict:
     """Quiet, non-throwing ``conic``/``qpsol`` options for ``solver`` (qrqp, osqp, qpoases)."""
-    if solver == "qrqp":
-        opts = {"print_iter": False, "print_header": False, "print_info": False, "max_iter": 1000}
-    elif solver == "osqp":
-        opts = {
-            "osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 10000, "polish": False},
-            "warm_start_primal": True,
-            "warm_start_dual": False,
-        }
-    elif solver == "qpoases":
-        opts = {"printLevel": "none", "sparse": False}
-    else:
-        raise ValueError(f"unknown QP solver {solver!r}; valid QP solvers: {', '.join(QP_SOLVERS)}")
-    opts["error_on_fail"] = False
-    opts.update(extra or {})
-    return opts
+    return _qp_backend(solver).options(extra)
 
 
 def make_conic(solver: str, h: ca.Sparsity, a: ca.Sparsity, extra: dict | None = None) -> ca.Function:
     """A CasADi ``conic`` QP solver for the given Hessian and constraint sparsities."""
-    with quiet_stdout():
-        return ca.conic(f"qp_{solver}", solver, {"h": h, "a": a}, qp_options(solver, extra))
+    return _qp_backend(solver).make_conic(h, a, extra)
 
 
 def ipopt_options(hessian: str = "limited-memory", extra: dict | None = None) -> dict:
     """Quiet IPOPT options; ``hessian``: ``limited-memory`` or ``exact`` (needs ``FieldCallback(hessian="gauss-newton")``)."""
-    opts = {
-        "print_time": False,
-        "error_on_fail": False,
-        "ipopt.print_level": 0,
-        "ipopt.sb": "yes",
-        "ipopt.hessian_approximation": hessian,
-        "ipopt.tol": 1e-7,
-        "ipopt.acceptable_tol": 1e-5,
-    }
-    opts.update(extra or {})
-    return opts
+    return load_backend("ipopt").options(hessian, extra)
 
 
 def sqp_options(qp_solver: str, hessian: str = "exact", extra: dict | None = None) -> dict:
     """Quiet ``sqpmethod`` options with QP solver ``qp_solver``."""
-    opts = {
-        "qpsol": qp_solver,
-        "qpsol_options": qp_options(qp_solver),
-        "hessian_approximation": hessian,
-        "print_time": False,
-        "print_header": False,
-        "print_iteration": False,
-        "print_status": False,
-        "error_on_fail": False,
-        "max_iter": 100,
-        "tol_pr": 1e-6,
-        "tol_du": 1e-6,
-    }
-    opts.update(extra or {})
-    return opts
-
-
-class AbortCallback(ca.Callback):
-    """An ``nlpsol`` ``iteration_callback`` that stops the solver (``User_Requested_Stop``) when ``should_stop()``.
-
-    Used for time limits (``sqpmethod`` has none of its own) and to stop at once after a field error.
-    """
-
-    def __init__(self, nx: int, ng: int, np_: int, should_stop) -> None:
-        ca.Callback.__init__(self)
-        self._dims = {"x": nx, "lam_x": nx, "g": ng, "lam_g": ng, "f": 1, "lam_p": np_}
-        self.should_stop = should_stop
-        self.construct("abort_check", {})
-
-    def get_n_in(self) -> int:
-        return ca.nlpsol_n_out()
-
-    def get_n_out(self) -> int:
-        return 1
-
-    def get_name_in(self, i: int) -> str:
-        return ca.nlpsol_out(i)
-
-    def get_name_out(self, i: int) -> str:
-        return "ret"
-
-    def get_sparsity_in(self, i: int) -> ca.Sparsity:
-        n = self._dims.get(ca.nlpsol_out(i), 0)
-        return ca.Sparsity.dense(n, 1) if n else ca.Sparsity(0, 0)
-
-    def eval(self, arg):
-        return [1 if self.should_stop() else 0]
+    return _qp_backend(qp_solver).sqp_options(hessian, extra)
 
 
 def make_nlpsol(solver: str, nlp: dict, hessian: str, extra: dict | None = None, abort=None) -> ca.Function:
-    """IPOPT (``solver="ipopt"``) or ``sqpmethod`` with QP solver ``solver``.
+    """IPOPT (``solver="ipopt"``) or ``sqpmethod`` with QP solver ``solver``, from the solver's backend.
 
     ``abort``: an ``AbortCallback`` checked once per iteration (keep a reference to it while the solver lives).
     """
-    extra = dict(extra or {})
-    if abort is not None:
-        extra["iteration_callback"] = abort
-    # NaN from a field callback is how a ``FieldEvaluator`` in soft-fail mode stops the solver (deadline, field
-    # error, NaN output); the planner reports why, so CasADi's per-evaluation warnings are noise.
-    extra.setdefault("show_eval_warnings", False)
-    with quiet_stdout():
-        if solver == "ipopt":
-            return ca.nlpsol("nlp_ipopt", "ipopt", nlp, ipopt_options(hessian, extra))
-        return ca.nlpsol(f"sqp_{solver}", "sqpmethod", nlp, sqp_options(solver, hessian, extra))
+    get_solver(solver)  # an unknown name: a ValueError listing the valid ones
+    return load_backend(solver).make_nlpsol(nlp, hessian, nlpsol_extra(extra, abort))
 
 
-def iteration_count(stats: dict) -> int:
-    """Iterations from a CasADi solver's stats (1 when the plugin does not report a count, e.g. OSQP)."""
-    it = stats.get("iter_count", -1)
-    return int(it) if it is not None and it >= 0 else 1
-
-
-def solve_ok(stats: dict) -> bool:
-    """The solve succeeded (or ended at an acceptable point)."""
-    if stats.get("success"):
-        return True
-    status = str(stats.get("return_status", ""))
-    return status in ("Solved_To_Acceptable_Level", "solved inaccurate")
+def make_step(solver: str, **kwargs):
+    """The reactive step solver of ``solver`` (``Backend.make_step``'s keyword arguments)."""
+    return load_backend(check_solver_name(solver)).make_step(**kwargs)
