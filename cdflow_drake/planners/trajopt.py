@@ -67,6 +67,9 @@ ANYTIME_FRACTION = 0.9
 EXACT_SLOT_CHUNK = 8
 """Exact rows are added in solver objects built for multiples of this many rows (unused rows are inactive)."""
 
+EXACT_SLOTS = 64
+"""Exact rows at most, over all rounds (4 rounds of the robust preset add a few dozen at most)."""
+
 
 @dataclass
 class TrajoptOptions:
@@ -94,7 +97,6 @@ class TrajoptOptions:
             with ``trust_radius`` also after a passing check, to go on from there). 0: one solve, no check.
             Needs a ``DrakeOracle``. ``extra["rounds"]``: (iterations, colliding samples, stretches) per check.
         exact_margin: clearance the exact rows ask for, m (shrinks near start and goal like ``margin``).
-        exact_slots: exact rows at most, over all rounds.
         trust_radius: a trust region, rad per joint (None: none). Each solve keeps the knots within this of
             the last accepted knots; a result that passes the dense check and does not raise the cost is
             accepted (the region doubles); one that collides gets exact rows, and the region halves. Only when the initial knots pass the
@@ -130,7 +132,6 @@ class TrajoptOptions:
     seed_solver: str = "osqp"
     exact_rounds: int = 0
     exact_margin: float = 0.005
-    exact_slots: int = 64
     tol_du: float | None = None
     trust_radius: float | None = None
     link_rows: bool | None = None
@@ -190,8 +191,8 @@ class TrajoptPlanner:
         if o.init_path not in INIT_PATHS:
             raise ValueError(f"unknown init_path {o.init_path!r}; valid: {', '.join(INIT_PATHS)}")
         check_solver_name(o.seed_solver)
-        if o.exact_rounds < 0 or o.exact_slots < 1 or o.exact_margin < 0:
-            raise ValueError("exact_rounds must be >= 0, exact_slots >= 1 and exact_margin >= 0")
+        if o.exact_rounds < 0 or o.exact_margin < 0:
+            raise ValueError("exact_rounds must be >= 0 and exact_margin >= 0")
         self.evaluator: FieldEvaluator = as_evaluator(field)
         self.limits = get_limits(o.limits)
         self.margin = default_margin(self.evaluator.units) if o.margin is None else float(o.margin)
@@ -537,7 +538,7 @@ class TrajoptPlanner:
                     X = s.X
                 else:
                     radius *= 0.5
-                room = o.exact_slots - len(W_exact)
+                room = EXACT_SLOTS - len(W_exact)
                 if room <= 0:
                     if trust:  # no more rows: the region still halves
                         continue

@@ -67,10 +67,6 @@ class Config:
 
 PRESETS = {
     "default": Config(),
-    # default + the edge of the workspace: the grid up to z = 1.35 m and r = 1.05 m (the fingertips reach about
-    # 1.0 m from the shoulder), library entries drawn among the link groups that reach the point, more Newton
-    # iterations for them (near full extension the projection converges slowly)
-    "reach": Config(r_max=1.05, z_max=1.35, library_iters=60, reachable_groups=True),
     "tiny": Config(r_min=0.4, r_max=0.6, z_min=0.3, z_max=0.3, grid_step=0.2, points_per_shard=1, n_uniform=3,
                    n_near=3, n_test=2, n_library=24, n_global=1, n_local=2, iters=40),
 }
