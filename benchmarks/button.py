@@ -56,7 +56,6 @@ import datetime as _dt
 import math
 import sys
 import time
-import warnings
 from functools import lru_cache
 from pathlib import Path
 
@@ -251,43 +250,56 @@ def _robot_alone():
     return DrakeOracle(())
 
 
+SELF_STEP_OPTIONS = {"osqp": {"verbose": False, "eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 10000, "polish": False}}
+"""OSQP options of the self-distance correction (tighter than the planners': the step is up to 1.5 rad long)."""
+SELF_ACTIVATION = 0.05
+"""Self pairs closer than this (m) get a row in the self-distance correction."""
+
+
+@lru_cache(maxsize=1)
+def _self_step():
+    """The correction's step solver (OSQP; built once per process, grown for more rows as needed)."""
+    from cdflow_drake.planners.solvers import make_step
+
+    eye = np.eye(7)
+    return make_step("osqp", Q=eye, R=0.0 * eye, dt=1.0, n_rows=16, options=SELF_STEP_OPTIONS, evaluator=None,
+                     should_stop=lambda: False, hessian="exact", shortcut=False)
+
+
 def self_safe_step(
-    self_oracle, q: np.ndarray, dq: np.ndarray, margin: float, limits, activation: float = 0.05, halvings: int = 6
+    self_oracle, q: np.ndarray, dq: np.ndarray, margin: float, limits, activation: float = SELF_ACTIVATION,
+    halvings: int = 6,
 ) -> np.ndarray:
     """``dq`` (7,) corrected so that the robot keeps ``margin`` m between its own parts (SRDF-filtered pairs aside).
 
-    The least-squares change of ``dq`` (OSQP) that keeps every self pair closer than ``activation`` m at ``margin``,
-    linearised at ``q`` and again at the tentative ``q + dq`` (the step may be long); the joint limits hold. If
-    Drake still finds self-collision at ``q + dq``, the step is halved (up to ``halvings`` times).
+    The least-squares change of ``dq`` that keeps every self pair closer than ``activation`` m at ``margin``: the
+    planners' step (``planners.backends``, OSQP) with the Drake safety filter's rows (``SafetyFilter.rows``, every
+    pair, the full margin), linearised at ``q`` and again at the tentative ``q + dq`` (the step may be long); the
+    joint limits hold. If Drake still finds self-collision at ``q + dq``, the step is halved (up to ``halvings``
+    times).
     """
-    from qpsolvers import solve_qp
-    from scipy import sparse
+    from cdflow_drake.planners.backends import StepProblem
+    from cdflow_drake.planners.rows import StepContext, stack_rows
+    from cdflow_drake.planners.safety import SafetyFilter
 
     lb, ub = limits.lower - q, limits.upper - q
-    A, b = [], []
+    pairs = SafetyFilter(self_oracle, margin=margin, activation=activation, max_rows=None, max_halvings=halvings)
+    ctx = StepContext(dt=1.0, lb=lb, ub=ub, relax_fraction=None)  # no goal: the full margin, never relaxed
+    step = _self_step()
+    blocks = []
     u = dq
     for tentative in (False, True):  # linearised at q, then at the tentative q + dq
-        off = np.clip(u, lb, ub) if tentative else np.zeros(7)
-        d, G = self_oracle.pair_distances(q + off, activation, include_self=True)
-        if len(d) == 0:
+        if tentative:
+            off = np.clip(u, lb, ub)
+            rows = pairs.rows_at(q + off, off, ctx)  # d + G (dq - off) >= margin
+        else:
+            rows = pairs.rows(q, ctx)
+        if len(rows[1]) == 0:
             continue
-        A.append(G)
-        b.append(margin - d + G @ off)  # d + G (dq - off) >= margin
-        with warnings.catch_warnings():  # osqp's notice about raise_error; qpsolvers' notice of a non-solved exit
-            warnings.simplefilter("ignore", PendingDeprecationWarning)
-            warnings.filterwarnings("ignore", message="OSQP exited with status", category=UserWarning)
-            sol = solve_qp(
-                sparse.identity(7, format="csc"),
-                -dq,
-                sparse.csc_matrix(-np.concatenate(A)),
-                -np.concatenate(b),
-                lb=lb,
-                ub=ub,
-                solver="osqp",
-                eps_abs=1e-7,
-                eps_rel=1e-7,
-            )
-        if sol is not None and np.all(np.isfinite(sol)):
+        blocks.append(rows)
+        A, b = stack_rows(*blocks)
+        sol, ok, _, _ = step.solve(StepProblem(np.zeros(7), dq, lb, ub, np.clip(u, lb, ub), None, A, b))
+        if ok and np.all(np.isfinite(sol)):
             u = sol
     for _ in range(halvings):
         if not self_oracle.in_collision(limits.clip(q + u))[0]:
@@ -597,6 +609,8 @@ def _main(args, argv) -> int:
         raise UsageError("--mc-samples must be >= 1")
     if args.time_limit <= 0 or args.contact_tol < 0 or args.max_step <= 0 or args.creep < 0 or args.self_margin < 0:
         raise UsageError("--time-limit and --max-step must be > 0, --contact-tol, --creep and --self-margin >= 0")
+    if args.self_margin >= SELF_ACTIVATION:
+        raise UsageError(f"--self-margin must be below {SELF_ACTIVATION:g} m (the pairs the correction sees); got {args.self_margin:g}")
     out: Path = args.out
     results = out / "trials.jsonl"
     log = ResultLog(results, ("field", "trial"), TRIAL_KEYS)

@@ -244,6 +244,34 @@ def test_self_safe_step_keeps_the_margin_and_leaves_free_steps_alone(alone):
     assert np.linalg.norm(u) > 0
 
 
+def test_self_safe_step_rows_keep_the_linearised_margin(alone):
+    """The correction is the planners' step over the safety filter's rows: at the corrected step every self pair's
+    linearised distance (at ``q``) keeps the margin, and the change is the least one (no pair active: none)."""
+    from cdflow_drake.limits import DATASHEET
+    from cdflow_drake.planners.rows import StepContext
+    from cdflow_drake.planners.safety import SafetyFilter
+
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        q = DATASHEET.clip(button.HOME_Q + rng.uniform(-1.0, 1.0, 7))
+        d, _ = alone.pair_distances(q, 0.05, include_self=True)
+        if len(d) and not alone.in_collision(q)[0]:
+            break
+    else:
+        pytest.fail("no configuration with a self pair within 5 cm")
+    ctx = StepContext(dt=1.0, lb=DATASHEET.lower - q, ub=DATASHEET.upper - q, relax_fraction=None)
+    A, b = SafetyFilter(alone, margin=0.005, activation=0.05, max_rows=None).rows(q, ctx)
+    dq = -(d[0] + 0.02) * A[0] / float(A[0] @ A[0])  # into the closest pair: linearised distance -2 cm
+    assert A[0] @ dq < b[0] - 0.01
+    u = button.self_safe_step(alone, q, dq, 0.005, DATASHEET, halvings=0)
+    assert np.all(A @ u >= b - 1e-5)
+
+
+def test_button_cli_refuses_a_self_margin_beyond_the_activation(capsys):
+    assert button.main(["--fields", "sdf-ee", "--trials", "1", "--self-margin", "0.05", "--no-progress"]) == 2
+    assert "--self-margin must be below 0.05 m" in capsys.readouterr().err
+
+
 def test_button_cli_small_run_and_resume(tmp_path, capsys):
     out = tmp_path / "b"
     args = ["--fields", "sdf-ee", "--trials", "6", "--seed", "3", "--out", str(out), "--workers", "0", "--no-progress"]
