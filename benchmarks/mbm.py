@@ -347,6 +347,7 @@ def run_unit(unit: dict) -> list[dict]:
         )
     from cdflow_drake.planners import plan
 
+    opts.update(shared_options(unit["planner"]))
     for solver in unit["solvers"]:
         try:
             res = plan(problem, field, solver=solver, planner=unit["planner"], oracle=oracle, **opts)
@@ -354,6 +355,14 @@ def run_unit(unit: dict) -> list[dict]:
         except Exception as exc:
             rows.extend(failure_rows(unit, f"error: {type(exc).__name__}: {exc}", track0, exc, [solver]))
     return rows
+
+
+def shared_options(planner: str) -> dict:
+    """What the solvers of one unit (one problem, one field) share: a planner with a ``seed_cache`` option
+    (trajopt) gets one fresh dict, so its seed run is made once for all of them and each plan reports its time."""
+    from cdflow_drake.planners.registry import get_planner, option_names
+
+    return {"seed_cache": {}} if "seed_cache" in option_names(get_planner(planner).options_class()) else {}
 
 
 # ----------------------------------------------------------------------------------------------- main

@@ -128,19 +128,40 @@ def test_exact_rows_alone_clear_the_collisions_drake_verified(box4, solver):
 
 
 def test_robust_trajopt_with_cdflow_and_a_shared_seed():
-    """box_panda/0001 with the shipped CDFlow: seeded by the robust reactive planner; a second solver on the same
-    field object reuses that seed run and reports its time."""
+    """box_panda/0001 with the shipped CDFlow: seeded by the robust reactive planner; a second solver given the same
+    seed cache (as the benchmark gives the solvers of one problem) reuses that seed run and reports its time."""
     problem, oracle, field = _case("box_panda", 1, "cdflow")
-    a = plan(problem, field, solver="osqp", planner="trajopt", oracle=oracle, **TRAJOPT_PRESETS["robust"])
+    seeds: dict = {}
+    a = plan(problem, field, solver="osqp", planner="trajopt", oracle=oracle, seed_cache=seeds,
+             **TRAJOPT_PRESETS["robust"])
     assert a.success, (a.failure_reason, a.extra)
     assert a.verified_by == "drake" and a.extra["seed_success"] and not a.extra["seed_reused"]
     assert a.plan_time_s >= a.extra["seed_time_s"] > 0
     assert a.extra["seed_steps"] > len(a.path)  # the seed's many small steps became the knots
     assert a.extra["seed_knots_free"] and 2 <= a.extra["seed_shortcut_vertices"] <= len(a.path)
     assert a.extra["trust_accepted"] >= 1 and a.extra["length_rad"] <= a.extra["init_length_rad"] + 1e-9
-    b = plan(problem, field, solver="qpoases", planner="trajopt", oracle=oracle, **TRAJOPT_PRESETS["robust"])
+    b = plan(problem, field, solver="qpoases", planner="trajopt", oracle=oracle, seed_cache=seeds,
+             **TRAJOPT_PRESETS["robust"])
     assert b.extra["seed_reused"] and b.extra["seed_time_s"] == a.extra["seed_time_s"]
     assert b.plan_time_s >= b.extra["seed_time_s"]
+    assert len(seeds) == 1
+    c = plan(problem, field, solver="qpoases", planner="trajopt", oracle=oracle, **TRAJOPT_PRESETS["robust"])
+    assert not c.extra["seed_reused"]  # no cache: no module-wide reuse
+
+
+def test_trajopt_takes_its_seed_from_a_planner_passed_in():
+    """Any planner can seed the knots: here the paper-preset reactive planner (the field alone, no safety filter),
+    which gets stuck on box_panda/0001; its path's end and the straight line to the goal become the knots."""
+    from cdflow_drake.planners import ReactivePlanner
+
+    problem, oracle, field = _case("box_panda", 1, "cdflow")
+    seed = ReactivePlanner(field, "osqp")
+    alone = seed.plan(problem.start, problem.goal, oracle)
+    opts = {**TRAJOPT_PRESETS["robust"], "max_iter": 2, "exact_rounds": 0}
+    r = TrajoptPlanner(field, "osqp", TrajoptOptions(**opts), seed_planner=seed).plan(problem.start, problem.goal, oracle)
+    assert not alone.success
+    assert r.extra["seed_steps"] == alone.steps and not r.extra["seed_success"]
+    assert r.extra["seed_shortcut_vertices"] == 0  # an unverified seed is resampled, not shortcut
 
 
 def test_trust_region_is_anytime_at_the_time_limit():
@@ -183,3 +204,11 @@ def test_tol_du_stops_earlier_with_the_same_answer():
     assert loose.steps <= tight.steps
     assert deviation_from_line(loose.path) > AROUND
     np.testing.assert_allclose(loose.path, tight.path, atol=0.05)
+
+
+def test_the_benchmark_gives_each_unit_a_fresh_seed_cache():
+    from benchmarks.mbm import shared_options
+
+    a, b = shared_options("trajopt"), shared_options("trajopt")
+    assert a == {"seed_cache": {}} and a["seed_cache"] is not b["seed_cache"]
+    assert shared_options("reactive") == {} and shared_options("drake-kto") == {}

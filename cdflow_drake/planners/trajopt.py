@@ -19,15 +19,18 @@ Robust mode (``TRAJOPT_PRESETS["robust"]``, off by default; every piece is also 
   Drake safety filter, escapes and connect; ``seed_solver`` takes its steps), instead of the straight line,
   which runs through the shelves and boxes of most MBM scenes. A verified seed is shortcut greedily (every new
   segment dense-checked by Drake) and its vertices become knots, so the initial knot path passes the dense
-  check. The seed's time counts in ``plan_time_s``. Runs with the same field object, start and goal (the
-  benchmark's four solvers on one problem) share one seed: each result reports its time, ``extra["seed_reused"]``
-  says which.
+  check. The seed's time counts in ``plan_time_s``. The seed comes from a planner passed in (``seed_planner``;
+  default ``default_seed_planner``, the robust reactive one). Runs given the same ``seed_cache`` dict (the
+  benchmark gives one to the four solvers of one problem) share one seed run: each result reports its time,
+  ``extra["seed_reused"]`` says which.
 - ``exact_rounds=R``: after each solve the knot path is checked densely with the oracle (Drake), and each
   colliding stretch gets exact rows ``d(q) >= exact_margin`` (Drake's minimum distance, robot vs scene and
   robot vs itself, at that interpolation weight of its segment's knots); then the problem is solved again, at
   most R more times (lazy constraint generation, as TrajOpt adds contacts where they occur).
 - ``trust_radius``: a trust region around the last knots that passed the check (TrajOpt's accept/shrink
   loop); with a verified seed the returned path always passes the dense check, which still judges it.
+
+The loop is a small state machine (``_Phase``: SOLVE -> CHECK -> SOLVE ... -> DONE) over its state (``_Loop``).
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field, fields
+from enum import Enum
 
 import casadi as ca
 import numpy as np
@@ -92,7 +96,11 @@ class TrajoptOptions:
         init_path: the initial knots when ``init`` is None: ``line`` (the straight line) or ``reactive`` (the
             robust reactive planner's path with the same field; a verified one shortcut by Drake with its
             vertices as knots, else resampled by arc length; needs a ``DrakeOracle``).
-        seed_solver: the reactive seed's solver.
+        seed_solver: the reactive seed's solver (the default seed planner's; a ``seed_planner`` passed to the
+            constructor has its own).
+        seed_cache: a dict the caller keeps for the plans of one problem (the benchmark keeps one per problem and
+            field, shared by its solvers): the seed run is made once and reused (``extra["seed_reused"]``, its
+            time counted in every plan); None: every plan makes its own seed run.
         exact_rounds: re-solves after the first, each after a dense check (exact rows at its collisions;
             with ``trust_radius`` also after a passing check, to go on from there). 0: one solve, no check.
             Needs a ``DrakeOracle``. ``extra["rounds"]``: (iterations, colliding samples, stretches) per check.
@@ -130,6 +138,7 @@ class TrajoptOptions:
     init: np.ndarray | None = None
     init_path: str = "line"
     seed_solver: str = "osqp"
+    seed_cache: dict | None = None
     exact_rounds: int = 0
     exact_margin: float = 0.005
     tol_du: float | None = None
@@ -140,11 +149,6 @@ class TrajoptOptions:
     @classmethod
     def names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls))
-
-
-_SEED_CACHE: dict = {}
-"""The last reactive seed run: key -> (weak reference to the field, seed result). One entry: a benchmark unit runs
-every solver on one problem in a row."""
 
 
 def _length(path: np.ndarray) -> float:
@@ -162,6 +166,35 @@ class _Seed:
     reused: bool = False
 
 
+class _Phase(Enum):
+    """The robust loop's states: solve the knots, check the result densely, or stop."""
+
+    SOLVE = "solve"
+    CHECK = "check"
+    DONE = "done"
+
+
+@dataclass
+class _Loop:
+    """The robust loop's state (``TrajoptPlanner._run``): the accepted knots, the exact rows and the trust region."""
+
+    X: np.ndarray  # (N-2, 7) knots: the last accepted ones with a trust region, else the last solved
+    W_exact: np.ndarray  # (k, N) exact rows' knot weights
+    m_exact: np.ndarray  # (k,) their margins
+    radius: float | None  # the trust region, rad per joint (None: none)
+    trust: bool
+    rnd: int = 0
+    accepted: int = 0
+    status: str = ""
+    iterations: int = 0
+    solver_ok: bool = False
+    failure: Failure | None = None
+    solver_time: float = 0.0
+    stopped_by_time: bool = False
+    rounds: int = 0  # the round of the last solve
+    history: list = field(default_factory=list)  # per checked round: iterations, colliding samples, stretches
+
+
 @dataclass
 class _Solve:
     X: np.ndarray
@@ -172,6 +205,13 @@ class _Solve:
     time_s: float = 0.0
 
 
+def default_seed_planner(field, o: TrajoptOptions) -> ReactivePlanner:
+    """The robust reactive planner (``REACTIVE_PRESETS["robust"]``) with ``field`` (its own evaluator),
+    ``o.seed_solver``, ``o.limits`` and ``o.time_limit_s``: the seed of ``init_path="reactive"``."""
+    opts = ReactiveOptions(**{**REACTIVE_PRESETS["robust"], "limits": o.limits, "time_limit_s": o.time_limit_s})
+    return ReactivePlanner(FieldEvaluator(field), o.seed_solver, opts)
+
+
 class TrajoptPlanner:
     """Knot trajectory optimisation with one solver; the CasADi solver is built once (for ``n_knots``).
 
@@ -179,11 +219,15 @@ class TrajoptPlanner:
         field: a ``SceneField`` (or torch callable, or ``FieldEvaluator``).
         solver: ``ipopt``, or ``qrqp``/``osqp``/``qpoases`` (``sqpmethod`` with that QP solver).
         options: ``TrajoptOptions`` (or keyword arguments with the same names).
+        seed_planner: the planner whose path seeds the knots with ``init_path="reactive"`` (a ``Planner``:
+            ``plan(start, goal, oracle) -> PlanResult``, its own time limit); None: ``default_seed_planner``.
     """
 
     planner_name = "trajopt"
 
-    def __init__(self, field, solver: str = "ipopt", options: TrajoptOptions | None = None, **kwargs) -> None:
+    def __init__(
+        self, field, solver: str = "ipopt", options: TrajoptOptions | None = None, seed_planner=None, **kwargs
+    ) -> None:
         self.solver = check_solver_name(solver)
         o = self.opt = resolve_options(self.planner_name, options, kwargs)
         if o.n_knots < 3 or o.between < 0:
@@ -234,7 +278,7 @@ class TrajoptPlanner:
         self.exact_evaluator: FieldEvaluator | None = None
         self._exact_callbacks: dict[int, FieldCallback] = {}
         self._nlps: dict[int, tuple] = {}
-        self._seed_planner: ReactivePlanner | None = None
+        self._seed_planner = seed_planner
         self._build(0)
         self._nlp = self._nlps[0][0]
 
@@ -308,11 +352,9 @@ class TrajoptPlanner:
         return (self.margin if margin is None else margin) * np.minimum(1.0, d / r)
 
     # ------------------------------------------------------------------------------------------ pieces
-    def _seed(self, start: np.ndarray, goal: np.ndarray, oracle, time_left: float | None) -> _Seed:
-        """The robust reactive planner's run from ``start`` to ``goal``, shortcut and turned into knots (shared
-        by runs with the same field object, start, goal and options)."""
-        import weakref
-
+    def _seed(self, start: np.ndarray, goal: np.ndarray, oracle) -> _Seed:
+        """The seed planner's run from ``start`` to ``goal``, shortcut and turned into knots (made once per
+        ``seed_cache`` for the same field object, start, goal, oracle and options)."""
         o = self.opt
         key = (
             id(self.evaluator.field),
@@ -322,15 +364,13 @@ class TrajoptPlanner:
             o.time_limit_s,
             o.n_knots,
             id(oracle),
+            id(self._seed_planner),
         )
-        hit = _SEED_CACHE.get(key)
-        if hit is not None and hit[0]() is self.evaluator.field:
-            return dataclasses.replace(hit[1], reused=True)
+        cache = o.seed_cache
+        if cache is not None and key in cache:
+            return dataclasses.replace(cache[key], reused=True)
         if self._seed_planner is None:
-            opts = ReactiveOptions(**{**REACTIVE_PRESETS["robust"], "limits": o.limits, "time_limit_s": time_left})
-            self._seed_planner = ReactivePlanner(FieldEvaluator(self.evaluator.field), o.seed_solver, opts)
-        else:
-            self._seed_planner.opt.time_limit_s = time_left
+            self._seed_planner = default_seed_planner(self.evaluator.field, o)
         t0 = time.perf_counter()
         res = self._seed_planner.plan(start, goal, oracle=oracle)
         goal_c = self.limits.clip(goal)
@@ -348,11 +388,8 @@ class TrajoptPlanner:
             knots = resample_path(np.vstack([start, pts[1:-1], goal_c]), o.n_knots)
         free = colliding_samples(knots, oracle).n_colliding == 0
         seed = _Seed(res, knots, free, time.perf_counter() - t0, n_vertices)
-        _SEED_CACHE.clear()
-        try:
-            _SEED_CACHE[key] = (weakref.ref(self.evaluator.field), seed)
-        except TypeError:  # a field that cannot be weakly referenced is not shared
-            pass
+        if cache is not None:
+            cache[key] = seed
         return seed
 
     def cost(self, X: np.ndarray, start: np.ndarray, goal: np.ndarray) -> float:
@@ -433,6 +470,72 @@ class TrajoptPlanner:
         out.time_s = time.perf_counter() - t0
         return out
 
+    # ------------------------------------------------------------------------------------------ the robust loop
+    # States (``_Phase``): SOLVE the knots (with a trust region, the field rows first capped at what the accepted
+    # knots have) -> CHECK the result densely -> accept it (free and no dearer: the region doubles), refuse it
+    # (free but dearer: the region halves) or add exact rows where it collides (the region halves) -> the next
+    # round's SOLVE, until converged, out of rounds, out of time or failed (DONE).
+    def _solve_phase(self, loop: _Loop, start, goal) -> tuple[_Phase, _Solve | None]:
+        """One solve from the loop's knots; the next phase and the solve."""
+        o = self.opt
+        m_field = None
+        if loop.trust:  # never ask the field for more than the verified knots have: they are feasible
+            v, _ = self._callback.values(self.sample_weights @ np.vstack([start, loop.X, goal]))
+            if self.evaluator.timed_out:  # the deadline passed before this round: the accepted knots stand
+                loop.stopped_by_time = True
+                return _Phase.DONE, None
+            if not np.all(np.isfinite(v)):
+                loop.failure = Failure(
+                    PlanStatus.FIELD_ERROR, f"field {self.evaluator.name!r} failed: {self.evaluator.error}"
+                )
+                return _Phase.DONE, None
+            m = self.margins(start, goal)
+            m_field = np.minimum(m if v.ndim == 1 else m[:, None], v)
+        s = self._solve(loop.X, start, goal, loop.W_exact, loop.m_exact, loop.radius, m_field)
+        loop.iterations += s.iterations
+        loop.solver_time += s.time_s
+        loop.status, loop.failure, loop.solver_ok, loop.rounds = s.status, s.failure, s.ok, loop.rnd
+        if loop.trust and s.failure is not None and s.failure.status is PlanStatus.TIMEOUT:
+            loop.stopped_by_time = True  # the last accepted knots stand
+            loop.failure = None
+            return _Phase.DONE, s
+        if s.failure is not None:
+            return _Phase.DONE, s
+        if loop.rnd == o.exact_rounds and not loop.trust:
+            loop.X = s.X
+            return _Phase.DONE, s
+        return _Phase.CHECK, s
+
+    def _check_phase(self, loop: _Loop, s: _Solve, start, goal, oracle) -> _Phase:
+        """The dense check of the solve ``s``: accept, refuse or add exact rows; the next phase."""
+        col = colliding_samples(np.vstack([start, self.limits.clip(s.X), goal]), oracle)
+        loop.history.append((s.iterations, col.n_colliding, len(col.weights)))
+        if col.n_colliding == 0 and loop.trust and self.cost(s.X, start, goal) > self.cost(loop.X, start, goal) + 1e-12:
+            loop.radius *= 0.5  # free but no better (an interior-point step cut short): not accepted
+            return self._next_round(loop)
+        if col.n_colliding == 0:
+            moved = float(np.abs(s.X - loop.X).max())
+            loop.X = s.X
+            loop.accepted += 1
+            if not loop.trust or (s.ok and moved < 1e-3):  # converged where it stands
+                return _Phase.DONE
+            loop.radius *= 2.0
+            return self._next_round(loop)
+        if not loop.trust:
+            loop.X = s.X
+        else:
+            loop.radius *= 0.5
+        room = EXACT_SLOTS - len(loop.W_exact)
+        if room <= 0:  # no more rows; with a trust region the region still halves
+            return self._next_round(loop) if loop.trust else _Phase.DONE
+        loop.W_exact = np.vstack([loop.W_exact, col.weights[:room]])
+        loop.m_exact = np.concatenate([loop.m_exact, self.margins(start, goal, col.tau[:room], self.opt.exact_margin)])
+        return self._next_round(loop)
+
+    def _next_round(self, loop: _Loop) -> _Phase:
+        loop.rnd += 1
+        return _Phase.SOLVE if loop.rnd <= self.opt.exact_rounds else _Phase.DONE
+
     # ------------------------------------------------------------------------------------------ plan
     def plan(self, start: np.ndarray, goal: np.ndarray, oracle=None) -> PlanResult:
         """Optimise knots from ``start`` to ``goal``; verify the knot path with ``oracle`` if given."""
@@ -462,7 +565,7 @@ class TrajoptPlanner:
         if o.init is not None:
             init = np.asarray(o.init, dtype=np.float64).reshape(o.n_knots, 7)
         elif o.init_path == "reactive":
-            seed = self._seed(start, goal_in, oracle, o.time_limit_s)
+            seed = self._seed(start, goal_in, oracle)
             seed_time, seed_field_time, init = seed.time_s, seed.result.field_time_s, seed.knots
             init_free = seed.knots_free
             extra.update(
@@ -486,71 +589,30 @@ class TrajoptPlanner:
         for ev in evs:
             ev.deadline = deadline
             ev.soft_fail = True
-        X = self.limits.clip(init[1:-1])
-        W_exact = np.zeros((0, o.n_knots))
-        m_exact = np.zeros(0)
-        status, iterations, solver_ok, failure, solver_time, rounds = "", 0, False, None, 0.0, 0
-        history: list[tuple[int, int, int]] = []  # per checked round: iterations, colliding samples, stretches
+        loop = _Loop(
+            X=self.limits.clip(init[1:-1]),
+            W_exact=np.zeros((0, o.n_knots)),
+            m_exact=np.zeros(0),
+            radius=o.trust_radius if trust else None,
+            trust=trust,
+        )
         try:
-            radius = o.trust_radius if trust else None
-            accepted = 0
-            for rnd in range(o.exact_rounds + 1):
-                m_field = None
-                if trust:  # never ask the field for more than the verified knots have: they are feasible
-                    v, _ = self._callback.values(self.sample_weights @ np.vstack([start, X, goal]))
-                    if self.evaluator.timed_out:  # the deadline passed before this round: the accepted knots stand
-                        extra["stopped_by_time"] = True
-                        break
-                    if not np.all(np.isfinite(v)):
-                        failure = Failure(
-                            PlanStatus.FIELD_ERROR, f"field {self.evaluator.name!r} failed: {self.evaluator.error}"
-                        )
-                        break
-                    m = self.margins(start, goal)
-                    m_field = np.minimum(m if v.ndim == 1 else m[:, None], v)
-                s = self._solve(X, start, goal, W_exact, m_exact, radius, m_field)
-                iterations += s.iterations
-                solver_time += s.time_s
-                status, failure, solver_ok, rounds = s.status, s.failure, s.ok, rnd
-                if trust and failure is not None and failure.status is PlanStatus.TIMEOUT:
-                    extra["stopped_by_time"] = True  # the last accepted knots stand
-                    failure = None
-                    break
-                if failure is not None:
-                    break
-                if rnd == o.exact_rounds and not trust:
-                    X = s.X
-                    break
-                col = colliding_samples(np.vstack([start, self.limits.clip(s.X), goal]), oracle)
-                history.append((s.iterations, col.n_colliding, len(col.weights)))
-                if col.n_colliding == 0 and trust and self.cost(s.X, start, goal) > self.cost(X, start, goal) + 1e-12:
-                    radius *= 0.5  # free but no better (an interior-point step cut short): not accepted
-                    continue
-                if col.n_colliding == 0:
-                    moved = float(np.abs(s.X - X).max())
-                    X = s.X
-                    accepted += 1
-                    if not trust or (s.ok and moved < 1e-3):  # converged where it stands
-                        break
-                    radius *= 2.0
-                    continue
-                if not trust:
-                    X = s.X
+            phase, s = _Phase.SOLVE, None
+            while phase is not _Phase.DONE:
+                if phase is _Phase.SOLVE:
+                    phase, s = self._solve_phase(loop, start, goal)
                 else:
-                    radius *= 0.5
-                room = EXACT_SLOTS - len(W_exact)
-                if room <= 0:
-                    if trust:  # no more rows: the region still halves
-                        continue
-                    break
-                W_exact = np.vstack([W_exact, col.weights[:room]])
-                m_exact = np.concatenate([m_exact, self.margins(start, goal, col.tau[:room], o.exact_margin)])
+                    phase = self._check_phase(loop, s, start, goal, oracle)
+            if loop.stopped_by_time:
+                extra["stopped_by_time"] = True
             if trust:
-                extra.update(trust_accepted=accepted, trust_radius_end=radius)
+                extra.update(trust_accepted=loop.accepted, trust_radius_end=loop.radius)
         finally:
             for ev in evs:
                 ev.deadline = None
                 ev.soft_fail = False
+        X, W_exact, status, failure, solver_time = loop.X, loop.W_exact, loop.status, loop.failure, loop.solver_time
+        iterations, solver_ok, rounds, history = loop.iterations, loop.solver_ok, loop.rounds, loop.history
         field_time = sum(ev.time_s for ev in evs)
         plan_time = spent_before + (time.perf_counter() - t_start)
         path = np.vstack([start, self.limits.clip(X), goal])
