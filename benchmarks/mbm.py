@@ -536,8 +536,9 @@ def make_parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--preset",
         default="paper",
-        help="planner preset: paper (the field alone, the paper's planner; default) or robust (reactive: Drake "
-        "safety filter, escapes from local minima, bidirectional connect; trajopt: knots seeded by the robust "
+        help="planner preset: paper (the field alone, the paper's planner; default), field (reactive: still the "
+        "field alone, with escapes from local minima, the bidirectional connect, lookahead rows, margin 0.05 rad, "
+        "1 rad/s) or robust (reactive: Drake safety filter, escapes, connect; trajopt: knots seeded by the robust "
         "reactive planner, exact rows where the dense check collides); --opt overrides single options",
     )
     add_output_options(ap, "results/mbm", "results.jsonl")
@@ -584,7 +585,12 @@ def _main(args, argv) -> int:
     if args.preset not in valid_presets:
         raise UsageError(f"unknown preset {args.preset!r}; valid presets: {', '.join(valid_presets)}")
     for spec in with_presets:
-        if spec.name in options and args.preset in spec.preset_names():
+        if spec.name in options and args.preset not in spec.preset_names():
+            raise UsageError(
+                f"preset {args.preset!r} is not one of {spec.name}'s; valid presets for {spec.name}: "
+                f"{', '.join(spec.preset_names())}"
+            )
+        if spec.name in options:
             options[spec.name] = {**spec.preset(args.preset), **options[spec.name]}
     limit_time = None if args.limit_time is None or args.limit_time <= 0 else float(args.limit_time)
     out: Path = args.out

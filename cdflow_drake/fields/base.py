@@ -12,12 +12,13 @@ import numpy as np
 from ..inputs import check_points, check_q  # noqa: F401 (re-exported: fields.base.check_q)
 
 DEFAULT_DENSITY = 1500.0
-"""Obstacle surface points per m^2 of ``Scene.from_problem``. Mean spacing ``1 / sqrt(density)`` = 2.6 cm (the
-paper's 300: 5.8 cm). A convex link of radius ``rho`` sinks about ``h^2 / (8 rho)`` between points ``h`` apart
-on a grid (random sampling leaves larger holes): at 2.6 cm about 8 mm for a finger (``rho`` ~ 1 cm) and under
-2 mm for the 5 cm links, against 4 cm and 8 mm at 300. Measured with the per-link cdflow on MBM problems 1-2 of
-every set (``python -m cdflow_drake.evaluate --mbm``): 6.4 % of the colliding configurations called free at 300,
-1.1 % at 1500, 3.1 % at 5000 (the 64 culled candidates then cover too small a patch)."""
+"""Obstacle surface points per m^2 of ``Scene.from_problem``, on the deterministic lattice of
+``scene.lattice_points`` (spacing ``1 / sqrt(density)`` = 2.6 cm; the paper's 300: 5.8 cm). The worst case: no
+surface point is farther than ``scene.covering_radius`` (2.9 cm at 1500) from a scene point; measured on problem 1
+of every MBM set, the largest hole is 1.5-2.2 cm (random points at the same density: 4.3-4.9 cm), with 1.1-2.1
+times as many points. A convex link of radius ``rho`` sinks about ``r^2 / (2 rho)`` into a hole of radius ``r``:
+under 5 mm for the 5 cm links at 2.2 cm; a finger's corner can reach about ``r``, which the planners' margin and
+the field's own conservative bias must absorb (docs/fields.md, "Scene points")."""
 
 
 @dataclass(frozen=True)
@@ -35,7 +36,8 @@ class Scene:
     @classmethod
     def from_problem(cls, problem, density: float = DEFAULT_DENSITY, seed: int = 0) -> Scene:
         """Obstacles of an MBM problem and their surface points at ``density`` points/m^2 (default
-        ``DEFAULT_DENSITY``; the paper's 300 leaves 5.8 cm between points, see ``DEFAULT_DENSITY``)."""
+        ``DEFAULT_DENSITY``, on a lattice with a stated covering radius; see ``DEFAULT_DENSITY``). ``seed`` is
+        kept for ``scene.sample_surface_points(method="random")``; the lattice is deterministic."""
         from ..scene import sample_surface_points
 
         return cls(tuple(problem.obstacles), sample_surface_points(problem, density=density, seed=seed))

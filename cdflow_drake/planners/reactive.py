@@ -81,12 +81,21 @@ DEFAULT_MARGIN = {"m": 0.01, "rad": 0.02}
 """Default constraint margin by field units: 1 cm for ``sdf``, 0.02 rad for configuration-space fields."""
 
 
+FIELD_MARGIN = {"m": 0.02, "rad": 0.05}
+"""The ``field`` preset's margins: 2.5 times the defaults, for a learned field whose error near contact is ~0.02 rad."""
+
 REACTIVE_PRESETS: dict[str, dict] = {
     "paper": {},
+    "field": {
+        "escapes": 5, "escape_growth": 1.0, "connect": 4, "max_steps": 4000,
+        "lookahead": 2, "margin": FIELD_MARGIN, "u_max": 1.0,
+    },
     "robust": {"safety": True, "escapes": 5, "escape_growth": 1.0, "connect": 4, "max_steps": 4000},
 }
 """Named option sets: ``paper`` = the defaults (the paper's planner: the field alone, one drive, 300 steps);
-``robust`` = the Drake safety filter, random escapes from local minima and the bidirectional connect, 4000
+``field`` = still the field as the only collision constraint (no Drake geometry until the judge's check), with the
+random escapes and the connect, two lookahead rows, the margin of ``FIELD_MARGIN`` and half the velocity bound
+(1 rad/s: 0.02 rad per joint and step); ``robust`` = the Drake safety filter, the escapes and the connect, 4000
 steps for all drives together (1500 before 2026-12-16: raising it changes only the runs that reached it)."""
 
 
@@ -107,6 +116,17 @@ ESCAPE_CANDIDATES = 8
 
 SAFETY_ROWS = 8
 """The Drake safety filter's rows at most (closest pairs) at ``q_k``, and as many again at the tentative ``q_{k+1}``."""
+
+
+def resolve_margin(margin: float | dict | None, units: str) -> float:
+    """The margin in the field's ``units``: ``None`` gives ``default_margin``, a mapping {units: value} its entry."""
+    if margin is None:
+        return default_margin(units)
+    if isinstance(margin, dict):
+        if units not in margin:
+            raise ValueError(f"margin {margin} has no entry for the field's units {units!r}; give one, e.g. {{{units!r}: 0.05}}")
+        margin = margin[units]
+    return float(margin)
 
 
 def default_margin(units: str) -> float:
@@ -133,7 +153,8 @@ class ReactiveOptions:
         u_max: joint velocity bound(s), rad/s (scalar or (7,)); Panda's datasheet allows 2.175-2.61 rad/s.
         Q: goal weight (scalar, (7,) diagonal or (7, 7)); default the CDF authors' diagonal.
         R: velocity weight (scalar, (7,) or (7, 7)).
-        margin: constraint margin in field units (None: 0.01 m for ``sdf``, 0.02 rad otherwise).
+        margin: constraint margin in field units (None: 0.01 m for ``sdf``, 0.02 rad otherwise; a mapping
+            {units: value} picks by the field's units, as the ``field`` preset's ``FIELD_MARGIN``).
         goal_relax_radius: the margin shrinks linearly to 0 within this joint distance of the goal, rad.
         goal_tol: goal tolerance on ``||q - q_goal||``, rad.
         max_steps: step cap.
@@ -179,7 +200,7 @@ class ReactiveOptions:
     u_max: float | tuple = 2.0
     Q: float | tuple = CDF_Q
     R: float | tuple = 0.01
-    margin: float | None = None
+    margin: float | dict | None = None
     goal_relax_radius: float = 0.2
     goal_tol: float = 0.01
     max_steps: int = 300
@@ -258,7 +279,7 @@ class ReactivePlanner:
             raise ValueError("u_max must be > 0")
         self.Q = _weight_matrix(o.Q, "Q")
         self.R = _weight_matrix(o.R, "R")
-        self.margin = default_margin(self.evaluator.units) if o.margin is None else float(o.margin)
+        self.margin = resolve_margin(o.margin, self.evaluator.units)
         if o.lookahead < 0:
             raise ValueError("lookahead must be >= 0")
         if o.escapes < 0 or o.escape_radius <= 0 or o.escape_steps < 1:
@@ -293,8 +314,8 @@ class ReactivePlanner:
     def set_field(self, field) -> None:
         """Use another field (same solver objects; e.g. the next problem's scene)."""
         self.evaluator.rebind(field)
-        if self.opt.margin is None:
-            self.margin = default_margin(self.evaluator.units)
+        if self.opt.margin is None or isinstance(self.opt.margin, dict):
+            self.margin = resolve_margin(self.opt.margin, self.evaluator.units)
 
     def _bounds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         dt = self.opt.dt
