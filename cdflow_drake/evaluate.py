@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from .fields.base import DEFAULT_DENSITY
+from .scene import SAMPLING_METHODS
 
 PROJECTION_TOL = 0.005  # m
 NEAR_BAND = 0.3  # rad
@@ -186,7 +187,7 @@ def mbm_configurations(problem, n_perturb: int = 4, sigma: float = 0.15, seed: i
 
 def mbm_check(fields: dict, sets: list[str], problems: list[int], n_perturb: int = 4, sigma: float = 0.15,
               seed: int = 0, density: float = DEFAULT_DENSITY, margin: float = MARGIN, progress: bool = True,
-              log: Path | None = None) -> dict:
+              log: Path | None = None, sampling: str = "lattice") -> dict:
     """Fields judged by Drake on MBM configurations (``mbm_configurations``), every listed set and problem.
 
     Args:
@@ -227,7 +228,7 @@ def mbm_check(fields: dict, sets: list[str], problems: list[int], n_perturb: int
             problem = mbm.load_problem(set_name, index)
             Q, _ = mbm_configurations(problem, n_perturb, sigma, seed)
             dist = DrakeOracle.for_problem(problem).min_distance(Q, max_distance=0.05).distance
-            scene = Scene.from_problem(problem, density=density)
+            scene = Scene.from_problem(problem, density=density, method=sampling)
             col, clear = dist <= 0, dist >= 0.01
             for label, make in fields.items():
                 if (set_name, index, label) in counts:
@@ -360,6 +361,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--perturb", type=int, default=4, help="Gaussian perturbations per waypoint (--mbm)")
     ap.add_argument("--sigma", type=float, default=0.15, help="perturbation std, rad (--mbm)")
     ap.add_argument("--density", type=float, default=DEFAULT_DENSITY, help="scene points per m^2 (--mbm)")
+    ap.add_argument("--sampling", choices=SAMPLING_METHODS, default="lattice",
+                    help="scene points on the lattice (default) or random, the paper's sampler (--mbm)")
     ap.add_argument("--out", type=Path, default=None,
                     help="write the results as JSON here (--mbm: and per-problem counts, as they finish, beside it "
                          "as .jsonl)")
@@ -399,7 +402,8 @@ def main(argv: list[str] | None = None) -> int:
             if log is not None and log.is_file() and not args.resume:
                 raise ValueError(f"{log} exists: pass --resume to continue that check, or remove it to start over")
             res = mbm_check(_field_makers(names, weights), sets, parse_indices(args.problems, available), args.perturb,
-                            args.sigma, density=args.density, progress=not args.no_progress, log=log)
+                            args.sigma, density=args.density, progress=not args.no_progress, log=log,
+                            sampling=args.sampling)
             _print_mbm(res, MARGIN)
             if args.out:
                 from benchmarks.runner import run_metadata

@@ -34,13 +34,14 @@ class Scene:
     points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     @classmethod
-    def from_problem(cls, problem, density: float = DEFAULT_DENSITY, seed: int = 0) -> Scene:
+    def from_problem(cls, problem, density: float = DEFAULT_DENSITY, seed: int = 0, method: str = "lattice") -> Scene:
         """Obstacles of an MBM problem and their surface points at ``density`` points/m^2 (default
         ``DEFAULT_DENSITY``, on a lattice with a stated covering radius; see ``DEFAULT_DENSITY``). ``seed`` is
-        kept for ``scene.sample_surface_points(method="random")``; the lattice is deterministic."""
+        kept for ``method="random"`` (the paper's sampler); the lattice is deterministic."""
         from ..scene import sample_surface_points
 
-        return cls(tuple(problem.obstacles), sample_surface_points(problem, density=density, seed=seed))
+        points = sample_surface_points(problem, density=density, seed=seed, method=method)
+        return cls(tuple(problem.obstacles), points)
 
 
 @dataclass
