@@ -204,6 +204,18 @@ def test_solver_failure_is_reported():
     assert r.status is PlanStatus.SOLVER_FAILED
 
 
+def test_with_escapes_a_failed_step_is_a_zero_step():
+    """The same infeasible step with escapes (the field preset): the robot stays, the stuck test and the escapes take
+    over, and the run ends stuck instead of at the first failed solve."""
+    field = JointSpaceBallField([START + 0.01], [5.0])
+    p = ReactivePlanner(field, "qpoases", margin=0.0, escapes=1, stuck_window=5, escape_steps=3)
+    p.relax_fraction = 2.0
+    r = p.plan(START, GOAL)
+    assert r.status is PlanStatus.STUCK and "after 1 escapes" in r.failure_reason
+    assert r.extra["failed_steps"] == r.steps > 0
+    assert np.allclose(r.path, START)
+
+
 class SlowField(JointSpaceBallField):
     def _evaluate(self, q, per_point):
         time.sleep(0.02)

@@ -244,11 +244,12 @@ class _RunState:
     n_escapes: int = 0
     n_field_dropped: int = 0
     n_link_dropped: int = 0
+    n_failed_steps: int = 0
     status: str = ""
 
     def merge_counts(self, other: _RunState) -> None:
         for name in ("solver_time", "field_in_solver", "iterations", "n_relaxed", "n_escapes", "n_field_dropped",
-                     "n_link_dropped"):
+                     "n_link_dropped", "n_failed_steps"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
 
 
@@ -449,16 +450,22 @@ class ReactivePlanner:
                     return Failure(
                         PlanStatus.TIMEOUT, f"timeout after {o.time_limit_s:g} s ({k} steps; {self.solver}: {st.status})"
                     )
-                if safety is None:
+                if safety is None and o.escapes == 0:
                     return Failure(PlanStatus.SOLVER_FAILED, f"{self.solver} failed in step {k}: {st.status}")
-                # The field row and the exact rows contradict each other: the exact rows win; if even they
-                # cannot be met, stay (the stuck test and the escapes take over).
-                fr = FieldRowValue(sample.c, -np.inf, sample.grad)
-                u, ok, _, its2 = self._solve(q, target, ctx, fr, blocks, u0)
-                st.iterations += its2
-                st.n_field_dropped += 1
-                if not ok or not np.all(np.isfinite(u)):
+                if safety is None:
+                    # With escapes (the field preset) a failed step (OSQP's iteration cap, QRQP's false success
+                    # on a nearly degenerate step) is a zero step: the stuck test and the escapes take over.
                     u = np.zeros(7)
+                    st.n_failed_steps += 1
+                else:
+                    # The field row and the exact rows contradict each other: the exact rows win; if even they
+                    # cannot be met, stay (the stuck test and the escapes take over).
+                    fr = FieldRowValue(sample.c, -np.inf, sample.grad)
+                    u, ok, _, its2 = self._solve(q, target, ctx, fr, blocks, u0)
+                    st.iterations += its2
+                    st.n_field_dropped += 1
+                    if not ok or not np.all(np.isfinite(u)):
+                        u = np.zeros(7)
             if safety is not None:
                 u = safety.backtrack(q, np.clip(u, ctx.lb, ctx.ub), dt, self.limits.clip)
             q = self.limits.clip(q + dt * np.clip(u, ctx.lb, ctx.ub))
@@ -545,6 +552,8 @@ class ReactivePlanner:
         res.extra["connect_rounds"] = rounds
         if self.link_rows:
             res.extra["link_rows_dropped"] = fwd.n_link_dropped
+        if o.escapes and safety is None:
+            res.extra["failed_steps"] = fwd.n_failed_steps
         if safety is not None:
             res.extra.update(
                 safety_rows_added=safety.n_rows_added,
