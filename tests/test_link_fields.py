@@ -102,9 +102,12 @@ def test_reactive_planner_adds_link_rows(link_weights, box_problem, box_scene, s
     opts = ReactiveOptions(max_steps=5, link_activation=10.0)
     planner = ReactivePlanner(f, solver, opts)
     assert planner.link_rows
-    vals, grads = (a[0] for a in planner.evaluator.links(box_problem.start[None]))
-    rows = planner._link_rows(vals, grads, 0.02, -np.ones(7), np.ones(7))
-    assert len(rows) == 6 and all(a.shape == (7,) for a, _ in rows)
+    from cdflow_drake.planners.rows import LinkRows, read_field
+
+    q = box_problem.start
+    ctx = planner._context(q, box_problem.goal, 0.0, read_field(planner.evaluator, q, True))
+    A, b = LinkRows(activation=10.0).rows(q, ctx)
+    assert A.shape == (6, 7) and b.shape == (6,)  # one row per group besides the minimising one
     res = planner.plan(box_problem.start, box_problem.goal)
     assert res.steps >= 1
     off = ReactivePlanner(f, solver, replace(opts, link_rows=False))
