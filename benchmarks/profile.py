@@ -17,8 +17,8 @@ share its context in proportion to the cumulative time of each call edge (exact 
 
 - ``field``: ``cdflow_drake.fields.*``, ``models.*``, the ``FieldEvaluator`` and ``FieldCallback`` calls (and
   torch/numba beneath them);
-- ``build``: QP/NLP data and solver objects: the planners' row/bound assembly (``_solve``, ``_need``,
-  ``_bounds``, ``_safety_row``, ``_link_rows``, ``QPStep.solve``/``IpoptStep.solve`` self time, trajopt's
+- ``build``: QP/NLP data and solver objects: the planners' row/bound assembly (``_solve``, ``_context``,
+  ``_bounds``, the row providers' ``rows``/``rows_at``, the backends' ``solve``/``solve_rows`` self time, trajopt's
   ``_build``/``margins``), ``make_conic``/``make_nlpsol`` and CasADi's symbolic and solver constructors,
   ``KinematicTrajectoryOptimization``'s methods (drake-kto's program);
 - ``solve``: CasADi function calls (``Function_call``: OSQP/QRQP/qpOASES/IPOPT/sqpmethod), osqp/qpsolvers,
@@ -72,7 +72,8 @@ NO_PRESET = "-"
 
 _PKG = "cdflow_drake/"
 _BUILD_FUNCS = {
-    "__init__", "_make", "_build", "_solve", "_need", "_bounds", "_safety_row", "_link_rows", "margins",
+    "__init__", "_make", "_build", "_solve", "_bounds", "_context", "within_reach", "value", "rows", "rows_at",
+    "linear_rows", "solve_rows", "hints", "margins",
     "make_conic", "make_nlpsol", "qp_options", "ipopt_options", "sqp_options", "_constraint", "bounds",
 }
 _FIELD_FUNCS = {"evaluate", "_evaluate", "_evaluate_links", "value_and_grad", "value_and_grad_fast"}
@@ -122,7 +123,7 @@ def own_rule(func: tuple[str, int, str]) -> Rule | None:
         if sub.startswith("planners/kto") and name == "_solve":
             return SOLVE
         if sub.startswith("planners/"):
-            if sub.startswith("planners/step") and name == "solve":
+            if sub.startswith(("planners/step", "planners/backends")) and name in ("solve", "solve_rows"):
                 return BUILD  # its self time: the per-step QP data (the solver call itself is CasADi's)
             return BUILD if name in _BUILD_FUNCS else None
         if sub.startswith("constraints/"):

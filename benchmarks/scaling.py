@@ -7,8 +7,9 @@
 
 1. **Query time** (one torch thread, value + gradient, ``SceneField.evaluate``): the surface of one real MBM
    scene (``--scene``/``--index``) is sampled at the density that gives each ``--points`` count (``density =
-   points / surface area``; ``Scene.from_problem(problem, density)``, area-proportional random points, so the
-   counts land within a few points of the target), then each batch size B of ``--batch`` is timed: warm-up
+   points / surface area``; ``Scene.from_problem(problem, density, method="random")``: area-proportional
+   random points, so the counts land within a few points of the target; the default lattice overshoots small
+   counts), then each batch size B of ``--batch`` is timed: warm-up
    calls first, then the median over ``--repeats`` calls, each at B new random configurations (``MBM``
    limits, seeded), with ``time.perf_counter``. ``sdf`` is Drake's exact distance to the obstacles: it has
    no points, so it is timed once per batch size (its rows say ``exact``).
@@ -114,7 +115,7 @@ def query_rows(field_name: str, problem, points: list[int], batches: list[int], 
             density, scene = None, Scene(tuple(problem.obstacles))
         else:
             density = density_for(problem, target)
-            scene = Scene.from_problem(problem, density=density, seed=seed)
+            scene = Scene.from_problem(problem, density=density, seed=seed, method="random")
         t0 = time.perf_counter()
         fld = make_field(field_name, scene)
         build = time.perf_counter() - t0
