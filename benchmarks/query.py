@@ -1,7 +1,7 @@
 """Query time of each field: value + gradient of one configuration against a full MBM scene point cloud.
 
     python -m benchmarks.query [--fields sdf cdf cdflow cdflow-mc] [--set bookshelf_tall_panda] [--index 1]
-                               [--density 1500] [--repeats 200] [--batch 64]
+                               [--density 1500] [--sampling lattice random] [--repeats 200] [--batch 64]
 
 One torch thread, median over ``--repeats`` queries at random configurations, for a single configuration
 and for a batch of ``--batch`` configurations, and the time to build the field for the scene (a second
@@ -23,6 +23,7 @@ from benchmarks.common import UsageError, add_weights_option, use_weights
 from cdflow_drake.fields import FIELD_NAMES, Scene, check_field_name, make_field
 from cdflow_drake.fields.base import DEFAULT_DENSITY
 from cdflow_drake.limits import MBM
+from cdflow_drake.scene import SAMPLING_METHODS
 
 
 def time_field(field, qs: np.ndarray, batch: int, repeats: int) -> tuple[float, float]:
@@ -50,6 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", default="bookshelf_tall_panda")
     ap.add_argument("--index", type=int, default=1)
     ap.add_argument("--density", type=float, default=DEFAULT_DENSITY)
+    ap.add_argument("--sampling", nargs="+", choices=SAMPLING_METHODS, default=["lattice"],
+                    help="scene point samplers, timed back to back (default: lattice)")
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
@@ -64,27 +67,28 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, UsageError, mbm.MBMDataError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    scene = Scene.from_problem(problem, density=args.density, seed=args.seed)
     rng = np.random.default_rng(args.seed)
     qs = MBM.sample(max(args.repeats, args.batch), rng)
-    print(
-        f"scene {problem.name}: {len(scene.points)} points ({args.density:g}/m^2), 1 thread, "
-        f"median of {args.repeats} single queries and {max(1, args.repeats // 10)} batches of {args.batch}"
-    )
-    print(f"{'field':10s} {'single ms':>10s} {f'batch{args.batch} ms':>12s} {'per-config us':>14s} {'build ms':>9s}")
     medians = {}
-    for f in args.fields:
-        try:
-            make_field(f, scene)  # cold: loads weights, builds robot tables
-            t0 = time.perf_counter()
-            field = make_field(f, scene)
-            build = time.perf_counter() - t0
-        except (FileNotFoundError, RuntimeError, ValueError) as e:
-            print(f"{f:10s} unavailable: {e}")
-            continue
-        s, b = time_field(field, qs, args.batch, args.repeats)
-        medians[f] = s
-        print(f"{f:10s} {1e3 * s:10.3f} {1e3 * b:12.3f} {1e6 * b / args.batch:14.1f} {1e3 * build:9.1f}")
+    for method in args.sampling:
+        scene = Scene.from_problem(problem, density=args.density, seed=args.seed, method=method)
+        print(
+            f"scene {problem.name}: {len(scene.points)} points ({args.density:g}/m^2, {method}), 1 thread, "
+            f"median of {args.repeats} single queries and {max(1, args.repeats // 10)} batches of {args.batch}"
+        )
+        print(f"{'field':10s} {'single ms':>10s} {f'batch{args.batch} ms':>12s} {'per-config us':>14s} {'build ms':>9s}")
+        for f in args.fields:
+            try:
+                make_field(f, scene)  # cold: loads weights, builds robot tables
+                t0 = time.perf_counter()
+                field = make_field(f, scene)
+                build = time.perf_counter() - t0
+            except (FileNotFoundError, RuntimeError, ValueError) as e:
+                print(f"{f:10s} unavailable: {e}")
+                continue
+            s, b = time_field(field, qs, args.batch, args.repeats)
+            medians.setdefault(f, s)
+            print(f"{f:10s} {1e3 * s:10.3f} {1e3 * b:12.3f} {1e6 * b / args.batch:14.1f} {1e3 * build:9.1f}")
     if "cdflow" in medians:
         print(f"cdflow single-query median: {1e3 * medians['cdflow']:.3f} ms")
     return 0
