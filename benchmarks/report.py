@@ -57,6 +57,7 @@ RENDER_ONLY = ("benchmarks/report.py", "benchmarks/plots.py", "benchmarks/tables
 NOT_RUN = (
     *RENDER_ONLY,
     "benchmarks/query.py", "benchmarks/validity.py", "benchmarks/overhead.py", "benchmarks/sampling_throughput.py",
+    "benchmarks/profile.py", "benchmarks/profile_cuts.py", "benchmarks/scaling.py", "benchmarks/scene_points.py",
     "cdflow_drake/train.py", "cdflow_drake/evaluate.py", "cdflow_drake/viz.py", "cdflow_drake/sampling/__main__.py",
     "cdflow_drake/sampling/dataset.py", "cdflow_drake/sampling/pool.py", "cdflow_drake/sampling/verify.py",
 )
@@ -64,7 +65,10 @@ NOT_RUN = (
 ``.pt`` files are compared on their own)."""
 NOT_RUN_BY = {
     "mbm": ("benchmarks/button.py",),
-    "button": ("benchmarks/mbm.py", "cdflow_drake/planners/", "cdflow_drake/constraints/"),
+    # the button's self-distance correction runs the planners' step backends, row providers and safety filter
+    "button": ("benchmarks/mbm.py", "cdflow_drake/planners/reactive.py", "cdflow_drake/planners/trajopt.py",
+               "cdflow_drake/planners/kto.py", "cdflow_drake/planners/ompl.py",
+               "cdflow_drake/constraints/"),
     "check": ("benchmarks/", "cdflow_drake/planners/", "cdflow_drake/constraints/"),
 }
 """Files (or folders) one kind of run does not execute."""
