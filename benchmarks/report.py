@@ -724,7 +724,8 @@ def _png(run: Run, png_dir: Path, out: Path, used: set[str]) -> str:
 def _check_command(args: dict) -> str:
     parts = ["python -m cdflow_drake.evaluate --mbm"]
     for key, flag in (("sets", "--sets"), ("problems", "--problems"), ("perturb", "--perturb"), ("sigma", "--sigma"),
-                      ("density", "--density"), ("fields", "--fields"), ("weights", "--weights"), ("out", "--out")):
+                      ("density", "--density"), ("sampling", "--sampling"), ("fields", "--fields"), ("weights", "--weights"),
+                      ("out", "--out")):
         v = args.get(key)
         if v is None or v == []:
             continue
@@ -753,7 +754,7 @@ def _check_section(item: dict) -> str:
             f"{len(sets)} sets, problems {args.get('problems')}",
             f"{first.get('configurations')} configurations ({args.get('perturb')} perturbations of σ "
             f"{args.get('sigma')} rad per waypoint)",
-            f"{float(args.get('density', 0)):g} points/m²",
+            f"{float(args.get('density', 0)):g} points/m² ({args.get('sampling', 'random, before 2026-12-18')})",
             f"fields {', '.join(res)}",
             f"command (from its args) `{_check_command(args)}`",
         ]
