@@ -26,18 +26,27 @@ from cdflow_drake.scene import (
 )
 
 
-def measure_holes(problem, density: float, method: str, probes: int = 300_000, seed: int = 1) -> dict:
-    """Point count, sampling time (s) and hole sizes (m) of one problem's scene points."""
+def surface_probes(problem, probes: int = 300_000, seed: int = 1) -> tuple[np.ndarray, float]:
+    """(probes, 3) random points on ``problem``'s obstacle surfaces and their total area (m^2)."""
     import trimesh
+
+    surface = trimesh.util.concatenate([obstacle_trimesh(o) for o in problem.obstacles])
+    test, _ = trimesh.sample.sample_surface(surface, probes, seed=seed)
+    return np.asarray(test), float(surface.area)
+
+
+def measure_holes(problem, density: float, method: str, probes: int = 300_000, seed: int = 1,
+                  surface: tuple[np.ndarray, float] | None = None) -> dict:
+    """Point count, sampling time (s) and hole sizes (m) of one problem's scene points (``surface``: the probes
+    of ``surface_probes``, reused across samplers and densities)."""
     from scipy.spatial import cKDTree
 
+    test, area = surface if surface is not None else surface_probes(problem, probes, seed)
     t0 = time.perf_counter()
     points = sample_surface_points(problem, density=density, method=method, seed=0)
     elapsed = time.perf_counter() - t0
-    surface = trimesh.util.concatenate([obstacle_trimesh(o) for o in problem.obstacles])
-    test, _ = trimesh.sample.sample_surface(surface, probes, seed=seed)
     d = cKDTree(points).query(test)[0]
-    return {"points": len(points), "area_m2": float(surface.area), "time_s": elapsed,
+    return {"points": len(points), "area_m2": area, "time_s": elapsed,
             "max_m": float(d.max()), "q999_m": float(np.quantile(d, 0.999))}
 
 
@@ -56,10 +65,10 @@ def main(argv: list[str] | None = None) -> int:
     print("| --- | --- |" + " --- |" * len(cols))
     for s in sets:
         problem = mbm.load_problem(s, args.index)
-        cells, area = [], 0.0
+        cells, surface = [], surface_probes(problem, args.probes)
+        area = surface[1]
         for m, d in cols:
-            r = measure_holes(problem, d, m, args.probes)
-            area = r["area_m2"]
+            r = measure_holes(problem, d, m, surface=surface)
             cells.append(f"{r['points']:,}, {100 * r['max_m']:.2f} / {100 * r['q999_m']:.2f}")
         print(f"| {s} | {area:.2f} | " + " | ".join(cells) + " |", flush=True)
     bounds = ", ".join(f"{100 * covering_radius(lattice_spacing(d)):.2f} cm at {d:g}" for d in args.densities)

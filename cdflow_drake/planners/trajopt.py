@@ -46,7 +46,7 @@ import numpy as np
 from ..constraints.casadi import FieldCallback
 from ..constraints.evaluator import FieldDeadlineError, FieldEvaluator, as_evaluator
 from ..limits import MBM, JointLimits, get_limits
-from .reactive import REACTIVE_PRESETS, ReactiveOptions, ReactivePlanner, default_margin
+from .reactive import REACTIVE_PRESETS, ReactiveOptions, ReactivePlanner, resolve_margin
 from .refine import ExactClearance, colliding_samples, knots_on_polyline, resample_path, shortcut_path
 from .registry import resolve_options
 from .result import PlanResult, verify
@@ -239,7 +239,7 @@ class TrajoptPlanner:
             raise ValueError("exact_rounds must be >= 0 and exact_margin >= 0")
         self.evaluator: FieldEvaluator = as_evaluator(field)
         self.limits = get_limits(o.limits)
-        self.margin = default_margin(self.evaluator.units) if o.margin is None else float(o.margin)
+        self.margin = resolve_margin(o.margin, self.evaluator.units)
         N, b = o.n_knots, o.between
         self.n_int = N - 2
         # Sample positions as weights on the full knot list (N knots): interior knots, then segment points.
@@ -339,8 +339,8 @@ class TrajoptPlanner:
         if self._callback.per_link and not bool(getattr(as_evaluator(field).field, "has_per_link", False)):
             raise ValueError("this planner was built with per-link rows; the new field has no per-link values")
         self.evaluator.rebind(field)
-        if self.opt.margin is None:
-            self.margin = default_margin(self.evaluator.units)
+        if self.opt.margin is None or isinstance(self.opt.margin, dict):
+            self.margin = resolve_margin(self.opt.margin, self.evaluator.units)
 
     def margins(self, start: np.ndarray, goal: np.ndarray, tau: np.ndarray | None = None, margin=None) -> np.ndarray:
         """(M,) per-sample margins, relaxed near the fixed start and goal (``tau``: positions in [0, 1] of
