@@ -4,7 +4,8 @@ and their exact-geometry peers.
 ``plan(problem_or_start_goal, field, solver=..., planner=...) -> PlanResult``; solvers: ``SOLVERS``
 (ipopt, qrqp, osqp, qpoases); planners (``planners.registry``, the one list): ``PLANNERS`` (reactive,
 trajopt), and the field-less peers ``PEER_PLANNERS`` (drake-kto, ompl-rrtconnect, ompl-bitstar, ompl-aorrtc:
-Drake's exact geometry, ``field=None``); ``ALL_PLANNERS`` is both. ``PlanResult.status`` is a ``PlanStatus``.
+Drake's exact geometry, ``field=None``); ``ALL_PLANNERS`` is both. ``PlanResult.status`` is a ``PlanStatus``. The reactive planner's drive strategies,
+``Escapes`` and ``Connect``, wrap its legs (``ReactivePlanner.drive_leg``, ``planners.leg``).
 
 The names are imported on first use (PEP 562), so ``import cdflow_drake.planners.status`` (or ``.registry``)
 stays light: no CasADi, Drake or torch until a planner is used.
@@ -20,6 +21,13 @@ _EXPORTS: dict[str, str] = {
     "OmplOptions": "ompl",
     "OmplPlanner": "ompl",
     "plan_ompl": "ompl",
+    "Connect": "connect",
+    "ESCAPE_CANDIDATES": "escapes",
+    "Escapes": "escapes",
+    "Leg": "leg",
+    "LegEnd": "leg",
+    "RunState": "leg",
+    "StepPlanner": "leg",
     "CDF_Q": "reactive",
     "DEFAULT_MARGIN": "reactive",
     "REACTIVE_PRESETS": "reactive",

@@ -39,6 +39,12 @@ Choices (defaults in ``ReactiveOptions``):
   minima, as Barraquand and Latombe's randomized path planner) and ``connect`` (drive from the goal towards
   the start and alternate, a greedy bidirectional connect). With them the planner is no longer purely
   reactive: ``connect`` plans offline and returns the joined path.
+- **Legs and strategies** (``planners.leg``): ``ReactivePlanner.drive_leg`` is the step planner's leg (step
+  towards a target until the real aim, the target, a step budget, the step cap, the deadline, a failure or,
+  when watched for, stuck); the escapes and the connect are strategies that wrap it, each in its own module:
+  ``planners.escapes.Escapes`` makes a drive of legs (to the aim, to escape waypoints; ``escapes=0``: the
+  paper's single drive) and ``planners.connect.Connect`` wraps a drive. ``plan`` composes them from the
+  options: ``Connect(connect, seed).drive(partial(Escapes(escapes, ...).drive, planner), state, goal)``.
 - Defaults: dt = 0.02 s, u_max = 2 rad/s per joint (0.04 rad per step), Q = the CDF authors' diagonal
   (150, 190, 80, 70, 70, 90, 100), R = 0.01 I, margin 0.01 m (``sdf``) / 0.02 rad (CDF fields),
   goal_relax_radius 0.2 rad, goal_tol 0.01 rad, 300 steps, stuck after 40 steps without 1 mrad of progress.
@@ -50,12 +56,17 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, fields
+from functools import partial
 
 import numpy as np
 
 from ..constraints.evaluator import FieldDeadlineError, FieldEvaluator, as_evaluator
 from ..limits import MBM, JointLimits, get_limits
 from .backends.base import FieldRowValue, StepAnswer, StepProblem
+from .connect import Connect
+from .escapes import ESCAPE_CANDIDATES as ESCAPE_CANDIDATES
+from .escapes import Escapes
+from .leg import STEP_CAP, Leg, LegEnd, RunState
 from .registry import resolve_options
 from .result import PlanResult, verify
 from .rows import (
@@ -106,13 +117,6 @@ def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> Failur
         PlanStatus.FIELD_ERROR, f"field evaluation failed in step {step}: {type(ev.error).__name__}: {ev.error}"
     )
 
-
-STEP_CAP = Failure(PlanStatus.GOAL_NOT_REACHED, "step cap")
-"""A drive that used up ``max_steps`` (``plan`` writes the full reason)."""
-
-
-ESCAPE_CANDIDATES = 8
-"""Random directions an escape compares by field value (one batched call)."""
 
 SAFETY_ROWS = 8
 """The Drake safety filter's rows at most (closest pairs) at ``q_k``, and as many again at the tentative ``q_{k+1}``."""
@@ -229,30 +233,6 @@ class ReactiveOptions:
         return tuple(f.name for f in fields(cls))
 
 
-@dataclass
-class _RunState:
-    """One direction's path and counters (``plan`` drives from the start, and with ``connect`` from the goal)."""
-
-    path: list
-    rng: np.random.Generator
-    safety: SafetyFilter | None = None
-    k: int = 0
-    solver_time: float = 0.0
-    field_in_solver: float = 0.0
-    iterations: int = 0
-    n_relaxed: int = 0
-    n_escapes: int = 0
-    n_field_dropped: int = 0
-    n_link_dropped: int = 0
-    n_failed_steps: int = 0
-    status: str = ""
-
-    def merge_counts(self, other: _RunState) -> None:
-        for name in ("solver_time", "field_in_solver", "iterations", "n_relaxed", "n_escapes", "n_field_dropped",
-                     "n_link_dropped", "n_failed_steps"):
-            setattr(self, name, getattr(self, name) + getattr(other, name))
-
-
 class ReactivePlanner:
     """The reactive step planner with one solver; the CasADi solver object is built once and reused.
 
@@ -285,6 +265,11 @@ class ReactivePlanner:
             raise ValueError("lookahead must be >= 0")
         if o.escapes < 0 or o.escape_radius <= 0 or o.escape_steps < 1:
             raise ValueError("escapes must be >= 0, escape_radius > 0 and escape_steps >= 1")
+        if o.connect < 0:
+            raise ValueError(f"connect must be >= 0 (0: off), got {o.connect}")
+        # The drive strategies (planners.escapes, planners.connect) around this planner's legs (drive_leg).
+        self.escapes = Escapes(o.escapes, o.escape_radius, o.escape_steps, o.escape_growth)
+        self.connect = Connect(o.connect, o.seed)
         if o.safety and not 0 <= o.safety_margin < o.safety_activation:
             raise ValueError("safety: need 0 <= safety_margin < safety_activation")
         self._n_safe = 2 * SAFETY_ROWS if o.safety else 0  # rows at q_k, rows at the tentative q_{k+1}
@@ -355,7 +340,7 @@ class ReactivePlanner:
             u = u2
         return u, its
 
-    def _step_velocity(self, q, target, ctx: StepContext, st: _RunState, u0) -> tuple[np.ndarray, bool, int, list[Rows]]:
+    def _step_velocity(self, q, target, ctx: StepContext, st: RunState, u0) -> tuple[np.ndarray, bool, int, list[Rows]]:
         """One step's velocity from the field row and the providers' rows: the link rows dropped if they make the
         step infeasible, the lookahead rows (QP solvers) and the exact rows at the tentative next configuration
         added where they fall short (one re-solve). Returns (u, ok, iterations, the blocks of rows in force)."""
@@ -391,67 +376,68 @@ class ReactivePlanner:
         st.field_in_solver += self.evaluator.time_s - f0
         return u, ok, its, [link, safe]
 
-    def _escape_waypoint(self, q: np.ndarray, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
-        """A random waypoint ``scale * escape_radius`` rad from ``q`` (within the joint limits): of
-        ``ESCAPE_CANDIDATES`` uniform directions, the one where the field is largest (one batched call)."""
-        o = self.opt
-        n = ESCAPE_CANDIDATES
-        dirs = rng.standard_normal((n, 7))
-        cand = self.limits.clip(q + scale * o.escape_radius * dirs / np.linalg.norm(dirs, axis=1, keepdims=True))
-        v, _ = self.evaluator(cand)
-        if self.evaluator.error is not None or not np.any(np.isfinite(v)):
-            return cand[0]
-        return cand[int(np.nanargmax(v))]
-
-    def _drive(self, q: np.ndarray, aim: np.ndarray, goal: np.ndarray, floor: float, st: _RunState) -> Failure | None:
-        """Step from ``q`` towards ``aim`` until within ``goal_tol`` of it (None) or a failure (its status and reason);
-        appends the configurations to ``st.path``. Margins use the distance to the real ``goal``."""
-        o, ev, dt = self.opt, self.evaluator, self.opt.dt
-        safety = st.safety
-        target, esc_k, n_esc, esc_scale = aim, 0, 0, 1.0
-        best, best_k = np.inf, st.k
-        u_prev = np.zeros(7)
+    def begin_drive(self, state: RunState) -> None:
+        """A new drive: forget the warm start (``state.u_prev`` and the step solver's, ``StepSolver.reset``)."""
+        state.u_prev = np.zeros(7)
         self._step.reset()
+
+    def drive_leg(
+        self, state: RunState, target: np.ndarray, stop: np.ndarray, *, budget: float | None = None,
+        watch_stuck: bool = False,
+    ) -> Leg:
+        """One leg (``planners.leg``): step from ``state.path[-1]`` towards ``target`` (7,) rad, appending every
+        configuration to ``state.path``, until within ``goal_tol`` of ``stop`` (the real aim; tested first), the
+        deadline, then (from the leg's second step on) within ``goal_tol`` of ``target``, ``budget`` steps used,
+        or, with ``watch_stuck``, no progress of ``stuck_tol`` towards ``stop`` in ``stuck_window`` steps; or
+        ``max_steps`` (``state.k``), a field error or a solver failure. Margins use the distance to
+        ``state.goal``. The warm start ``state.u_prev`` carries over from the drive's previous leg. A failed
+        step solve without the safety filter ends the leg unless ``ReactiveOptions.escapes`` > 0 (then it is a
+        zero step, and the stuck test and the escapes take over)."""
+        o, ev, dt = self.opt, self.evaluator, self.opt.dt
+        safety, goal, floor = state.safety, state.goal, state.floor
+        st = state
+        q = st.path[-1].copy()
+        k0 = st.k
+        best, best_k = np.inf, k0
+        u_prev = st.u_prev
         while st.k < o.max_steps:
             k = st.k
-            d = float(np.linalg.norm(q - aim))
+            d = float(np.linalg.norm(q - stop))
             if d <= o.goal_tol:
-                return None
+                return Leg(LegEnd.STOP)
             if ev.deadline is not None and time.perf_counter() > ev.deadline:
-                return Failure(PlanStatus.TIMEOUT, f"timeout after {o.time_limit_s:g} s ({k} steps)")
-            if target is not aim:  # escaping: until the waypoint is reached or escape_steps have passed
-                if np.linalg.norm(q - target) <= o.goal_tol or k - esc_k >= o.escape_steps * esc_scale:
-                    target, best, best_k = aim, d, k
-            elif d < best - o.stuck_tol:
+                return Leg(LegEnd.FAILED, Failure(PlanStatus.TIMEOUT, f"timeout after {o.time_limit_s:g} s ({k} steps)"))
+            if k == k0:  # the leg's own tests start after its first step; the stuck window starts here
                 best, best_k = d, k
-            elif k - best_k >= o.stuck_window:
-                if n_esc >= o.escapes:
-                    return Failure(
+            elif np.linalg.norm(q - target) <= o.goal_tol:
+                return Leg(LegEnd.TARGET)
+            elif budget is not None and k - k0 >= budget:
+                return Leg(LegEnd.BUDGET)
+            elif watch_stuck:
+                if d < best - o.stuck_tol:
+                    best, best_k = d, k
+                elif k - best_k >= o.stuck_window:
+                    return Leg(LegEnd.STUCK, Failure(
                         PlanStatus.STUCK,
-                        f"stuck: no progress towards the goal in {o.stuck_window} steps (local minimum), "
-                        f"{d:.3g} rad away" + (f", after {n_esc} escapes" if n_esc else ""),
-                    )
-                esc_scale = 1.0 + o.escape_growth * n_esc
-                target, esc_k = self._escape_waypoint(q, st.rng, esc_scale), k
-                st.n_escapes += 1
-                n_esc += 1
+                        f"stuck: no progress towards the goal in {o.stuck_window} steps (local minimum), {d:.3g} rad away",
+                    ))
             # One field call: with per-link values the field row is the minimising group's, the others link rows.
             sample = read_field(ev, q, self.link_rows)
             if sample is None:
-                return _field_failure(ev, k, o.time_limit_s)
+                return Leg(LegEnd.FAILED, _field_failure(ev, k, o.time_limit_s))
             ctx = self._context(q, goal, floor, sample)
             u0 = np.clip(u_prev, ctx.lb, ctx.ub)
             u, ok, its, blocks = self._step_velocity(q, target, ctx, st, u0)
             st.iterations += its
             if ev.error is not None:
-                return _field_failure(ev, k, o.time_limit_s)
+                return Leg(LegEnd.FAILED, _field_failure(ev, k, o.time_limit_s))
             if not ok or not np.all(np.isfinite(u)):
                 if ev.deadline is not None and time.perf_counter() > ev.deadline:
-                    return Failure(
+                    return Leg(LegEnd.FAILED, Failure(
                         PlanStatus.TIMEOUT, f"timeout after {o.time_limit_s:g} s ({k} steps; {self.solver}: {st.status})"
-                    )
+                    ))
                 if safety is None and o.escapes == 0:
-                    return Failure(PlanStatus.SOLVER_FAILED, f"{self.solver} failed in step {k}: {st.status}")
+                    return Leg(LegEnd.FAILED, Failure(PlanStatus.SOLVER_FAILED, f"{self.solver} failed in step {k}: {st.status}"))
                 if safety is None:
                     # With escapes (the field preset) a failed step (OSQP's iteration cap, QRQP's false success
                     # on a nearly degenerate step) is a zero step: the stuck test and the escapes take over.
@@ -471,8 +457,8 @@ class ReactivePlanner:
             q = self.limits.clip(q + dt * np.clip(u, ctx.lb, ctx.ub))
             st.path.append(q.copy())
             st.k += 1
-            u_prev = u
-        return None if float(np.linalg.norm(q - aim)) <= o.goal_tol else STEP_CAP
+            u_prev = st.u_prev = u
+        return Leg(LegEnd.STOP) if float(np.linalg.norm(q - stop)) <= o.goal_tol else Leg(LegEnd.MAX_STEPS, STEP_CAP)
 
     def plan(self, start: np.ndarray, goal: np.ndarray, oracle=None) -> PlanResult:
         """Run from ``start`` to ``goal`` ((7,) rad); verify the executed path with ``oracle`` if given."""
@@ -491,36 +477,12 @@ class ReactivePlanner:
         safety = None
         if o.safety:
             safety = SafetyFilter(oracle, margin=o.safety_margin, activation=o.safety_activation, max_rows=SAFETY_ROWS)
-        fwd = _RunState(path=[start.copy()], rng=np.random.default_rng(o.seed), safety=safety)
+        fwd = RunState(path=[start.copy()], rng=np.random.default_rng(o.seed), goal=goal, safety=safety)
         failure = None
-        rounds = 0
         try:
             vg, _ = ev(goal[None])
-            floor = min(0.0, float(vg[0])) if ev.error is None and np.isfinite(vg[0]) else 0.0
-            failure = self._drive(start.copy(), goal, goal, floor, fwd)
-            if failure is not None and failure.status is PlanStatus.STUCK and o.connect > 0:
-                # Bidirectional: alternately drive from the goal's end towards the start's end and back.
-                bwd = _RunState(path=[goal.copy()], rng=np.random.default_rng(o.seed + 1), safety=safety, k=fwd.k)
-                for rounds in range(1, o.connect + 1):
-                    mover, other = (bwd, fwd) if rounds % 2 else (fwd, bwd)
-                    # Round 1 drives from the goal to the start (the reverse problem); later rounds to the
-                    # other path's node nearest to the mover's end (the paths may join anywhere).
-                    nodes = np.asarray(other.path)
-                    j = 0 if rounds == 1 else int(np.argmin(np.linalg.norm(nodes - mover.path[-1], axis=1)))
-                    mover.k = max(fwd.k, bwd.k)
-                    why = self._drive(mover.path[-1].copy(), nodes[j].copy(), goal, floor, mover)
-                    fwd.k = bwd.k = mover.k
-                    if why is None:
-                        if safety is None or safety.segment_free(mover.path[-1], nodes[j]):
-                            other.path = other.path[: j + 1]
-                            fwd.path += bwd.path[::-1]
-                            failure = None
-                            break
-                        why = Failure(PlanStatus.GOAL_NOT_REACHED, "the two ends met but the joining segment collides")
-                    failure = why
-                    if why.status is not PlanStatus.STUCK:
-                        break
-                fwd.merge_counts(bwd)
+            fwd.floor = min(0.0, float(vg[0])) if ev.error is None and np.isfinite(vg[0]) else 0.0
+            failure = self.connect.drive(partial(self.escapes.drive, self), fwd, goal)
         except FieldDeadlineError:
             failure = Failure(PlanStatus.TIMEOUT, f"timeout after {o.time_limit_s:g} s")
         except SOLVER_ERRORS as exc:  # a solver exception ends this run, never the benchmark
@@ -549,7 +511,7 @@ class ReactivePlanner:
         res.extra["n_ipopt_fallback"] = self._step.n_fallback
         res.extra["n_ipopt_shortcut"] = self._step.n_shortcut
         res.extra["n_escapes"] = fwd.n_escapes
-        res.extra["connect_rounds"] = rounds
+        res.extra["connect_rounds"] = fwd.n_connect_rounds
         if self.link_rows:
             res.extra["link_rows_dropped"] = fwd.n_link_dropped
         if o.escapes and safety is None:
