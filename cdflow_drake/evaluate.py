@@ -143,6 +143,40 @@ def zero_level_of(d: torch.Tensor, y: torch.Tensor, quantile: float = ZERO_QUANT
     return float((d[sel] - y[sel]).quantile(quantile)) if sel.any() else 0.0
 
 
+OFFSET_BAND = 0.05
+"""rad: the exact held-out labels |c_k| <= this are the near-contact rows ``group_offsets_of`` calibrates on."""
+
+OFFSET_QUANTILE = 0.95
+"""``--offsets``' default quantile of a group's over-estimate near contact."""
+
+
+def group_offsets_of(net, held: dict, quantile: float = OFFSET_QUANTILE) -> list[float]:
+    """(7,) rad: per link group, the ``quantile`` of the raw head's error ``d - c_k`` on the held-out exact pairs
+    within ``OFFSET_BAND`` of contact, floored at 0. Subtracted from ``c_k`` (the weights' ``group_offsets``), a
+    group then over-estimates near contact on only about ``1 - quantile`` of its pairs.
+
+    ``net`` may carry offsets already (``net.group_offsets``): they are added back, so recalibrating gives the
+    same offsets (idempotent)."""
+    if not 0.0 < quantile < 1.0:
+        raise ValueError(f"offset quantile must be in (0, 1), got {quantile}")
+    dtype = next(net.parameters()).dtype
+    grp = held["group"].long() - 1
+    with torch.no_grad():
+        d = net.group_distance(held["q"].to(dtype), held["p"].to(dtype), grp).double()
+    old = torch.as_tensor(getattr(net, "group_offsets", np.zeros(0)), dtype=torch.float64)
+    if len(old):
+        d = d + old[grp]
+    y, ex = held["lo"].double(), held["exact"].bool()
+    out = []
+    for g in range(7):
+        sel = ex & (grp == g) & (y.abs() <= OFFSET_BAND)
+        if int(sel.sum()) < 50:
+            raise ValueError(f"group {g + 1} has {int(sel.sum())} held-out exact pairs within {OFFSET_BAND} rad of "
+                             "contact; calibrating needs >= 50 (a larger pool: python -m cdflow_drake.sampling.pool)")
+        out.append(max(0.0, float((d[sel] - y[sel]).quantile(quantile))))
+    return out
+
+
 def robot_check(net, pairs: dict, n: int = 20000) -> dict:
     """Whole-robot check of any network on pairs (q, p): the true signed distance of ``p`` to the whole robot
     at ``q`` (torch mirror of Drake's hull geometry) against the network's ``distance`` (min over links).
@@ -320,9 +354,10 @@ def _print_mbm(res: dict, margin: float) -> None:
           "planner accepts; alarm: share of configurations with >= 1 cm clearance the field calls below the margin)")
 
 
-def write_zero_level(path: Path, level: float, command: str) -> None:
+def write_zero_level(path: Path, level: float, command: str, group_offsets: list[float] | None = None) -> None:
     """Store ``level`` (rad) as ``zero_level`` in the weights file at ``path`` (same network, new metadata) and in
-    its model card (``.json``/``.md`` beside it, where they exist)."""
+    its model card (``.json``/``.md`` beside it, where they exist); with ``group_offsets`` ((7,) rad), those too
+    (the loaded network subtracts them from its groups' values)."""
     from .models import link_net
 
     blob = torch.load(path, map_location="cpu", weights_only=True)
@@ -330,7 +365,12 @@ def write_zero_level(path: Path, level: float, command: str) -> None:
     if cls is None:
         raise ValueError(f"{path} holds a {blob.get('class')!r} network; only per-link networks have a zero level")
     net, extra = cls.load_with_extra(path)
-    extra.update(zero_level=float(level), zero_level_command=command)
+    meta = {"zero_level": float(level), "zero_level_command": command}
+    if group_offsets is not None:
+        if len(group_offsets) != 7 or not np.all(np.isfinite(group_offsets)):
+            raise ValueError(f"group_offsets must be 7 finite values (rad), got {group_offsets}")
+        meta.update(group_offsets=[float(v) for v in group_offsets], group_offsets_command=command)
+    extra.update(meta)
     net.save(path, extra=extra)
     from .fields.learned import forget_loaded_networks
 
@@ -340,7 +380,7 @@ def write_zero_level(path: Path, level: float, command: str) -> None:
         from .train_io import model_card_markdown
 
         data = json.loads(card.read_text())
-        data.update(zero_level=float(level), zero_level_command=command)
+        data.update(meta)
         card.write_text(json.dumps(data, indent=2, default=str))
         path.with_suffix(".md").write_text(model_card_markdown(data))
 
@@ -370,6 +410,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--calibrate", action="store_true",
                     help="with --pool: write each per-link network's held-out zero level (SceneField.zero_level, "
                          "on 20,000 or --n test pairs) into its weights file and model card")
+    ap.add_argument("--offsets", type=float, default=None, metavar="QUANTILE",
+                    help=f"with --calibrate: also write per-group offsets, each group's QUANTILE (e.g. "
+                         f"{OFFSET_QUANTILE}) of its over-estimate within {OFFSET_BAND} rad of contact on all held-out "
+                         "pairs, subtracted from its values when loaded (default: keep the weights' offsets)")
     ap.add_argument("--fields", nargs="+", default=None)
     ap.add_argument("--n", type=int, default=2000)
     ap.add_argument("--threads", type=int, default=1)
@@ -426,6 +470,16 @@ def main(argv: list[str] | None = None) -> int:
                     blob = torch.load(path, map_location="cpu", weights_only=True)
                     base = "cdf" if blob.get("class") in ("CDFNet", "LinkCDFNet") else "cdflow"
                 net = load_network(base, path or weights.get(base))
+                offsets = None
+                if args.calibrate and args.offsets is not None and getattr(net, "per_link", False):
+                    from .fields.learned import forget_loaded_networks, weights_path
+
+                    offsets = group_offsets_of(net, held, args.offsets)
+                    target = Path(path or weights.get(base) or weights_path(base))
+                    write_zero_level(target, net.zero_level, "", offsets)  # the zero level is recomputed below
+                    forget_loaded_networks()
+                    net = load_network(base, path or weights.get(base))
+                    print(f"{label}: group offsets {', '.join(f'{v:.4f}' for v in offsets)} rad written to {target}")
                 n = max(args.n, 20000) if args.calibrate else args.n
                 rows[label] = evaluate_pool(net, held, n=n) if getattr(net, "per_link", False) else \
                     robot_check(net, held, n=n)
@@ -434,7 +488,7 @@ def main(argv: list[str] | None = None) -> int:
 
                     target = Path(path or weights.get(base) or weights_path(base))
                     write_zero_level(target, rows[label]["zero_level"], " ".join(["python -m cdflow_drake.evaluate",
-                                                                                  *(argv or sys.argv[1:])]))
+                                                                                  *(argv or sys.argv[1:])]), offsets)
                     print(f"{label}: zero level {rows[label]['zero_level']:+.4f} rad written to {target}")
             print(json.dumps(rows, indent=1))
             if args.out:

@@ -49,10 +49,14 @@ def model_card_markdown(card: dict) -> str:
         f"- Training wall time: {card['train_wall_s'] / 60:.1f} min on {card['train_threads']} CPU threads, torch {card['torch']}",
         f"- Data: `{card['data_dir']}`, manifest {json.dumps(card['data_manifest'], default=str)[:600]}",
         f"- Robot geometry hash: `{card['geometry_hash']}` (checked when loading)",
-        *([f"- Zero level: {card['zero_level']:+.4f} rad (the head's held-out median on the zero set, "
-           f"`SceneField.zero_level`; the button task projects onto it)"
+        *([f"- Zero level: {card['zero_level']:+.4f} rad (a low quantile of the head's held-out error on the zero "
+           f"set, `SceneField.zero_level`; the button task projects onto it)"
            + (f", written by `{card['zero_level_command']}`" if card.get("zero_level_command") else "")]
           if card.get("zero_level") else []),
+        *([f"- Group offsets (rad, subtracted from each link group's value when loaded; a high quantile of the "
+           f"group's held-out over-estimate near contact): {', '.join(f'{v:.4f}' for v in card['group_offsets'])}"
+           + (f", written by `{card['group_offsets_command']}`" if card.get("group_offsets_command") else "")]
+          if card.get("group_offsets") else []),
         "",
         "## Held-out metrics",
         "",

@@ -234,3 +234,48 @@ def test_mbm_check_cli(tmp_path, capsys):
     assert again[0] == lines[0] and json.loads(again[1]) == json.loads(lines[1])  # the cut line went, sdf ran again
     assert main(["--mbm", "--fields", "nope"]) == 2
     assert main(["--mbm", "--sets", "nowhere"]) == 2
+
+
+def test_group_offsets_are_a_high_quantile_per_group_idempotent_and_shift_each_group(link_weights, box_scene,
+                                                                                       tmp_path):
+    """``group_offsets_of``: per group the quantile of d - c_k near contact (floored at 0); written with
+    ``write_zero_level(..., group_offsets)``, the loaded network's group k reads ``c_k - offset_k`` on every path
+    (torch and the planners' numpy head), and calibrating the calibrated network gives the same offsets."""
+    import shutil
+
+    from cdflow_drake.evaluate import OFFSET_BAND, group_offsets_of, write_zero_level
+    from cdflow_drake.limits import MBM
+
+    raw = load_network("cdflow", str(link_weights))
+    gen = np.random.default_rng(0)
+    n = 7 * 200
+    q = torch.as_tensor(MBM.sample(n, gen), dtype=torch.float32)
+    p = torch.as_tensor(gen.uniform([0.2, 0.0, 0.0], [0.8, 0.0, 0.9], (n, 3)), dtype=torch.float32)
+    group = torch.as_tensor(np.arange(n) % 7 + 1, dtype=torch.int8)
+    lo = torch.as_tensor(gen.uniform(-0.08, 0.08, n), dtype=torch.float32)
+    held = {"q": q, "p": p, "group": group, "lo": lo, "hi": lo, "exact": torch.ones(n, dtype=torch.bool)}
+    with torch.no_grad():
+        d = raw.group_distance(q, p, group.long() - 1).double().numpy()
+    want = []
+    for g in range(1, 8):
+        sel = (group.numpy() == g) & (np.abs(lo.numpy()) <= OFFSET_BAND)
+        want.append(max(0.0, float(np.quantile(d[sel] - lo.numpy()[sel], 0.9))))
+    off = group_offsets_of(raw, held, 0.9)
+    np.testing.assert_allclose(off, want, atol=1e-5)
+    assert max(off) > 0
+    path = tmp_path / "cdflow.pt"
+    shutil.copy(link_weights, path)
+    write_zero_level(path, -0.01, "test", off)
+    cal = load_network("cdflow", str(path))
+    np.testing.assert_allclose(cal.group_offsets, off)
+    np.testing.assert_allclose(group_offsets_of(cal, held, 0.9), off, atol=1e-5)  # idempotent
+    qs = np.asarray(MBM.sample(3, gen))
+    a = LearnedField(box_scene, raw, "cdflow").evaluate(qs, per_link=True)
+    b = LearnedField(box_scene, cal, "cdflow").evaluate(qs, per_link=True)
+    np.testing.assert_allclose(b.links, a.links - np.asarray(off)[None], atol=1e-5)
+    np.testing.assert_allclose(b.link_grads, a.link_grads, atol=1e-5)
+    np.testing.assert_allclose(b.value, b.links.min(axis=1), atol=1e-6)
+    with pytest.raises(ValueError, match=r"group_offsets must be 7"):
+        write_zero_level(path, 0.0, "test", [0.01])
+    with pytest.raises(ValueError, match=r"quantile must be in \(0, 1\)"):
+        group_offsets_of(raw, held, 1.5)

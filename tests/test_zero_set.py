@@ -137,3 +137,23 @@ def test_pool_writes_chunks_resumes_and_loads(tmp_path):
     assert len(load_pool(tmp_path, "test")["q"]) > 80
     with pytest.raises(FileNotFoundError, match=r"sampling\.pool"):
         load_pool(tmp_path / "nothing", "train")
+
+
+def test_link_uniform_gives_the_small_links_their_share_of_contacts(robot):
+    """By area the fingers get ~6 % of the hand group's contacts; ``link_uniform=1`` draws the group's 4 links evenly."""
+    g7 = link_groups(robot)[7]
+    fingers = {i for i in g7 if "finger" in robot.link_names[i]}
+    share = {}
+    for u in (0.0, 1.0):
+        q0, p, group, _ = sample_zero_set(robot, 3000, np.random.default_rng(5), ZeroSetConfig(link_uniform=u))
+        sel = group == 7
+        li = robot.link_index(torch.as_tensor(q0[sel]), torch.as_tensor(p[sel])[:, None, :], links=g7, geometry="hull")
+        share[u] = float(np.isin(li.reshape(-1).numpy(), list(fingers)).mean())
+    assert share[0.0] < 0.15 and share[1.0] > 0.35, share
+
+
+def test_pool_refuses_to_resume_with_another_config(tmp_path):
+    small = type(POOL_PRESETS["tiny"])(train=200, test=100, chunk=200)
+    generate_pool(tmp_path, small, seed=0, workers=1, progress=False, cfg=ZeroSetConfig(link_uniform=0.0))
+    with pytest.raises(ValueError, match=r"link_uniform: 0\.0 on disk, 0\.5 asked.*another --out"):
+        generate_pool(tmp_path, small, seed=0, workers=1, progress=False, cfg=ZeroSetConfig(link_uniform=0.5))

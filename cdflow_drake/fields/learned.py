@@ -73,6 +73,12 @@ def _load_network(field: str, path: str):
     net, extra = cls.load_with_extra(Path(path))
     check_compatible(extra, Path(path))
     net.zero_level = float(extra.get("zero_level") or 0.0)  # rad; see SceneField.zero_level
+    offsets = extra.get("group_offsets")
+    net.group_offsets = np.zeros(0) if offsets is None else np.asarray(offsets, dtype=np.float64)
+    if offsets is not None and getattr(net, "per_link", False):  # calibrated per-group offsets (evaluate --calibrate --offsets): c_k - offset_k
+        with torch.no_grad():
+            last = net.layers[-1].bias
+            last -= torch.as_tensor(net.group_offsets, dtype=last.dtype).reshape(-1, 1, 1)
     return net.eval()
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -70,6 +71,15 @@ def generate_pool(out: str | Path, preset: PoolPreset, seed: int = 0, workers: i
 
     cfg = cfg or ZeroSetConfig()
     out = Path(out)
+    if (out / "manifest.json").is_file():
+        old = json.loads((out / "manifest.json").read_text())
+        have = {"link_uniform": 0.0, **old.get("config", {})}  # pools made before link_uniform drew links by area
+        want = config_dict(cfg)
+        differ = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+        if differ or old.get("seed") != seed:
+            what = ", ".join(f"{k}: {have.get(k)!r} on disk, {want.get(k)!r} asked" for k in differ)
+            raise ValueError(f"{out} holds a pool made with another config or seed ({what or 'seed'}); "
+                             "resume with the same settings, or write the new pool to another --out")
     (out / "chunks").mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     group_lipschitz(_robot())  # computed once, inherited by the forked workers
@@ -135,11 +145,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--train", type=int, default=None, help="override the preset's training pairs")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--link-uniform", type=float, default=ZeroSetConfig.link_uniform,
+                    help="share of contacts whose link is drawn uniformly within its group, the rest by surface "
+                         f"area (default {ZeroSetConfig.link_uniform}; 0: by area, the pool of 2026-12-17)")
     a = ap.parse_args(argv)
+    if not 0.0 <= a.link_uniform <= 1.0:
+        ap.error(f"--link-uniform must be in [0, 1], got {a.link_uniform}")
     preset = POOL_PRESETS[a.preset]
     if a.train:
         preset = replace(preset, train=a.train)
-    m = generate_pool(a.out, preset, seed=a.seed, workers=a.workers, name=a.preset)
+    cfg = ZeroSetConfig(link_uniform=a.link_uniform)
+    try:
+        m = generate_pool(a.out, preset, seed=a.seed, workers=a.workers, cfg=cfg, name=a.preset)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     print(json.dumps({"statistics": m["statistics"], "wall_seconds": m["wall_seconds_runs"]}, indent=1))
     return 0
 

@@ -55,6 +55,7 @@ class ZeroSetConfig:
     tol_kkt: float = 2e-3  # rad: tangential residual of q - q' at convergence
     base_margin: float = 0.01
     geometry: str = "hull"  # Drake's robot collision geometry
+    link_uniform: float = 0.5  # share of contacts whose link is drawn uniformly in its group (the rest by area)
 
 
 def _area_sampler(robot, geometry: str):
@@ -149,7 +150,10 @@ def project(robot, q, p, group, cfg: ZeroSetConfig = ZeroSetConfig(), x0=None):
 def sample_zero_set(robot, n: int, gen: np.random.Generator, cfg: ZeroSetConfig = ZeroSetConfig()):
     """``n`` contacts (q0 (n, 7), p (n, 3), group (n,) in 1..7, C-space normal (n, 7)); base points dropped.
 
-    Groups are drawn uniformly; within a group a link by its surface area and a point uniformly on its surface.
+    Groups are drawn uniformly; within a group a link uniformly for a share ``cfg.link_uniform`` of the contacts
+    and by its surface area for the rest, then a point uniformly on its surface. By area alone the fingers (6 %
+    of the hand group's area, and where most contacts of a reaching hand are) got so few pairs that the head
+    over-estimated their distance near contact (held-out median +0.01 rad, against -0.01 rad on the hand).
     """
     glinks = link_groups(robot)[1:]
     areas = _area_sampler(robot, cfg.geometry)
@@ -159,7 +163,8 @@ def sample_zero_set(robot, n: int, gen: np.random.Generator, cfg: ZeroSetConfig 
     for k in range(1, N_GROUPS + 1):
         rows = np.nonzero(group == k)[0]
         w = np.array([areas[li][2] for li in glinks[k - 1]])
-        link[rows] = np.asarray(glinks[k - 1])[gen.choice(len(w), len(rows), p=w / w.sum())]
+        w = (1.0 - cfg.link_uniform) * w / w.sum() + cfg.link_uniform / len(w)
+        link[rows] = np.asarray(glinks[k - 1])[gen.choice(len(w), len(rows), p=w)]
     y = np.empty((n, 3))
     for li in np.unique(link):
         rows = np.nonzero(link == li)[0]
