@@ -66,6 +66,7 @@ from .backends.base import FieldRowValue, StepAnswer, StepProblem
 from .connect import Connect
 from .escapes import ESCAPE_CANDIDATES as ESCAPE_CANDIDATES
 from .escapes import Escapes
+from .field_backtrack import FieldBacktrack
 from .leg import STEP_CAP, Leg, LegEnd, RunState
 from .registry import resolve_options
 from .result import PlanResult, verify
@@ -99,14 +100,15 @@ REACTIVE_PRESETS: dict[str, dict] = {
     "paper": {},
     "field": {
         "escapes": 5, "escape_growth": 1.0, "connect": 4, "max_steps": 4000,
-        "lookahead": 2, "margin": FIELD_MARGIN, "u_max": 1.0,
+        "lookahead": 2, "margin": FIELD_MARGIN, "u_max": 1.0, "field_backtrack": True,
     },
     "robust": {"safety": True, "escapes": 5, "escape_growth": 1.0, "connect": 4, "max_steps": 4000},
 }
 """Named option sets: ``paper`` = the defaults (the paper's planner: the field alone, one drive, 300 steps);
 ``field`` = still the field as the only collision constraint (no Drake geometry until the judge's check), with the
-random escapes and the connect, two lookahead rows, the margin of ``FIELD_MARGIN`` and half the velocity bound
-(1 rad/s: 0.02 rad per joint and step); ``robust`` = the Drake safety filter, the escapes and the connect, 4000
+random escapes and the connect, two lookahead rows, the margin of ``FIELD_MARGIN``, half the velocity bound
+(1 rad/s: 0.02 rad per joint and step) and the field's own backtracking (``planners.field_backtrack``, since
+2026-12-18); ``robust`` = the Drake safety filter, the escapes and the connect, 4000
 steps for all drives together (1500 before 2026-12-16: raising it changes only the runs that reached it)."""
 
 
@@ -197,6 +199,9 @@ class ReactiveOptions:
             (``SceneField.has_per_link``); True needs such a field. The step then reads the field once per
             step, per link (``FieldEvaluator.links``): the field row is the minimising group's.
         link_activation: groups whose value exceeds the margin by more than this (rad) get no row.
+        field_backtrack: check the field at the end of every step and shorten a step that falls short of the
+            margin (``planners.field_backtrack``: half, a quarter, an eighth, else stay; the field alone, no
+            Drake geometry). ``extra["field_backtracks"]`` and ``extra["field_stays"]`` count them.
         solver_options: extra CasADi options for the QP (``conic``) or NLP (``nlpsol``) solver.
     """
 
@@ -226,6 +231,7 @@ class ReactiveOptions:
     safety_activation: float = 0.05
     link_rows: bool | None = None
     link_activation: float = 0.3
+    field_backtrack: bool = False
     solver_options: dict = field(default_factory=dict)
 
     @classmethod
@@ -280,6 +286,7 @@ class ReactivePlanner:
         self._field_row = FieldRow()
         self._link_provider = LinkRows(o.link_activation)
         self._lookahead_row = LookaheadRow(self.evaluator)
+        self._backtrack = FieldBacktrack(self.evaluator, self.limits.clip) if o.field_backtrack else None
         # The QP step also holds the lookahead rows; IPOPT's keeps the field row nonlinear and has no lookahead.
         n_rows = self._n_safe + (int(o.lookahead) if self.solver in QP_SOLVERS else 0)
         self._step = make_step(
@@ -452,6 +459,8 @@ class ReactivePlanner:
                     st.n_field_dropped += 1
                     if not ok or not np.all(np.isfinite(u)):
                         u = np.zeros(7)
+            if self._backtrack is not None:
+                u = self._backtrack.apply(q, np.clip(u, ctx.lb, ctx.ub), ctx)
             if safety is not None:
                 u = safety.backtrack(q, np.clip(u, ctx.lb, ctx.ub), dt, self.limits.clip)
             q = self.limits.clip(q + dt * np.clip(u, ctx.lb, ctx.ub))
@@ -474,6 +483,8 @@ class ReactivePlanner:
         ev.soft_fail = True
         self._step.n_fallback = 0
         self._step.n_shortcut = 0
+        if self._backtrack is not None:
+            self._backtrack.reset()
         safety = None
         if o.safety:
             safety = SafetyFilter(oracle, margin=o.safety_margin, activation=o.safety_activation, max_rows=SAFETY_ROWS)
@@ -516,6 +527,9 @@ class ReactivePlanner:
             res.extra["link_rows_dropped"] = fwd.n_link_dropped
         if o.escapes and safety is None:
             res.extra["failed_steps"] = fwd.n_failed_steps
+        if self._backtrack is not None:
+            res.extra["field_backtracks"] = self._backtrack.n_shortened
+            res.extra["field_stays"] = self._backtrack.n_stayed
         if safety is not None:
             res.extra.update(
                 safety_rows_added=safety.n_rows_added,
