@@ -28,8 +28,11 @@ except Exception as exc:  # not installed (ImportError) or broken (e.g. a numpy 
     NUMBA_MISSING = f"{type(exc).__name__}: {exc}"
 
 
-def njit(fn):
-    """``numba.njit(cache=True)`` of ``fn``, or ``fn`` itself without numba (callers check ``HAVE_NUMBA``)."""
+def njit(fn=None, **options):
+    """``numba.njit(cache=True, nogil=True, **options)`` of ``fn``, or ``fn`` itself without numba (callers check
+    ``HAVE_NUMBA``). Used bare (``@njit``) or with numba options (``@njit(fastmath={"contract"})``)."""
+    if fn is None:
+        return lambda f: njit(f, **options)
     if _numba is None:
         return fn
-    return _numba.njit(cache=True, nogil=True)(fn)
+    return _numba.njit(cache=True, nogil=True, **options)(fn)

@@ -109,7 +109,29 @@ def _scan_leaf(pts, j0, j1, cent, radii, b, s0, s1, best_s, best_i, n, k, thr, i
 
 
 @njit
-def _nearest_groups_compiled(pts, perm, c_start, c_end, c_centre, c_radius, cent, radii, g_start, g_end, k, n_seed):
+def _leaf_bounds(ccx, ccy, ccz, c_radius, cent, radii, b, s0, s1, lb):
+    """lb[c] = min over spheres s0..s1 of (distance from leaf c's centre to sphere l's surface) - leaf radius:
+    a lower bound of any of its points' scores. Leaf centres as coordinate arrays ccx, ccy, ccz (n_leaves,): the
+    loop over leaves is branch-free and vectorised (the same IEEE arithmetic, so the same bounds)."""
+    n = ccx.shape[0]
+    for c in range(n):
+        lb[c] = np.inf
+    for l_ in range(s0, s1):
+        x, y, z, r = cent[b, l_, 0], cent[b, l_, 1], cent[b, l_, 2], radii[l_]
+        for c in range(n):
+            dx = ccx[c] - x
+            dy = ccy[c] - y
+            dz = ccz[c] - z
+            v = math.sqrt(dx * dx + dy * dy + dz * dz) - r
+            m = lb[c]
+            lb[c] = v if v < m else m
+    for c in range(n):
+        lb[c] = lb[c] - c_radius[c]
+
+
+@njit
+def _nearest_groups_compiled(pts, perm, c_start, c_end, ccx, ccy, ccz, c_radius, cent, radii, g_start, g_end, k,
+                             n_seed):
     """(G, B, k) original indices of the k points nearest to each group's spheres (spheres g_start[g]..g_end[g]
     of ``cent``), sorted by score. Exact: the ``n_seed`` leaves of smallest lower bound are scanned first, then
     every leaf whose lower bound beats the running k-th best score (no sort of all leaves)."""
@@ -126,17 +148,9 @@ def _nearest_groups_compiled(pts, perm, c_start, c_end, c_centre, c_radius, cent
         for g in range(G):
             s0, s1 = g_start[g], g_end[g]
             m_seed = 0
+            _leaf_bounds(ccx, ccy, ccz, c_radius, cent, radii, b, s0, s1, lb)
             for c in range(n_leaves):
-                m = np.inf
-                for l_ in range(s0, s1):
-                    dx = c_centre[c, 0] - cent[b, l_, 0]
-                    dy = c_centre[c, 1] - cent[b, l_, 1]
-                    dz = c_centre[c, 2] - cent[b, l_, 2]
-                    v = math.sqrt(dx * dx + dy * dy + dz * dz) - radii[l_]
-                    if v < m:
-                        m = v
-                v = m - c_radius[c]
-                lb[c] = v
+                v = lb[c]
                 # keep the n_seed smallest lower bounds (insertion into a short sorted list)
                 if m_seed < n_seed or v < seed_lb[m_seed - 1]:
                     i = m_seed if m_seed < n_seed else n_seed - 1
@@ -220,6 +234,8 @@ class SphereCuller:
             self.steps.append((pslot, X_PF, X_MC, (K, K @ K), qi))
         self._fk_tables = self._tables()
         self._leaves = self._leaf_tables() if self.compiled else None
+        self._leaf_xyz = None if self._leaves is None else tuple(np.ascontiguousarray(self._leaves[4][:, i])
+                                                                 for i in range(3))
 
     def restricted(self, links) -> SphereCuller:
         """A culler over the same points that uses only the bounding spheres of ``links`` (link indices)."""
@@ -249,7 +265,10 @@ class SphereCuller:
             cache[key] = (self.restricted(order), g_end - sizes, g_end)  # spheres ordered group by group
         sub, g_start, g_end = cache[key]
         n_seed = max(1, -(-k // self.leaf_size) + 1)
-        return _nearest_groups_compiled(*self._leaves, sub.sphere_centres(q), sub.radii, g_start, g_end, k, n_seed)
+        pts, perm, c_start, c_end, _centre, radius = self._leaves
+        ccx, ccy, ccz = self._leaf_xyz
+        return _nearest_groups_compiled(pts, perm, c_start, c_end, ccx, ccy, ccz, radius, sub.sphere_centres(q),
+                                        sub.radii, g_start, g_end, k, n_seed)
 
     def _tables(self) -> tuple:
         S = len(self.steps)

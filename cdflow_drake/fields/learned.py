@@ -257,9 +257,14 @@ class LearnedField(SceneField):
 
     def _evaluate_links(self, q: np.ndarray) -> FieldResult:
         idx = self._group_candidates(q)  # (G, B, k)
-        if self._np_link is not None and len(q) <= self.numpy_batch:
+        head = self._np_link
+        if head is not None and len(q) <= self.numpy_batch:
+            if head.compiled:  # one numba call, no BLAS
+                vals, grads, j = head.group_values_and_grads(q, self._points_np, idx)
+                rows = np.arange(len(q))
+                return FieldResult(vals[rows, j], grads[rows, j], links=vals, link_grads=grads)
             with blas_threads(self.threads):
-                vals, grads = self._np_link.group_min_and_grad(q, self._points_np[idx])
+                vals, grads = head.group_min_and_grad(q, self._points_np[idx])
         else:
             prev = torch.get_num_threads()
             torch.set_num_threads(self.threads)

@@ -1,10 +1,12 @@
 """A numpy copy of a per-link network's heads (:class:`LinkCDFNet`) for the small batches a planner sends.
 
-One planner step asks for one configuration against ~64 culled points and 7 groups: a few MFLOP in about a
-dozen stacked matrix products, where torch's per-operator dispatch costs more than the arithmetic. Values of
-every (group, point) pair by numpy in the network's dtype, then the gradient of each configuration's
-minimiser by one forward and reverse pass of that row. A snapshot of the weights when it is built; agrees with
-the torch network to float32 rounding (tested).
+One planner step asks for one configuration against 7 groups x 16 culled points: about a million
+multiply-adds, where torch's per-operator dispatch (and numpy's, a few dozen small calls) costs more than the
+arithmetic. With numba, a frames-mode network runs as one compiled call (``_link_head_compiled``): forward
+kinematics, encoding, every group's MLP over its candidates, the minimum per group and the analytic gradient of
+each group's minimiser, in float64. Without numba (or another architecture): values of every (group, point)
+pair by numpy in the network's dtype, then the gradient of each minimiser by one forward and reverse pass of
+that row. A snapshot of the weights when it is built; agrees with the torch network to float32 rounding (tested).
 """
 
 from __future__ import annotations
@@ -14,8 +16,8 @@ import math
 import numpy as np
 import torch
 
-from ..compiled import HAVE_NUMBA, njit
-from ..fk_kernel import fill_slots
+from ..compiled import HAVE_NUMBA, INSTALL_HINT, njit
+from ..fk_kernel import fill_slots, mul4
 
 
 def _sigmoid(a: np.ndarray) -> np.ndarray:
@@ -125,6 +127,282 @@ def _grad_rows_compiled(x, g, keep, freqs, W1, b1, Wmid, bmid, wlast, mask):
     return out
 
 
+# exp(x) = e(x / 128)^128 with e a degree-14 Taylor polynomial on |x / 128| <= 0.5: branch-free and vectorisable
+# (numba's math.exp is a scalar libm call); relative error ~1e-14
+
+
+@njit(inline="always", fastmath={"contract"}, error_model="numpy")
+def _sigmoid1(a):
+    """1 / (1 + exp(-a)) (float64); a is clamped to +-64 inside the exponential (sigmoid(-64) = 1.6e-28)."""
+    x = a * (-1.0 / 128.0)
+    x = x if x < 0.5 else 0.5
+    x = x if x > -0.5 else -0.5
+    p = 1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0 + x * (1.0 / 24.0 + x * (1.0 / 120.0 + x * (1.0 / 720.0 + x * (
+        1.0 / 5040.0 + x * (1.0 / 40320.0 + x * (1.0 / 362880.0 + x * (1.0 / 3628800.0 + x * (1.0 / 39916800.0 + x * (
+            1.0 / 479001600.0 + x * (1.0 / 6227020800.0 + x * (1.0 / 87178291200.0))))))))))))))
+    p = p * p
+    p = p * p
+    p = p * p
+    p = p * p
+    p = p * p
+    p = p * p
+    p = p * p
+    return 1.0 / (1.0 + p)
+
+
+@njit(fastmath={"contract"}, error_model="numpy")
+def _silu_rows(A, n):
+    """In place on rows 0..n-1 of A (N, H): A <- A sigmoid(A)."""
+    H = A.shape[1]
+    for r in range(n):
+        for j in range(H):
+            a = A[r, j]
+            A[r, j] = a * _sigmoid1(a)
+
+
+@njit(fastmath={"reassoc", "contract"}, error_model="numpy")
+def _dense(h, n, WT, bias, out):
+    """out[r] = WT h[r] + bias for rows 0..n-1: h (N, n_in), WT (J, n_in), bias (J,), out (N, J); four rows at a
+    time (dot products summed in any order: vectorised)."""
+    J, n_in = WT.shape
+    r = 0
+    while r + 4 <= n:
+        for j in range(J):
+            a0 = 0.0
+            a1 = 0.0
+            a2 = 0.0
+            a3 = 0.0
+            for i in range(n_in):
+                w = WT[j, i]
+                a0 += h[r, i] * w
+                a1 += h[r + 1, i] * w
+                a2 += h[r + 2, i] * w
+                a3 += h[r + 3, i] * w
+            bj = bias[j]
+            out[r, j] = a0 + bj
+            out[r + 1, j] = a1 + bj
+            out[r + 2, j] = a2 + bj
+            out[r + 3, j] = a3 + bj
+        r += 4
+    while r < n:
+        for j in range(J):
+            acc = 0.0
+            for i in range(n_in):
+                acc += h[r, i] * WT[j, i]
+            out[r, j] = acc + bias[j]
+        r += 1
+
+
+@njit(fastmath={"reassoc", "contract"}, error_model="numpy")
+def _matvec(M, x, out):
+    """out = M x: M (J, n_in), x (n_in,), out (J,)."""
+    J, n_in = M.shape
+    for j in range(J):
+        acc = 0.0
+        for i in range(n_in):
+            acc += M[j, i] * x[i]
+        out[j] = acc
+
+
+@njit(error_model="numpy")
+def _encode(x, n_in, nk, e, off):
+    """``[x, sin(2^f x), cos(2^f x)]`` of x[0..n_in-1] into e[off:] (layout: x, sines f-major, cosines), by angle
+    doubling from sin x, cos x."""
+    for c in range(n_in):
+        v = x[c]
+        e[off + c] = v
+        if nk == 0:
+            continue
+        s = math.sin(v)
+        co = math.cos(v)
+        e[off + n_in + c] = s
+        e[off + n_in + nk * n_in + c] = co
+        for f in range(1, nk):
+            s, co = 2.0 * s * co, (co - s) * (co + s)
+            e[off + n_in + f * n_in + c] = s
+            e[off + n_in + nk * n_in + f * n_in + c] = co
+
+
+@njit(error_model="numpy")
+def _decode_grad(e, ge, n_in, nk, off, out):
+    """out[c] = d(ge . encoding)/dx_c for the encoding e[off:] of n_in inputs (``_encode``'s layout)."""
+    for c in range(n_in):
+        acc = ge[off + c]
+        fr = 1.0
+        for f in range(nk):
+            s = e[off + n_in + f * n_in + c]
+            co = e[off + n_in + nk * n_in + f * n_in + c]
+            acc += fr * (ge[off + n_in + f * n_in + c] * co - ge[off + n_in + nk * n_in + f * n_in + c] * s)
+            fr *= 2.0
+        out[c] = acc
+
+
+@njit(error_model="numpy")
+def _link_head_compiled(q, pts, idx, all_groups, pslot, joint, A, C, K1, K2, qi, frame_slots, joint_slots, XCM, axes,
+                       qmask, nk, WpT, Wp, WqT, Wq, b1, WmT, Wm, bm, wlast, blast):
+    """Frames-mode per-group values, their minimiser's gradients and the minimising group, for q (B, 7) and the
+    candidates ``pts[idx]`` (idx (G, B, K) into pts (M, 3), m).
+
+    The kinematic tables as in ``fk_kernel``; frame_slots (G,), joint_slots (7,), XCM (7, 4, 4), axes (7, 3) as in
+    ``_frames_compiled``; qmask (G, 6) which of q2..q7 group g reads. First layer split into the point's encoding
+    (P = 3 + 6 nk rows: WpT (G, H, P), Wp (G, P, H)) and q2..q7's (Q = 6 + 12 nk rows: WqT (G, H, Q), Wq (G, Q, H)),
+    masked rows zero, bias b1 (G, H); hidden layers WmT / Wm (L, G, H, H) (transposed / not), bm (L, G, H); output
+    wlast (G, H), blast (G,). Returns values (B, G), gradients (B, G, 7) (every group's when ``all_groups``, else
+    only the minimising group's, the rest zero) and the minimising group (B,).
+    """
+    B = q.shape[0]
+    G, _, K = idx.shape
+    H = WpT.shape[1]
+    P = WpT.shape[2]
+    Q = WqT.shape[2]
+    L = WmT.shape[0]
+    S = pslot.shape[0]
+    vals = np.empty((B, G))
+    grads = np.zeros((B, G, 7))
+    gbest = np.empty(B, np.int64)
+    X = np.empty((S + 1, 4, 4))
+    T = np.zeros((4, 4))
+    T[3, 3] = 1.0
+    o = np.empty((7, 3))
+    w = np.empty((7, 3))
+    eq = np.empty(Q)
+    HQ = np.empty((G, H))
+    pl = np.empty(3)
+    ep = np.empty((K, P))
+    Ha = np.empty((K, H))
+    Hb = np.empty((K, H))
+    best_e = np.empty((G, P))
+    best_r = np.empty(G, np.int64)
+    a = np.empty(H)
+    hs = np.empty(H)
+    ds = np.empty((L + 1, H))
+    gr = np.empty(H)
+    ge_p = np.empty(P)
+    ge_q = np.empty(Q)
+    gx = np.empty(3)
+    gq = np.empty(6)
+    for b in range(B):
+        fill_slots(q[b], pslot, joint, A, C, K1, K2, qi, X, T)
+        for j in range(7):
+            M = mul4(X[joint_slots[j]], XCM[j])
+            for i in range(3):
+                o[j, i] = M[i, 3]
+                w[j, i] = M[i, 0] * axes[j, 0] + M[i, 1] * axes[j, 1] + M[i, 2] * axes[j, 2]
+        _encode(q[b, 1:], 6, nk, eq, 0)  # q2..q7 (masked per group by the zero rows of Wq)
+        for g in range(G):
+            F = X[frame_slots[g]]
+            _matvec(WqT[g], eq, HQ[g])
+            for j in range(H):
+                HQ[g, j] += b1[g, j]
+            for r in range(K):
+                p = pts[idx[g, b, r]]
+                dx, dy, dz = p[0] - F[0, 3], p[1] - F[1, 3], p[2] - F[2, 3]
+                for c in range(3):  # R^T (p - t)
+                    pl[c] = F[0, c] * dx + F[1, c] * dy + F[2, c] * dz
+                _encode(pl, 3, nk, ep[r], 0)
+            _dense(ep, K, WpT[g], HQ[g], Ha)
+            _silu_rows(Ha, K)
+            for layer in range(L):
+                _dense(Ha, K, WmT[layer, g], bm[layer, g], Hb)
+                _silu_rows(Hb, K)
+                Ha, Hb = Hb, Ha
+            rb = 0
+            vb = np.inf
+            for r in range(K):
+                acc = blast[g]
+                for j in range(H):
+                    acc += Ha[r, j] * wlast[g, j]
+                if acc < vb or acc != acc:  # a NaN is the minimum (as numpy's argmin)
+                    vb, rb = acc, r
+                    if acc != acc:
+                        break
+            vals[b, g] = vb
+            best_r[g] = rb
+            best_e[g] = ep[rb]
+        gb = 0
+        for g in range(1, G):
+            if vals[b, g] < vals[b, gb] or vals[b, g] != vals[b, g]:
+                gb = g
+                if vals[b, g] != vals[b, g]:
+                    break
+        gbest[b] = gb
+        for g in range(G):
+            if not all_groups and g != gb:
+                continue
+            # the minimising row again, keeping each layer's SiLU derivative, then the reverse pass
+            F = X[frame_slots[g]]
+            e = best_e[g]
+            _matvec(WpT[g], e, a)
+            for j in range(H):
+                a[j] += HQ[g, j]
+            for layer in range(L + 1):
+                for j in range(H):
+                    s = _sigmoid1(a[j])
+                    h = a[j] * s
+                    hs[j] = h
+                    ds[layer, j] = h + s * (1.0 - h)
+                if layer == L:
+                    break
+                _matvec(WmT[layer, g], hs, a)
+                for j in range(H):
+                    a[j] += bm[layer, g, j]
+            for j in range(H):
+                gr[j] = wlast[g, j] * ds[L, j]
+            for layer in range(L - 1, -1, -1):
+                _matvec(Wm[layer, g], gr, hs)
+                for i in range(H):
+                    gr[i] = hs[i] * ds[layer, i]
+            _matvec(Wp[g], gr, ge_p)
+            _matvec(Wq[g], gr, ge_q)
+            _decode_grad(e, ge_p, 3, nk, 0, gx)
+            _decode_grad(eq, ge_q, 6, nk, 0, gq)
+            out = grads[b, g]
+            for m in range(6):
+                out[m + 1] = gq[m] if qmask[g, m] else 0.0
+            # d c / d q_j = gx . d p_L / d q_j = -(R gx) . (w_j x (p - o_j)) = -((p - o_j) x u) . w_j, u = R gx, j <= g
+            u0 = F[0, 0] * gx[0] + F[0, 1] * gx[1] + F[0, 2] * gx[2]
+            u1 = F[1, 0] * gx[0] + F[1, 1] * gx[1] + F[1, 2] * gx[2]
+            u2 = F[2, 0] * gx[0] + F[2, 1] * gx[1] + F[2, 2] * gx[2]
+            p = pts[idx[g, b, best_r[g]]]
+            for j in range(min(g + 1, 7)):
+                r0, r1, r2 = p[0] - o[j, 0], p[1] - o[j, 1], p[2] - o[j, 2]
+                out[j] -= (r1 * u2 - r2 * u1) * w[j, 0] + (r2 * u0 - r0 * u2) * w[j, 1] + (r0 * u1 - r1 * u0) * w[j, 2]
+    return vals, grads, gbest
+
+
+
+def _kernel_tables(head) -> tuple | None:
+    """The float64 weight tables of ``link_head_compiled`` for a ``NumpyLinkHead`` in frames mode (None when the
+    network does not fit the kernel: not frames mode, unequal hidden widths, other frequencies than 2^k)."""
+    if head.frames is None:
+        return None
+    W = head.W
+    widths = {w.shape[2] for w in W[:-1]}
+    nk = len(head.freqs)
+    if (len(widths) != 1 or len(W) < 2 or W[-1].shape[2] != 1 or list(head.keep) != list(range(9))
+            or not np.array_equal(head.freqs, 2.0 ** np.arange(nk)) or not head.mask[:, :3].all()):
+        return None
+    f64 = np.float64
+    p_rows = [0, 1, 2] + [9 + k * 9 + c for k in range(nk) for c in range(3)] + [
+        9 + 9 * nk + k * 9 + c for k in range(nk) for c in range(3)]
+    q_rows = [3 + m for m in range(6)] + [9 + k * 9 + 3 + m for k in range(nk) for m in range(6)] + [
+        9 + 9 * nk + k * 9 + 3 + m for k in range(nk) for m in range(6)]
+    W1 = head.W1.astype(f64)  # (G, E, H), masked rows zero (their cosines folded into b1)
+    Wp = np.ascontiguousarray(W1[:, p_rows])
+    Wq = np.ascontiguousarray(W1[:, q_rows])
+    G, H = W1.shape[0], W1.shape[2]
+    if len(W) > 2:
+        Wm = np.ascontiguousarray(np.stack([w.astype(f64) for w in W[1:-1]]))
+        bm = np.ascontiguousarray(np.stack([b[:, 0].astype(f64) for b in head.b[1:-1]]))
+    else:
+        Wm, bm = np.zeros((0, G, H, H)), np.zeros((0, G, H))
+    fr = head.frames
+    return (*fr._tab, *fr._fj, np.ascontiguousarray(head.mask[:, 3:]), nk,
+            np.ascontiguousarray(Wp.transpose(0, 2, 1)), Wp, np.ascontiguousarray(Wq.transpose(0, 2, 1)), Wq,
+            np.ascontiguousarray(head.b1.astype(f64)), np.ascontiguousarray(Wm.transpose(0, 1, 3, 2)), Wm, bm,
+            np.ascontiguousarray(W[-1][:, :, 0].astype(f64)), np.ascontiguousarray(head.b[-1][:, 0, 0].astype(f64)))
+
+
 class NumpyFrames:
     """Forward kinematics of the group frames (``link_net.FRAME_LINKS``) and the joint axes, in numpy (float64).
 
@@ -188,11 +466,19 @@ class NumpyFrames:
 
 
 class NumpyLinkHead:
-    """Per-group values and gradients of a ``LinkCDFNet`` in numpy. Shapes as in ``LinkCDFNet``."""
+    """Per-group values and gradients of a ``LinkCDFNet`` in numpy. Shapes as in ``LinkCDFNet``.
 
-    def __init__(self, net) -> None:
+    Args:
+        net: the network (silu activation); its weights are copied.
+        compiled: run frames-mode networks (equal hidden widths) through the fused numba kernel
+            (``_link_head_compiled``, float64); None: when numba is available; False: the numpy path.
+    """
+
+    def __init__(self, net, compiled: bool | None = None) -> None:
         if net.config.activation != "silu":
             raise ValueError("NumpyLinkHead supports the silu activation only")
+        if compiled and not HAVE_NUMBA:
+            raise RuntimeError(f"NumpyLinkHead(compiled=True) needs numba: {INSTALL_HINT}")
         dt = np.float32 if next(net.parameters()).dtype.itemsize == 4 else np.float64
         self.dtype = dt
         self.W = [lin.weight.detach().cpu().numpy().astype(dt) for lin in net.layers]  # (G, in, out)
@@ -239,6 +525,10 @@ class NumpyLinkHead:
                                    np.ascontiguousarray(W1.astype(f64)), self.b1.astype(f64), np.ascontiguousarray(Wmid),
                                    np.ascontiguousarray(bmid), np.ascontiguousarray(self.W[-1][:, :, 0].astype(f64)),
                                    self.mask)
+        # the fused one-call kernel (frames mode): float64 copies of the weights
+        self._kernel = _kernel_tables(self) if (HAVE_NUMBA if compiled is None else compiled) else None
+        self.compiled = self._kernel is not None
+        """Whether ``group_values_and_grads`` (and the methods below) run the fused numba kernel."""
 
     @staticmethod
     def raw(q: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -360,9 +650,31 @@ class NumpyLinkHead:
         g = self._grad(x[rows * M + idx], k)
         return flat[rows, j].astype(np.float64), g, idx
 
+    def group_values_and_grads(self, q: np.ndarray, points: np.ndarray, idx: np.ndarray,
+                               all_groups: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each group over its own candidates ``points[idx]``: q (B, 7) rad, points (M, 3) m, idx (G, B, K) ->
+        values (B, G) rad, gradients (B, G, 7) and the minimising group (B,). With ``all_groups=False`` only the
+        minimising group's gradient is computed (the other rows are zero on the compiled path)."""
+        if self._kernel is not None:
+            return _link_head_compiled(np.ascontiguousarray(q, dtype=np.float64), points, idx, all_groups,
+                                       *self._kernel)
+        vals, grads = self.group_min_and_grad(q, points[idx])
+        return vals, grads, vals.argmin(axis=1)
+
+    def _kernel_on(self, q: np.ndarray, points: np.ndarray, all_groups: bool):
+        """The compiled kernel on per-group candidates points (G, B, K, 3)."""
+        G, B, K = points.shape[:3]
+        pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+        idx = np.arange(G * B * K, dtype=np.int64).reshape(G, B, K)
+        return self.group_values_and_grads(q, pts, idx, all_groups)
+
     def min_over_groups_and_grad(self, q: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``C = min_k min_p c_k`` with each group over its own candidates: q (B, 7), points (G, B, K, 3) ->
         (B,), (B, 7); the gradient of the minimising (group, point) only (frames mode)."""
+        if self._kernel is not None:
+            vals, grads, k = self._kernel_on(q, points, all_groups=False)
+            rows = np.arange(len(q))
+            return vals[rows, k], grads[rows, k]
         if self.frames is None:
             vals, grads = self.group_min_and_grad(q, points)
             j = vals.argmin(axis=1)
@@ -379,6 +691,8 @@ class NumpyLinkHead:
 
     def group_min_and_grad(self, q: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Each group over its own candidates: q (B, 7), points (G, B, K, 3) -> (B, G), (B, G, 7)."""
+        if self._kernel is not None:
+            return self._kernel_on(q, points, all_groups=True)[:2]
         G, B, K = points.shape[:3]
         if self.frames is not None:
             d, x, fk = self._frame_raw(q, points)
