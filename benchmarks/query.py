@@ -2,11 +2,14 @@
 
     python -m benchmarks.query [--fields sdf cdf cdflow cdflow-mc] [--set bookshelf_tall_panda] [--index 1]
                                [--density 1500] [--sampling lattice random] [--repeats 200] [--batch 64]
+                               [--per-link]
 
 One torch thread, median over ``--repeats`` queries at random configurations, for a single configuration
 and for a batch of ``--batch`` configurations, and the time to build the field for the scene (a second
 ``make_field``, once weights and robot tables are cached: the per-problem cost in a benchmark). Prints one
-line per field and, last, the cdflow single-query median in ms.
+line per field and, last, the cdflow single-query median in ms. ``--per-link`` times what a planner step
+calls instead, ``evaluate(q[None], per_link=True)`` (the per-link-group values and gradients), for the fields
+that have them.
 """
 
 from __future__ import annotations
@@ -26,19 +29,20 @@ from cdflow_drake.limits import MBM
 from cdflow_drake.scene import SAMPLING_METHODS
 
 
-def time_field(field, qs: np.ndarray, batch: int, repeats: int) -> tuple[float, float]:
-    """(single-query median s, batch-query median s) over ``repeats`` evaluations."""
-    field.evaluate(qs[:batch])  # warm-up
+def time_field(field, qs: np.ndarray, batch: int, repeats: int, per_link: bool = False) -> tuple[float, float]:
+    """(single-query median s, batch-query median s) over ``repeats`` evaluations (``per_link``: the per-link
+    call ``evaluate(q[None], per_link=True)``)."""
+    field.evaluate(qs[:batch], per_link=per_link)  # warm-up
     single, batched = [], []
     for r in range(repeats):
-        q = qs[r % len(qs)]
+        q = qs[r % len(qs)][None]
         t0 = time.perf_counter()
-        field.evaluate(q)
+        field.evaluate(q, per_link=per_link)
         single.append(time.perf_counter() - t0)
     for r in range(max(1, repeats // 10)):
         qb = np.roll(qs, r, axis=0)[:batch]
         t0 = time.perf_counter()
-        field.evaluate(qb)
+        field.evaluate(qb, per_link=per_link)
         batched.append(time.perf_counter() - t0)
     return float(np.median(single)), float(np.median(batched))
 
@@ -56,6 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--per-link", action="store_true",
+                    help="time evaluate(q, per_link=True), a planner step's call (fields with per-link values)")
     add_weights_option(ap)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -86,11 +92,15 @@ def main(argv: list[str] | None = None) -> int:
             except (FileNotFoundError, RuntimeError, ValueError) as e:
                 print(f"{f:10s} unavailable: {e}")
                 continue
-            s, b = time_field(field, qs, args.batch, args.repeats)
+            if args.per_link and not field.has_per_link:
+                print(f"{f:10s} has no per-link values (--per-link)")
+                continue
+            s, b = time_field(field, qs, args.batch, args.repeats, args.per_link)
             medians.setdefault(f, s)
             print(f"{f:10s} {1e3 * s:10.3f} {1e3 * b:12.3f} {1e6 * b / args.batch:14.1f} {1e3 * build:9.1f}")
     if "cdflow" in medians:
-        print(f"cdflow single-query median: {1e3 * medians['cdflow']:.3f} ms")
+        kind = "per-link single-query" if args.per_link else "single-query"
+        print(f"cdflow {kind} median: {1e3 * medians['cdflow']:.3f} ms")
     return 0
 
 
