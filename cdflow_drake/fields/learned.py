@@ -211,6 +211,11 @@ class LearnedField(SceneField):
         head = self._np_link if self._np_link is not None else self._np_head
         if self.has_per_link and self.cull == "groups" and not per_point and not self.mc_samples:
             if self._np_link is not None and len(q) <= self.numpy_batch:
+                if self._np_link.compiled:  # one kernel call on the culled indices: no gather, no BLAS
+                    vals, grads, j = self._np_link.group_values_and_grads(
+                        q, self._points_np, self._group_candidates(q), all_groups=False)
+                    rows = np.arange(len(q))
+                    return FieldResult(vals[rows, j], grads[rows, j])
                 with blas_threads(self.threads):
                     d, g = self._np_link.min_over_groups_and_grad(q, self._points_np[self._group_candidates(q)])
                 return FieldResult(d, g)
