@@ -85,4 +85,4 @@ def test_plan_keeps_the_margin_at_every_executed_step_where_the_linearised_step_
     guarded = plan((start, goal), f, field_backtrack=True, **kw)
     assert violations(guarded.path) == 0 and not guarded.reached_goal
     assert guarded.status.name == "STUCK" and guarded.extra["field_stays"] > 0
-    assert REACTIVE_PRESETS["field"]["field_backtrack"] is True and "field_backtrack" not in REACTIVE_PRESETS["paper"]
+    assert not any(p.get("field_backtrack") for p in REACTIVE_PRESETS.values())  # an option, in no preset

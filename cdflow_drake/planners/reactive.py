@@ -100,15 +100,14 @@ REACTIVE_PRESETS: dict[str, dict] = {
     "paper": {},
     "field": {
         "escapes": 5, "escape_growth": 1.0, "connect": 4, "max_steps": 4000,
-        "lookahead": 2, "margin": FIELD_MARGIN, "u_max": 1.0, "field_backtrack": True,
+        "lookahead": 2, "margin": FIELD_MARGIN, "u_max": 1.0,
     },
     "robust": {"safety": True, "escapes": 5, "escape_growth": 1.0, "connect": 4, "max_steps": 4000},
 }
 """Named option sets: ``paper`` = the defaults (the paper's planner: the field alone, one drive, 300 steps);
 ``field`` = still the field as the only collision constraint (no Drake geometry until the judge's check), with the
 random escapes and the connect, two lookahead rows, the margin of ``FIELD_MARGIN``, half the velocity bound
-(1 rad/s: 0.02 rad per joint and step) and the field's own backtracking (``planners.field_backtrack``, since
-2026-12-18); ``robust`` = the Drake safety filter, the escapes and the connect, 4000
+(1 rad/s: 0.02 rad per joint and step); ``robust`` = the Drake safety filter, the escapes and the connect, 4000
 steps for all drives together (1500 before 2026-12-16: raising it changes only the runs that reached it)."""
 
 
@@ -201,7 +200,9 @@ class ReactiveOptions:
         link_activation: groups whose value exceeds the margin by more than this (rad) get no row.
         field_backtrack: check the field at the end of every step and shorten a step that falls short of the
             margin (``planners.field_backtrack``: half, a quarter, an eighth, else stay; the field alone, no
-            Drake geometry). ``extra["field_backtracks"]`` and ``extra["field_stays"]`` count them.
+            Drake geometry). ``extra["field_backtracks"]`` and ``extra["field_stays"]`` count them. Off in every
+            preset: with the ``field`` preset (OSQP, cdflow retrained 2026-12-18 with 0.95 group offsets, MBM problems 1-8) it turned 30 colliding paths of 80
+            into 10 but 4 successes into stuck runs (43 against 47), and tripled the plan time.
         solver_options: extra CasADi options for the QP (``conic``) or NLP (``nlpsol``) solver.
     """
 
