@@ -146,7 +146,7 @@ def zero_level_of(d: torch.Tensor, y: torch.Tensor, quantile: float = ZERO_QUANT
 OFFSET_BAND = 0.05
 """rad: the exact held-out labels |c_k| <= this are the near-contact rows ``group_offsets_of`` calibrates on."""
 
-OFFSET_QUANTILE = 0.95
+OFFSET_QUANTILE = 0.9
 """``--offsets``' default quantile of a group's over-estimate near contact."""
 
 
