@@ -438,8 +438,8 @@ def weights_hash(net: str) -> str | None:
 
 def matters(path: str, run: Run) -> bool:
     """Whether a change of the repository file ``path`` can change the results of ``run``."""
-    if path in NOT_RUN or (path.startswith("cdflow_drake/weights/") and not path.endswith(".pt")):
-        return False
+    if path in NOT_RUN or path.startswith("cdflow_drake/weights/"):
+        return False  # weights files: the .pt of each net the run used is compared by hash (check_staleness)
     if any(path == x or (x.endswith("/") and path.startswith(x)) for x in NOT_RUN_BY.get(run.kind, ())):
         return False
     if run.kind == "mbm":

@@ -179,8 +179,10 @@ def test_stale_commit_and_preset_flagged(mbm_run, tmp_path, capsys):
 def test_only_files_a_run_executes_make_it_stale(mbm_run, tmp_path):
     mbm_kind = report.load_run(mbm_run)  # reactive planner only
     button = report.load_run(_button_run(tmp_path / "button"))
-    for path in ("cdflow_drake/fields/learned.py", "cdflow_drake/weights/cdflow.pt", "benchmarks/runner.py"):
+    for path in ("cdflow_drake/fields/learned.py", "benchmarks/runner.py"):
         assert report.matters(path, mbm_kind) and report.matters(path, button)
+    # weights are compared by hash, for the nets a run used only (a run without cdf is not stale when cdf.pt changes)
+    assert not report.matters("cdflow_drake/weights/cdf.pt", mbm_kind)
     assert report.matters("cdflow_drake/planners/reactive.py", mbm_kind)
     assert not report.matters("cdflow_drake/planners/reactive.py", button)
     assert not report.matters("cdflow_drake/planners/ompl.py", mbm_kind)
