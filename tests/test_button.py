@@ -169,14 +169,12 @@ def test_verify_samples_jumps_to_the_nearest_touching_candidate():
     assert button.touching_sample(judge, judge, button.HOME_Q, np.array([miss]), 1e-3) is None
 
 
-@pytest.mark.xfail(reason="regression measured 2026-12-17: the per-link CDFlow's flow samples touch none of the first "
-                          "four regular placements in 20 steps (the whole-robot weights touched the first); "
-                          "see docs/results-fields.md", strict=False)
 def test_verify_samples_with_cdflow_mc_on_a_real_placement(placements, alone):
     """The shipped CDFlow's samples, checked by Drake: regular placements touched free of self-collision.
 
-    (The per-link weights of 2026-12-17 touch 78 % of 100 placements in this mode, the earlier whole-robot ones
-    94 %: of the first four regular placements at least one must succeed, and every success must hold up.)"""
+    (Of the first four regular placements at least one must succeed in 20 steps, and every success must hold up.
+    The per-link weights of 2026-12-17 touched none of them, an expected failure until the weights retrained on
+    2026-12-18, which pass.)"""
     n_ok = 0
     for p in [p for p in placements if p["category"] == "regular"][:4]:
         scene = button.button_scene(p["center"])

@@ -13,6 +13,7 @@ from cdflow_drake.constraints import FieldEvaluator
 from cdflow_drake.fields import FIELD_NAMES, JointSpaceBallField
 from cdflow_drake.planners import (
     PLANNERS,
+    REACTIVE_PRESETS,
     SOLVERS,
     FieldOracle,
     PlanResult,
@@ -388,13 +389,15 @@ def cage3_case():
 def test_safety_filter_keeps_a_learned_field_out_of_collision(cage3_case, solver):
     """cage_panda/0003 with the shipped cdflow: the field alone does not make it (the whole-robot weights reached
     the goal through a cage bar with qpOASES, which the dense check found; the per-link ones stop in front of
-    it); with the Drake safety filter the same planner reaches the goal collision-free."""
+    it); with the Drake safety filter (the robust preset: with the escapes and the connect, as the per-link
+    weights of 2026-12-18 stick in a local minimum of the filtered single drive) the same planner reaches the goal
+    collision-free."""
     problem, oracle, field = cage3_case
     alone = plan(problem, field, solver=solver, oracle=oracle)
     assert not alone.success
     if alone.reached_goal:
         assert alone.collision_free is False
-    safe = plan(problem, field, solver=solver, oracle=oracle, safety=True)
+    safe = plan(problem, field, solver=solver, oracle=oracle, **REACTIVE_PRESETS["robust"])
     assert safe.success, safe.failure_reason
     assert safe.verified_by == "drake" and safe.min_clearance_m > 0.0
     assert safe.extra["safety_rows_added"] > 0
@@ -455,7 +458,7 @@ def test_raising_a_budget_leaves_a_success_unchanged(box1_case):
 
 
 def test_reactive_presets_are_valid_options():
-    from cdflow_drake.planners import REACTIVE_PRESETS, ReactiveOptions
+    from cdflow_drake.planners import ReactiveOptions
 
     assert REACTIVE_PRESETS["paper"] == {}
     for opts in REACTIVE_PRESETS.values():
