@@ -476,7 +476,8 @@ def main(argv: list[str] | None = None) -> int:
 
                     offsets = group_offsets_of(net, held, args.offsets)
                     target = Path(path or weights.get(base) or weights_path(base))
-                    write_zero_level(target, net.zero_level, "", offsets)  # the zero level is recomputed below
+                    cmd = " ".join(["python -m cdflow_drake.evaluate", *(argv or sys.argv[1:])])
+                    write_zero_level(target, net.zero_level, cmd, offsets)  # the zero level is recomputed below
                     forget_loaded_networks()
                     net = load_network(base, path or weights.get(base))
                     print(f"{label}: group offsets {', '.join(f'{v:.4f}' for v in offsets)} rad written to {target}")

@@ -181,17 +181,22 @@ def test_connect_alternates_drives_and_joins_at_the_nearest_node():
     assert st.n_connect_rounds == 0 and len(st.path) == 11
 
 
-@pytest.fixture(scope="module")
-def box1():
+def mbm_case(set_name: str, index: int, field_name: str):
+    """(problem, its Drake oracle with the MBM limits, the named field on its scene)."""
     from cdflow_drake.fields import Scene as FieldScene
     from cdflow_drake.fields import make_field
     from cdflow_drake.limits import MBM
     from cdflow_drake.oracle import DrakeOracle
     from motionbenchmaker_data import load_problem
 
-    problem = load_problem("box_panda", 1)
+    problem = load_problem(set_name, index)
     oracle = DrakeOracle.for_problem(problem, limits=MBM)
-    return problem, oracle, make_field("sdf", FieldScene.from_problem(problem))
+    return problem, oracle, make_field(field_name, FieldScene.from_problem(problem))
+
+
+@pytest.fixture(scope="module")
+def box1():
+    return mbm_case("box_panda", 1, "sdf")
 
 
 def test_connect_joins_the_goals_drive_on_a_real_scene(box1):
@@ -212,15 +217,7 @@ def test_connect_joins_the_goals_drive_on_a_real_scene(box1):
 
 @pytest.fixture(scope="module")
 def bars1():
-    from cdflow_drake.fields import Scene as FieldScene
-    from cdflow_drake.fields import make_field
-    from cdflow_drake.limits import MBM
-    from cdflow_drake.oracle import DrakeOracle
-    from motionbenchmaker_data import load_problem
-
-    problem = load_problem("table_bars_panda", 1)
-    oracle = DrakeOracle.for_problem(problem, limits=MBM)
-    return problem, oracle, make_field("none", FieldScene.from_problem(problem))
+    return mbm_case("table_bars_panda", 1, "none")
 
 
 def test_escapes_get_a_drive_out_of_a_real_local_minimum(bars1):

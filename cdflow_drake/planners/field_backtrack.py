@@ -59,7 +59,7 @@ class FieldBacktrack:
         v, _ = ev(q1[None])  # the lookahead's call at the same configuration is a cache hit
         if ev.error is not None or not np.isfinite(v[0]) or v[0] >= self.required(q1, ctx):
             return u
-        cand = np.stack([self.clip(q + f * dt * u) for f in FRACTIONS])
+        cand = self.clip(q + (dt * np.asarray(FRACTIONS))[:, None] * u)  # (len(FRACTIONS), 7)
         vs, _ = ev(cand)
         if ev.error is not None:
             return u
