@@ -69,6 +69,7 @@ from .escapes import Escapes
 from .field_backtrack import FieldBacktrack
 from .leg import STEP_CAP, Leg, LegEnd, RunState
 from .registry import resolve_options
+from .relax import SLACK, joint_shortfall
 from .result import PlanResult, verify
 from .rows import (
     N_LINK_ROWS,
@@ -89,6 +90,9 @@ from .status import Failure, PlanStatus
 CDF_Q = (150.0, 190.0, 80.0, 70.0, 70.0, 90.0, 100.0)
 """Goal weights of the CDF authors' QP planner (frankaemika/qp_mp.py)."""
 
+ROW_CONFLICTS = ("relax", "drop")
+"""``ReactiveOptions.row_conflict``'s choices."""
+
 DEFAULT_MARGIN = {"m": 0.01, "rad": 0.02}
 """Default constraint margin by field units: 1 cm for ``sdf``, 0.02 rad for configuration-space fields."""
 
@@ -100,14 +104,15 @@ REACTIVE_PRESETS: dict[str, dict] = {
     "paper": {},
     "field": {
         "escapes": 5, "escape_growth": 1.0, "connect": 4, "max_steps": 4000,
-        "lookahead": 2, "margin": FIELD_MARGIN, "u_max": 1.0,
+        "lookahead": 2, "margin": FIELD_MARGIN, "u_max": 1.0, "row_conflict": "relax",
     },
     "robust": {"safety": True, "escapes": 5, "escape_growth": 1.0, "connect": 4, "max_steps": 4000},
 }
 """Named option sets: ``paper`` = the defaults (the paper's planner: the field alone, one drive, 300 steps);
 ``field`` = still the field as the only collision constraint (no Drake geometry until the judge's check), with the
 random escapes and the connect, two lookahead rows, the margin of ``FIELD_MARGIN``, half the velocity bound
-(1 rad/s: 0.02 rad per joint and step); ``robust`` = the Drake safety filter, the escapes and the connect, 4000
+(1 rad/s: 0.02 rad per joint and step), conflicting link rows relaxed together (``row_conflict``, since
+2026-12-18); ``robust`` = the Drake safety filter, the escapes and the connect, 4000
 steps for all drives together (1500 before 2026-12-16: raising it changes only the runs that reached it)."""
 
 
@@ -198,6 +203,12 @@ class ReactiveOptions:
             (``SceneField.has_per_link``); True needs such a field. The step then reads the field once per
             step, per link (``FieldEvaluator.links``): the field row is the minimising group's.
         link_activation: groups whose value exceeds the margin by more than this (rad) get no row.
+        row_conflict: what a step does when the field row and the link rows cannot all be met in the box:
+            ``relax`` lowers them all by the least common shortfall (``planners.relax``, one LP) and re-solves;
+            ``drop`` (the default: the paper and robust presets) solves with the field row alone; either way the
+            link rows are dropped if the relaxed step still fails. ``extra["link_rows_relaxed"]`` and
+            ``extra["link_rows_dropped"]`` count the steps. The ``field`` preset relaxes: with cdflow and OSQP on
+            MBM problems 1-8 it turned 46 successes of 80 into 50, with no success lost.
         field_backtrack: check the field at the end of every step and shorten a step that falls short of the
             margin (``planners.field_backtrack``: half, a quarter, an eighth, else stay; the field alone, no
             Drake geometry). ``extra["field_backtracks"]`` and ``extra["field_stays"]`` count them. Off in every
@@ -232,6 +243,7 @@ class ReactiveOptions:
     safety_activation: float = 0.05
     link_rows: bool | None = None
     link_activation: float = 0.3
+    row_conflict: str = "drop"
     field_backtrack: bool = False
     solver_options: dict = field(default_factory=dict)
 
@@ -283,6 +295,8 @@ class ReactivePlanner:
         if o.link_rows and not self.evaluator.has_per_link:
             raise ValueError(f"link_rows=True needs a field with per-link values; {self.evaluator.name!r} has none")
         self.link_rows = self.evaluator.has_per_link if o.link_rows is None else bool(o.link_rows)
+        if o.row_conflict not in ROW_CONFLICTS:
+            raise ValueError(f"unknown row_conflict {o.row_conflict!r}; choose one of {', '.join(ROW_CONFLICTS)}")
         self._n_safe += N_LINK_ROWS if self.link_rows else 0
         self._field_row = FieldRow()
         self._link_provider = LinkRows(o.link_activation)
@@ -334,7 +348,10 @@ class ReactivePlanner:
 
     def _lookahead(self, q, target, ctx: StepContext, fr: FieldRowValue, blocks: list[Rows], u) -> tuple[np.ndarray, int]:
         """QP solvers, ``lookahead > 0``: add the field row re-linearised at the tentative next configuration
-        while it falls short (module docstring), at most ``lookahead`` times; the step and the extra iterations."""
+        while it falls short (module docstring), at most ``lookahead`` times; the step and the extra iterations.
+        (Lowering these rows together with the others when they contradict each other, as ``row_conflict``
+        does for the link rows, was measured: 49 successes against 50 without, on the field preset's problems
+        1-8 with OSQP, and 15 changed outcomes against 4.)"""
         rows, its = no_rows(), 0
         for _ in range(self.opt.lookahead):
             new = self._lookahead_row.rows_at(self.limits.clip(q + ctx.dt * u), u, ctx)
@@ -348,6 +365,21 @@ class ReactivePlanner:
             u = u2
         return u, its
 
+    def _solve_relaxed(self, q, target, ctx: StepContext, fr: FieldRowValue, rows: Rows, safe: Rows, u0):
+        """The step with the field row and the field's other ``rows`` all lowered by their least common shortfall
+        (``planners.relax``); the Drake ``safe`` rows stay. Returns ``_solve``'s (u, ok, status, iterations) and
+        the (field row, rows) lowered."""
+        if not np.isfinite(fr.need):
+            return u0, False, "relaxation failed", 0, (fr, rows)
+        delta = joint_shortfall(np.vstack([ctx.dt * fr.grad[None], rows[0]]), np.concatenate([[fr.need], rows[1]]),
+                                ctx.lb, ctx.ub)
+        if delta is None:
+            return u0, False, "relaxation failed", 0, (fr, rows)
+        fr2 = FieldRowValue(fr.c, fr.need - delta - SLACK, fr.grad)
+        rows2 = (rows[0], rows[1] - delta - SLACK)
+        u, ok, status, its = self._solve(q, target, ctx, fr2, [rows2, safe], u0)
+        return u, ok, status, its, (fr2, rows2)
+
     def _step_velocity(self, q, target, ctx: StepContext, st: RunState, u0) -> tuple[np.ndarray, bool, int, list[Rows]]:
         """One step's velocity from the field row and the providers' rows: the link rows dropped if they make the
         step infeasible, the lookahead rows (QP solvers) and the exact rows at the tentative next configuration
@@ -360,7 +392,14 @@ class ReactivePlanner:
         t0 = time.perf_counter()
         f0 = self.evaluator.time_s
         u, ok, st.status, its = self._solve(q, target, ctx, fr, [link, safe], u0)
-        if not ok and len(link[1]):  # the link rows contradict each other or the box: the field row alone
+        if not ok and len(link[1]) and self.opt.row_conflict == "relax":
+            # The rows contradict each other or the box: lower them all by their least common shortfall.
+            u, ok, st.status, its2, (fr2, link2) = self._solve_relaxed(q, target, ctx, fr, link, safe, u0)
+            its += its2
+            if ok:
+                fr, link = fr2, link2
+                st.n_link_relaxed += 1
+        if not ok and len(link[1]):  # still infeasible (or ``drop``): the field row alone
             link = no_rows()
             u, ok, st.status, its2 = self._solve(q, target, ctx, fr, [safe], u0)
             its += its2
@@ -526,6 +565,7 @@ class ReactivePlanner:
         res.extra["connect_rounds"] = fwd.n_connect_rounds
         if self.link_rows:
             res.extra["link_rows_dropped"] = fwd.n_link_dropped
+            res.extra["link_rows_relaxed"] = fwd.n_link_relaxed
         if o.escapes and safety is None:
             res.extra["failed_steps"] = fwd.n_failed_steps
         if self._backtrack is not None:
