@@ -276,8 +276,14 @@ def result_row(unit: dict, solver: str, res) -> dict:
 
 def result_extras(res) -> dict:
     """A run's diagnostics beyond the result keys (for ``extras.jsonl``): the time split, solver iterations and
-    status, field calls and the planner's ``extra`` (e.g. trajopt's seed time, path lengths, exact rounds)."""
+    status, field calls, the executed path's length ``length_rad`` (the sum of its segments' joint-space norms,
+    rad; None without a path) and the planner's ``extra`` (e.g. trajopt's seed time, exact rounds)."""
+    path = getattr(res, "path", None)
+    length = None
+    if path is not None and len(path) > 1:
+        length = float(np.linalg.norm(np.diff(np.asarray(path, dtype=np.float64), axis=0), axis=1).sum())
     return {
+        "length_rad": length,
         "status": None if res.status is None else str(res.status),
         "iterations": int(res.iterations),
         "solver_time_s": res.solver_time_s,

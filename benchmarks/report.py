@@ -74,7 +74,18 @@ NOT_RUN_BY = {
 """Files (or folders) one kind of run does not execute."""
 PLANNER_FILES = {"drake-kto": "kto.py", "trajopt": "trajopt.py", "ompl": "ompl.py"}
 """Planner modules an mbm run executes only when it ran that planner (``ompl``: any ``ompl-*`` planner)."""
+FIELDLESS_PLANNERS = {"drake-kto", "ompl"}
+"""Planners (``ompl``: any ``ompl-*``) that use Drake's exact geometry and no field."""
+FIELD_ONLY_FILES = ("cdflow_drake/fields/", "cdflow_drake/models/", "cdflow_drake/compiled.py",
+                    "cdflow_drake/fk_kernel.py", "cdflow_drake/torch_robot.py", "cdflow_drake/constraints/")
+"""Files only a field evaluation executes."""
+REACTIVE_ONLY_FILES = tuple(f"cdflow_drake/planners/{n}" for n in (
+    "reactive.py", "rows.py", "relax.py", "leg.py", "escapes.py", "connect.py", "field_backtrack.py", "safety.py",
+    "step.py", "backends/"))
+"""Files only the reactive planner (and trajopt, which seeds from it) executes."""
 MARKERS = ("table2", "table1")
+OPTIONAL_MARKERS = ("peers",)
+"""Filled when the file has them: ``peers`` (the planners side by side, ``benchmarks.peers``)."""
 DEFAULT_PRESET = "paper"
 
 MBM_KEYS = ("set", "index", "solver", "field", "planner")
@@ -447,6 +458,10 @@ def matters(path: str, run: Run) -> bool:
         for planner, name in PLANNER_FILES.items():
             if path == f"cdflow_drake/planners/{name}" and planner not in used:
                 return False
+        if used <= FIELDLESS_PLANNERS and path.startswith(FIELD_ONLY_FILES):
+            return False  # a run of field-free planners (drake-kto, OMPL) evaluates no field
+        if "reactive" not in used and "trajopt" not in used and path.startswith(REACTIVE_ONLY_FILES):
+            return False
     return True
 
 
@@ -804,7 +819,27 @@ def document(runs: list[Run], png_dir: Path, out: Path, command: str, head: str 
         else "Every run matches the current code."
     )
     used: set[str] = set()
-    return "\n\n".join([intro, summary, *[run_section(r, png_dir, out, used) for r in runs]]) + "\n"
+    peers = peers_section(runs)
+    return "\n\n".join([intro, summary, *([peers] if peers else []), *[run_section(r, png_dir, out, used) for r in runs]]) + "\n"
+
+
+def peers_section(runs: list[Run], heading: bool = True) -> str | None:
+    """The planners side by side on their shared problems (``benchmarks.peers``), or None without an OMPL run."""
+    from benchmarks import peers
+
+    made = peers.side_by_side(runs, run_preset)
+    if made is None:
+        return None
+    n, rows = made
+    if not rows:
+        return None
+    names = ", ".join(f"`{r.path}`" for r in runs if r.kind == "mbm")
+    text = (
+        f"On the {n} problems that every row below shares ({names}); success = goal reached and Drake's dense "
+        "check passed; plan times over all runs of a row, path length (rad) over its successes."
+        "\n\n" + md_table(list(peers.COLUMNS), rows)
+    )
+    return ("## Planners side by side (benchmarks.peers)\n\n" + text) if heading else text
 
 
 # ----------------------------------------------------------------------------------------------- README
@@ -914,8 +949,11 @@ def update_readme(path: Path, runs: list[Run], out: Path) -> list[str]:
     rel = Path(os.path.relpath(Path(out).resolve(), path.resolve().parent)).as_posix()
     details = f"[{rel}]({rel})"
     made = {"table2": headline_table2(runs, details), "table1": headline_table1(runs, details)}
+    if any(f"<!-- BEGIN report:{name} -->" in text for name in OPTIONAL_MARKERS):
+        made["peers"] = (peers_section(runs, heading=False), [])
     blocks, notes = {}, []
-    what = {"table2": "benchmarks.mbm run with the shipped weights", "table1": "benchmarks.button run"}
+    what = {"table2": "benchmarks.mbm run with the shipped weights", "table1": "benchmarks.button run",
+            "peers": "ompl-* run beside another planner"}
     for name, (block, n) in made.items():
         notes += n
         if block is None:

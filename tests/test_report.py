@@ -254,3 +254,38 @@ def test_bad_folders_give_clear_errors(mbm_run, tmp_path, capsys):
     err = _error([str(partial), "--out", out], capsys)
     assert "line 1 lacks the key(s) solver, field, planner" in err
     assert not Path(out).exists()
+
+
+def test_planners_side_by_side_with_ompl(mbm_run, tmp_path):
+    """``benchmarks.peers``: with an OMPL run beside a reactive one, the document gets the side-by-side table on
+    their shared problem (success, median and 95th-percentile time, median length of the successes from
+    ``extras.jsonl``); without an OMPL run it has none; a field-free run is not made stale by field code."""
+    pytest.importorskip("ompl", reason="the OMPL peers need ompl: pip install -e '.[peers]'")
+    import numpy as np
+
+    from benchmarks import mbm
+
+    ompl_run = tmp_path / "ompl-tiny"
+    assert mbm.main(["--planner", "ompl-rrtconnect", "--problems", "1", "--sets", "box_panda", "--workers", "0",
+                     "--out", str(ompl_run), "--no-progress", "--quiet"]) == 0
+    out = tmp_path / "results.md"
+    assert report.main([str(mbm_run), str(ompl_run), "--out", str(out)]) == 0
+    md = out.read_text()
+    assert "## Planners side by side (benchmarks.peers)" in md and "On the 1 problems that every row" in md
+    extras = {(e["planner"], e["field"]): e for e in map(json.loads, (mbm_run / "extras.jsonl").read_text().splitlines())}
+    lines = {(r["planner"], r["field"]): r for r in map(json.loads, (mbm_run / "results.jsonl").read_text().splitlines())}
+    for field in ("none", "sdf"):
+        (row,) = [c for c in _table_rows(md, "t2-tiny") if c[3] == field]
+        r, e = lines[("reactive", field)], extras[("reactive", field)]
+        assert e["length_rad"] > 0
+        length = f"{e['length_rad']:.2f}" if r["success"] else "–"
+        assert row == ["t2-tiny", "paper", "reactive", field, "osqp", f"{100.0 * r['success']:.1f}",
+                       f"{r['plan_time_s']:.3f}", f"{np.percentile([r['plan_time_s']], 95):.2f}", length]
+    (orow,) = _table_rows(md, "ompl-tiny")
+    assert orow[2:5] == ["ompl-rrtconnect", "exact", "ompl"]
+    assert report.main([str(mbm_run), "--out", str(out)]) == 0
+    assert "Planners side by side" not in out.read_text()
+    ompl = report.load_run(ompl_run)
+    assert not report.matters("cdflow_drake/fields/learned.py", ompl)
+    assert not report.matters("cdflow_drake/planners/reactive.py", ompl)
+    assert report.matters("cdflow_drake/oracle.py", ompl) and report.matters("cdflow_drake/planners/ompl.py", ompl)

@@ -1,0 +1,77 @@
+"""Planners side by side on the same problems: success, plan time (median, 95th percentile) and path length.
+
+The project's planners against OMPL's (issue #21's table), from ``benchmarks.mbm`` result folders, never retyped:
+
+    python -m benchmarks.report results/ompl-800 results/all800-robust results/all800-field --out docs/results.md
+
+puts this table in the document whenever the folders hold an ``ompl-*`` planner and another planner. Every row is
+measured on the problems that all rows share (their count is in the table's title), so a folder of problems 1-8 next
+to one of all 800 compares problems 1-8. Path lengths (the executed path's joint-space length, rad: ``length_rad``
+in ``extras.jsonl``, recorded since 2026-12-18) are the medians over each row's successes; a run made before that
+has none ("–").
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+KEY = ("set", "index", "solver", "field", "planner")
+COLUMNS = ("Run", "Preset", "Planner", "Field", "Solver", "Succ. %", "Median time s", "p95 time s",
+           "Median length rad")
+
+
+def read_lengths(folder: Path) -> dict[tuple, float]:
+    """``length_rad`` per result key from a run's ``extras.jsonl`` (the last line of a key counts); {} if none."""
+    path = Path(folder) / "extras.jsonl"
+    out: dict[tuple, float] = {}
+    if not path.is_file():
+        return out
+    with open(path, encoding="utf-8") as fh:
+        for line in fh:
+            try:
+                d = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut off by a killed run
+            if isinstance(d, dict) and all(k in d for k in KEY) and d.get("length_rad") is not None:
+                out[tuple(d[k] for k in KEY)] = float(d["length_rad"])
+    return out
+
+
+def _groups(runs, preset_of) -> dict[tuple, list[dict]]:
+    groups: dict[tuple, list[dict]] = {}
+    for run in runs:
+        lengths = read_lengths(run.path)
+        for row in run.rows:
+            g = (run.name, preset_of(run), row["planner"], row["field"], row["solver"])
+            groups.setdefault(g, []).append({**row, "length_rad": lengths.get(tuple(row[k] for k in KEY))})
+    return groups
+
+
+def side_by_side(runs, preset_of) -> tuple[int, list[list[str]]] | None:
+    """(number of shared problems, table rows) for the ``mbm`` ``runs``; None unless they hold an ``ompl-*`` planner
+    and another one. ``preset_of(run)``: the run's preset name."""
+    groups = _groups([r for r in runs if r.kind == "mbm"], preset_of)
+    planners = {g[2] for g in groups}
+    if not any(p.startswith("ompl") for p in planners) or len(planners) < 2:
+        return None
+    shared = set.intersection(*({(r["set"], r["index"]) for r in rows} for rows in groups.values()))
+    table = []
+    ompl_first = sorted(groups, key=lambda g: (not g[2].startswith("ompl"), g))
+    for g in ompl_first:
+        rows = [r for r in groups[g] if (r["set"], r["index"]) in shared]
+        if not rows:
+            continue
+        t = np.array([r["plan_time_s"] for r in rows if r["plan_time_s"] is not None], dtype=np.float64)
+        lengths = [r["length_rad"] for r in rows if r["success"] and r["length_rad"] is not None]
+        succ = 100.0 * np.mean([bool(r["success"]) for r in rows])
+        table.append([
+            *g,
+            f"{succ:.1f}",
+            f"{np.median(t):.3f}" if len(t) else "–",
+            f"{np.percentile(t, 95):.2f}" if len(t) else "–",
+            f"{np.median(lengths):.2f}" if lengths else "–",
+        ])
+    return len(shared), table
