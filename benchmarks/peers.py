@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 
 KEY = ("set", "index", "solver", "field", "planner")
+PRESET_PLANNERS = ("reactive", "trajopt")
+"""Planners that ``--preset`` configures (the others' rows show no preset)."""
 COLUMNS = ("Run", "Preset", "Planner", "Field", "Solver", "Succ. %", "Median time s", "p95 time s",
            "Median length rad")
 
@@ -45,7 +47,8 @@ def _groups(runs, preset_of) -> dict[tuple, list[dict]]:
     for run in runs:
         lengths = read_lengths(run.path)
         for row in run.rows:
-            g = (run.name, preset_of(run), row["planner"], row["field"], row["solver"])
+            preset = preset_of(run) if row["planner"] in PRESET_PLANNERS else "–"  # the peers have no preset
+            g = (run.name, preset, row["planner"], row["field"], row["solver"])
             groups.setdefault(g, []).append({**row, "length_rad": lengths.get(tuple(row[k] for k in KEY))})
     return groups
 

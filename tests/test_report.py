@@ -282,7 +282,7 @@ def test_planners_side_by_side_with_ompl(mbm_run, tmp_path):
         assert row == ["t2-tiny", "paper", "reactive", field, "osqp", f"{100.0 * r['success']:.1f}",
                        f"{r['plan_time_s']:.3f}", f"{np.percentile([r['plan_time_s']], 95):.2f}", length]
     (orow,) = _table_rows(md, "ompl-tiny")
-    assert orow[2:5] == ["ompl-rrtconnect", "exact", "ompl"]
+    assert orow[1:5] == ["–", "ompl-rrtconnect", "exact", "ompl"]
     assert report.main([str(mbm_run), "--out", str(out)]) == 0
     assert "Planners side by side" not in out.read_text()
     ompl = report.load_run(ompl_run)
