@@ -4,8 +4,10 @@ The project's planners against OMPL's (issue #21's table), from ``benchmarks.mbm
 
     python -m benchmarks.report results/ompl-800 results/all800-robust results/all800-field --out docs/results.md
 
-puts this table in the document whenever the folders hold an ``ompl-*`` planner and another planner. Every row is
-measured on the problems that all rows share (their count is in the table's title), so a folder of problems 1-8 next
+puts this table in the document whenever the folders hold an ``ompl-*`` planner and another planner. A row is one
+configuration (preset, planner, field, solver); runs of one configuration on different problems (a benchmark split
+by sets over two processes) are merged into its row, a problem in two runs counted once. Every row is measured on
+the problems that all rows share (their count is in the table's title), so a folder of problems 1-8 next
 to one of all 800 compares problems 1-8. Path lengths (the executed path's joint-space length, rad: ``length_rad``
 in ``extras.jsonl``, recorded since 2026-12-18) are the medians over each row's successes; a run made before that
 has none ("–").
@@ -21,7 +23,7 @@ import numpy as np
 KEY = ("set", "index", "solver", "field", "planner")
 PRESET_PLANNERS = ("reactive", "trajopt")
 """Planners that ``--preset`` configures (the others' rows show no preset)."""
-COLUMNS = ("Run", "Preset", "Planner", "Field", "Solver", "Succ. %", "Median time s", "p95 time s",
+COLUMNS = ("Runs", "Preset", "Planner", "Field", "Solver", "Succ. %", "Median time s", "p95 time s",
            "Median length rad")
 
 
@@ -43,14 +45,22 @@ def read_lengths(folder: Path) -> dict[tuple, float]:
 
 
 def _groups(runs, preset_of) -> dict[tuple, list[dict]]:
-    groups: dict[tuple, list[dict]] = {}
+    """Rows per configuration (preset, planner, field, solver), over all ``runs`` (runs of one configuration on
+    different problems are one row; a problem in two runs counts once, the first given); the run names in each."""
+    groups: dict[tuple, dict[tuple, dict]] = {}
+    names: dict[tuple, list[str]] = {}
     for run in runs:
         lengths = read_lengths(run.path)
         for row in run.rows:
             preset = preset_of(run) if row["planner"] in PRESET_PLANNERS else "–"  # the peers have no preset
-            g = (run.name, preset, row["planner"], row["field"], row["solver"])
-            groups.setdefault(g, []).append({**row, "length_rad": lengths.get(tuple(row[k] for k in KEY))})
-    return groups
+            g = (preset, row["planner"], row["field"], row["solver"])
+            rows = groups.setdefault(g, {})
+            if (row["set"], row["index"]) in rows:
+                continue
+            rows[(row["set"], row["index"])] = {**row, "length_rad": lengths.get(tuple(row[k] for k in KEY))}
+            if run.name not in names.setdefault(g, []):
+                names[g].append(run.name)
+    return {(", ".join(names[g]), *g): list(rows.values()) for g, rows in groups.items()}
 
 
 def side_by_side(runs, preset_of) -> tuple[int, list[list[str]]] | None:
@@ -62,7 +72,7 @@ def side_by_side(runs, preset_of) -> tuple[int, list[list[str]]] | None:
         return None
     shared = set.intersection(*({(r["set"], r["index"]) for r in rows} for rows in groups.values()))
     table = []
-    ompl_first = sorted(groups, key=lambda g: (not g[2].startswith("ompl"), g))
+    ompl_first = sorted(groups, key=lambda g: (not g[2].startswith("ompl"), g[1:], g))
     for g in ompl_first:
         rows = [r for r in groups[g] if (r["set"], r["index"]) in shared]
         if not rows:

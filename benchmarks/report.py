@@ -801,7 +801,8 @@ def run_section(run: Run, png_dir: Path, out: Path, used: set[str]) -> str:
     return "\n\n".join(parts)
 
 
-def document(runs: list[Run], png_dir: Path, out: Path, command: str, head: str | None) -> str:
+def document(runs: list[Run], png_dir: Path, out: Path, command: str, head: str | None,
+             peer_runs: list[Run] | None = None) -> str:
     """The whole results document."""
     intro = (
         "# Results\n\n"
@@ -819,7 +820,7 @@ def document(runs: list[Run], png_dir: Path, out: Path, command: str, head: str 
         else "Every run matches the current code."
     )
     used: set[str] = set()
-    peers = peers_section(runs)
+    peers = peers_section(runs if peer_runs is None else peer_runs)
     return "\n\n".join([intro, summary, *([peers] if peers else []), *[run_section(r, png_dir, out, used) for r in runs]]) + "\n"
 
 
@@ -833,11 +834,12 @@ def peers_section(runs: list[Run], heading: bool = True) -> str | None:
     n, rows = made
     if not rows:
         return None
-    names = ", ".join(f"`{r.path}`" for r in runs if r.kind == "mbm")
+    mbm_runs = [r for r in runs if r.kind == "mbm"]
+    names = ", ".join(f"`{r.path}` ({_short_provenance(r, 'its section or docs/results.md')})" for r in mbm_runs)
     text = (
-        f"On the {n} problems that every row below shares ({names}); success = goal reached and Drake's dense "
-        "check passed; plan times over all runs of a row, path length (rad) over its successes."
-        "\n\n" + md_table(list(peers.COLUMNS), rows)
+        f"On the {n} problems that every row below shares; success = goal reached and Drake's dense check passed; "
+        "plan times over all runs of a row (each run's own machine load), path length (rad) over its successes."
+        "\n\n" + md_table(list(peers.COLUMNS), rows) + f"\n\nFrom {names}."
     )
     return ("## Planners side by side (benchmarks.peers)\n\n" + text) if heading else text
 
@@ -937,7 +939,7 @@ def fill_markers(text: str, blocks: dict[str, str], path: Path) -> str:
     return text
 
 
-def update_readme(path: Path, runs: list[Run], out: Path) -> list[str]:
+def update_readme(path: Path, runs: list[Run], out: Path, peer_runs: list[Run] | None = None) -> list[str]:
     """Fill the README's marker blocks from ``runs`` (linking the document ``out``); returns the notes (blocks
     left as they were, runs left out)."""
     if not path.is_file():
@@ -950,7 +952,7 @@ def update_readme(path: Path, runs: list[Run], out: Path) -> list[str]:
     details = f"[{rel}]({rel})"
     made = {"table2": headline_table2(runs, details), "table1": headline_table1(runs, details)}
     if any(f"<!-- BEGIN report:{name} -->" in text for name in OPTIONAL_MARKERS):
-        made["peers"] = (peers_section(runs, heading=False), [])
+        made["peers"] = (peers_section(runs if peer_runs is None else peer_runs, heading=False), [])
     blocks, notes = {}, []
     what = {"table2": "benchmarks.mbm run with the shipped weights", "table1": "benchmarks.button run",
             "peers": "ompl-* run beside another planner"}
@@ -982,6 +984,9 @@ def make_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--png-dir", type=Path, default=None,
                     help="where the PNGs go (default: beside --out, a folder named like it: docs/results)")
+    ap.add_argument("--peers", nargs="+", type=Path, default=None, metavar="RUN_DIR",
+                    help="benchmarks.mbm folders for the planners-side-by-side table only (default: the RUN_DIRs); "
+                         "their own sections are not added")
     ap.add_argument("--readme", type=Path, default=None,
                     help="also fill this file's report:table2 / report:table1 marker blocks (nothing else changes)")
     return ap
@@ -993,6 +998,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(args, argv) -> int:
     runs = [load_run(p) for p in args.runs]
+    peer_runs = None if args.peers is None else [load_run(p) for p in args.peers]
     if args.readme is not None:
         if not args.readme.is_file():
             raise ReportError(f"--readme {args.readme}: no such file")
@@ -1002,20 +1008,20 @@ def _main(args, argv) -> int:
     shown = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
     command = " ".join(["python -m benchmarks.report", *(shlex.quote(a) for a in shown)])
     head = head_commit()
-    for r in runs:
+    for r in [*runs, *(peer_runs or [])]:
         check_staleness(r, head)
         if r.stale:
             print(f"report: {r.path}: {staleness_line(r)}", file=sys.stderr)
     out: Path = args.out
     png_dir = args.png_dir if args.png_dir is not None else out.with_suffix("")
     out.parent.mkdir(parents=True, exist_ok=True)
-    text = document(runs, png_dir, out, command, head)
+    text = document(runs, png_dir, out, command, head, peer_runs)
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, out)
     print(f"wrote {out} ({len(runs)} run(s), PNGs in {png_dir})", file=sys.stderr)
     if args.readme is not None:
-        for note in update_readme(args.readme, runs, out):
+        for note in update_readme(args.readme, runs, out, peer_runs):
             print(f"report: {note}", file=sys.stderr)
         print(f"filled the report markers of {args.readme}", file=sys.stderr)
     return 0

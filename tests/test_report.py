@@ -283,8 +283,16 @@ def test_planners_side_by_side_with_ompl(mbm_run, tmp_path):
                        f"{r['plan_time_s']:.3f}", f"{np.percentile([r['plan_time_s']], 95):.2f}", length]
     (orow,) = _table_rows(md, "ompl-tiny")
     assert orow[1:5] == ["–", "ompl-rrtconnect", "exact", "ompl"]
+    # the same configuration in a second folder is merged into its row (a problem counted once)
+    twin = _copy(mbm_run, tmp_path / "t2-tiny-twin")
+    assert report.main([str(mbm_run), str(twin), str(ompl_run), "--out", str(out)]) == 0
+    assert len([c for c in _table_rows(out.read_text(), "t2-tiny") if c[3] == "none"]) == 1
     assert report.main([str(mbm_run), "--out", str(out)]) == 0
     assert "Planners side by side" not in out.read_text()
+    # --peers: the side-by-side table from other folders, without their own sections
+    assert report.main([str(mbm_run), "--peers", str(mbm_run), str(ompl_run), "--out", str(out)]) == 0
+    md = out.read_text()
+    assert "Planners side by side" in md and _table_rows(md, "ompl-tiny") and "## ompl-tiny:" not in md
     ompl = report.load_run(ompl_run)
     assert not report.matters("cdflow_drake/fields/learned.py", ompl)
     assert not report.matters("cdflow_drake/planners/reactive.py", ompl)
