@@ -7,7 +7,7 @@ The project's planners against OMPL's (issue #21's table), from ``benchmarks.mbm
 puts this table in the document whenever the folders hold an ``ompl-*`` planner and another planner. A row is one
 configuration (preset, planner, field, solver); runs of one configuration on different problems (a benchmark split
 by sets over two processes) are merged into its row, a problem in two runs counted once. Every row is measured on
-the problems that all rows share (their count is in the table's title), so a folder of problems 1-8 next
+the problems that all rows share (their count is in the sentence above the table), so a folder of problems 1-8 next
 to one of all 800 compares problems 1-8. Path lengths (the executed path's joint-space length, rad: ``length_rad``
 in ``extras.jsonl``, recorded since 2026-12-18) are the medians over each row's successes; a run made before that
 has none ("–").

@@ -8,8 +8,8 @@ few dozen steps (bookshelf_small 2: 211 of 298 steps dropped their link rows bef
 
 ``joint_shortfall`` instead finds the least uniform shortfall ``delta >= 0`` (field units) such that
 ``A u >= b - delta`` has a solution in the box: one small LP (HiGHS, 8 variables). The step is then solved with
-every row lowered by ``delta`` (plus ``slack``): it keeps the goal objective, loses the same amount on every
-row, and, when no direction lifts them all, stays where it is rather than push one group into collision.
+every row lowered by ``delta`` (plus ``SLACK``): it keeps the goal objective and loses the same amount on every
+row, so that no group is pushed in to lift another where no direction lifts them all.
 """
 
 from __future__ import annotations
