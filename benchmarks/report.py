@@ -835,7 +835,10 @@ def peers_section(runs: list[Run], heading: bool = True) -> str | None:
     if not rows:
         return None
     mbm_runs = [r for r in runs if r.kind == "mbm"]
-    names = "; ".join(_short_provenance(r, "its section or docs/results.md") for r in mbm_runs)
+    if heading:  # the document: each run's provenance; the README block: the folders (provenance in the document)
+        names = "; ".join(_short_provenance(r, "its section or docs/results.md") for r in mbm_runs)
+    else:
+        names = ", ".join(f"`{r.path}`" + (" (stale)" if r.stale else "") for r in mbm_runs)
     text = (
         f"On the {n} problems that every row below shares; success = goal reached and Drake's dense check passed; "
         "plan times over all runs of a row (each run's own machine load), path length (rad) over its successes."
