@@ -483,9 +483,9 @@ def run_unit(unit: dict) -> list[dict]:
 
 # ----------------------------------------------------------------------------------------------- main
 def _choose_fields(values: list[str] | None) -> list[str]:
-    from cdflow_drake.fields import FIELD_NAMES
+    from cdflow_drake.fields import field_names
 
-    return choose_names(values, FIELD_NAMES, "field", DEFAULT_FIELDS)
+    return choose_names(values, field_names(), "field", DEFAULT_FIELDS)
 
 
 def write_placements(path: Path, placements: list[dict]) -> None:

@@ -100,9 +100,10 @@ DEFAULT_FIELDS: tuple[str, ...] = ("none", "sdf", "cdf", "cdflow")
 
 # ----------------------------------------------------------------------------------------------- names
 def field_names() -> tuple[str, ...]:
-    from cdflow_drake.fields import FIELD_NAMES
+    """The built-in fields and the labels ``--weights LABEL=PATH`` registered."""
+    from cdflow_drake.fields import field_names as names
 
-    return tuple(FIELD_NAMES)
+    return names()
 
 
 def resolve_sets(values: list[str] | None, available: list[str]) -> list[str]:

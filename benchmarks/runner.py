@@ -252,15 +252,19 @@ def run_metadata(argv: Sequence[str] | None = None) -> dict:
 
 
 def weights_metadata() -> dict:
-    """Path and SHA-256 of the weights each learned network loads now (``--weights`` honoured); None if absent."""
+    """Path and SHA-256 of the weights each learned network (and each ``--weights LABEL=PATH`` field) loads now."""
     import hashlib
 
+    from cdflow_drake.fields import labelled_weights
     from cdflow_drake.fields.learned import WEIGHTS_ENV, weights_path
 
     out = {}
     for net in WEIGHTS_ENV:
         p = weights_path(net)
         out[net] = {"path": str(p), "sha256": hashlib.sha256(p.read_bytes()).hexdigest()} if p.is_file() else None
+    for label, (net, path) in labelled_weights().items():  # --weights LABEL=PATH: extra fields beside the shipped
+        p = Path(path)
+        out[label] = {"net": net, "path": path, "sha256": hashlib.sha256(p.read_bytes()).hexdigest()} if p.is_file() else None
     return out
 
 

@@ -299,7 +299,7 @@ def mbm_check(fields: dict, sets: list[str], problems: list[int], n_perturb: int
 
 def _field_makers(names: list[str], weights: dict[str, str]) -> dict:
     """label -> make(scene): shipped fields by name; ``LABEL=PATH`` weights files as extra labelled fields."""
-    from .fields import make_field
+    from .fields import make_field, register_weights
     from .fields.learned import make_learned_field
 
     makers = {}
@@ -311,9 +311,8 @@ def _field_makers(names: list[str], weights: dict[str, str]) -> dict:
     for label, path in weights.items():
         if label in ("cdf", "cdflow"):
             continue
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-        net = "cdf" if blob.get("class") in ("CDFNet", "LinkCDFNet") else "cdflow"
-        makers[label] = lambda scene, n=net, w=path: make_learned_field(n, scene, weights=w)
+        register_weights(label, path)  # the network kind is read from the file
+        makers[label] = lambda scene, n=label: make_field(n, scene)
     return makers
 
 

@@ -52,7 +52,8 @@ def _lines(path: Path) -> list[dict]:
         (["--opt", "max_steps=2.5"], "expected int"),
         (["--preset", "fast"], "valid presets: paper, field, robust"),
         (["--planner", "trajopt", "--preset", "field"], "valid presets for trajopt: paper, robust"),
-        (["--weights", "cdflow"], "use cdf=PATH or cdflow=PATH"),
+        (["--weights", "cdflow"], "use cdf=PATH, cdflow=PATH or LABEL=PATH"),
+        (["--weights", "sdf=/no/such/cdflow.pt"], "'sdf' is a built-in field; use cdf=, cdflow= or a new label"),
         (["--weights", "cdflow=/no/such/cdflow.pt"], "no such file"),
     ],
 )
@@ -101,6 +102,28 @@ def test_weights_option_points_the_fields_at_other_files(tmp_path, monkeypatch):
     use_weights([f"cdf={copy}"])
     assert weights_path("cdf") == copy.resolve() and weights_path("cdflow").parent == shipped.parent
     assert load_network("cdf") is not load_network("cdf", str(shipped))  # cached per file
+
+
+def test_labelled_weights_run_beside_the_shipped_ones_in_worker_processes(tmp_path, monkeypatch):
+    """``--field cdflow cdflow-copy --weights cdflow-copy=...``: both fields in one run, in a worker process; the
+    same weights under a label plan exactly as the shipped name does."""
+    import json
+
+    from cdflow_drake.fields.learned import weights_path
+    from cdflow_drake.fields.registry import LABELLED_WEIGHTS_ENV
+
+    monkeypatch.delenv(LABELLED_WEIGHTS_ENV, raising=False)
+    out = tmp_path / "r"
+    args = ["--field", "cdflow", "cdflow-copy", "--weights", f"cdflow-copy={weights_path('cdflow')}", "--solver", "osqp"]
+    rc = mbm.main([*args, "--sets", EASY[0], "--problems", str(EASY[1]), "--workers", "1", "--no-progress", "--quiet",
+                   "--out", str(out)])
+    assert rc == 0
+    rows = {r["field"]: r for r in map(json.loads, (out / "results.jsonl").read_text().splitlines())}
+    assert set(rows) == {"cdflow", "cdflow-copy"}
+    same = [k for k in rows["cdflow"] if k not in ("field", "plan_time_s", "field_time_s")]
+    assert {k: rows["cdflow"][k] for k in same} == {k: rows["cdflow-copy"][k] for k in same}
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["weights"]["cdflow-copy"]["sha256"] == meta["weights"]["cdflow"]["sha256"]
 
 
 def test_cli_error_has_no_traceback_in_a_subprocess(tmp_path):

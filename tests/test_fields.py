@@ -281,3 +281,39 @@ def test_numba_can_be_switched_off():
     env = {**os.environ, "CDFLOW_DRAKE_NO_NUMBA": "1"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_labelled_weights_are_a_field_beside_the_shipped_one(box_problem, box_scene, monkeypatch):
+    from cdflow_drake.fields import field_names, labelled_weights, register_weights
+    from cdflow_drake.fields.learned import weights_path
+    from cdflow_drake.fields.registry import LABELLED_WEIGHTS_ENV
+
+    monkeypatch.delenv(LABELLED_WEIGHTS_ENV, raising=False)  # restored after the test
+    assert register_weights("cdflow-copy", weights_path("cdflow")) == "cdflow"
+    assert register_weights("cdf-copy", weights_path("cdf")) == "cdf"
+    assert labelled_weights()["cdf-copy"] == ("cdf", str(weights_path("cdf").resolve()))
+    assert field_names()[: len(FIELD_NAMES)] == FIELD_NAMES and {"cdflow-copy", "cdf-copy"} <= set(field_names())
+    q = np.asarray(box_problem.start)[None]
+    for label, net in (("cdflow-copy", "cdflow"), ("cdf-copy", "cdf")):
+        a, b = make_field(label, box_scene), make_field(net, box_scene)
+        assert a.name == label
+        ra, rb = a.evaluate(q), b.evaluate(q)
+        np.testing.assert_array_equal(ra.value, rb.value)
+        np.testing.assert_array_equal(ra.grad, rb.grad)
+
+
+def test_bad_labelled_weights_name_the_fix(tmp_path, monkeypatch):
+    from cdflow_drake.fields import register_weights
+    from cdflow_drake.fields.learned import weights_path
+    from cdflow_drake.fields.registry import LABELLED_WEIGHTS_ENV
+
+    monkeypatch.delenv(LABELLED_WEIGHTS_ENV, raising=False)
+    with pytest.raises(ValueError, match=r"bad weights label 'cdflow': use a new name such as 'cdflow-old'"):
+        register_weights("cdflow", weights_path("cdflow"))
+    with pytest.raises(FileNotFoundError, match="no weights file at"):
+        register_weights("mine", tmp_path / "none.pt")
+    with pytest.raises(ValueError, match=r"unknown field 'mine'; valid fields: sdf, .*none"):
+        make_field("mine", Scene(points=np.zeros((1, 3))))
+    monkeypatch.setenv(LABELLED_WEIGHTS_ENV, "{not json")
+    with pytest.raises(ValueError, match="is not JSON"):
+        make_field("mine", Scene(points=np.zeros((1, 3))))

@@ -1,7 +1,7 @@
 """Scene fields by name: ``sdf``, ``sdf-ee``, ``cdf``, ``cdflow``, ``cdflow-mc``, ``none`` (the null field)."""
 
 from .base import FieldResult, JointSpaceBallField, Scene, SceneField, check_points, check_q
-from .registry import FIELD_NAMES, check_field_name, make_field
+from .registry import FIELD_NAMES, check_field_name, field_names, labelled_weights, make_field, register_weights
 
 __all__ = [
     "FIELD_NAMES",
@@ -10,7 +10,10 @@ __all__ = [
     "Scene",
     "SceneField",
     "check_field_name",
+    "field_names",
+    "labelled_weights",
     "check_points",
     "check_q",
     "make_field",
+    "register_weights",
 ]

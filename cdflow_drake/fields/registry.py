@@ -1,8 +1,17 @@
-"""Fields by name."""
+"""Fields by name: the built-in ones (``FIELD_NAMES``) and weights files registered under a label.
+
+A label (``register_weights("cdflow-old", "OLD/cdflow.pt")``) is a learned field of the network kind the file
+holds, with those weights: ``make_field("cdflow-old", scene)``. Labels live in the environment variable
+``LABELLED_WEIGHTS_ENV`` (JSON), so worker processes started later see them too; this is how the benchmarks' ``--weights
+LABEL=PATH`` put two weights files side by side in one run.
+"""
 
 from __future__ import annotations
 
+import json
+import os
 from collections.abc import Callable
+from pathlib import Path
 
 from .base import Scene, SceneField
 
@@ -46,13 +55,67 @@ _FACTORIES: dict[str, Callable[..., SceneField]] = {
 }
 
 
+LABELLED_WEIGHTS_ENV = "CDFLOW_DRAKE_LABELLED_WEIGHTS"
+"""Environment variable holding the registered labels: JSON ``{label: [net, path]}``."""
+
+
+def labelled_weights() -> dict[str, tuple[str, str]]:
+    """The registered labels: ``{label: (net, path)}``, net ``cdf`` or ``cdflow``."""
+    raw = os.environ.get(LABELLED_WEIGHTS_ENV)
+    if not raw:
+        return {}
+    try:
+        return {str(k): (str(v[0]), str(v[1])) for k, v in json.loads(raw).items()}
+    except (ValueError, TypeError, IndexError, AttributeError):
+        raise ValueError(
+            f"${LABELLED_WEIGHTS_ENV} is not JSON {{label: [net, path]}}: {raw[:80]!r}; unset it or use register_weights"
+        ) from None
+
+
+def register_weights(label: str, path: str | os.PathLike) -> str:
+    """Register the weights file ``path`` as the field ``label``; returns its network kind (``cdf`` / ``cdflow``).
+
+    The kind is read from the file. ``label`` must not be a built-in field name (those take other weights through
+    ``--weights cdflow=PATH``, i.e. ``$CDFLOW_DRAKE_CDFLOW_WEIGHTS``).
+    """
+    from ..weights import read_weights
+    from .learned import NETWORK_CLASSES
+
+    if not label or "=" in label or label in _FACTORIES:
+        raise ValueError(
+            f"bad weights label {label!r}: use a new name such as 'cdflow-old' (not one of {', '.join(FIELD_NAMES)})"
+        )
+    p = Path(path).resolve()
+    cls = read_weights(p).get("class")
+    net = next((n for n, classes in NETWORK_CLASSES.items() if cls in classes), None)
+    if net is None:
+        raise ValueError(f"{p} holds a {cls!r} network, not a cdf or cdflow one")
+    table = {k: list(v) for k, v in labelled_weights().items()}
+    table[label] = [net, str(p)]
+    os.environ[LABELLED_WEIGHTS_ENV] = json.dumps(table)
+    return net
+
+
+def field_names() -> tuple[str, ...]:
+    """``FIELD_NAMES`` and the registered labels."""
+    return FIELD_NAMES + tuple(k for k in labelled_weights() if k not in _FACTORIES)
+
+
 def check_field_name(name: str) -> str:
-    """``name`` if it is a known field, else a ValueError listing the valid names."""
-    if name not in _FACTORIES:
-        raise ValueError(f"unknown field {name!r}; valid fields: {', '.join(FIELD_NAMES)}")
+    """``name`` if it is a known field (or a registered label), else a ValueError listing the valid names."""
+    if name not in _FACTORIES and name not in labelled_weights():
+        raise ValueError(f"unknown field {name!r}; valid fields: {', '.join(field_names())}")
     return name
 
 
 def make_field(name: str, scene: Scene, **kwargs) -> SceneField:
-    """The field ``name`` bound to ``scene`` (see ``FIELD_NAMES``)."""
-    return _FACTORIES[check_field_name(name)](scene, **kwargs)
+    """The field ``name`` bound to ``scene`` (see ``FIELD_NAMES``; a registered label: its weights)."""
+    if name in _FACTORIES:
+        return _FACTORIES[name](scene, **kwargs)
+    check_field_name(name)
+    from .learned import make_learned_field
+
+    net, path = labelled_weights()[name]
+    field = make_learned_field(net, scene, weights=path, **kwargs)
+    field.name = name
+    return field
