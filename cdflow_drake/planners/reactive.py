@@ -77,6 +77,7 @@ from .rows import (
     FieldSample,
     LinkRows,
     LookaheadRow,
+    MemoryRows,
     Rows,
     StepContext,
     no_rows,
@@ -123,6 +124,9 @@ def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> Failur
         PlanStatus.FIELD_ERROR, f"field evaluation failed in step {step}: {type(ev.error).__name__}: {ev.error}"
     )
 
+
+N_MEMORY_ROWS = 7
+"""Rows carried from earlier steps (``ReactiveOptions.memory``) at most, per step."""
 
 SAFETY_ROWS = 8
 """The Drake safety filter's rows at most (closest pairs) at ``q_k``, and as many again at the tentative ``q_{k+1}``."""
@@ -245,6 +249,8 @@ class ReactiveOptions:
     link_activation: float = 0.3
     row_conflict: str = "drop"
     field_backtrack: bool = False
+    memory: int = 0
+    memory_activation: float = 0.05
     solver_options: dict = field(default_factory=dict)
 
     @classmethod
@@ -302,6 +308,10 @@ class ReactivePlanner:
         self._link_provider = LinkRows(o.link_activation)
         self._lookahead_row = LookaheadRow(self.evaluator)
         self._backtrack = FieldBacktrack(self.evaluator, self.limits.clip) if o.field_backtrack else None
+        if o.memory < 0:
+            raise ValueError(f"memory must be >= 0 (steps whose field rows are carried), got {o.memory}")
+        self._memory = MemoryRows(int(o.memory), o.memory_activation, max_rows=N_MEMORY_ROWS) if o.memory else None
+        self._n_safe += N_MEMORY_ROWS if self._memory is not None else 0
         # The QP step also holds the lookahead rows; IPOPT's keeps the field row nonlinear and has no lookahead.
         n_rows = self._n_safe + (int(o.lookahead) if self.solver in QP_SOLVERS else 0)
         self._step = make_step(
@@ -388,6 +398,8 @@ class ReactivePlanner:
         fr, relaxed = self._field_row.value(q, ctx)
         st.n_relaxed += relaxed
         link = self._link_provider.rows(q, ctx) if self.link_rows else no_rows()
+        if self._memory is not None:  # the last steps' rows join the link rows (relaxed or dropped with them)
+            link = stack_rows(link, self._memory.rows(q, ctx))
         safe = safety.rows(q, ctx) if safety is not None else no_rows()
         t0 = time.perf_counter()
         f0 = self.evaluator.time_s
@@ -427,6 +439,8 @@ class ReactivePlanner:
         """A new drive: forget the warm start (``state.u_prev`` and the step solver's, ``StepSolver.reset``)."""
         state.u_prev = np.zeros(7)
         self._step.reset()
+        if self._memory is not None:
+            self._memory.reset()
 
     def drive_leg(
         self, state: RunState, target: np.ndarray, stop: np.ndarray, *, budget: float | None = None,
@@ -475,6 +489,8 @@ class ReactivePlanner:
             ctx = self._context(q, goal, floor, sample)
             u0 = np.clip(u_prev, ctx.lb, ctx.ub)
             u, ok, its, blocks = self._step_velocity(q, target, ctx, st, u0)
+            if self._memory is not None:
+                self._memory.remember(q, sample)
             st.iterations += its
             if ev.error is not None:
                 return Leg(LegEnd.FAILED, _field_failure(ev, k, o.time_limit_s))
