@@ -15,6 +15,7 @@ from cdflow_drake.planners.refine import (
     colliding_samples,
     knots_on_polyline,
     resample_path,
+    resample_steps,
     segment_free,
     shortcut_path,
 )
@@ -61,6 +62,48 @@ def test_knots_on_polyline_keep_every_vertex():
     np.testing.assert_allclose(np.linalg.norm(np.diff(knots, axis=0), axis=1), [0.5] * 8)
     with pytest.raises(ValueError, match="cannot hold"):
         knots_on_polyline(poly, 2)
+
+
+def test_resample_steps_cuts_each_segment_into_the_fewest_admissible_steps():
+    e0, e1 = np.eye(7)[0], np.eye(7)[1]
+    poly = np.stack([np.zeros(7), 0.1 * e0, 0.1 * e0 + 0.25 * e1])
+    out = resample_steps(poly, 0.04)  # 0.1 rad: 3 steps; 0.25 rad: 7 steps
+    assert out.shape == (11, 7)
+    np.testing.assert_allclose(out[[0, 3, 10]], poly, atol=1e-15)
+    assert np.max(np.abs(np.diff(out, axis=0))) <= 0.04 + 1e-12
+    np.testing.assert_allclose(resample_steps(poly, 1.0), poly)  # every segment within one step: unchanged
+    per_joint = np.full(7, 0.04)
+    per_joint[0] = 0.1
+    assert len(resample_steps(poly, per_joint)) == 1 + 1 + 7
+    with pytest.raises(ValueError, match="must be > 0"):
+        resample_steps(poly, 0.0)
+
+
+def test_reactive_shortcut_shortens_a_robust_plan_and_stays_drake_free(box4):
+    """The robust preset with ``shortcut``: the same drive, then Drake-checked shortcuts; shorter, still free under
+    the judge's dense check, admissible steps; without an oracle a clear error."""
+    from cdflow_drake.planners import REACTIVE_PRESETS
+    from cdflow_drake.planners.reactive import ReactivePlanner
+
+    problem, oracle, _ = box4
+    field = blind_field()
+    out = {}
+    for shortcut in (False, True):
+        planner = ReactivePlanner(field, "osqp", **REACTIVE_PRESETS["robust"], shortcut=shortcut)
+        out[shortcut] = planner.plan(problem.start, problem.goal, oracle=oracle)
+    plain, short = out[False], out[True]
+    assert plain.success and short.success
+
+    def length(path):
+        return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+
+    assert short.extra["length_before_shortcut_rad"] == pytest.approx(length(plain.path), rel=1e-9)
+    assert length(short.path) < 0.95 * length(plain.path)
+    np.testing.assert_allclose(short.path[[0, -1]], plain.path[[0, -1]])
+    assert np.max(np.abs(np.diff(short.path, axis=0))) <= 0.02 * 2.0 + 1e-9  # dt u_max per joint
+    assert oracle.check_path(short.path).free
+    with pytest.raises(ValueError, match="shortcut=True checks the shortcuts with Drake"):
+        ReactivePlanner(field, "osqp", shortcut=True).plan(problem.start, problem.goal)
 
 
 def test_shortcut_path_keeps_the_ends_and_checks_every_segment(box4):

@@ -68,9 +68,10 @@ from .escapes import ESCAPE_CANDIDATES as ESCAPE_CANDIDATES
 from .escapes import Escapes
 from .field_backtrack import FieldBacktrack
 from .leg import STEP_CAP, Leg, LegEnd, RunState
+from .refine import resample_steps, shortcut_path
 from .registry import resolve_options
 from .relax import SLACK, joint_shortfall
-from .result import PlanResult, verify
+from .result import DENSE_STEP_RAD, PlanResult, verify
 from .rows import (
     N_LINK_ROWS,
     FieldRow,
@@ -218,6 +219,17 @@ class ReactiveOptions:
             Drake geometry). ``extra["field_backtracks"]`` and ``extra["field_stays"]`` count them. Off in every
             preset: with the ``field`` preset (OSQP, cdflow retrained 2026-12-18 with 0.95 group offsets, MBM problems 1-8) it turned 30 colliding paths of 80
             into 10 but 4 successes into stuck runs (43 against 47), and tripled the plan time.
+        memory: carry the field rows of the last ``memory`` steps into each step (``planners.rows.MemoryRows``:
+            each remembered group row moved to the step's ``q`` by first order, kept when within
+            ``memory_activation`` (rad) of the margin and not parallel to that group's row now), with the link
+            rows (relaxed or dropped with them). For a link whose nearest scene point switches from step to step.
+            0 = off (every preset).
+        shortcut: after a drive that reached the goal, shorten the path by greedy shortcuts whose every new
+            segment passes Drake's dense check at the judge's resolution (``planners.refine.shortcut_path``, as
+            OMPL simplifies its paths), then resample it at the step bound (``u_max dt`` per joint), so the result is
+            still a sequence of admissible steps. Needs the ``DrakeOracle`` passed to ``plan``; the time counts in
+            the plan time (``extra["shortcut_time_s"]``, ``extra["length_before_shortcut_rad"]``). Drake geometry:
+            never in a field-alone preset.
         solver_options: extra CasADi options for the QP (``conic``) or NLP (``nlpsol``) solver.
     """
 
@@ -251,6 +263,7 @@ class ReactiveOptions:
     field_backtrack: bool = False
     memory: int = 0
     memory_activation: float = 0.05
+    shortcut: bool = False
     solver_options: dict = field(default_factory=dict)
 
     @classmethod
@@ -541,6 +554,8 @@ class ReactivePlanner:
         self._step.n_shortcut = 0
         if self._backtrack is not None:
             self._backtrack.reset()
+        if o.shortcut and oracle is None:
+            raise ValueError("shortcut=True checks the shortcuts with Drake: pass oracle=DrakeOracle.for_problem(problem)")
         safety = None
         if o.safety:
             safety = SafetyFilter(oracle, margin=o.safety_margin, activation=o.safety_activation, max_rows=SAFETY_ROWS)
@@ -558,6 +573,12 @@ class ReactivePlanner:
             ev.deadline = None
             ev.soft_fail = False
         path = np.asarray(fwd.path)
+        shortcut = None
+        if o.shortcut and failure is None and float(np.linalg.norm(path[-1] - goal)) <= o.goal_tol:
+            t_sc = time.perf_counter()
+            before = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+            path = resample_steps(shortcut_path(path, oracle, DENSE_STEP_RAD), o.dt * self.u_max)
+            shortcut = (time.perf_counter() - t_sc, before)
         res = PlanResult.unverified(
             path,
             goal_in,
@@ -575,6 +596,8 @@ class ReactivePlanner:
             solver_status=fwd.status,
             n_relaxed=fwd.n_relaxed,
         )
+        if shortcut is not None:
+            res.extra["shortcut_time_s"], res.extra["length_before_shortcut_rad"] = shortcut
         res.extra["n_ipopt_fallback"] = self._step.n_fallback
         res.extra["n_ipopt_shortcut"] = self._step.n_shortcut
         res.extra["n_escapes"] = fwd.n_escapes

@@ -2,6 +2,7 @@
 
 - :func:`resample_path`: a (K, 7) path as ``n`` knots evenly spaced by joint-space arc length.
 - :func:`shortcut_path`: greedy shortcutting of a collision-free path, every new segment dense-checked by Drake.
+- :func:`resample_steps`: a polyline cut into steps of at most a given joint motion.
 - :func:`knots_on_polyline`: N knots on a polyline with every vertex a knot, so the knot path is the polyline.
 - :class:`ExactClearance`: Drake's exact minimum distance (robot vs scene and robot vs itself, the pairs the
   dense check judges by), as a field in metres with its joint-space gradient.
@@ -69,6 +70,22 @@ def shortcut_path(path: np.ndarray, oracle, max_step: float = GUARD_STEP_RAD) ->
         out.append(path[lo])
         i = lo
     return np.asarray(out)
+
+
+def resample_steps(poly: np.ndarray, step: np.ndarray | float) -> np.ndarray:
+    """The polyline ``poly`` (V, 7) with each segment cut into the fewest equal steps whose every joint moves at
+    most ``step`` (rad; scalar or (7,)): (K, 7), every vertex kept."""
+    poly = check_q(poly)
+    step = np.broadcast_to(np.asarray(step, dtype=np.float64), (7,))
+    if np.any(step <= 0):
+        raise ValueError(f"the step bound must be > 0 rad per joint, got {step}")
+    if len(poly) < 2:
+        return poly.copy()
+    d = np.diff(poly, axis=0)
+    n = np.maximum(1, np.ceil(np.max(np.abs(d) / step, axis=1) - 1e-9).astype(int))  # steps per segment
+    seg = np.repeat(np.arange(len(d)), n)
+    t = (np.concatenate([np.arange(1, k + 1) for k in n]) / np.repeat(n, n))[:, None]
+    return np.vstack([poly[:1], poly[seg] + t * d[seg]])
 
 
 def knots_on_polyline(poly: np.ndarray, n: int) -> np.ndarray:
