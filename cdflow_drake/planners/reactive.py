@@ -68,7 +68,7 @@ from .escapes import ESCAPE_CANDIDATES as ESCAPE_CANDIDATES
 from .escapes import Escapes
 from .field_backtrack import FieldBacktrack
 from .leg import STEP_CAP, Leg, LegEnd, RunState
-from .refine import resample_steps, shortcut_path
+from .refine import shortcut_steps
 from .registry import resolve_options
 from .relax import SLACK, joint_shortfall
 from .result import DENSE_STEP_RAD, PlanResult, verify
@@ -225,9 +225,10 @@ class ReactiveOptions:
             rows (relaxed or dropped with them). For a link whose nearest scene point switches from step to step.
             0 = off (every preset).
         shortcut: after a drive that reached the goal, shorten the path by greedy shortcuts whose every new
-            segment passes Drake's dense check at the judge's resolution (``planners.refine.shortcut_path``, as
-            OMPL simplifies its paths), then resample it at the step bound (``u_max dt`` per joint), so the result is
-            still a sequence of admissible steps. Needs the ``DrakeOracle`` passed to ``plan``; the time counts in
+            segment passes Drake's dense check at the judge's resolution (``planners.refine.shortcut_steps``, as
+            OMPL simplifies its paths), resampled at the step bound (``u_max dt`` per joint) so that the result is
+            still a sequence of admissible steps, and checked again step by step as the judge samples them (a
+            shortcut that fails keeps the drive's own steps). Needs the ``DrakeOracle`` passed to ``plan``; the time counts in
             the plan time (``extra["shortcut_time_s"]``, ``extra["length_before_shortcut_rad"]``). Drake geometry:
             never in a field-alone preset.
         solver_options: extra CasADi options for the QP (``conic``) or NLP (``nlpsol``) solver.
@@ -577,7 +578,7 @@ class ReactivePlanner:
         if o.shortcut and failure is None and float(np.linalg.norm(path[-1] - goal)) <= o.goal_tol:
             t_sc = time.perf_counter()
             before = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
-            path = resample_steps(shortcut_path(path, oracle, DENSE_STEP_RAD), o.dt * self.u_max)
+            path = shortcut_steps(path, oracle, o.dt * self.u_max, DENSE_STEP_RAD)
             shortcut = (time.perf_counter() - t_sc, before)
         res = PlanResult.unverified(
             path,

@@ -2,7 +2,8 @@
 
 - :func:`resample_path`: a (K, 7) path as ``n`` knots evenly spaced by joint-space arc length.
 - :func:`shortcut_path`: greedy shortcutting of a collision-free path, every new segment dense-checked by Drake.
-- :func:`resample_steps`: a polyline cut into steps of at most a given joint motion.
+- :func:`resample_steps`: a polyline cut into steps of at most a given joint motion; :func:`shortcut_steps`:
+  shortcuts resampled so, each checked again as the judge samples it.
 - :func:`knots_on_polyline`: N knots on a polyline with every vertex a knot, so the knot path is the polyline.
 - :class:`ExactClearance`: Drake's exact minimum distance (robot vs scene and robot vs itself, the pairs the
   dense check judges by), as a field in metres with its joint-space gradient.
@@ -13,6 +14,7 @@
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,14 +47,16 @@ def segment_free(oracle, q0: np.ndarray, q1: np.ndarray, max_step: float = GUARD
     return not any(np.any(oracle.in_collision(dense[k : k + chunk])) for k in range(1, len(dense), chunk))
 
 
-def shortcut_path(path: np.ndarray, oracle, max_step: float = GUARD_STEP_RAD) -> np.ndarray:
+def shortcut_path(path: np.ndarray, oracle, max_step: float = GUARD_STEP_RAD, return_indices: bool = False):
     """Greedy shortcuts of a collision-free (K, 7) path: from each kept vertex, the farthest later vertex
     found by doubling then bisecting whose straight segment passes the dense check.
 
     Every returned segment was checked (consecutive input vertices are assumed free, as the robust reactive
-    planner's steps are). Returns (V, 7), V <= K, the same ends.
+    planner's steps are). Returns (V, 7), V <= K, the same ends (and, with ``return_indices``, the kept
+    vertices' (V,) indices into ``path``).
     """
     path = check_q(path)
+    kept = [0]
     out = [path[0]]
     i, last = 0, len(path) - 1
     while i < last:
@@ -68,8 +72,25 @@ def shortcut_path(path: np.ndarray, oracle, max_step: float = GUARD_STEP_RAD) ->
             else:
                 hi = mid
         out.append(path[lo])
+        kept.append(lo)
         i = lo
-    return np.asarray(out)
+    return (np.asarray(out), np.asarray(kept)) if return_indices else np.asarray(out)
+
+
+def shortcut_steps(path: np.ndarray, oracle, step: np.ndarray | float, max_step: float) -> np.ndarray:
+    """``shortcut_path`` of the (K, 7) path at ``max_step``, each shortcut cut into steps of at most ``step`` rad per
+    joint (``resample_steps``) and checked again step by step, as the judge's dense check samples them; a shortcut
+    whose steps fail keeps the original steps between its ends (those are left as they are). Returns (K', 7), the
+    same ends."""
+    path = check_q(path)
+    _, kept = shortcut_path(path, oracle, max_step, return_indices=True)
+    out = [path[:1]]
+    for i, j in itertools.pairwise(kept):
+        seg = resample_steps(path[[i, j]], step) if j > i + 1 else path[i : j + 1]
+        if j > i + 1 and np.any(oracle.in_collision(densify(seg, max_step)[0][1:])):
+            seg = path[i : j + 1]  # the planner's own steps
+        out.append(seg[1:])
+    return np.vstack(out)
 
 
 def resample_steps(poly: np.ndarray, step: np.ndarray | float) -> np.ndarray:
