@@ -89,7 +89,7 @@ def test_reactive_shortcut_shortens_a_robust_plan_and_stays_drake_free(box4):
     field = blind_field()
     out = {}
     for shortcut in (False, True):
-        planner = ReactivePlanner(field, "osqp", **REACTIVE_PRESETS["robust"], shortcut=shortcut)
+        planner = ReactivePlanner(field, "osqp", **{**REACTIVE_PRESETS["robust"], "shortcut": shortcut})
         out[shortcut] = planner.plan(problem.start, problem.goal, oracle=oracle)
     plain, short = out[False], out[True]
     assert plain.success and short.success
@@ -100,7 +100,7 @@ def test_reactive_shortcut_shortens_a_robust_plan_and_stays_drake_free(box4):
     assert short.extra["length_before_shortcut_rad"] == pytest.approx(length(plain.path), rel=1e-9)
     assert length(short.path) < 0.95 * length(plain.path)
     np.testing.assert_allclose(short.path[[0, -1]], plain.path[[0, -1]])
-    assert np.max(np.abs(np.diff(short.path, axis=0))) <= 0.02 * 2.0 + 1e-9  # dt u_max per joint
+    assert np.max(np.abs(np.diff(short.path, axis=0))) <= planner.opt.dt * 2.0 + 1e-9  # dt u_max per joint
     assert oracle.check_path(short.path).free
     with pytest.raises(ValueError, match="shortcut=True checks the shortcuts with Drake"):
         ReactivePlanner(field, "osqp", shortcut=True).plan(problem.start, problem.goal)
@@ -180,7 +180,7 @@ def test_robust_trajopt_with_cdflow_and_a_shared_seed():
     assert a.success, (a.failure_reason, a.extra)
     assert a.verified_by == "drake" and a.extra["seed_success"] and not a.extra["seed_reused"]
     assert a.plan_time_s >= a.extra["seed_time_s"] > 0
-    assert a.extra["seed_steps"] > len(a.path)  # the seed's many small steps became the knots
+    assert 2 <= a.extra["seed_shortcut_vertices"] <= a.extra["seed_steps"] + 1  # the seed's vertices, shortcut
     assert a.extra["seed_knots_free"] and 2 <= a.extra["seed_shortcut_vertices"] <= len(a.path)
     assert a.extra["trust_accepted"] >= 1 and a.extra["length_rad"] <= a.extra["init_length_rad"] + 1e-9
     b = plan(problem, field, solver="qpoases", planner="trajopt", oracle=oracle, seed_cache=seeds,

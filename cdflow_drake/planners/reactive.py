@@ -102,20 +102,30 @@ DEFAULT_MARGIN = {"m": 0.01, "rad": 0.02}
 FIELD_MARGIN = {"m": 0.02, "rad": 0.05}
 """The ``field`` preset's margins: 2.5 times the defaults, for a learned field whose error near contact is ~0.02 rad."""
 
+ROBUST_DT = 0.08
+"""The ``robust`` preset's control period, s (since 2026-12-18, fourth stop; 0.02 before): with the Drake filter
+in every step a coarser step is safe, and each plan takes a quarter of the steps (same velocity bound)."""
+
 REACTIVE_PRESETS: dict[str, dict] = {
     "paper": {},
     "field": {
         "escapes": 5, "escape_growth": 1.0, "connect": 4, "max_steps": 4000,
         "lookahead": 2, "margin": FIELD_MARGIN, "u_max": 1.0, "row_conflict": "relax",
     },
-    "robust": {"safety": True, "escapes": 5, "escape_growth": 1.0, "connect": 4, "max_steps": 4000},
+    "robust": {
+        "safety": True, "escapes": 5, "escape_growth": 1.0, "connect": 4, "max_steps": 4000,
+        "dt": ROBUST_DT, "shortcut": True,
+    },
 }
 """Named option sets: ``paper`` = the defaults (the paper's planner: the field alone, one drive, 300 steps);
 ``field`` = still the field as the only collision constraint (no Drake geometry until the judge's check), with the
 random escapes and the connect, two lookahead rows, the margin of ``FIELD_MARGIN``, half the velocity bound
 (1 rad/s: 0.02 rad per joint and step), conflicting link rows relaxed together (``row_conflict``, since
 2026-12-18); ``robust`` = the Drake safety filter, the escapes and the connect, 4000
-steps for all drives together (1500 before 2026-12-16: raising it changes only the runs that reached it)."""
+steps for all drives together (1500 before 2026-12-16: raising it changes only the runs that reached it), a
+0.08 s step (``ROBUST_DT``) and the Drake-checked shortcut of the path (``shortcut``) since 2026-12-18 (fourth
+stop: on MBM problems 1-8 with cdflow and OSQP, 80 successes of 80 against 79, median plan 0.85 s against
+1.31 s, median length 4.98 rad against 5.55 on the problems both ran)."""
 
 
 def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> Failure:
