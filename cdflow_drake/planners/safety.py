@@ -10,7 +10,9 @@ under Drake's exact geometry, the same geometry the dense check judges by:
    closest, because in tight spots (a hand between two cage bars) a single row sends the robot from one
    obstacle into the next. After solving, the tentative next configuration is checked the same way and the
    pairs there that fall short are added (linearised about the tentative step) before one re-solve.
-2. **Backtracking**: the segment ``q -> q + u dt`` is checked densely (``GUARD_STEP_RAD``, twice the judge's step); while it
+2. **Backtracking**: the segment ``q -> q + u dt`` is checked densely at the judge's own samples (``DENSE_STEP_RAD``,
+   since 2026-12-18: at twice the judge's step, ``GUARD_STEP_RAD``, a 0.16 rad step of the robust preset's 0.08 s
+   period passed the filter and collided under the judge on 1 of 800 MBM problems); while it
    collides, the step is halved (at most ``max_halvings`` times, then the robot stays where it is).
 
 Since every accepted segment is checked, a path made with the filter is collision-free by construction
@@ -25,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .refine import segment_free
-from .result import GUARD_STEP_RAD
+from .result import DENSE_STEP_RAD
 from .rows import Rows, StepContext, rows_from
 
 
@@ -89,8 +91,8 @@ class SafetyFilter:
         return rows_from(pairs)
 
     def segment_free(self, q0: np.ndarray, q1: np.ndarray) -> bool:
-        """The segment ``q0 -> q1`` (rad) is collision-free at the dense check's resolution (``q0`` assumed free)."""
-        return segment_free(self.oracle, q0, q1, GUARD_STEP_RAD)
+        """The segment ``q0 -> q1`` (rad) is collision-free at the judge's samples (``q0`` assumed free)."""
+        return segment_free(self.oracle, q0, q1, DENSE_STEP_RAD)
 
     def backtrack(self, q: np.ndarray, u: np.ndarray, dt: float, clip) -> np.ndarray:
         """The longest of ``u, u/2, u/4, ...`` whose segment from ``q`` is free (0 if none), rad/s."""
