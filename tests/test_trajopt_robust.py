@@ -100,6 +100,7 @@ def test_reactive_shortcut_shortens_a_robust_plan_and_stays_drake_free(box4):
     assert short.extra["length_before_shortcut_rad"] == pytest.approx(length(plain.path), rel=1e-9)
     assert length(short.path) < 0.95 * length(plain.path)
     np.testing.assert_allclose(short.path[[0, -1]], plain.path[[0, -1]])
+    assert short.steps == plain.steps > len(short.path) - 1  # Opt Steps: the control steps solved, not the vertices
     assert np.max(np.abs(np.diff(short.path, axis=0))) <= planner.opt.dt * 2.0 + 1e-9  # dt u_max per joint
     assert oracle.check_path(short.path).free
     with pytest.raises(ValueError, match="shortcut=True checks the shortcuts with Drake"):

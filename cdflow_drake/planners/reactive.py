@@ -597,7 +597,7 @@ class ReactivePlanner:
             plan_time_s=time.perf_counter() - t_start,
             field_time_s=ev.time_s,
             solver_time_s=fwd.solver_time - fwd.field_in_solver,
-            steps=len(path) - 1,
+            steps=len(fwd.path) - 1,  # the control steps solved (the shortcut path has fewer vertices)
             iterations=fwd.iterations,
             planner=self.planner_name,
             solver=self.solver,
