@@ -385,7 +385,7 @@ def write_zero_level(path: Path, level: float, command: str, group_offsets: list
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .fields.learned import load_network
+    from .fields.learned import load_network, weights_kind
     from .train_io import load_batch, load_pool_tensors
 
     ap = argparse.ArgumentParser(prog="python -m cdflow_drake.evaluate", description=__doc__,
@@ -464,10 +464,7 @@ def main(argv: list[str] | None = None) -> int:
             held = load_pool_tensors(args.pool, "test")
             rows = {}
             for label, path in {**{f: None for f in (args.fields or ["cdf", "cdflow"])}, **weights}.items():
-                base = label if label in ("cdf", "cdflow") else None
-                if base is None:
-                    blob = torch.load(path, map_location="cpu", weights_only=True)
-                    base = "cdf" if blob.get("class") in ("CDFNet", "LinkCDFNet") else "cdflow"
+                base = label if label in ("cdf", "cdflow") else weights_kind(path)
                 net = load_network(base, path or weights.get(base))
                 offsets = None
                 if args.calibrate and args.offsets is not None and getattr(net, "per_link", False):

@@ -59,6 +59,17 @@ NETWORK_CLASSES = {"cdf": ("CDFNet", "LinkCDFNet"), "cdflow": ("CDFlowNet", "Lin
 """Network classes a weights file of each field may hold (whole-robot and per-link-group)."""
 
 
+def weights_kind(path: str | os.PathLike) -> str:
+    """The field a weights file serves, ``cdf`` or ``cdflow``, read from the network class it holds."""
+    from ..weights import read_weights
+
+    cls = read_weights(path).get("class")
+    net = next((n for n, classes in NETWORK_CLASSES.items() if cls in classes), None)
+    if net is None:
+        raise ValueError(f"{path} holds a {cls!r} network, not a cdf or cdflow one")
+    return net
+
+
 @lru_cache(maxsize=8)
 def _load_network(field: str, path: str):
     from .. import models

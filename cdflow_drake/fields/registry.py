@@ -78,18 +78,14 @@ def register_weights(label: str, path: str | os.PathLike) -> str:
     The kind is read from the file. ``label`` must not be a built-in field name (those take other weights through
     ``--weights cdflow=PATH``, i.e. ``$CDFLOW_DRAKE_CDFLOW_WEIGHTS``).
     """
-    from ..weights import read_weights
-    from .learned import NETWORK_CLASSES
+    from .learned import weights_kind
 
     if not label or "=" in label or label in _FACTORIES:
         raise ValueError(
             f"bad weights label {label!r}: use a new name such as 'cdflow-old' (not one of {', '.join(FIELD_NAMES)})"
         )
     p = Path(path).resolve()
-    cls = read_weights(p).get("class")
-    net = next((n for n, classes in NETWORK_CLASSES.items() if cls in classes), None)
-    if net is None:
-        raise ValueError(f"{p} holds a {cls!r} network, not a cdf or cdflow one")
+    net = weights_kind(p)
     table = {k: list(v) for k, v in labelled_weights().items()}
     table[label] = [net, str(p)]
     os.environ[LABELLED_WEIGHTS_ENV] = json.dumps(table)
@@ -112,10 +108,12 @@ def make_field(name: str, scene: Scene, **kwargs) -> SceneField:
     """The field ``name`` bound to ``scene`` (see ``FIELD_NAMES``; a registered label: its weights)."""
     if name in _FACTORIES:
         return _FACTORIES[name](scene, **kwargs)
-    check_field_name(name)
+    labels = labelled_weights()
+    if name not in labels:
+        check_field_name(name)  # raises, listing the valid names
     from .learned import make_learned_field
 
-    net, path = labelled_weights()[name]
+    net, path = labels[name]
     field = make_learned_field(net, scene, weights=path, **kwargs)
     field.name = name
     return field
