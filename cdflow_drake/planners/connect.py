@@ -43,18 +43,29 @@ class Connect:
 
     rounds: int
     seed: int = 0
+    plain: int = 0
 
     def __post_init__(self) -> None:
         if self.rounds < 0:
             raise ValueError(f"Connect: rounds must be >= 0 (0: off), got {self.rounds}")
+        if self.plain < 0:
+            raise ValueError(f"Connect: plain must be >= 0 (drives made with plain_drive), got {self.plain}")
 
-    def drive(self, drive: Drive, fwd: RunState, goal: np.ndarray) -> Failure | None:
+    def drive(
+        self, drive: Drive, fwd: RunState, goal: np.ndarray, plain_drive: Drive | None = None
+    ) -> Failure | None:
         """Drive ``fwd`` to ``goal`` (7,) rad; when stuck, connect with drives from the goal (module docstring).
 
-        On success ``fwd.path`` is the joined path (start to goal) and None is returned; else the last drive's
-        failure. ``fwd.n_connect_rounds`` counts the rounds started; the goal's counters are added to ``fwd``'s.
-        All drives share ``fwd.k`` (the step counter) and ``fwd.safety``."""
-        failure = drive(fwd, goal)
+        ``plain_drive`` (e.g. ``Escapes(0).drive``) makes the first ``plain`` drives (the forward one is drive 0,
+        round r is drive r) instead of ``drive``, so that the connect starts at the first stuck and the escapes
+        come in the later rounds. On success ``fwd.path`` is the joined path (start to goal) and None is
+        returned; else the last drive's failure. ``fwd.n_connect_rounds`` counts the rounds started; the goal's
+        counters are added to ``fwd``'s. All drives share ``fwd.k`` (the step counter) and ``fwd.safety``."""
+
+        def drive_no(i: int) -> Drive:
+            return plain_drive if plain_drive is not None and i < self.plain else drive
+
+        failure = drive_no(0)(fwd, goal)
         if failure is None or failure.status is not PlanStatus.STUCK or self.rounds == 0:
             return failure
         safety = fwd.safety
@@ -70,7 +81,7 @@ class Connect:
             nodes = np.asarray(other.path)
             j = 0 if rounds == 1 else int(np.argmin(np.linalg.norm(nodes - mover.path[-1], axis=1)))
             mover.k = max(fwd.k, bwd.k)
-            why = drive(mover, nodes[j].copy())
+            why = drive_no(rounds)(mover, nodes[j].copy())
             fwd.k = bwd.k = mover.k
             if why is None:
                 if safety is None or safety.segment_free(mover.path[-1], nodes[j]):

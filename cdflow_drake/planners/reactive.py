@@ -207,6 +207,9 @@ class ReactiveOptions:
             most ``connect`` drives, until they meet (a greedy bidirectional connect, as RRT-Connect's, with two
             paths instead of trees); the path is then the start's run up to the meeting node followed by the
             goal's run reversed. 0 = off. All drives share ``max_steps``.
+        plain_drives: with ``connect``, the first this many drives (the run from the start, then the connect's
+            rounds in order) make no escapes, so that the connect starts at the first stuck and the escapes come
+            in the later rounds (0: every drive has its escapes, the presets until 2026-12-18).
         safety: add the Drake safety filter (``planners.safety``): exact-geometry rows near contact and
             backtracking of colliding steps, so the executed path is collision-free by construction. Needs a
             ``DrakeOracle`` passed to ``plan``. Off by default (the paper's setting: the field alone).
@@ -265,6 +268,7 @@ class ReactiveOptions:
     escape_growth: float = 0.0
     seed: int = 0
     connect: int = 0
+    plain_drives: int = 0
     safety: bool = False
     safety_margin: float = 0.005
     safety_activation: float = 0.05
@@ -318,7 +322,10 @@ class ReactivePlanner:
             raise ValueError(f"connect must be >= 0 (0: off), got {o.connect}")
         # The drive strategies (planners.escapes, planners.connect) around this planner's legs (drive_leg).
         self.escapes = Escapes(o.escapes, o.escape_radius, o.escape_steps, o.escape_growth)
-        self.connect = Connect(o.connect, o.seed)
+        if o.plain_drives < 0:
+            raise ValueError(f"plain_drives must be >= 0 (drives without escapes), got {o.plain_drives}")
+        self.connect = Connect(o.connect, o.seed, o.plain_drives)
+        self._plain = Escapes(0, o.escape_radius, o.escape_steps, o.escape_growth)
         if o.safety and not 0 <= o.safety_margin < o.safety_activation:
             raise ValueError("safety: need 0 <= safety_margin < safety_activation")
         self._n_safe = 2 * SAFETY_ROWS if o.safety else 0  # rows at q_k, rows at the tentative q_{k+1}
@@ -575,7 +582,9 @@ class ReactivePlanner:
         try:
             vg, _ = ev(goal[None])
             fwd.floor = min(0.0, float(vg[0])) if ev.error is None and np.isfinite(vg[0]) else 0.0
-            failure = self.connect.drive(partial(self.escapes.drive, self), fwd, goal)
+            failure = self.connect.drive(
+                partial(self.escapes.drive, self), fwd, goal, plain_drive=partial(self._plain.drive, self)
+            )
         except FieldDeadlineError:
             failure = Failure(PlanStatus.TIMEOUT, f"timeout after {o.time_limit_s:g} s")
         except SOLVER_ERRORS as exc:  # a solver exception ends this run, never the benchmark
