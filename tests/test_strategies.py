@@ -140,6 +140,10 @@ def test_strategies_reject_bad_input_naming_the_fix():
         Connect(rounds=-2)
     with pytest.raises(ValueError, match=r"connect must be >= 0 \(0: off\)"):
         ReactivePlanner(Wall(), "osqp", connect=-1)
+    with pytest.raises(ValueError, match=r"Connect: plain must be >= 0"):
+        Connect(rounds=2, plain=-1)
+    with pytest.raises(ValueError, match=r"plain_drives must be >= 0 \(drives without escapes\)"):
+        ReactivePlanner(Wall(), "osqp", plain_drives=-1)
 
 
 def straight_drive(limit: int):
@@ -179,6 +183,52 @@ def test_connect_alternates_drives_and_joins_at_the_nearest_node():
     st = new_state()
     assert Connect(rounds=0).drive(straight_drive(10), st, GOAL).status is PlanStatus.STUCK
     assert st.n_connect_rounds == 0 and len(st.path) == 11
+
+
+def test_connect_makes_its_first_plain_drives_with_the_plain_drive():
+    """``plain=2``: the forward drive and round 1 use ``plain_drive`` (5 steps each), the later rounds the full
+    drive (10 steps each): 5 + 5 + 10 + 10 + 10 = 40 of the 50 steps in 4 rounds (stuck), 50 in 5 (joined)."""
+    calls = []
+
+    def tagged(tag, limit):
+        inner = straight_drive(limit)
+
+        def drive(state, aim):
+            calls.append(tag)
+            return inner(state, aim)
+
+        return drive
+
+    st = new_state()
+    why = Connect(rounds=4, plain=2).drive(tagged("full", 10), st, GOAL, plain_drive=tagged("plain", 5))
+    assert why.status is PlanStatus.STUCK and calls == ["plain", "plain", "full", "full", "full"] and st.k == 40
+    calls.clear()
+    st = new_state()
+    assert Connect(rounds=5, plain=2).drive(tagged("full", 10), st, GOAL, plain_drive=tagged("plain", 5)) is None
+    assert calls == ["plain", "plain", "full", "full", "full", "full"] and st.k == 50
+    path = np.asarray(st.path)
+    np.testing.assert_array_equal(path[0], START)
+    np.testing.assert_array_equal(path[-1], GOAL)
+    assert np.abs(np.diff(path, axis=0)).max() <= STEP + 1e-9
+    # without a plain drive (or with plain=0) every drive is the full one, as before
+    for connect, plain_drive in ((Connect(rounds=4, plain=2), None), (Connect(rounds=4), tagged("plain", 5))):
+        calls.clear()
+        st = new_state()
+        assert connect.drive(tagged("full", 10), st, GOAL, plain_drive=plain_drive) is None
+        assert calls == ["full"] * 5 and st.k == 50
+
+
+def test_plain_drives_start_the_connect_at_the_first_stuck(bars1):
+    """table_bars_panda/0001 (null field, Drake filter): with ``plain_drives=2`` the forward drive sticks with no
+    escape and the connect starts at once; ``plain_drives=0`` escapes first. Both paths pass Drake's check."""
+    problem, oracle, field = bars1
+    common = dict(solver="osqp", oracle=oracle, safety=True, escapes=5, escape_growth=1.0, connect=6, max_steps=3000)
+    plain = plan(problem, field, plain_drives=2, **common)
+    escaping = plan(problem, field, **common)
+    assert escaping.extra["n_escapes"] >= 1 and escaping.extra["connect_rounds"] == 0
+    assert plain.extra["connect_rounds"] >= 1
+    for res in (plain, escaping):
+        assert res.success and oracle.check_path(res.path).free
 
 
 def mbm_case(set_name: str, index: int, field_name: str):

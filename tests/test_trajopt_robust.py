@@ -81,7 +81,8 @@ def test_resample_steps_cuts_each_segment_into_the_fewest_admissible_steps():
 
 def test_reactive_shortcut_shortens_a_robust_plan_and_stays_drake_free(box4):
     """The robust preset with ``shortcut``: the same drive, then Drake-checked shortcuts; shorter, still free under
-    the judge's dense check, admissible steps; without an oracle a clear error."""
+    the judge's dense check, admissible steps; without an oracle a clear error. (Escapes first, ``plain_drives=0``:
+    the drive wanders, so there is much to cut; the preset's connect-first path is already within 5 %.)"""
     from cdflow_drake.planners import REACTIVE_PRESETS
     from cdflow_drake.planners.reactive import ReactivePlanner
 
@@ -89,7 +90,7 @@ def test_reactive_shortcut_shortens_a_robust_plan_and_stays_drake_free(box4):
     field = blind_field()
     out = {}
     for shortcut in (False, True):
-        planner = ReactivePlanner(field, "osqp", **{**REACTIVE_PRESETS["robust"], "shortcut": shortcut})
+        planner = ReactivePlanner(field, "osqp", **{**REACTIVE_PRESETS["robust"], "shortcut": shortcut, "plain_drives": 0})
         out[shortcut] = planner.plan(problem.start, problem.goal, oracle=oracle)
     plain, short = out[False], out[True]
     assert plain.success and short.success
