@@ -34,6 +34,7 @@ the file and the fix, with exit code 2.
 from __future__ import annotations
 
 import argparse
+import ast
 import datetime as _dt
 import hashlib
 import json
@@ -465,10 +466,43 @@ def matters(path: str, run: Run) -> bool:
     return True
 
 
+def _code_of(source: str) -> str | None:
+    """The code of a Python module without its docstrings and comments (``ast.dump``), None if it does not parse."""
+    try:
+        tree = ast.parse(source)
+    except SyntaxError:
+        return None
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (
+            isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef))
+            and body
+            and isinstance(body[0], ast.Expr)
+            and isinstance(body[0].value, ast.Constant)
+            and isinstance(body[0].value.value, str)
+        ):
+            node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree)
+
+
+def only_docs_changed(commit: str, path: str) -> bool:
+    """Whether the Python file ``path`` differs between ``commit`` and HEAD in docstrings and comments only (the
+    same code, so the same results)."""
+    if not path.endswith(".py"):
+        return False
+    rc_old, old = _git("show", f"{commit}:{path}")
+    rc_new, new = _git("show", f"HEAD:{path}")
+    if rc_old != 0 or rc_new != 0:
+        return False
+    a, b = _code_of(old), _code_of(new)
+    return a is not None and a == b
+
+
 def changed_files(commit: str, run: Run) -> tuple[list[str] | None, int, str]:
     """Files under cdflow_drake/ and benchmarks/ changed between ``commit`` and HEAD that can change ``run``'s
     results, as ``path (+a -b)`` (``git diff --numstat``, the numbers of ``git diff --stat``), and how many
-    other files changed; None and why when git cannot tell."""
+    other files changed (files the run does not execute, and Python files changed in docstrings and comments
+    only: ``only_docs_changed``); None and why when git cannot tell."""
     rc, _ = _git("cat-file", "-e", f"{commit}^{{commit}}")
     if rc != 0:
         return None, 0, f"commit `{commit[:7]}` is not in this repository (another clone, or a shallow history)"
@@ -480,7 +514,7 @@ def changed_files(commit: str, run: Run) -> tuple[list[str] | None, int, str]:
         added, removed, name = [*line.split("\t", 2), "", "", ""][:3]
         if not name:
             continue
-        if not matters(name, run):
+        if not matters(name, run) or only_docs_changed(commit, name):
             others += 1
         else:
             files.append(f"{name} (binary)" if added == "-" else f"{name} (+{added} -{removed})")

@@ -191,6 +191,24 @@ def test_only_files_a_run_executes_make_it_stale(mbm_run, tmp_path):
         assert not report.matters(path, mbm_kind) and not report.matters(path, button)
 
 
+def test_changes_in_docstrings_and_comments_only_do_not_make_a_run_stale(monkeypatch):
+    before = '"""Module."""\n\n\ndef f(x):\n    """Old words."""\n    return x + 1  # one\n'
+    docs = '"""Module, reworded."""\n\n\ndef f(x):\n    """New words,\n    two lines."""\n    # a comment\n    return x + 1\n'
+    code = '"""Module."""\n\n\ndef f(x):\n    """Old words."""\n    return x + 2  # one\n'
+    assert report._code_of(before) == report._code_of(docs) != report._code_of(code)
+    assert report._code_of("def f(:\n") is None
+    # a function whose body is only its docstring keeps a body
+    assert report._code_of('def g():\n    """Doc."""\n') == report._code_of('def g():\n    """Other."""\n')
+    versions = {"old": before, "HEAD": docs}
+    monkeypatch.setattr(report, "_git", lambda *a: (0, versions[a[1].split(":")[0]]))
+    assert report.only_docs_changed("old", "cdflow_drake/planners/reactive.py")
+    assert not report.only_docs_changed("old", "cdflow_drake/weights/cdf.md")  # not Python: compared as text
+    versions["HEAD"] = code
+    assert not report.only_docs_changed("old", "cdflow_drake/planners/reactive.py")
+    monkeypatch.setattr(report, "_git", lambda *a: (128, "fatal: path not in commit"))
+    assert not report.only_docs_changed("old", "cdflow_drake/planners/new_module.py")
+
+
 def test_check_file_without_metadata_is_unverifiable_with_it_is_checked(tmp_path, capsys):
     by_set = {"box_panda": {"configurations": 120, "colliding": 30, "free_at_margin": 0.1, "sign_agreement": 0.9,
                             "false_alarm_1cm": 0.02}}

@@ -44,7 +44,8 @@ Choices (defaults in ``ReactiveOptions``):
   when watched for, stuck); the escapes and the connect are strategies that wrap it, each in its own module:
   ``planners.escapes.Escapes`` makes a drive of legs (to the aim, to escape waypoints; ``escapes=0``: the
   paper's single drive) and ``planners.connect.Connect`` wraps a drive. ``plan`` composes them from the
-  options: ``Connect(connect, seed).drive(partial(Escapes(escapes, ...).drive, planner), state, goal)``.
+  options: ``Connect(connect, seed, plain_drives).drive(partial(Escapes(escapes, ...).drive, planner), state,
+  goal, plain_drive=partial(Escapes(0, ...).drive, planner))``.
 - Defaults: dt = 0.02 s, u_max = 2 rad/s per joint (0.04 rad per step), Q = the CDF authors' diagonal
   (150, 190, 80, 70, 70, 90, 100), R = 0.01 I, margin 0.01 m (``sdf``) / 0.02 rad (CDF fields),
   goal_relax_radius 0.2 rad, goal_tol 0.01 rad, 300 steps, stuck after 40 steps without 1 mrad of progress.
