@@ -12,6 +12,7 @@ from cdflow_drake.fields import JointSpaceBallField
 from cdflow_drake.planners import TRAJOPT_PRESETS, FieldOracle, TrajoptOptions, TrajoptPlanner, plan
 from cdflow_drake.planners.refine import (
     ExactClearance,
+    coarse_to_fine,
     colliding_samples,
     knots_on_polyline,
     resample_path,
@@ -106,6 +107,42 @@ def test_reactive_shortcut_shortens_a_robust_plan_and_stays_drake_free(box4):
     assert oracle.check_path(short.path).free
     with pytest.raises(ValueError, match="shortcut=True checks the shortcuts with Drake"):
         ReactivePlanner(field, "osqp", shortcut=True).plan(problem.start, problem.goal)
+
+
+def test_segment_checks_go_coarse_to_fine_and_give_the_in_order_answer(box4):
+    """``coarse_to_fine`` covers 1..n-1 once, the stride first; ``segment_free`` answers as the in-order check of every
+    sample (Drake, box_panda/0004) and finds a collision after a fraction of the samples."""
+    from cdflow_drake.oracle import densify
+
+    for n in (1, 2, 3, 33, 34, 601):
+        batches = coarse_to_fine(n, 32)
+        flat = np.concatenate(batches) if batches else np.array([], dtype=int)
+        assert sorted(flat.tolist()) == list(range(1, n))
+    assert coarse_to_fine(601, 32)[0].tolist() == [*range(32, 601, 32), 600]
+    problem, oracle, _ = box4
+
+    class Counting:
+        def __init__(self):
+            self.n = 0
+
+        def in_collision(self, q):
+            self.n += len(q)
+            return oracle.in_collision(q)
+
+    rng = np.random.default_rng(3)
+    ends = [(problem.start, problem.goal)] + [(problem.start, problem.start + rng.uniform(-1, 1, 7)) for _ in range(6)]
+    colliding = 0
+    for q0, q1 in ends:
+        dense, _ = densify(np.stack([q0, q1]), 0.005)
+        in_order = not oracle.in_collision(dense[1:]).any()
+        counter = Counting()
+        assert segment_free(counter, q0, q1, 0.005) == in_order
+        if in_order:
+            assert counter.n == len(dense) - 1  # a free segment: every sample, once
+        else:
+            colliding += 1
+            assert counter.n < 0.25 * len(dense)
+    assert colliding >= 2
 
 
 def test_shortcut_path_keeps_the_ends_and_checks_every_segment(box4):

@@ -40,11 +40,35 @@ def resample_path(path: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
+def coarse_to_fine(n: int, stride: int = 32) -> list[np.ndarray]:
+    """Indices 1..n-1 in batches, coarse to fine: every ``stride``-th (and the last), then the midpoints between
+    them, halving the spacing down to 1 (as OMPL's discrete motion validator orders its checks). A colliding
+    stretch wider than the spacing is found in the first batches; every index appears once."""
+    if n <= 1:
+        return []
+    idx = np.arange(1, n)
+    out, seen = [], np.zeros(n, dtype=bool)
+    seen[0] = True
+    s = 1 << max(0, int(stride).bit_length() - 1)  # a power of two
+    first = np.union1d(idx[idx % s == 0], [n - 1])
+    out.append(first)
+    seen[first] = True
+    while s > 1:
+        s //= 2
+        batch = idx[(idx % s == 0) & ~seen[idx]]
+        if len(batch):
+            out.append(batch)
+            seen[batch] = True
+    return out
+
+
 def segment_free(oracle, q0: np.ndarray, q1: np.ndarray, max_step: float = GUARD_STEP_RAD, chunk: int = 32) -> bool:
-    """The segment ``q0 -> q1`` (rad) is collision-free at the dense check's resolution (``q0`` assumed free;
-    checked in chunks, stopping at the first colliding one)."""
+    """The segment ``q0 -> q1`` (rad) is collision-free at the dense check's resolution (``q0`` assumed free).
+
+    The samples are checked coarse to fine (``coarse_to_fine`` with stride ``chunk``), stopping at the first
+    batch that collides: the same answer as checking them in order, found sooner on a colliding segment."""
     dense, _ = densify(np.stack([q0, q1]), max_step)
-    return not any(np.any(oracle.in_collision(dense[k : k + chunk])) for k in range(1, len(dense), chunk))
+    return not any(np.any(oracle.in_collision(dense[b])) for b in coarse_to_fine(len(dense), chunk))
 
 
 def shortcut_path(path: np.ndarray, oracle, max_step: float = GUARD_STEP_RAD, return_indices: bool = False):
