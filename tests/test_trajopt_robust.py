@@ -104,7 +104,9 @@ def test_reactive_shortcut_shortens_a_robust_plan_and_stays_drake_free(box4):
     np.testing.assert_allclose(short.path[[0, -1]], plain.path[[0, -1]])
     assert short.steps == plain.steps > len(short.path) - 1  # Opt Steps: the control steps solved, not the vertices
     assert np.max(np.abs(np.diff(short.path, axis=0))) <= planner.opt.dt * 2.0 + 1e-9  # dt u_max per joint
-    assert oracle.check_path(short.path).free
+    from cdflow_drake.planners.result import DENSE_STEP_RAD
+
+    assert oracle.check_path(short.path, max_step=DENSE_STEP_RAD).free  # at the judge's own samples
     with pytest.raises(ValueError, match="shortcut=True checks the shortcuts with Drake"):
         ReactivePlanner(field, "osqp", shortcut=True).plan(problem.start, problem.goal)
 
@@ -143,6 +145,37 @@ def test_segment_checks_go_coarse_to_fine_and_give_the_in_order_answer(box4):
             colliding += 1
             assert counter.n < 0.25 * len(dense)
     assert colliding >= 2
+
+
+def test_shortcut_steps_are_checked_at_the_judges_samples(box4):
+    """``shortcut_steps`` accepts a shortcut only if its cut steps pass at the samples the judge takes of them: a
+    counting oracle sees every sample of the returned shortcut steps, and the result passes the judge's check."""
+    from cdflow_drake.oracle import densify
+    from cdflow_drake.planners.refine import shortcut_steps
+    from cdflow_drake.planners.result import DENSE_STEP_RAD
+
+    problem, oracle, _ = box4
+    seen = []
+
+    class Recording:
+        def in_collision(self, q):
+            seen.append(np.array(q, copy=True))
+            return oracle.in_collision(q)
+
+    rng = np.random.default_rng(1)
+    path = problem.start + np.cumsum(rng.uniform(-0.03, 0.03, (40, 7)), axis=0)
+    path[0] = problem.start
+    assert not oracle.in_collision(densify(path, DENSE_STEP_RAD)[0]).any()
+    out = shortcut_steps(path, Recording(), 0.16, DENSE_STEP_RAD)
+    assert len(out) < len(path) and np.max(np.abs(np.diff(out, axis=0))) <= 0.16 + 1e-9
+    np.testing.assert_allclose(out[[0, -1]], path[[0, -1]])
+    judged = densify(out, DENSE_STEP_RAD)[0]
+    checked = np.vstack(seen)
+    # every judge sample of the output was checked (or is an input vertex, free by assumption)
+    missing = [q for q in judged if not (np.abs(checked - q).max(axis=1) < 1e-12).any()
+               and not (np.abs(path - q).max(axis=1) < 1e-12).any()]
+    assert not missing
+    assert oracle.check_path(out, max_step=DENSE_STEP_RAD).free
 
 
 def test_shortcut_path_keeps_the_ends_and_checks_every_segment(box4):

@@ -3,7 +3,7 @@
 - :func:`resample_path`: a (K, 7) path as ``n`` knots evenly spaced by joint-space arc length.
 - :func:`shortcut_path`: greedy shortcutting of a collision-free path, every new segment dense-checked by Drake.
 - :func:`resample_steps`: a polyline cut into steps of at most a given joint motion; :func:`shortcut_steps`:
-  shortcuts resampled so, each checked again as the judge samples it.
+  shortcuts resampled so, each checked as the judge samples it.
 - :func:`knots_on_polyline`: N knots on a polyline with every vertex a knot, so the knot path is the polyline.
 - :class:`ExactClearance`: Drake's exact minimum distance (robot vs scene and robot vs itself, the pairs the
   dense check judges by), as a field in metres with its joint-space gradient.
@@ -71,27 +71,40 @@ def segment_free(oracle, q0: np.ndarray, q1: np.ndarray, max_step: float = GUARD
     return not any(np.any(oracle.in_collision(dense[b])) for b in coarse_to_fine(len(dense), chunk))
 
 
-def shortcut_path(path: np.ndarray, oracle, max_step: float = GUARD_STEP_RAD, return_indices: bool = False):
+def shortcut_path(
+    path: np.ndarray, oracle, max_step: float = GUARD_STEP_RAD, return_indices: bool = False,
+    step: np.ndarray | float | None = None,
+):
     """Greedy shortcuts of a collision-free (K, 7) path: from each kept vertex, the farthest later vertex
     found by doubling then bisecting whose straight segment passes the dense check.
 
     Every returned segment was checked (consecutive input vertices are assumed free, as the robust reactive
-    planner's steps are). Returns (V, 7), V <= K, the same ends (and, with ``return_indices``, the kept
-    vertices' (V,) indices into ``path``).
+    planner's steps are): at ``max_step`` rad along the straight segment, or, with ``step`` (rad per joint, scalar
+    or (7,)), at the samples the judge will take of it once cut into steps of at most ``step``
+    (``resample_steps``, then ``max_step`` within each step), so that the cut path needs no second check.
+    Returns (V, 7), V <= K, the same ends (and, with ``return_indices``, the kept vertices' (V,) indices into
+    ``path``).
     """
     path = check_q(path)
+
+    def free(a: np.ndarray, b: np.ndarray) -> bool:
+        if step is None:
+            return segment_free(oracle, a, b, max_step)
+        dense, _ = densify(resample_steps(np.stack([a, b]), step), max_step)
+        return not any(np.any(oracle.in_collision(dense[k])) for k in coarse_to_fine(len(dense)))
+
     kept = [0]
     out = [path[0]]
     i, last = 0, len(path) - 1
     while i < last:
-        good, step = i + 1, 1
-        while good + step <= last and segment_free(oracle, path[i], path[good + step], max_step):
-            good += step
-            step *= 2
-        lo, hi = good, min(good + step, last + 1)  # lo is free; every index >= hi untested or not free
+        good, jump = i + 1, 1
+        while good + jump <= last and free(path[i], path[good + jump]):
+            good += jump
+            jump *= 2
+        lo, hi = good, min(good + jump, last + 1)  # lo is free; every index >= hi untested or not free
         while hi - lo > 1:
             mid = (lo + hi) // 2
-            if segment_free(oracle, path[i], path[mid], max_step):
+            if free(path[i], path[mid]):
                 lo = mid
             else:
                 hi = mid
@@ -102,17 +115,14 @@ def shortcut_path(path: np.ndarray, oracle, max_step: float = GUARD_STEP_RAD, re
 
 
 def shortcut_steps(path: np.ndarray, oracle, step: np.ndarray | float, max_step: float) -> np.ndarray:
-    """``shortcut_path`` of the (K, 7) path at ``max_step``, each shortcut cut into steps of at most ``step`` rad per
-    joint (``resample_steps``) and checked again step by step, as the judge's dense check samples them; a shortcut
-    whose steps fail keeps the original steps between its ends (those are left as they are). Returns (K', 7), the
-    same ends."""
+    """``shortcut_path`` of the (K, 7) path, each shortcut cut into steps of at most ``step`` rad per joint
+    (``resample_steps``) and checked as the judge's dense check samples those steps (``max_step`` within each);
+    between kept vertices that are neighbours, the original step. Returns (K', 7), the same ends."""
     path = check_q(path)
-    _, kept = shortcut_path(path, oracle, max_step, return_indices=True)
+    _, kept = shortcut_path(path, oracle, max_step, return_indices=True, step=step)
     out = [path[:1]]
     for i, j in itertools.pairwise(kept):
         seg = resample_steps(path[[i, j]], step) if j > i + 1 else path[i : j + 1]
-        if j > i + 1 and np.any(oracle.in_collision(densify(seg, max_step)[0][1:])):
-            seg = path[i : j + 1]  # the planner's own steps
         out.append(seg[1:])
     return np.vstack(out)
 
