@@ -28,7 +28,9 @@ Setup (the paper's, with the choices it leaves open made explicit):
   being ``--button-points`` points on the sphere's surface, default 32, a Fibonacci lattice) and projects
   ``q <- clip(q - C(q) grad C(q) / ||grad C(q)||^2)`` (``--step newton``, default: the step onto the zero level
   set of the linearised field; for a unit-gradient CDF it is the paper's "one step along the gradient")
-  or ``q <- q - C(q) grad C(q)`` (``--step gradient``). With ``--zero-level field`` (default) the projection aims
+  or ``q <- q - C(q) grad C(q)`` (``--step gradient``), or (``--step search``) the multiple of the Newton step,
+  of ``SEARCH_SCALES`` (0.25 to 2), whose field value is nearest the zero level (one batched call of 7
+  configurations; still the field alone). With ``--zero-level field`` (default) the projection aims
   at the field's own zero level ``z = SceneField.zero_level`` instead of 0 (``C(q) - z`` in place of ``C(q)``):
   a head trained to under-estimate (safe at the planners' margin) has its zero set outside the true one, and
   ``z`` is its median there, measured on held-out pool pairs (0 for exact and uncalibrated fields;
@@ -46,7 +48,7 @@ Setup (the paper's, with the choices it leaves open made explicit):
   field evaluations, the steps and the Drake checks, not the per-trial set-up) or ``--max-steps`` steps
   (default 100), or a field error.
 - **Metrics** (Table I): success rate; average steps over the successful trials; query time = mean wall time of
-  one field evaluation (ms). ``trials.jsonl`` has one line per (field, trial), resumable like the MBM benchmark.
+  one step's field evaluations (ms; two calls with ``--step search``). ``trials.jsonl`` has one line per (field, trial), resumable like the MBM benchmark.
 """
 
 from __future__ import annotations
@@ -95,7 +97,9 @@ ARM_BODIES = ("panda_link2", "panda_link3", "panda_link4", "panda_link5")
 SINGULAR_REACH = 0.88
 CLOSE_RHO, CLOSE_Z = 0.25, 0.5
 DEFAULT_FIELDS = ("sdf-ee", "cdf", "cdflow", "cdflow-mc")
-STEP_RULES = ("newton", "gradient")
+STEP_RULES = ("newton", "gradient", "search")
+SEARCH_SCALES = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
+"""``--step search``: the multiples of the Newton step compared in one batched field call."""
 ZERO_LEVELS = ("field", "0")
 """``--zero-level``: the field's calibrated zero level, or 0."""
 TRIAL_KEYS = (
@@ -318,6 +322,21 @@ def touching_sample(oracle, self_oracle, q: np.ndarray, candidates: np.ndarray, 
     return None
 
 
+def search_step(field, q: np.ndarray, dq: np.ndarray, zero_level: float, limits) -> tuple[np.ndarray, float]:
+    """``--step search``: of ``s dq`` for s in ``SEARCH_SCALES`` (``dq`` (7,) the Newton step, rad), the one whose
+    field value at the clipped ``q + s dq`` is nearest ``zero_level`` (one batched call of 7 configurations; the
+    learned fields' gradient norm varies from step to step, so the Newton length over- or undershoots). Returns
+    (the step (7,), the call's wall time s); non-finite values are never chosen (the Newton step if all are)."""
+    scales = np.asarray(SEARCH_SCALES)
+    cand = limits.clip(q[None, :] + scales[:, None] * dq[None, :])
+    r = field.evaluate(cand)
+    miss = np.abs(np.asarray(r.value, dtype=np.float64) - zero_level)
+    if not np.any(np.isfinite(miss)):
+        return dq, r.time_s
+    k = int(np.nanargmin(np.where(np.isfinite(miss), miss, np.nan)))
+    return cand[k] - q, r.time_s
+
+
 def run_trial(
     field,
     oracle,
@@ -402,13 +421,20 @@ def run_trial(
         if gg < 1e-12:
             reason = f"zero field gradient ({1000 * dist:.1f} mm away)"
             break
-        dq = -(value - zero_level) * g / gg if step_rule == "newton" else -(value - zero_level) * g
+        dq = -(value - zero_level) * g / gg if step_rule != "gradient" else -(value - zero_level) * g
         norm = float(np.linalg.norm(dq))
         if norm > max_step:
             dq *= max_step / norm
         if creeping or norm < creep:  # converged without contact: approach along -grad from now on
             creeping = True
             dq = -creep * g / np.sqrt(gg)
+        elif step_rule == "search":  # the multiple of the Newton step whose field value is nearest the zero level
+            try:
+                dq, t_search = search_step(field, q, dq, zero_level, limits)
+            except Exception as exc:
+                reason = f"error: field evaluation failed: {type(exc).__name__}: {exc}"
+                break
+            times[-1] += t_search
         if self_margin > 0:
             dq = self_safe_step(self_oracle, q, dq, self_margin, limits)
         q = limits.clip(q + dq)
@@ -514,6 +540,8 @@ def describe_options(config: dict) -> str:
             flags.append(f"{flag} {config[key]:g}")
     if config.get("verify_samples"):
         flags.append("--verify-samples")
+    if config.get("step", "newton") != "newton":
+        flags.append(f"--step {config['step']}")
     if config.get("zero_level", "0") != "0":
         flags.append(f"--zero-level {config['zero_level']}")
     return " ".join(flags)
@@ -545,7 +573,8 @@ def make_parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--contact-tol", type=float, default=0.005, help="contact: Drake distance <= this, m (default 0.005)"
     )
-    ap.add_argument("--step", default="newton", help=f"{' | '.join(STEP_RULES)} (default newton)")
+    ap.add_argument("--step", default="newton", help=f"{' | '.join(STEP_RULES)} (default newton; search: the "
+                    "multiple of the Newton step whose field value is nearest the zero level)")
     ap.add_argument("--max-step", type=float, default=1.5, help="cap on ||dq|| per step, rad (default 1.5)")
     ap.add_argument(
         "--creep",

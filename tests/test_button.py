@@ -118,6 +118,53 @@ def test_projection_rules_on_analytic_fields():
     assert not flat["success"] and flat["failure_reason"].startswith("step cap") and flat["steps"] == 5
 
 
+class _SteepGradient(JointSpaceBallField):
+    """The ball's true distance, but a gradient ``k`` times too long (a learned head whose gradient norm is off)."""
+
+    def __init__(self, centers, radii, k):
+        super().__init__(centers, radii)
+        self.k = k
+
+    def _evaluate(self, q, per_point):
+        r = super()._evaluate(q, per_point)
+        r.grad = self.k * r.grad
+        return r
+
+
+def test_search_step_picks_the_multiple_nearest_the_zero_level():
+    center = button.HOME_Q + np.array([0.5, -0.3, 0.2, 0.1, 0.0, 0.2, -0.4])
+    judge = _BallOracle(JointSpaceBallField([center], [0.2]))
+    kw = {"contact_tol": 1e-6, "time_limit": 3.0, "max_steps": 60, "max_step": 10.0}
+    # gradient 2x too long: each Newton step covers half the distance (about 20 steps to 1e-6); the search tries
+    # twice the Newton step too, which lands on the zero set: one step
+    steep = _SteepGradient([center], [0.2], 2.0)
+    newton = button.run_trial(steep, judge, judge, step_rule="newton", **kw)
+    assert newton["success"] and newton["steps"] >= 15
+    found = button.run_trial(steep, judge, judge, step_rule="search", **kw)
+    assert found["success"] and found["steps"] == 1, found
+    assert abs(np.linalg.norm(found["q"] - center) - 0.2) < 1e-9
+    # a true distance field: the Newton step itself (scale 1) is exact
+    ball = JointSpaceBallField([center], [0.2])
+    assert button.run_trial(ball, judge, judge, step_rule="search", **kw)["steps"] == 1
+    # non-finite values are never chosen; all non-finite: the Newton step
+    from cdflow_drake.limits import DATASHEET
+
+    class _NanBeyond(JointSpaceBallField):
+        def _evaluate(self, q, per_point):
+            r = super()._evaluate(q, per_point)
+            r.value = np.where(np.linalg.norm(q - button.HOME_Q, axis=1) > 0.3, np.nan, r.value)
+            return r
+
+    q, dq = button.HOME_Q.copy(), np.full(7, 0.1)  # scales 0.25..2: |s dq| = 0.066..0.53 rad
+    step, t = button.search_step(_NanBeyond([center], [0.2]), q, dq, 0.0, DATASHEET)
+    assert np.linalg.norm(step) <= 0.3 and t >= 0
+    dq = np.full(7, 1.0)
+    step, _ = button.search_step(_NanBeyond([center], [0.2]), q, dq, 0.0, DATASHEET)
+    np.testing.assert_array_equal(step, dq)
+    assert button.describe_options({"step": "search", "zero_level": "field"}) == "--step search --zero-level field"
+    assert button.describe_options({"step": "newton", "zero_level": "0"}) == ""
+
+
 def test_creep_reaches_contact_a_conservative_field_stops_short_of():
     """A field whose zero set is 0.1 rad short of the true contact (a conservative learned field): the paper's
     projection converges onto it and never touches; the guarded approach steps on along -grad (0.02 rad
