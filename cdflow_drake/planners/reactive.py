@@ -114,7 +114,7 @@ REACTIVE_PRESETS: dict[str, dict] = {
         "lookahead": 2, "margin": FIELD_MARGIN, "u_max": 1.0, "row_conflict": "relax",
     },
     "robust": {
-        "safety": True, "escapes": 5, "escape_growth": 1.0, "connect": 6, "plain_drives": 2, "max_steps": 4000,
+        "safety": True, "escapes": 5, "escape_growth": 1.0, "connect": 12, "plain_drives": 2, "max_steps": 4000,
         "dt": ROBUST_DT, "shortcut": True,
     },
 }
@@ -128,8 +128,9 @@ steps for all drives together (1500 before 2026-12-16: raising it changes only t
 stop: on MBM problems 1-8 with cdflow and OSQP, 80 successes of 80 against 79, median plan 0.85 s against
 1.31 s, median length 4.98 rad against 5.55 on the problems both ran), and since 2026-12-18 (fifth stop) the
 connect first: the forward drive and the drive from the goal make no escapes (``plain_drives=2``), the later
-of the 6 connect rounds (4 before) have theirs (on MBM problems 41-48, cdflow and OSQP, run side by side: 79
-successes of 80 against 78, median plan 0.37 s against 1.02 s)."""
+of the 12 connect rounds (4 before) have theirs (on MBM problems 41-48, cdflow and OSQP, run side by side: 79
+successes of 80 against 78, median plan 0.37 s against 1.02 s; rounds 7-12 change only runs that would fail
+after 6: on all 800 problems they turned 5 of 11 such failures into successes)."""
 
 
 def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> Failure:
