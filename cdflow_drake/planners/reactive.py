@@ -242,11 +242,11 @@ class ReactiveOptions:
             ``memory_activation`` (rad) of the margin and not parallel to that group's row now), with the link
             rows (relaxed or dropped with them). For a link whose nearest scene point switches from step to step.
             0 = off (every preset).
-        shortcut: after a drive that reached the goal, shorten the path by greedy shortcuts whose every new
-            segment passes Drake's dense check at the judge's resolution (``planners.refine.shortcut_steps``, as
-            OMPL simplifies its paths), resampled at the step bound (``u_max dt`` per joint) so that the result is
-            still a sequence of admissible steps, and checked again step by step as the judge samples them (a
-            shortcut that fails keeps the drive's own steps). Needs the ``DrakeOracle`` passed to ``plan``; the time counts in
+        shortcut: after a drive that reached the goal, shorten the path by greedy shortcuts
+            (``planners.refine.shortcut_steps``, as OMPL simplifies its paths), each cut into steps of at most the
+            step bound (``u_max dt`` per joint), so that the result is still a sequence of admissible steps, and
+            accepted only if those steps pass Drake's dense check at the samples the judge takes of them. Needs
+            the ``DrakeOracle`` passed to ``plan``; the time counts in
             the plan time (``extra["shortcut_time_s"]``, ``extra["length_before_shortcut_rad"]``). Drake geometry:
             never in a field-alone preset.
         solver_options: extra CasADi options for the QP (``conic``) or NLP (``nlpsol``) solver.
