@@ -81,15 +81,16 @@ class _BallOracle:
 
 
 class _Scaled(JointSpaceBallField):
-    """``k * (||q - c|| - r)``: the same zero set, gradient norm ``k``."""
+    """``k * (||q - c|| - r)``: the same zero set, gradient norm ``k`` (``value_too=False``: the true distance
+    with a gradient ``k`` times too long, a learned head whose gradient norm is off)."""
 
-    def __init__(self, centers, radii, k):
+    def __init__(self, centers, radii, k, value_too=True):
         super().__init__(centers, radii)
-        self.k = k
+        self.k, self.value_too = k, value_too
 
     def _evaluate(self, q, per_point):
         r = super()._evaluate(q, per_point)
-        r.value, r.grad = self.k * r.value, self.k * r.grad
+        r.value, r.grad = (self.k if self.value_too else 1.0) * r.value, self.k * r.grad
         return r
 
 
@@ -118,26 +119,13 @@ def test_projection_rules_on_analytic_fields():
     assert not flat["success"] and flat["failure_reason"].startswith("step cap") and flat["steps"] == 5
 
 
-class _SteepGradient(JointSpaceBallField):
-    """The ball's true distance, but a gradient ``k`` times too long (a learned head whose gradient norm is off)."""
-
-    def __init__(self, centers, radii, k):
-        super().__init__(centers, radii)
-        self.k = k
-
-    def _evaluate(self, q, per_point):
-        r = super()._evaluate(q, per_point)
-        r.grad = self.k * r.grad
-        return r
-
-
 def test_search_step_picks_the_multiple_nearest_the_zero_level():
     center = button.HOME_Q + np.array([0.5, -0.3, 0.2, 0.1, 0.0, 0.2, -0.4])
     judge = _BallOracle(JointSpaceBallField([center], [0.2]))
     kw = {"contact_tol": 1e-6, "time_limit": 3.0, "max_steps": 60, "max_step": 10.0}
     # gradient 2x too long: each Newton step covers half the distance (about 20 steps to 1e-6); the search tries
     # twice the Newton step too, which lands on the zero set: one step
-    steep = _SteepGradient([center], [0.2], 2.0)
+    steep = _Scaled([center], [0.2], 2.0, value_too=False)
     newton = button.run_trial(steep, judge, judge, step_rule="newton", **kw)
     assert newton["success"] and newton["steps"] >= 15
     found = button.run_trial(steep, judge, judge, step_rule="search", **kw)
