@@ -165,14 +165,18 @@ def test_stale_commit_and_preset_flagged(mbm_run, tmp_path, capsys):
     old = parent.stdout.strip()
     changed = subprocess.run(["git", "diff", "--name-only", old, "HEAD", "--", "cdflow_drake", "benchmarks"],
                              cwd=REPO, capture_output=True, text=True).stdout.split()
-    changed = [f for f in changed if report.matters(f, report.load_run(unknown))]
+    run = report.load_run(unknown)
+    changed = [f for f in changed if report.matters(f, run) and not report.only_docs_changed(old, f)]
     meta["git"]["commit"] = old
     meta["config"]["options"] = {}
     (unknown / "run.json").write_text(json.dumps(meta))
     assert report.main([str(unknown), "--out", str(out)]) == 0
     md = out.read_text()
-    since = f"{len(changed)} file(s) under cdflow_drake/, benchmarks/ that this run executes changed since"
-    assert f"{since} `{old[:7]}`: {changed[0]} (" in md
+    if changed:
+        since = f"{len(changed)} file(s) under cdflow_drake/, benchmarks/ that this run executes changed since"
+        assert f"{since} `{old[:7]}`: {changed[0]} (" in md
+    else:  # the last change was to docstrings or comments only: the run is current
+        assert "no file it executes changed since" in md and "STALE" not in md
     assert "preset 'paper'" not in md
 
 
