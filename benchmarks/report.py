@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import ast
 import datetime as _dt
+import functools
 import hashlib
 import json
 import os
@@ -485,9 +486,10 @@ def _code_of(source: str) -> str | None:
     return ast.dump(tree)
 
 
+@functools.cache
 def only_docs_changed(commit: str, path: str) -> bool:
     """Whether the Python file ``path`` differs between ``commit`` and HEAD in docstrings and comments only (the
-    same code, so the same results)."""
+    same code, so the same results; cached per report, as every run made at ``commit`` asks again)."""
     if not path.endswith(".py"):
         return False
     rc_old, old = _git("show", f"{commit}:{path}")

@@ -205,12 +205,15 @@ def test_changes_in_docstrings_and_comments_only_do_not_make_a_run_stale(monkeyp
     assert report._code_of('def g():\n    """Doc."""\n') == report._code_of('def g():\n    """Other."""\n')
     versions = {"old": before, "HEAD": docs}
     monkeypatch.setattr(report, "_git", lambda *a: (0, versions[a[1].split(":")[0]]))
+    report.only_docs_changed.cache_clear()
     assert report.only_docs_changed("old", "cdflow_drake/planners/reactive.py")
     assert not report.only_docs_changed("old", "cdflow_drake/weights/cdf.md")  # not Python: compared as text
     versions["HEAD"] = code
+    report.only_docs_changed.cache_clear()  # another HEAD: the cache is per report run
     assert not report.only_docs_changed("old", "cdflow_drake/planners/reactive.py")
     monkeypatch.setattr(report, "_git", lambda *a: (128, "fatal: path not in commit"))
     assert not report.only_docs_changed("old", "cdflow_drake/planners/new_module.py")
+    report.only_docs_changed.cache_clear()  # leave no monkeypatched answers behind
 
 
 def test_check_file_without_metadata_is_unverifiable_with_it_is_checked(tmp_path, capsys):
