@@ -110,9 +110,9 @@ class RecordingOracle:
     def __getattr__(self, name):
         return getattr(self._oracle, name)
 
-    def pair_distances(self, q, max_distance, include_self=True):
+    def pair_distances(self, q, max_distance, include_self=True, keep=None):
         t0 = time.perf_counter()
-        d, g = self._oracle.pair_distances(q, max_distance, include_self=include_self)
+        d, g = self._oracle.pair_distances(q, max_distance, include_self=include_self, keep=keep)
         self.pairs.append((np.asarray(q, dtype=np.float64).reshape(7), len(d), time.perf_counter() - t0))
         return d, g
 

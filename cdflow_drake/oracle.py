@@ -70,6 +70,11 @@ def densify(path: np.ndarray, max_step: float = 0.01) -> tuple[np.ndarray, np.nd
     path = check_q(path)
     if len(path) == 1:
         return path.copy(), np.zeros(1, dtype=np.int64)
+    if len(path) == 2:  # one segment (the planners' step checks): the same samples, without the index arithmetic
+        seg = path[1] - path[0]
+        n = max(1, int(np.ceil(np.abs(seg).max() / max_step - 1e-12)))
+        t = np.arange(n) / n
+        return np.vstack([path[0] + t[:, None] * seg, path[1:]]), np.append(np.zeros(n, dtype=np.int64), 1)
     seg = np.diff(path, axis=0)
     n = np.maximum(1, np.ceil(np.abs(seg).max(axis=1) / max_step - 1e-12).astype(np.int64))
     owner = np.repeat(np.arange(len(seg)), n)
@@ -110,6 +115,13 @@ class DrakeOracle:
         plant = self.system.plant
         self._body = {g: plant.GetBodyFromFrameId(inspector.GetFrameId(g)) for g in self.system.robot_geometries}
         self._X_BG = {g: inspector.GetPoseInFrame(g) for g in self.system.robot_geometries}
+        # Looked up once: a query is ~12 us of Drake, and each of these lookups costs about 1 us in Python.
+        self._plant, self._model = plant, self.system.model
+        self._port = self.system.scene_graph.get_query_output_port()
+        self._world = plant.world_frame()
+        self._frame = {g: b.body_frame() for g, b in self._body.items()}
+        # Geometries posed at their body's origin (all but the right finger's) need no transform of the witness.
+        self._at_origin = {g for g, X in self._X_BG.items() if np.array_equal(X.GetAsMatrix4(), np.eye(4))}
 
     @classmethod
     def for_problem(cls, problem, **kwargs) -> DrakeOracle:
@@ -118,8 +130,8 @@ class DrakeOracle:
         return cls(problem.obstacles, **kwargs)
 
     def _query(self, q: np.ndarray):
-        self.system.plant.SetPositions(self._plant_context, self.system.model, q)
-        return self.system.scene_graph.get_query_output_port().Eval(self._sg_context)
+        self._plant.SetPositions(self._plant_context, self._model, q)
+        return self._port.Eval(self._sg_context)
 
     def query_object(self, q: np.ndarray):
         """Drake's ``QueryObject`` of the scene with the arm at (7,) ``q`` (rad), for queries this class does not
@@ -134,50 +146,53 @@ class DrakeOracle:
 
     def _point_jacobian(self, geometry, p_GC: np.ndarray) -> np.ndarray:
         """(3, 7) translational Jacobian of a point fixed on a robot geometry."""
-        body = self._body[geometry]
-        p_BC = self._X_BG[geometry].multiply(p_GC)
-        plant = self.system.plant
-        return plant.CalcJacobianTranslationalVelocity(
-            self._plant_context,
-            JacobianWrtVariable.kQDot,
-            body.body_frame(),
-            p_BC,
-            plant.world_frame(),
-            plant.world_frame(),
+        p_BC = p_GC if geometry in self._at_origin else self._X_BG[geometry].multiply(p_GC)
+        w = self._world
+        return self._plant.CalcJacobianTranslationalVelocity(
+            self._plant_context, JacobianWrtVariable.kQDot, self._frame[geometry], p_BC, w, w
         )
+
+    def _pair_jacobian(self, pair, a_robot: bool, b_robot: bool) -> np.ndarray:
+        """Relative Jacobian ``J`` (3, 7) of a pair's witness points: ``d distance / dq = pair.nhat_BA_W @ J``."""
+        J = np.zeros((3, 7))
+        if a_robot:
+            J += self._point_jacobian(pair.id_A, pair.p_ACa)
+        if b_robot:
+            J -= self._point_jacobian(pair.id_B, pair.p_BCb)
+        return J
 
     def _pair_gradient(self, qo, pair):
         """Normal ``n`` (3,), relative Jacobian ``J`` (3, 7) (``d distance / dq = n @ J``) and witness points."""
         X_WA = qo.GetPoseInWorld(pair.id_A)
         X_WB = qo.GetPoseInWorld(pair.id_B)
         p_WCa, p_WCb = X_WA.multiply(pair.p_ACa), X_WB.multiply(pair.p_BCb)
-        J = np.zeros((3, 7))
-        if pair.id_A in self._robot_ids:
-            J += self._point_jacobian(pair.id_A, pair.p_ACa)
-        if pair.id_B in self._robot_ids:
-            J -= self._point_jacobian(pair.id_B, pair.p_BCb)
+        J = self._pair_jacobian(pair, pair.id_A in self._robot_ids, pair.id_B in self._robot_ids)
         return pair.nhat_BA_W, J, p_WCa, p_WCb  # d = n . (p_WCa - p_WCb)
 
     def pair_distances(
-        self, q: np.ndarray, max_distance: float, include_self: bool = True
+        self, q: np.ndarray, max_distance: float, include_self: bool = True, keep: int | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Every geometry pair closer than ``max_distance`` (m) at one (7,) ``q``: distances (K,) in metres,
-        ascending, and their gradients (K, 7) in m/rad; robot vs scene, and robot vs itself with ``include_self``
-        (SRDF-filtered pairs are never reported)."""
+        """Every geometry pair closer than ``max_distance`` (m) at one (7,) ``q`` (the ``keep`` closest, if given):
+        distances (K,) in metres, ascending, and their gradients (K, 7) in m/rad; robot vs scene, and robot vs
+        itself with ``include_self`` (SRDF-filtered pairs are never reported). Gradients are computed only for
+        the pairs returned."""
         qs = check_q(q)
         if len(qs) != 1:
             raise ValueError(f"pair_distances takes one configuration, got {len(qs)}")
+        if keep is not None and keep < 1:
+            raise ValueError(f"keep must be >= 1 pair (or None: all), got {keep}")
         qo = self._query(qs[0])
-        d, g = [], []
+        robot = self._robot_ids
+        kept = []
         for pair in qo.ComputeSignedDistancePairwiseClosestPoints(max_distance):
-            a_robot, b_robot = pair.id_A in self._robot_ids, pair.id_B in self._robot_ids
+            a_robot, b_robot = pair.id_A in robot, pair.id_B in robot
             if not (a_robot or b_robot) or (a_robot and b_robot and not include_self):
                 continue
-            n, J, _, _ = self._pair_gradient(qo, pair)
-            d.append(pair.distance)
-            g.append(n @ J)
-        order = np.argsort(d, kind="stable")
-        return np.asarray(d, dtype=np.float64)[order], np.asarray(g, dtype=np.float64).reshape(-1, 7)[order]
+            kept.append((pair, a_robot, b_robot))
+        d = np.array([k[0].distance for k in kept], dtype=np.float64)
+        order = np.argsort(d, kind="stable")[:keep]
+        g = [kept[i][0].nhat_BA_W @ self._pair_jacobian(*kept[i]) for i in order]
+        return d[order], np.asarray(g, dtype=np.float64).reshape(-1, 7)
 
     def min_distance(
         self, q: np.ndarray, max_distance: float = 1.0, include_self: bool = False, bodies: Sequence[str] | None = None

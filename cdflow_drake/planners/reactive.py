@@ -115,7 +115,7 @@ REACTIVE_PRESETS: dict[str, dict] = {
     },
     "robust": {
         "safety": True, "escapes": 5, "escape_growth": 1.0, "connect": 12, "plain_drives": 2, "max_steps": 4000,
-        "dt": ROBUST_DT, "shortcut": True,
+        "dt": ROBUST_DT, "shortcut": True, "safety_check_every": 4,
     },
 }
 """Named option sets: ``paper`` = the defaults (the paper's planner: the field alone, one drive, 300 steps);
@@ -130,7 +130,9 @@ stop: on MBM problems 1-8 with cdflow and OSQP, 80 successes of 80 against 79, m
 connect first: the forward drive and the drive from the goal make no escapes (``plain_drives=2``), the later
 of the 12 connect rounds (4 before) have theirs (on MBM problems 41-48, cdflow and OSQP, run side by side: 79
 successes of 80 against 78, median plan 0.37 s against 1.02 s; rounds 7-12 change only runs that would fail
-after 6: on all 800 problems they turned 5 of 11 such failures into successes)."""
+after 6: on all 800 problems they turned 5 of 11 such failures into successes); since 2026-12-18 (sixth stop) the
+filter checks every 4th of the judge's samples of a step while driving and the final path's steps at all of them
+(``safety_check_every``)."""
 
 
 def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> Failure:
@@ -220,6 +222,10 @@ class ReactiveOptions:
             ``DrakeOracle`` passed to ``plan``. Off by default (the paper's setting: the field alone).
         safety_margin, safety_activation: the filter's exact clearance margin and activation distance, m
             (``SAFETY_ROWS`` closest pairs at most, at ``q_k`` and again at the tentative ``q_{k+1}``).
+        safety_check_every: while driving, the filter checks every this-many-th of the judge's samples of a step
+            (and its end); the control steps left in the final path (after the shortcut) are then checked at every
+            sample, and if one collides the whole plan is made again with every sample checked
+            (``extra["safety_replanned"]``; its time counts). 1 = every sample while driving (the reference).
         link_rows: one linearised row per link group besides the scene minimum's (``c_j(q_k) + grad c_j .
             u dt >= m_k`` for each group j within ``link_activation`` of the margin), so that another link
             cannot enter an obstacle while the minimum switches. None: on when the field has per-link values
@@ -277,6 +283,7 @@ class ReactiveOptions:
     safety: bool = False
     safety_margin: float = 0.005
     safety_activation: float = 0.05
+    safety_check_every: int = 1
     link_rows: bool | None = None
     link_activation: float = 0.3
     row_conflict: str = "drop"
@@ -333,6 +340,8 @@ class ReactivePlanner:
         self._plain = Escapes(0, o.escape_radius, o.escape_steps, o.escape_growth)
         if o.safety and not 0 <= o.safety_margin < o.safety_activation:
             raise ValueError("safety: need 0 <= safety_margin < safety_activation")
+        if int(o.safety_check_every) != o.safety_check_every or o.safety_check_every < 1:
+            raise ValueError(f"safety_check_every must be an integer >= 1 (1: every sample), got {o.safety_check_every}")
         self._n_safe = 2 * SAFETY_ROWS if o.safety else 0  # rows at q_k, rows at the tentative q_{k+1}
         if o.link_rows and not self.evaluator.has_per_link:
             raise ValueError(f"link_rows=True needs a field with per-link values; {self.evaluator.name!r} has none")
@@ -561,6 +570,47 @@ class ReactivePlanner:
             u_prev = st.u_prev = u
         return Leg(LegEnd.STOP) if float(np.linalg.norm(q - stop)) <= o.goal_tol else Leg(LegEnd.MAX_STEPS, STEP_CAP)
 
+    def _run(self, start: np.ndarray, goal: np.ndarray, oracle, every: int):
+        """The drives (and the shortcut) from ``start`` to the clipped ``goal``, the safety filter checking every
+        ``every``-th sample of a step. Returns (the start's ``RunState``, the filter, the failure or None, the
+        (K, 7) path, the shortcut's (time s, length before rad) or None, and whether the path's unshortcut steps
+        pass every sample: always True for ``every`` = 1; a path that does not reach the goal is cut before its
+        first step that does not)."""
+        o = self.opt
+        ev = self.evaluator
+        safety = None
+        if o.safety:
+            safety = SafetyFilter(
+                oracle, margin=o.safety_margin, activation=o.safety_activation, max_rows=SAFETY_ROWS,
+                check_every=every,
+            )
+        fwd = RunState(path=[start.copy()], rng=np.random.default_rng(o.seed), goal=goal, safety=safety)
+        failure = None
+        try:
+            vg, _ = ev(goal[None])
+            fwd.floor = min(0.0, float(vg[0])) if ev.error is None and np.isfinite(vg[0]) else 0.0
+            failure = self.connect.drive(
+                partial(self.escapes.drive, self), fwd, goal, plain_drive=partial(self._plain.drive, self)
+            )
+        except FieldDeadlineError:
+            failure = Failure(PlanStatus.TIMEOUT, f"timeout after {o.time_limit_s:g} s")
+        except SOLVER_ERRORS as exc:  # a solver exception ends this run, never the benchmark
+            failure = Failure(PlanStatus.SOLVER_FAILED, f"{self.solver} raised {type(exc).__name__}: {exc}")
+        path = np.asarray(fwd.path)
+        shortcut, steps = None, None  # steps: the (K - 1,) mask of the path's segments that are control steps
+        reached = failure is None and float(np.linalg.norm(path[-1] - goal)) <= o.goal_tol
+        if o.shortcut and reached:
+            t_sc = time.perf_counter()
+            before = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+            path, steps = shortcut_steps(path, oracle, o.dt * self.u_max, DENSE_STEP_RAD, return_original=True)
+            shortcut = (time.perf_counter() - t_sc, before)
+        lazy_ok = True
+        if every > 1 and reached:
+            lazy_ok = safety.path_free(path, steps)
+        elif every > 1:  # a failed run: the robot stops before the first step that the sparse checks missed
+            path = safety.free_prefix(path)
+        return fwd, safety, failure, path, shortcut, lazy_ok
+
     def plan(self, start: np.ndarray, goal: np.ndarray, oracle=None) -> PlanResult:
         """Run from ``start`` to ``goal`` ((7,) rad); verify the executed path with ``oracle`` if given."""
         o = self.opt
@@ -579,31 +629,15 @@ class ReactivePlanner:
             self._backtrack.reset()
         if o.shortcut and oracle is None:
             raise ValueError("shortcut=True checks the shortcuts with Drake: pass oracle=DrakeOracle.for_problem(problem)")
-        safety = None
-        if o.safety:
-            safety = SafetyFilter(oracle, margin=o.safety_margin, activation=o.safety_activation, max_rows=SAFETY_ROWS)
-        fwd = RunState(path=[start.copy()], rng=np.random.default_rng(o.seed), goal=goal, safety=safety)
-        failure = None
+        every = o.safety_check_every if o.safety else 1
         try:
-            vg, _ = ev(goal[None])
-            fwd.floor = min(0.0, float(vg[0])) if ev.error is None and np.isfinite(vg[0]) else 0.0
-            failure = self.connect.drive(
-                partial(self.escapes.drive, self), fwd, goal, plain_drive=partial(self._plain.drive, self)
-            )
-        except FieldDeadlineError:
-            failure = Failure(PlanStatus.TIMEOUT, f"timeout after {o.time_limit_s:g} s")
-        except SOLVER_ERRORS as exc:  # a solver exception ends this run, never the benchmark
-            failure = Failure(PlanStatus.SOLVER_FAILED, f"{self.solver} raised {type(exc).__name__}: {exc}")
+            fwd, safety, failure, path, shortcut, lazy_ok = self._run(start, goal, oracle, every)
+            if not lazy_ok:  # a step that the sparse checks passed collides: plan again, every sample checked
+                ev.clear_cache()  # (the field's cached answers may differ from fresh ones in the last bit)
+                fwd, safety, failure, path, shortcut, _ = self._run(start, goal, oracle, 1)
         finally:
             ev.deadline = None
             ev.soft_fail = False
-        path = np.asarray(fwd.path)
-        shortcut = None
-        if o.shortcut and failure is None and float(np.linalg.norm(path[-1] - goal)) <= o.goal_tol:
-            t_sc = time.perf_counter()
-            before = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
-            path = shortcut_steps(path, oracle, o.dt * self.u_max, DENSE_STEP_RAD)
-            shortcut = (time.perf_counter() - t_sc, before)
         res = PlanResult.unverified(
             path,
             goal_in,
@@ -639,8 +673,11 @@ class ReactivePlanner:
             res.extra.update(
                 safety_rows_added=safety.n_rows_added,
                 safety_halvings=safety.n_halvings,
+                safety_distances_reused=safety.n_reused,
                 field_row_dropped=fwd.n_field_dropped,
             )
+            if every > 1:
+                res.extra["safety_replanned"] = not lazy_ok
         if not res.reached_goal:
             if failure is None or failure is STEP_CAP:
                 failure = Failure(

@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass
 
@@ -44,6 +45,19 @@ def coarse_to_fine(n: int, stride: int = 32) -> list[np.ndarray]:
     """Indices 1..n-1 in batches, coarse to fine: every ``stride``-th (and the last), then the midpoints between
     them, halving the spacing down to 1 (as OMPL's discrete motion validator orders its checks). A colliding
     stretch wider than the spacing is found in the first batches; every index appears once."""
+    return list(_coarse_to_fine(int(n), int(stride)))
+
+
+@functools.lru_cache(maxsize=1024)
+def _coarse_to_fine(n: int, stride: int) -> tuple[np.ndarray, ...]:
+    """``coarse_to_fine``, kept per (n, stride) (the planners ask for the same few hundred orders); read-only."""
+    out = _coarse_to_fine_batches(n, stride)
+    for b in out:
+        b.flags.writeable = False
+    return tuple(out)
+
+
+def _coarse_to_fine_batches(n: int, stride: int) -> list[np.ndarray]:
     if n <= 1:
         return []
     idx = np.arange(1, n)
@@ -62,13 +76,26 @@ def coarse_to_fine(n: int, stride: int = 32) -> list[np.ndarray]:
     return out
 
 
-def segment_free(oracle, q0: np.ndarray, q1: np.ndarray, max_step: float = GUARD_STEP_RAD, chunk: int = 32) -> bool:
+def segment_free(
+    oracle, q0: np.ndarray, q1: np.ndarray, max_step: float = GUARD_STEP_RAD, chunk: int = 32, every: int = 1
+) -> bool:
     """The segment ``q0 -> q1`` (rad) is collision-free at the dense check's resolution (``q0`` assumed free).
 
     The samples are checked coarse to fine (``coarse_to_fine`` with stride ``chunk``), stopping at the first
-    batch that collides: the same answer as checking them in order, found sooner on a colliding segment."""
+    batch that collides: the same answer as checking them in order, found sooner on a colliding segment.
+    With ``every`` = k > 1, only every k-th sample and the end (``coarse_samples``)."""
     dense, _ = densify(np.stack([q0, q1]), max_step)
-    return not any(np.any(oracle.in_collision(dense[b])) for b in coarse_to_fine(len(dense), chunk))
+    if every > 1:
+        dense = dense[coarse_samples(len(dense), every)]
+    return not any(np.any(oracle.in_collision(dense[b])) for b in coarse_to_fine(len(dense), max(1, chunk // every)))
+
+
+def coarse_samples(n: int, every: int) -> np.ndarray:
+    """Indices 0, k, 2k, ... and n - 1 of a segment's ``n`` dense samples (k = ``every`` >= 1; 0 is the start)."""
+    if every < 1:
+        raise ValueError(f"every must be >= 1 sample, got {every}")
+    idx = np.arange(n)
+    return idx[(idx % every == 0) | (idx == n - 1)]
 
 
 def shortcut_path(
@@ -114,17 +141,24 @@ def shortcut_path(
     return (np.asarray(out), np.asarray(kept)) if return_indices else np.asarray(out)
 
 
-def shortcut_steps(path: np.ndarray, oracle, step: np.ndarray | float, max_step: float) -> np.ndarray:
+def shortcut_steps(
+    path: np.ndarray, oracle, step: np.ndarray | float, max_step: float, return_original: bool = False
+):
     """``shortcut_path`` of the (K, 7) path, each shortcut cut into steps of at most ``step`` rad per joint
     (``resample_steps``) and checked as the judge's dense check samples those steps (``max_step`` within each);
-    between kept vertices that are neighbours, the original step. Returns (K', 7), the same ends."""
+    between kept vertices that are neighbours, the original step. Returns (K', 7), the same ends (and, with
+    ``return_original``, a (K' - 1,) bool mask of the segments that are original steps, not shortcuts)."""
     path = check_q(path)
     _, kept = shortcut_path(path, oracle, max_step, return_indices=True, step=step)
-    out = [path[:1]]
+    out, original = [path[:1]], []
     for i, j in itertools.pairwise(kept):
         seg = resample_steps(path[[i, j]], step) if j > i + 1 else path[i : j + 1]
         out.append(seg[1:])
-    return np.vstack(out)
+        original.append(np.full(len(seg) - 1, j == i + 1))
+    path_out = np.vstack(out)
+    if not return_original:
+        return path_out
+    return path_out, (np.concatenate(original) if original else np.zeros(0, dtype=bool))
 
 
 def resample_steps(poly: np.ndarray, step: np.ndarray | float) -> np.ndarray:

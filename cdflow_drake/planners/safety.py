@@ -14,6 +14,10 @@ under Drake's exact geometry, the same geometry the dense check judges by:
    since 2026-12-18: at twice the judge's step, ``GUARD_STEP_RAD``, a 0.16 rad step of the robust preset's 0.08 s
    period passed the filter and collided under the judge on 1 of 800 MBM problems); while it
    collides, the step is halved (at most ``max_halvings`` times, then the robot stays where it is).
+   With ``check_every`` = k > 1 only every k-th of those samples (and the step's end) is checked while driving;
+   the steps that stay in the final path are checked at every sample afterwards (``path_free``; the planner
+   plans again with ``check_every`` = 1 if one fails), so the steps of the drives that are thrown away cost a
+   k-th of their checks.
 
 Since every accepted segment is checked, a path made with the filter is collision-free by construction
 (the benchmark's dense check still runs and still judges). The field keeps guiding the robot; the filter only
@@ -42,6 +46,8 @@ class SafetyFilter:
         max_rows: at most this many exact rows (closest pairs) at ``q``, and as many again at the tentative next
             configuration (None: every pair within ``activation``).
         max_halvings: step halvings while the segment collides.
+        check_every: the backtracking checks every this-many-th of the judge's samples of a step, and its end
+            (1: all of them; ``path_free`` checks a path at all of them).
     """
 
     oracle: object
@@ -49,6 +55,7 @@ class SafetyFilter:
     activation: float = 0.05
     max_rows: int | None = 8
     max_halvings: int = 6
+    check_every: int = 1
 
     def __post_init__(self) -> None:
         if not (hasattr(self.oracle, "min_distance") and hasattr(self.oracle, "in_collision")):
@@ -59,17 +66,29 @@ class SafetyFilter:
         bad_rows = self.max_rows is not None and self.max_rows < 1
         if self.margin < 0 or self.activation <= self.margin or bad_rows or self.max_halvings < 0:
             raise ValueError("safety: need 0 <= margin < activation, max_rows >= 1 (or None), max_halvings >= 0")
-        self.n_rows_added = 0
-        self.n_halvings = 0
+        if int(self.check_every) != self.check_every or self.check_every < 1:
+            raise ValueError(f"safety: check_every must be an integer >= 1 (1: every sample), got {self.check_every}")
+        self.reset()
 
     def reset(self) -> None:
         self.n_rows_added = 0
         self.n_halvings = 0
+        self.n_reused = 0
+        self._last: tuple[bytes, tuple[np.ndarray, np.ndarray]] | None = None
 
     def distances(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The ``max_rows`` closest pairs within ``activation`` at (7,) ``q``: distances (K,) m, gradients (K, 7) m/rad."""
-        d, g = self.oracle.pair_distances(q, self.activation, include_self=True)
-        return (d, g) if self.max_rows is None else (d[: self.max_rows], g[: self.max_rows])
+        """The ``max_rows`` closest pairs within ``activation`` at (7,) ``q``: distances (K,) m, gradients (K, 7) m/rad.
+
+        The last answer is kept: a step that the re-solve and the backtracking leave as it was ends where the
+        rows at the tentative next configuration were computed, and the next step's rows start there
+        (``n_reused`` counts the answers given again; only for a bit-identical ``q``)."""
+        key = np.asarray(q, dtype=np.float64).tobytes()
+        if self._last is not None and self._last[0] == key:
+            self.n_reused += 1
+            return self._last[1]
+        out = self.oracle.pair_distances(q, self.activation, include_self=True, keep=self.max_rows)
+        self._last = (key, out)
+        return out
 
     def rows(self, q: np.ndarray, ctx: StepContext) -> Rows:
         """Rows ``d_i(q) + dt grad d_i(q) . u >= s margin`` of the closest pairs at (7,) ``q`` (``s = ctx.scale(q)``:
@@ -91,8 +110,23 @@ class SafetyFilter:
         return rows_from(pairs)
 
     def segment_free(self, q0: np.ndarray, q1: np.ndarray) -> bool:
-        """The segment ``q0 -> q1`` (rad) is collision-free at the judge's samples (``q0`` assumed free)."""
-        return segment_free(self.oracle, q0, q1, DENSE_STEP_RAD)
+        """The segment ``q0 -> q1`` (rad) is collision-free at the judge's samples (``q0`` assumed free; with
+        ``check_every`` > 1, at every ``check_every``-th of them and the end)."""
+        return segment_free(self.oracle, q0, q1, DENSE_STEP_RAD, every=self.check_every)
+
+    def path_free(self, path: np.ndarray, which: np.ndarray | None = None) -> bool:
+        """The segments ``path[i] -> path[i + 1]`` of the (K, 7) ``path`` (those where the (K - 1,) mask ``which`` is
+        True; None: all) are collision-free at every one of the judge's samples, whatever ``check_every``."""
+        idx = range(len(path) - 1) if which is None else np.flatnonzero(which)
+        return all(segment_free(self.oracle, path[i], path[i + 1], DENSE_STEP_RAD) for i in idx)
+
+    def free_prefix(self, path: np.ndarray) -> np.ndarray:
+        """The (K, 7) ``path`` up to the start of its first segment that collides at one of the judge's samples
+        (the whole path if none does)."""
+        for i in range(len(path) - 1):
+            if not segment_free(self.oracle, path[i], path[i + 1], DENSE_STEP_RAD):
+                return path[: i + 1]
+        return path
 
     def backtrack(self, q: np.ndarray, u: np.ndarray, dt: float, clip) -> np.ndarray:
         """The longest of ``u, u/2, u/4, ...`` whose segment from ``q`` is free (0 if none), rad/s."""
