@@ -128,3 +128,41 @@ def test_bad_check_every_is_refused_by_name():
     with pytest.raises(ValueError, match="safety_check_every must be an integer >= 1"):
         plan((Q0, Q0 + 0.1), JointSpaceBallField([Q0 + 1], [0.1]), solver="osqp", safety_check_every=0)
     ReactiveOptions(safety_check_every=2)
+
+
+def _corner_path() -> np.ndarray:
+    """An L of ten 0.04 rad steps (joint 1, then joint 2) from ``Q0``: its shortcut cuts the corner."""
+    e1, e2 = np.eye(7)[0], np.eye(7)[1]
+    leg1 = [Q0 + 0.04 * k * e1 for k in range(6)]
+    return np.array(leg1 + [leg1[-1] + 0.04 * k * e2 for k in range(1, 6)])
+
+
+def test_the_sparse_shortcut_search_checks_its_pick_at_every_sample():
+    """A ball on the corner-cutting diagonal at one of the judge's samples that every=4 skips: the sparse search
+    picks the diagonal, the check of the pick at every sample refuses it, and the search made again with every
+    sample gives the reference's shortcut. Without the ball both give the diagonal, the sparse one with fewer
+    samples checked."""
+    from cdflow_drake.planners.refine import shortcut_path
+
+    path = _corner_path()
+    diagonal, _ = densify(path[[0, -1]], DENSE_STEP_RAD)
+    seen = []
+
+    class Counting(_Balls):
+        def in_collision(self, q):
+            seen.append(len(np.atleast_2d(q)))
+            return super().in_collision(q)
+
+    ball = Counting(JointSpaceBallField([diagonal[2]], [0.2 * DENSE_STEP_RAD]))
+    assert not ball.in_collision(densify(path, DENSE_STEP_RAD)[0]).any()
+    ref = shortcut_path(path, ball, DENSE_STEP_RAD)
+    sparse = shortcut_path(path, ball, DENSE_STEP_RAD, every=4)
+    np.testing.assert_array_equal(sparse, ref)
+    assert len(ref) > 2 and all(segment_free(ball, a, b, DENSE_STEP_RAD) for a, b in zip(ref[:-1], ref[1:]))
+    far = Counting(JointSpaceBallField([Q0 + 5.0], [0.1]))
+    seen.clear()
+    full = shortcut_path(path, far, DENSE_STEP_RAD)
+    n_full = sum(seen)
+    seen.clear()
+    np.testing.assert_array_equal(shortcut_path(path, far, DENSE_STEP_RAD, every=4), full)
+    assert len(full) == 2 and sum(seen) < n_full

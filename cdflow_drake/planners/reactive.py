@@ -602,7 +602,9 @@ class ReactivePlanner:
         if o.shortcut and reached:
             t_sc = time.perf_counter()
             before = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
-            path, steps = shortcut_steps(path, oracle, o.dt * self.u_max, DENSE_STEP_RAD, return_original=True)
+            path, steps = shortcut_steps(
+                path, oracle, o.dt * self.u_max, DENSE_STEP_RAD, return_original=True, every=every
+            )
             shortcut = (time.perf_counter() - t_sc, before)
         lazy_ok = True
         if every > 1 and reached:

@@ -100,7 +100,7 @@ def coarse_samples(n: int, every: int) -> np.ndarray:
 
 def shortcut_path(
     path: np.ndarray, oracle, max_step: float = GUARD_STEP_RAD, return_indices: bool = False,
-    step: np.ndarray | float | None = None,
+    step: np.ndarray | float | None = None, every: int = 1,
 ):
     """Greedy shortcuts of a collision-free (K, 7) path: from each kept vertex, the farthest later vertex
     found by doubling then bisecting whose straight segment passes the dense check.
@@ -109,32 +109,42 @@ def shortcut_path(
     planner's steps are): at ``max_step`` rad along the straight segment, or, with ``step`` (rad per joint, scalar
     or (7,)), at the samples the judge will take of it once cut into steps of at most ``step``
     (``resample_steps``, then ``max_step`` within each step), so that the cut path needs no second check.
+    With ``every`` = k > 1 the search checks its candidates at every k-th of those samples (``coarse_samples``)
+    and then the shortcut it picks at all of them; if that fails, the search is made again with every sample.
     Returns (V, 7), V <= K, the same ends (and, with ``return_indices``, the kept vertices' (V,) indices into
     ``path``).
     """
     path = check_q(path)
 
-    def free(a: np.ndarray, b: np.ndarray) -> bool:
+    def free(a: np.ndarray, b: np.ndarray, k: int) -> bool:
         if step is None:
-            return segment_free(oracle, a, b, max_step)
+            return segment_free(oracle, a, b, max_step, every=k)
         dense, _ = densify(resample_steps(np.stack([a, b]), step), max_step)
-        return not any(np.any(oracle.in_collision(dense[k])) for k in coarse_to_fine(len(dense)))
+        if k > 1:
+            dense = dense[coarse_samples(len(dense), k)]
+        return not any(np.any(oracle.in_collision(dense[b])) for b in coarse_to_fine(len(dense), max(1, 32 // k)))
 
-    kept = [0]
-    out = [path[0]]
-    i, last = 0, len(path) - 1
-    while i < last:
+    def farthest(i: int, k: int) -> int:
         good, jump = i + 1, 1
-        while good + jump <= last and free(path[i], path[good + jump]):
+        while good + jump <= last and free(path[i], path[good + jump], k):
             good += jump
             jump *= 2
         lo, hi = good, min(good + jump, last + 1)  # lo is free; every index >= hi untested or not free
         while hi - lo > 1:
             mid = (lo + hi) // 2
-            if free(path[i], path[mid]):
+            if free(path[i], path[mid], k):
                 lo = mid
             else:
                 hi = mid
+        return lo
+
+    kept = [0]
+    out = [path[0]]
+    i, last = 0, len(path) - 1
+    while i < last:
+        lo = farthest(i, every)
+        if every > 1 and lo > i + 1 and not free(path[i], path[lo], 1):
+            lo = farthest(i, 1)
         out.append(path[lo])
         kept.append(lo)
         i = lo
@@ -142,14 +152,16 @@ def shortcut_path(
 
 
 def shortcut_steps(
-    path: np.ndarray, oracle, step: np.ndarray | float, max_step: float, return_original: bool = False
+    path: np.ndarray, oracle, step: np.ndarray | float, max_step: float, return_original: bool = False,
+    every: int = 1,
 ):
     """``shortcut_path`` of the (K, 7) path, each shortcut cut into steps of at most ``step`` rad per joint
-    (``resample_steps``) and checked as the judge's dense check samples those steps (``max_step`` within each);
-    between kept vertices that are neighbours, the original step. Returns (K', 7), the same ends (and, with
-    ``return_original``, a (K' - 1,) bool mask of the segments that are original steps, not shortcuts)."""
+    (``resample_steps``) and checked as the judge's dense check samples those steps (``max_step`` within each;
+    the search with ``every``, see ``shortcut_path``); between kept vertices that are neighbours, the original
+    step. Returns (K', 7), the same ends (and, with ``return_original``, a (K' - 1,) bool mask of the segments
+    that are original steps, not shortcuts)."""
     path = check_q(path)
-    _, kept = shortcut_path(path, oracle, max_step, return_indices=True, step=step)
+    _, kept = shortcut_path(path, oracle, max_step, return_indices=True, step=step, every=every)
     out, original = [path[:1]], []
     for i, j in itertools.pairwise(kept):
         seg = resample_steps(path[[i, j]], step) if j > i + 1 else path[i : j + 1]
