@@ -4,6 +4,8 @@ final path fails that is made again with every sample checked."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -158,7 +160,7 @@ def test_the_sparse_shortcut_search_checks_its_pick_at_every_sample():
     ref = shortcut_path(path, ball, DENSE_STEP_RAD)
     sparse = shortcut_path(path, ball, DENSE_STEP_RAD, every=4)
     np.testing.assert_array_equal(sparse, ref)
-    assert len(ref) > 2 and all(segment_free(ball, a, b, DENSE_STEP_RAD) for a, b in zip(ref[:-1], ref[1:]))
+    assert len(ref) > 2 and all(segment_free(ball, a, b, DENSE_STEP_RAD) for a, b in itertools.pairwise(ref))
     far = Counting(JointSpaceBallField([Q0 + 5.0], [0.1]))
     seen.clear()
     full = shortcut_path(path, far, DENSE_STEP_RAD)
