@@ -114,7 +114,7 @@ REACTIVE_PRESETS: dict[str, dict] = {
         "lookahead": 2, "margin": FIELD_MARGIN, "u_max": 1.0, "row_conflict": "relax",
     },
     "robust": {
-        "safety": True, "escapes": 5, "escape_growth": 1.0, "connect": 12, "plain_drives": 2, "max_steps": 4000,
+        "safety": True, "escapes": 5, "escape_growth": 1.0, "connect": 72, "plain_drives": 2, "max_steps": 24000,
         "dt": ROBUST_DT, "shortcut": True, "safety_check_every": 4,
     },
 }
@@ -122,8 +122,9 @@ REACTIVE_PRESETS: dict[str, dict] = {
 ``field`` = still the field as the only collision constraint (no Drake geometry until the judge's check), with the
 random escapes and the connect, two lookahead rows, the margin of ``FIELD_MARGIN``, half the velocity bound
 (1 rad/s: 0.02 rad per joint and step), conflicting link rows relaxed together (``row_conflict``, since
-2026-12-18); ``robust`` = the Drake safety filter, the escapes and the connect, 4000
-steps for all drives together (1500 before 2026-12-16: raising it changes only the runs that reached it), a
+2026-12-18); ``robust`` = the Drake safety filter, the escapes and the connect, 24000
+steps for all drives together (1500 before 2026-12-16, 4000 before 2026-12-18, sixth stop: raising it changes
+only the runs that reached it), a
 0.08 s step (``ROBUST_DT``) and the Drake-checked shortcut of the path (``shortcut``) since 2026-12-18 (fourth
 stop: on MBM problems 1-8 with cdflow and OSQP, 80 successes of 80 against 79, median plan 0.85 s against
 1.31 s, median length 4.98 rad against 5.55 on the problems both ran), and since 2026-12-18 (fifth stop) the
@@ -132,7 +133,9 @@ of the 12 connect rounds (4 before) have theirs (on MBM problems 41-48, cdflow a
 successes of 80 against 78, median plan 0.37 s against 1.02 s; rounds 7-12 change only runs that would fail
 after 6: on all 800 problems they turned 5 of 11 such failures into successes); since 2026-12-18 (sixth stop) the
 filter checks every 4th of the judge's samples of a step while driving and the final path's steps at all of them
-(``safety_check_every``)."""
+(``safety_check_every``), and the budget is 72 connect rounds and 24000 steps (12 and 4000 before: with the
+plans 2.5 times faster, a failing run still ends in about a minute; on all 800 problems the larger budget turned 4
+of the 6 failures into successes, at 8-34 s each; a larger budget changes only runs that exhaust the smaller)."""
 
 
 def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> Failure:
