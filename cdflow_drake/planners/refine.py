@@ -4,6 +4,8 @@
 - :func:`shortcut_path`: greedy shortcutting of a collision-free path, every new segment dense-checked by Drake.
 - :func:`resample_steps`: a polyline cut into steps of at most a given joint motion; :func:`shortcut_steps`:
   shortcuts resampled so, each checked as the judge samples it.
+- :func:`segment_free`, :func:`samples_free`: Drake's collision check at the judge's samples of a segment, coarse
+  to fine (:func:`coarse_to_fine`), all of them or every k-th and the end (:func:`coarse_samples`).
 - :func:`knots_on_polyline`: N knots on a polyline with every vertex a knot, so the knot path is the polyline.
 - :class:`ExactClearance`: Drake's exact minimum distance (robot vs scene and robot vs itself, the pairs the
   dense check judges by), as a field in metres with its joint-space gradient.
@@ -84,10 +86,17 @@ def segment_free(
     The samples are checked coarse to fine (``coarse_to_fine`` with stride ``chunk``), stopping at the first
     batch that collides: the same answer as checking them in order, found sooner on a colliding segment.
     With ``every`` = k > 1, only every k-th sample and the end (``coarse_samples``)."""
-    dense, _ = densify(np.stack([q0, q1]), max_step)
+    return samples_free(oracle, densify(np.stack([q0, q1]), max_step)[0], every, chunk)
+
+
+def samples_free(oracle, dense: np.ndarray, every: int = 1, chunk: int = 32) -> bool:
+    """The (N, 7) samples ``dense`` (the first assumed free; with ``every`` = k > 1 only every k-th and the last,
+    ``coarse_samples``) are collision-free: checked coarse to fine (``coarse_to_fine``, stride ``chunk`` in the
+    full sampling), stopping at the first batch that collides."""
     if every > 1:
         dense = dense[coarse_samples(len(dense), every)]
-    return not any(np.any(oracle.in_collision(dense[b])) for b in coarse_to_fine(len(dense), max(1, chunk // every)))
+    batches = coarse_to_fine(len(dense), max(1, chunk // every))
+    return not any(np.any(oracle.in_collision(dense[batch])) for batch in batches)
 
 
 def coarse_samples(n: int, every: int) -> np.ndarray:
@@ -119,10 +128,7 @@ def shortcut_path(
     def free(a: np.ndarray, b: np.ndarray, k: int) -> bool:
         if step is None:
             return segment_free(oracle, a, b, max_step, every=k)
-        dense, _ = densify(resample_steps(np.stack([a, b]), step), max_step)
-        if k > 1:
-            dense = dense[coarse_samples(len(dense), k)]
-        return not any(np.any(oracle.in_collision(dense[b])) for b in coarse_to_fine(len(dense), max(1, 32 // k)))
+        return samples_free(oracle, densify(resample_steps(np.stack([a, b]), step), max_step)[0], k)
 
     def farthest(i: int, k: int) -> int:
         good, jump = i + 1, 1
