@@ -133,9 +133,9 @@ of the 12 connect rounds (4 before) have theirs (on MBM problems 41-48, cdflow a
 successes of 80 against 78, median plan 0.37 s against 1.02 s; rounds 7-12 change only runs that would fail
 after 6: on all 800 problems they turned 5 of 11 such failures into successes); since 2026-12-18 (sixth stop) the
 filter checks every 4th of the judge's samples of a step while driving and the final path's steps at all of them
-(``safety_check_every``), and the budget is 72 connect rounds and 24000 steps (12 and 4000 before: with the
-plans 2.5 times faster, a failing run still ends in about a minute; on all 800 problems the larger budget turned 4
-of the 6 failures into successes, at 8-34 s each; a larger budget changes only runs that exhaust the smaller)."""
+(``safety_check_every``), and the budget is 72 connect rounds and 24000 steps (12 and 4000 before: a failing run
+now ends within about a minute, as OMPL's 60 s limit; on all 800 problems the larger budget turned 4 of the 6
+failures into successes, at 8-34 s each; a larger budget changes only runs that exhaust the smaller)."""
 
 
 def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> Failure:
