@@ -168,3 +168,18 @@ def test_the_sparse_shortcut_search_checks_its_pick_at_every_sample():
     seen.clear()
     np.testing.assert_array_equal(shortcut_path(path, far, DENSE_STEP_RAD, every=4), full)
     assert len(full) == 2 and sum(seen) < n_full
+
+
+def test_densify_of_one_segment_gives_the_samples_of_the_general_path():
+    """``densify``'s one-segment shortcut (the planners' step checks) gives the same samples, bit for bit, as the
+    same segment inside a longer path."""
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        path = Q0 + rng.uniform(-0.3, 0.3, (3, 7))
+        step = rng.uniform(0.002, 0.05)
+        one, owner_one = densify(path[:2], step)
+        many, owner = densify(path, step)
+        first = many[owner == 0]
+        np.testing.assert_array_equal(one[:-1], first)
+        np.testing.assert_array_equal(one[-1], path[1])
+        np.testing.assert_array_equal(owner_one, np.append(np.zeros(len(first), dtype=np.int64), 1))
