@@ -468,21 +468,21 @@ def matters(path: str, run: Run) -> bool:
 
 
 def _code_of(source: str) -> str | None:
-    """The code of a Python module without its docstrings and comments (``ast.dump``), None if it does not parse."""
+    """The code of a Python module without its docstrings and comments (``ast.dump``), None if it does not parse.
+
+    Docstrings are every statement that is a bare string: the module's, classes' and functions' first ones and the
+    attribute docstrings that follow assignments (``REACTIVE_PRESETS = {...}`` and the string after it); a bare
+    string does nothing when it runs."""
     try:
         tree = ast.parse(source)
     except SyntaxError:
         return None
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
-        if (
-            isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef))
-            and body
-            and isinstance(body[0], ast.Expr)
-            and isinstance(body[0].value, ast.Constant)
-            and isinstance(body[0].value.value, str)
-        ):
-            node.body = body[1:] or [ast.Pass()]
+        if isinstance(body, list) and body:
+            kept = [s for s in body if not (isinstance(s, ast.Expr) and isinstance(s.value, ast.Constant)
+                                            and isinstance(s.value.value, str))]
+            node.body = kept or [ast.Pass()]
     return ast.dump(tree)
 
 

@@ -203,6 +203,9 @@ def test_changes_in_docstrings_and_comments_only_do_not_make_a_run_stale(monkeyp
     assert report._code_of("def f(:\n") is None
     # a function whose body is only its docstring keeps a body
     assert report._code_of('def g():\n    """Doc."""\n') == report._code_of('def g():\n    """Other."""\n')
+    # an attribute docstring (a bare string after an assignment) is documentation too; the value is code
+    attr = 'X = {"a": 1}\n"""What X is."""\n'
+    assert report._code_of(attr) == report._code_of('X = {"a": 1}\n"""Reworded."""\n') != report._code_of('X = {"a": 2}\n')
     versions = {"old": before, "HEAD": docs}
     monkeypatch.setattr(report, "_git", lambda *a: (0, versions[a[1].split(":")[0]]))
     report.only_docs_changed.cache_clear()
