@@ -90,12 +90,13 @@ class RunState:
     n_link_dropped: int = 0
     n_link_relaxed: int = 0
     n_failed_steps: int = 0
+    n_joins: int = 0
     status: str = ""
 
     def merge_counts(self, other: RunState) -> None:
         """Add ``other``'s counters to this state's (the path, ``k`` and the warm start stay)."""
         for name in ("solver_time", "field_in_solver", "iterations", "n_relaxed", "n_escapes", "n_field_dropped",
-                     "n_link_dropped", "n_link_relaxed", "n_failed_steps"):
+                     "n_link_dropped", "n_link_relaxed", "n_failed_steps", "n_joins"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
 
 

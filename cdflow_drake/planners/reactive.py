@@ -69,7 +69,7 @@ from .escapes import ESCAPE_CANDIDATES as ESCAPE_CANDIDATES
 from .escapes import Escapes
 from .field_backtrack import FieldBacktrack
 from .leg import STEP_CAP, Leg, LegEnd, RunState
-from .refine import shortcut_steps
+from .refine import resample_steps, shortcut_steps
 from .registry import resolve_options
 from .relax import SLACK, joint_shortfall
 from .result import DENSE_STEP_RAD, PlanResult, verify
@@ -115,7 +115,7 @@ REACTIVE_PRESETS: dict[str, dict] = {
     },
     "robust": {
         "safety": True, "escapes": 5, "escape_growth": 1.0, "connect": 72, "plain_drives": 2, "max_steps": 24000,
-        "dt": ROBUST_DT, "shortcut": True, "safety_check_every": 4,
+        "dt": ROBUST_DT, "shortcut": True, "safety_check_every": 4, "join_radius": 0.2,
     },
 }
 """Named option sets: ``paper`` = the defaults (the paper's planner: the field alone, one drive, 300 steps);
@@ -135,7 +135,10 @@ after 6: on all 800 problems they turned 5 of 11 such failures into successes); 
 filter checks every 4th of the judge's samples of a step while driving and the final path's steps at all of them
 (``safety_check_every``), and the budget is 72 connect rounds and 24000 steps (12 and 4000 before: a failing run
 now ends within about a minute, as OMPL's 60 s limit; on all 800 problems the larger budget turned 4 of the 6
-failures into successes, at 8-34 s each; a larger budget changes only runs that exhaust the smaller)."""
+failures into successes, at 8-34 s each; a larger budget changes only runs that exhaust the smaller); since
+2026-12-18 (seventh stop) a leg stuck within 0.2 rad of its aim joins it by a straight, Drake-checked segment
+(``join_radius``: the two cage problems that all 800 failed, 38 and 40, were stuck 0.03-0.04 rad from the goal
+behind the learned field's margin row, with Drake's clearance 8-19 mm)."""
 
 
 def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> Failure:
@@ -229,6 +232,12 @@ class ReactiveOptions:
             (and its end); the control steps left in the final path (after the shortcut) are then checked at every
             sample, and if one collides the whole plan is made again with every sample checked
             (``extra["safety_replanned"]``; its time counts). 1 = every sample while driving (the reference).
+        join_radius: with the safety filter: a leg that is stuck within this distance of its aim (rad) ends
+            with the straight segment to the aim, cut into steps of at most ``u_max dt`` per joint, when Drake's
+            check passes those steps at every one of the judge's samples (``extra["n_joins"]`` counts them). For
+            a learned field that is wrong near a goal in a tight spot (cage 38: C -0.008 to -0.016 rad along the
+            last 0.03 rad, where Drake's clearance is 8-14 mm, and the margin row stops the robot). 0 = off
+            (the paper and field presets: the field alone never joins).
         link_rows: one linearised row per link group besides the scene minimum's (``c_j(q_k) + grad c_j .
             u dt >= m_k`` for each group j within ``link_activation`` of the margin), so that another link
             cannot enter an obstacle while the minimum switches. None: on when the field has per-link values
@@ -287,6 +296,7 @@ class ReactiveOptions:
     safety_margin: float = 0.005
     safety_activation: float = 0.05
     safety_check_every: int = 1
+    join_radius: float = 0.0
     link_rows: bool | None = None
     link_activation: float = 0.3
     row_conflict: str = "drop"
@@ -341,6 +351,13 @@ class ReactivePlanner:
             raise ValueError(f"plain_drives must be >= 0 (drives without escapes), got {o.plain_drives}")
         self.connect = Connect(o.connect, o.seed, o.plain_drives)
         self._plain = Escapes(0, o.escape_radius, o.escape_steps, o.escape_growth)
+        if not o.join_radius >= 0:
+            raise ValueError(f"join_radius must be >= 0 rad (0: off), got {o.join_radius}")
+        if o.join_radius > 0 and not o.safety:
+            raise ValueError(
+                f"join_radius={o.join_radius} needs the Drake safety filter (safety=True), which checks the joining "
+                "steps; the field-alone presets never join"
+            )
         if o.safety and not 0 <= o.safety_margin < o.safety_activation:
             raise ValueError("safety: need 0 <= safety_margin < safety_activation")
         if int(o.safety_check_every) != o.safety_check_every or o.safety_check_every < 1:
@@ -526,6 +543,8 @@ class ReactivePlanner:
                 if d < best - o.stuck_tol:
                     best, best_k = d, k
                 elif k - best_k >= o.stuck_window:
+                    if self._join(st, stop, d):
+                        return Leg(LegEnd.STOP)
                     return Leg(LegEnd.STUCK, Failure(
                         PlanStatus.STUCK,
                         f"stuck: no progress towards the goal in {o.stuck_window} steps (local minimum), {d:.3g} rad away",
@@ -572,6 +591,22 @@ class ReactivePlanner:
             st.k += 1
             u_prev = st.u_prev = u
         return Leg(LegEnd.STOP) if float(np.linalg.norm(q - stop)) <= o.goal_tol else Leg(LegEnd.MAX_STEPS, STEP_CAP)
+
+    def _join(self, state: RunState, stop: np.ndarray, d: float) -> bool:
+        """End a stuck leg with the straight segment from ``state.path[-1]`` to ``stop`` (7,) rad, ``d`` rad long,
+        if ``join_radius`` allows it, the steps fit in ``max_steps`` and the safety filter finds those steps free
+        at every one of the judge's samples; appends them to ``state.path``. Returns whether it joined."""
+        o, safety = self.opt, state.safety
+        if safety is None or d > o.join_radius:
+            return False
+        seg = resample_steps(np.stack([state.path[-1], stop]), o.dt * self.u_max)
+        if state.k + len(seg) - 1 > o.max_steps or not safety.path_free(seg):
+            return False
+        state.path.extend(q.copy() for q in seg[1:])
+        state.k += len(seg) - 1
+        state.u_prev = np.zeros(7)
+        state.n_joins += 1
+        return True
 
     def _run(self, start: np.ndarray, goal: np.ndarray, oracle, every: int):
         """The drives (and the shortcut) from ``start`` to the clipped ``goal``, the safety filter checking every
@@ -679,6 +714,7 @@ class ReactivePlanner:
                 safety_rows_added=safety.n_rows_added,
                 safety_halvings=safety.n_halvings,
                 safety_distances_reused=safety.n_reused,
+                n_joins=fwd.n_joins,
                 field_row_dropped=fwd.n_field_dropped,
             )
             if every > 1:
