@@ -5,27 +5,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from ball_oracle import BallOracle
 
 from cdflow_drake.fields import JointSpaceBallField, Scene, make_field
 from cdflow_drake.limits import MBM
 from cdflow_drake.oracle import DrakeOracle
-from cdflow_drake.planners import DENSE_STEP_RAD, REACTIVE_PRESETS, FieldOracle, ReactivePlanner, plan
+from cdflow_drake.planners import DENSE_STEP_RAD, REACTIVE_PRESETS, ReactivePlanner, plan
 from cdflow_drake.planners.leg import RunState
 from cdflow_drake.planners.safety import SafetyFilter
 from motionbenchmaker_data import load_problem
 
 Q0 = np.array([0.0, 0.0, 0.0, -1.5, 0.0, 1.5, 0.0])
 SINGLE_DRIVE = {"connect": 0, "escapes": 0, "shortcut": False}
-
-
-class _Balls(FieldOracle):
-    """Collision = inside a joint-space ball (a C-space obstacle on the segment to join)."""
-
-    def in_collision(self, q):
-        return self.field.evaluate(np.atleast_2d(q)).value <= 0
-
-    def min_distance(self, q, **_):
-        return self.field.evaluate(np.atleast_2d(q))
 
 
 @pytest.fixture(scope="module")
@@ -63,12 +54,12 @@ def test_the_join_takes_admissible_steps_and_refuses_a_segment_that_collides():
     as it was; a free segment is joined in steps of at most ``u_max dt`` per joint, ending at the aim."""
     aim = Q0 + np.array([0.3, -0.2, 0.1, 0.0, 0.0, 0.0, 0.0])
     d = float(np.linalg.norm(aim - Q0))
-    blocked = _Balls(JointSpaceBallField([0.5 * (Q0 + aim)], [0.01]))
+    blocked = BallOracle(JointSpaceBallField([0.5 * (Q0 + aim)], [0.01]))
     planner, state = _planner_and_state(blocked)
     assert not planner._join(state, aim, d)
     assert len(state.path) == 1 and state.k == 0 and state.n_joins == 0
 
-    free = _Balls(JointSpaceBallField([Q0 + 5.0], [0.1]))
+    free = BallOracle(JointSpaceBallField([Q0 + 5.0], [0.1]))
     planner, state = _planner_and_state(free)
     assert planner._join(state, aim, d)
     path = np.asarray(state.path)

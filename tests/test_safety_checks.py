@@ -8,26 +8,17 @@ import itertools
 
 import numpy as np
 import pytest
+from ball_oracle import BallOracle
 
 from cdflow_drake.fields import JointSpaceBallField, Scene, make_field
 from cdflow_drake.limits import MBM
 from cdflow_drake.oracle import DrakeOracle, densify
-from cdflow_drake.planners import DENSE_STEP_RAD, REACTIVE_PRESETS, FieldOracle, ReactiveOptions, plan
+from cdflow_drake.planners import DENSE_STEP_RAD, REACTIVE_PRESETS, ReactiveOptions, plan
 from cdflow_drake.planners.refine import coarse_samples, segment_free
 from cdflow_drake.planners.safety import SafetyFilter
 from motionbenchmaker_data import load_problem
 
 Q0 = np.array([0.0, 0.0, 0.0, -1.5, 0.0, 1.5, 0.0])
-
-
-class _Balls(FieldOracle):
-    """Collision = inside a joint-space ball (a C-space obstacle placed between chosen samples)."""
-
-    def in_collision(self, q):
-        return self.field.evaluate(np.atleast_2d(q)).value <= 0
-
-    def min_distance(self, q, **_):
-        return self.field.evaluate(np.atleast_2d(q))
 
 
 def test_coarse_samples_are_every_kth_and_the_end():
@@ -46,7 +37,7 @@ def test_a_sparse_check_misses_what_lies_between_its_samples_and_the_path_check_
     q1 = Q0 + np.array([32 * DENSE_STEP_RAD, 0, 0, 0, 0, 0, 0])
     dense, _ = densify(np.stack([Q0, q1]), DENSE_STEP_RAD)
     assert len(dense) == 33
-    oracle = _Balls(JointSpaceBallField([dense[2]], [0.2 * DENSE_STEP_RAD]))
+    oracle = BallOracle(JointSpaceBallField([dense[2]], [0.2 * DENSE_STEP_RAD]))
     assert segment_free(oracle, Q0, q1, DENSE_STEP_RAD, every=4)
     assert not segment_free(oracle, Q0, q1, DENSE_STEP_RAD)
     f = SafetyFilter(oracle, check_every=4)
@@ -150,7 +141,7 @@ def test_the_sparse_shortcut_search_checks_its_pick_at_every_sample():
     diagonal, _ = densify(path[[0, -1]], DENSE_STEP_RAD)
     seen = []
 
-    class Counting(_Balls):
+    class Counting(BallOracle):
         def in_collision(self, q):
             seen.append(len(np.atleast_2d(q)))
             return super().in_collision(q)
