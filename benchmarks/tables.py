@@ -27,7 +27,7 @@ from cdflow_drake.planners.status import PlanStatus, row_status
 SOLVER_ORDER = tuple(dict.fromkeys([*SOLVERS, *(s for p in planner_names() for s in get_planner(p).solvers)]))
 """The registry's solvers, then the field-less planners' solver columns (``ompl``)."""
 SOLVER_LABEL = {"ipopt": "IPOPT", "qrqp": "QRQP", "osqp": "OSQP", "qpoases": "qpOASES", "ompl": "OMPL"}
-FIELD_ORDER = ("none", "sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "exact")
+FIELD_ORDER = ("none", "sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "cdf-first-order", "exact")
 FIELD_LABEL = {
     "none": "None (null field)",
     "sdf": "SDF",
@@ -35,6 +35,7 @@ FIELD_LABEL = {
     "cdf": "CDF",
     "cdflow": "CDFlow",
     "cdflow-mc": "CDFlow-MC",
+    "cdf-first-order": "CDF to 1st order (Drake)",
     "exact": "Exact (Drake)",
 }
 PLANNER_ORDER = planner_names()

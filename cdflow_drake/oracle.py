@@ -194,6 +194,25 @@ class DrakeOracle:
         g = [kept[i][0].nhat_BA_W @ self._pair_jacobian(*kept[i]) for i in order]
         return d[order], np.asarray(g, dtype=np.float64).reshape(-1, 7)
 
+    def scene_pairs(self, q: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """Every robot-scene geometry pair closer than ``max_distance`` (m) at one (7,) ``q``, ascending: distances
+        (K,) in metres, gradients (K, 7) in m/rad and the robot body of each pair (K names)."""
+        qs = check_q(q)
+        if len(qs) != 1:
+            raise ValueError(f"scene_pairs takes one configuration, got {len(qs)}")
+        qo = self._query(qs[0])
+        robot = self._robot_ids
+        kept = []
+        for pair in qo.ComputeSignedDistancePairwiseClosestPoints(max_distance):
+            a_robot, b_robot = pair.id_A in robot, pair.id_B in robot
+            if a_robot != b_robot:
+                kept.append((pair, a_robot, b_robot))
+        kept.sort(key=lambda k: k[0].distance)
+        d = np.array([k[0].distance for k in kept], dtype=np.float64)
+        g = np.asarray([k[0].nhat_BA_W @ self._pair_jacobian(*k) for k in kept], dtype=np.float64).reshape(-1, 7)
+        bodies = [self._body[k[0].id_A if k[1] else k[0].id_B].name() for k in kept]
+        return d, g, bodies
+
     def min_distance(
         self, q: np.ndarray, max_distance: float = 1.0, include_self: bool = False, bodies: Sequence[str] | None = None
     ) -> DistanceResult:

@@ -153,3 +153,16 @@ def test_pair_distances_are_every_close_pair(box_problem, box_oracle):
     assert len(box_oracle.pair_distances(q, 0.2, include_self=False)[0]) <= len(d)
     with pytest.raises(ValueError, match="one configuration"):
         box_oracle.pair_distances(np.stack([q, q]), 0.2)
+
+
+def test_scene_pairs_are_the_robot_scene_pairs_with_their_bodies(box_problem, box_oracle):
+    q = np.asarray(box_problem.goal)
+    d, g, bodies = box_oracle.scene_pairs(q, 0.2)
+    d_ref, g_ref = box_oracle.pair_distances(q, 0.2, include_self=False)
+    np.testing.assert_allclose(d, d_ref, atol=0)
+    np.testing.assert_allclose(g, g_ref, atol=1e-12)
+    assert len(bodies) == len(d) >= 2 and all(b.startswith("panda_") for b in bodies)
+    best = box_oracle.min_distance(q, max_distance=0.2)
+    assert bodies[0] == best.robot_body[0]
+    with pytest.raises(ValueError, match="one configuration"):
+        box_oracle.scene_pairs(np.stack([q, q]), 0.2)

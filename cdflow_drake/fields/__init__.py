@@ -1,10 +1,20 @@
-"""Scene fields by name: ``sdf``, ``sdf-ee``, ``cdf``, ``cdflow``, ``cdflow-mc``, ``none`` (the null field)."""
+"""Scene fields by name: ``sdf``, ``sdf-ee``, ``cdf``, ``cdflow``, ``cdflow-mc``, ``none`` (the null field), and the
+reference ``cdf-first-order`` (the CDF to first order from Drake's exact geometry)."""
 
 from .base import FieldResult, JointSpaceBallField, Scene, SceneField, check_points, check_q
-from .registry import FIELD_NAMES, check_field_name, field_names, labelled_weights, make_field, register_weights
+from .registry import (
+    FIELD_NAMES,
+    REFERENCE_FIELDS,
+    check_field_name,
+    field_names,
+    labelled_weights,
+    make_field,
+    register_weights,
+)
 
 __all__ = [
     "FIELD_NAMES",
+    "REFERENCE_FIELDS",
     "FieldResult",
     "JointSpaceBallField",
     "Scene",

@@ -16,6 +16,10 @@ from pathlib import Path
 from .base import Scene, SceneField
 
 FIELD_NAMES: tuple[str, ...] = ("sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "none")
+REFERENCE_FIELDS: tuple[str, ...] = ("cdf-first-order",)
+"""Built-in references beside ``FIELD_NAMES``: ``cdf-first-order`` (``fields.first_order``: the CDF to first order
+from Drake's exact geometry, what a learned field without error near contact gives a planner). Its gradient is
+the first-order one, not the derivative of its value, so the fields' contract tests do not cover it."""
 
 
 def _sdf(scene: Scene, **kw) -> SceneField:
@@ -28,6 +32,12 @@ def _sdf_ee(scene: Scene, **kw) -> SceneField:
     from .sdf import SdfEEField
 
     return SdfEEField(scene, **kw)
+
+
+def _first_order(scene: Scene, **kw) -> SceneField:
+    from .first_order import FirstOrderCdfField
+
+    return FirstOrderCdfField(scene, **kw)
 
 
 def _none(scene: Scene, **kw) -> SceneField:
@@ -52,6 +62,7 @@ _FACTORIES: dict[str, Callable[..., SceneField]] = {
     "cdflow": _learned("cdflow"),
     "cdflow-mc": _learned("cdflow-mc"),
     "none": _none,
+    "cdf-first-order": _first_order,
 }
 
 
@@ -93,8 +104,8 @@ def register_weights(label: str, path: str | os.PathLike) -> str:
 
 
 def field_names() -> tuple[str, ...]:
-    """``FIELD_NAMES`` and the registered labels."""
-    return FIELD_NAMES + tuple(k for k in labelled_weights() if k not in _FACTORIES)
+    """``FIELD_NAMES``, ``REFERENCE_FIELDS`` and the registered labels."""
+    return FIELD_NAMES + REFERENCE_FIELDS + tuple(k for k in labelled_weights() if k not in _FACTORIES)
 
 
 def check_field_name(name: str) -> str:
