@@ -15,7 +15,7 @@ For each button placement of ``benchmarks.button`` (same ``--seed``, same placem
   head reads where the start is far from contact) and where their first Newton step lands (Drake's distance to the
   button there, and whether it is a contact: a one-step success).
 
-``trials.jsonl`` (one line per trial, resumable), ``table.csv`` and the printed table: per category, the share of
+``exact.jsonl`` (one line per trial, resumable), ``table.csv`` and the printed table: per category, the share of
 placements with ``d*`` beyond 1 rad (the learned fields' label truncation, ``ZeroSetConfig.truncate``) and beyond
 the step cap, the exact CDF's success and steps, and the learned fields' one-step successes.
 """
@@ -148,7 +148,7 @@ def make_parser() -> argparse.ArgumentParser:
     ap.add_argument("--contact-tol", type=float, default=0.005, help="contact: distance <= this, m (default 0.005)")
     ap.add_argument("--max-step", type=float, default=1.5, help="benchmarks.button's step cap, rad (default 1.5)")
     add_weights_option(ap)
-    add_output_options(ap, "results/button-exact", "trials.jsonl")
+    add_output_options(ap, "results/button-exact", "exact.jsonl")
     return ap
 
 
@@ -175,7 +175,7 @@ def _main(args, argv) -> int:
             raise UsageError(str(exc)) from None
     torch.set_num_threads(1)
     out: Path = args.out
-    path = out / "trials.jsonl"
+    path = out / "exact.jsonl"
     if path.exists() and not (args.resume or args.report):
         if not args.overwrite:
             raise UsageError(f"{path} exists: pass --resume to continue that run or --overwrite to start over")

@@ -72,6 +72,7 @@ NOT_RUN_BY = {
                "cdflow_drake/planners/kto.py", "cdflow_drake/planners/ompl.py",
                "cdflow_drake/constraints/"),
     "check": ("benchmarks/", "cdflow_drake/planners/", "cdflow_drake/constraints/"),
+    "exact": ("benchmarks/mbm.py", "cdflow_drake/planners/", "cdflow_drake/constraints/"),
 }
 """Files (or folders) one kind of run does not execute."""
 PLANNER_FILES = {"drake-kto": "kto.py", "trajopt": "trajopt.py", "ompl": "ompl.py"}
@@ -103,7 +104,8 @@ class ReportError(UsageError):
 class Run:
     """One result folder (or check file), read and checked.
 
-    ``kind``: ``mbm``, ``button`` or ``check``; ``rows``: its result lines (mbm, button) or, for a check, one
+    ``kind``: ``mbm``, ``button``, ``exact`` (``benchmarks.button_exact``) or ``check``; ``rows``: its result lines
+    (mbm, button, exact) or, for a check, one
     ``{"file": Path, "doc": dict}`` per JSON file; ``meta``: its ``run.json`` ({} for a check).
     """
 
@@ -235,6 +237,13 @@ def load_run(path: Path) -> Run:
         hint = _rerun_hint(path, meta, "benchmarks.mbm")
         rows, dup = read_jsonl(path / "results.jsonl", RESULT_KEYS, MBM_KEYS, hint)
         run = Run(path, "mbm", rows, meta)
+    elif (path / "exact.jsonl").is_file():
+        from benchmarks.button_exact import KEYS as EXACT_KEYS
+
+        meta = _read_run_json(path, "exact.jsonl", "benchmarks.button_exact")
+        hint = _rerun_hint(path, meta, "benchmarks.button_exact")
+        rows, dup = read_jsonl(path / "exact.jsonl", EXACT_KEYS, ("trial",), hint)
+        run = Run(path, "exact", rows, meta)
     elif (path / "trials.jsonl").is_file():
         meta = _read_run_json(path, "trials.jsonl", "benchmarks.button")
         hint = _rerun_hint(path, meta, "benchmarks.button")
@@ -422,6 +431,10 @@ def provenance(run: Run) -> str:
             parts.append(f"{cfg['density']:g} points/m²")
         if "limit_time" in cfg:
             parts.append("no time limit" if cfg["limit_time"] is None else f"limit {cfg['limit_time']:g} s")
+    elif run.kind == "exact":
+        cfg = run.config
+        parts += [f"{len(run.rows)} placements (seed {cfg.get('seed')})", f"fields {', '.join(cfg.get('fields') or [])}",
+                  f"Algorithm 1 with {cfg.get('n_global')} global seeds per link group, step cap {cfg.get('max_step')} rad"]
     else:
         from benchmarks.button import describe_options
 
@@ -526,6 +539,8 @@ def changed_files(commit: str, run: Run) -> tuple[list[str] | None, int, str]:
 def _used_nets(run: Run) -> list[str]:
     if run.kind == "check":
         fields = list(run.rows[0]["doc"].get("results", {}))
+    elif run.kind == "exact":
+        fields = set(run.config.get("fields") or [])
     else:
         fields = {r["field"] for r in run.rows}
     return sorted({LEARNED_FIELDS[f] for f in fields if f in LEARNED_FIELDS})
@@ -816,7 +831,8 @@ def _check_section(item: dict) -> str:
 def run_section(run: Run, png_dir: Path, out: Path, used: set[str]) -> str:
     """The Markdown section of one run: heading, provenance, staleness, tables, PNG."""
     title = {"mbm": "Table II (benchmarks.mbm)", "button": "Table I (benchmarks.button)",
-             "check": "MBM check (cdflow_drake.evaluate --mbm)"}[run.kind]
+             "check": "MBM check (cdflow_drake.evaluate --mbm)",
+             "exact": "Table I reference, the exact CDF (benchmarks.button_exact)"}[run.kind]
     parts = [f"## {run.name}: {title}", f"`{run.path}`"]
     if run.kind != "check":
         parts.append(provenance(run))
@@ -832,9 +848,28 @@ def run_section(run: Run, png_dir: Path, out: Path, used: set[str]) -> str:
         main, cats = table1_md(run.rows, describe_options(run.config))
         parts += [main, "By placement category: success % (avg. steps of the successful trials):", cats,
                   _png(run, png_dir, out, used)]
+    elif run.kind == "exact":
+        parts.append(exact_md(run))
     else:
         parts += [_check_section(item) for item in run.rows]
     return "\n\n".join(parts)
+
+
+def exact_md(run: Run) -> str:
+    """``benchmarks.button_exact``'s table: per placement category, the exact CDF beside the learned fields' first step."""
+    from benchmarks.button_exact import summarise
+
+    cfg = run.config
+    fields = [f for f in cfg.get("fields", []) if run.rows and f"{f}_start" in run.rows[0]]
+    lines = summarise(run.rows, fields, float(cfg.get("contact_tol", 0.005)), float(cfg.get("max_step", 1.5)))
+    header = list(lines[0])
+    return md_table(header, [[_cell(line[k]) for k in header] for line in lines])
+
+
+def _cell(x) -> str:
+    if x is None:
+        return "–"
+    return f"{x:.2f}" if isinstance(x, float) else str(x)
 
 
 def document(runs: list[Run], png_dir: Path, out: Path, command: str, head: str | None,

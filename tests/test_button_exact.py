@@ -35,7 +35,7 @@ def test_button_exact_cli_run_resume_and_report(tmp_path, capsys):
     args = ["--trials", "1", "--fields", "cdflow", "--button-points", "8", "--n-global", "2", "--out", str(out),
             "--no-progress"]
     assert button_exact.main(args) == 0
-    lines = [json.loads(x) for x in (out / "trials.jsonl").read_text().splitlines()]
+    lines = [json.loads(x) for x in (out / "exact.jsonl").read_text().splitlines()]
     assert len(lines) == 1 and set(button_exact.KEYS) <= set(lines[0])
     assert {"cdflow_start", "cdflow_step1_mm", "cdflow_step1_contact"} <= set(lines[0])
     assert "exact succ. %" in capsys.readouterr().out
@@ -44,6 +44,14 @@ def test_button_exact_cli_run_resume_and_report(tmp_path, capsys):
     assert button_exact.main([*args, "--resume", "--seed", "4"]) == 2  # other placements: refused
     assert "seed" in capsys.readouterr().err
     assert button_exact.main([*args, "--resume", "--quiet"]) == 0  # nothing left to run
-    assert len((out / "trials.jsonl").read_text().splitlines()) == 1
+    assert len((out / "exact.jsonl").read_text().splitlines()) == 1
     assert button_exact.main(["--report", "--out", str(tmp_path / "none"), "--fields", "cdflow"]) == 2
     assert button_exact.main([*args, "--resume", "--fields", "nope"]) == 2
+    # the report reads the folder: its provenance and the table, generated
+    from benchmarks import report
+
+    doc = tmp_path / "doc.md"
+    assert report.main([str(out), "--out", str(doc)]) == 0
+    text = doc.read_text()
+    assert "Table I reference, the exact CDF" in text and "| category | n | median d* rad |" in text
+    assert "cdflow one-step succ. %" in text and "2 global seeds per link group" in text
