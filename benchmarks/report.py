@@ -66,9 +66,9 @@ NOT_RUN = (
 """Files no benchmark run executes (other tools, training); the weights' model cards are skipped too (the
 ``.pt`` files are compared on their own)."""
 NOT_RUN_BY = {
-    "mbm": ("benchmarks/button.py",),
+    "mbm": ("benchmarks/button.py", "benchmarks/button_exact.py"),
     # the button's self-distance correction runs the planners' step backends, row providers and safety filter
-    "button": ("benchmarks/mbm.py", "cdflow_drake/planners/reactive.py", "cdflow_drake/planners/trajopt.py",
+    "button": ("benchmarks/mbm.py", "benchmarks/button_exact.py", "cdflow_drake/planners/reactive.py", "cdflow_drake/planners/trajopt.py",
                "cdflow_drake/planners/kto.py", "cdflow_drake/planners/ompl.py",
                "cdflow_drake/constraints/"),
     "check": ("benchmarks/", "cdflow_drake/planners/", "cdflow_drake/constraints/"),
