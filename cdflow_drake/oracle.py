@@ -169,18 +169,12 @@ class DrakeOracle:
         J = self._pair_jacobian(pair, pair.id_A in self._robot_ids, pair.id_B in self._robot_ids)
         return pair.nhat_BA_W, J, p_WCa, p_WCb  # d = n . (p_WCa - p_WCb)
 
-    def pair_distances(
-        self, q: np.ndarray, max_distance: float, include_self: bool = True, keep: int | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Every geometry pair closer than ``max_distance`` (m) at one (7,) ``q`` (the ``keep`` closest, if given):
-        distances (K,) in metres, ascending, and their gradients (K, 7) in m/rad; robot vs scene, and robot vs
-        itself with ``include_self`` (SRDF-filtered pairs are never reported). Gradients are computed only for
-        the pairs returned."""
+    def _close_pairs(self, q: np.ndarray, max_distance: float, include_self: bool, caller: str) -> list[tuple]:
+        """(pair, a_is_robot, b_is_robot) for the pairs closer than ``max_distance`` at one (7,) ``q``, ascending
+        (stable); robot vs scene, and robot vs itself with ``include_self``."""
         qs = check_q(q)
         if len(qs) != 1:
-            raise ValueError(f"pair_distances takes one configuration, got {len(qs)}")
-        if keep is not None and keep < 1:
-            raise ValueError(f"keep must be >= 1 pair (or None: all), got {keep}")
+            raise ValueError(f"{caller} takes one configuration, got {len(qs)}")
         qo = self._query(qs[0])
         robot = self._robot_ids
         kept = []
@@ -189,29 +183,30 @@ class DrakeOracle:
             if not (a_robot or b_robot) or (a_robot and b_robot and not include_self):
                 continue
             kept.append((pair, a_robot, b_robot))
-        d = np.array([k[0].distance for k in kept], dtype=np.float64)
-        order = np.argsort(d, kind="stable")[:keep]
-        g = [kept[i][0].nhat_BA_W @ self._pair_jacobian(*kept[i]) for i in order]
-        return d[order], np.asarray(g, dtype=np.float64).reshape(-1, 7)
+        kept.sort(key=lambda k: k[0].distance)
+        return kept
+
+    def _gradients(self, kept: list[tuple]) -> np.ndarray:
+        return np.asarray([k[0].nhat_BA_W @ self._pair_jacobian(*k) for k in kept], dtype=np.float64).reshape(-1, 7)
+
+    def pair_distances(
+        self, q: np.ndarray, max_distance: float, include_self: bool = True, keep: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Every geometry pair closer than ``max_distance`` (m) at one (7,) ``q`` (the ``keep`` closest, if given):
+        distances (K,) in metres, ascending, and their gradients (K, 7) in m/rad; robot vs scene, and robot vs
+        itself with ``include_self`` (SRDF-filtered pairs are never reported). Gradients are computed only for
+        the pairs returned."""
+        if keep is not None and keep < 1:
+            raise ValueError(f"keep must be >= 1 pair (or None: all), got {keep}")
+        kept = self._close_pairs(q, max_distance, include_self, "pair_distances")[:keep]
+        return np.array([k[0].distance for k in kept], dtype=np.float64), self._gradients(kept)
 
     def scene_pairs(self, q: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray, list[str]]:
         """Every robot-scene geometry pair closer than ``max_distance`` (m) at one (7,) ``q``, ascending: distances
         (K,) in metres, gradients (K, 7) in m/rad and the robot body of each pair (K names)."""
-        qs = check_q(q)
-        if len(qs) != 1:
-            raise ValueError(f"scene_pairs takes one configuration, got {len(qs)}")
-        qo = self._query(qs[0])
-        robot = self._robot_ids
-        kept = []
-        for pair in qo.ComputeSignedDistancePairwiseClosestPoints(max_distance):
-            a_robot, b_robot = pair.id_A in robot, pair.id_B in robot
-            if a_robot != b_robot:
-                kept.append((pair, a_robot, b_robot))
-        kept.sort(key=lambda k: k[0].distance)
-        d = np.array([k[0].distance for k in kept], dtype=np.float64)
-        g = np.asarray([k[0].nhat_BA_W @ self._pair_jacobian(*k) for k in kept], dtype=np.float64).reshape(-1, 7)
+        kept = self._close_pairs(q, max_distance, False, "scene_pairs")
         bodies = [self._body[k[0].id_A if k[1] else k[0].id_B].name() for k in kept]
-        return d, g, bodies
+        return np.array([k[0].distance for k in kept], dtype=np.float64), self._gradients(kept), bodies
 
     def min_distance(
         self, q: np.ndarray, max_distance: float = 1.0, include_self: bool = False, bodies: Sequence[str] | None = None
