@@ -39,6 +39,7 @@ from benchmarks.button import (
     _robot_alone,
     button_scene,
     generate_placements,
+    run_trial,
     write_placements,
 )
 from benchmarks.common import UsageError, add_output_options, add_weights_option, run_cli, use_weights
@@ -64,19 +65,6 @@ def exact_projection(robot, q0: np.ndarray, points: np.ndarray, n_global: int = 
     return float(r.d_min[i]), r.qp[i][int(np.argmin(d))].copy()
 
 
-def newton_step(field, q: np.ndarray, max_step: float) -> tuple[float, np.ndarray]:
-    """``benchmarks.button``'s first projection step of ``field`` from ``q``: (C(q), the next configuration)."""
-    from cdflow_drake.limits import DATASHEET
-
-    r = field.evaluate(q)
-    v, g = float(r.value[0]), np.asarray(r.grad[0], dtype=np.float64)
-    dq = -(v - field.zero_level) * g / max(float(g @ g), 1e-12)
-    n = float(np.linalg.norm(dq))
-    if n > max_step:
-        dq *= max_step / n
-    return v, DATASHEET.clip(q + dq)
-
-
 def run_placement(robot, placement: dict, fields: list[str], args) -> dict:
     from cdflow_drake.fields import make_field
     from cdflow_drake.oracle import DrakeOracle
@@ -93,13 +81,21 @@ def run_placement(robot, placement: dict, fields: list[str], args) -> dict:
         row["contact_mm_exact"] = 1000.0 * float(oracle.min_distance(qs, max_distance=1.0).distance[0])
         row["self_collision_exact"] = bool(alone.in_collision(qs)[0])
     row["time_s"] = time.perf_counter() - t0
-    for name in fields:
-        v, q1 = newton_step(make_field(name, scene), HOME_Q, args.max_step)
-        dist = float(oracle.min_distance(q1, max_distance=1.0).distance[0])
-        row[f"{name}_start"] = v
-        row[f"{name}_step1_mm"] = 1000.0 * dist
-        row[f"{name}_step1_contact"] = bool(dist <= args.contact_tol and not alone.in_collision(q1)[0])
+    for name in fields:  # benchmarks.button's trial cut at one step: its projection, its Drake contact check
+        field = make_field(name, scene)
+        one = run_trial(field, oracle, alone, HOME_Q, contact_tol=args.contact_tol, time_limit=math.inf, max_steps=1,
+                        max_step=args.max_step, zero_level=field.zero_level)
+        row[f"{name}_start"] = one["final_field_value"]
+        row[f"{name}_step1_mm"] = 1000.0 * one["contact_distance_m"]
+        row[f"{name}_step1_contact"] = bool(one["success"])
     return row
+
+
+def format_cell(x) -> str:
+    """A summary value as text: floats to 2 decimals, None as a dash."""
+    if x is None:
+        return "–"
+    return f"{x:.2f}" if isinstance(x, float) else str(x)
 
 
 def exact_success(row: dict, contact_tol: float) -> bool:
@@ -212,17 +208,9 @@ def _main(args, argv) -> int:
         keys = list(summary[0])
         print(f"{len(rows)} placements (seed {args.seed}), button radius {BUTTON_RADIUS:g} m, from HOME_Q")
         for line in summary:
-            print("  " + "; ".join(f"{k}: {_fmt(line[k])}" for k in keys))
+            print("  " + "; ".join(f"{k}: {format_cell(line[k])}" for k in keys))
         print(f"CSV: {out / 'table.csv'}")
     return 0
-
-
-def _fmt(x) -> str:
-    if x is None:
-        return "-"
-    if isinstance(x, float):
-        return f"{x:.2f}"
-    return str(x)
 
 
 if __name__ == "__main__":

@@ -857,19 +857,13 @@ def run_section(run: Run, png_dir: Path, out: Path, used: set[str]) -> str:
 
 def exact_md(run: Run) -> str:
     """``benchmarks.button_exact``'s table: per placement category, the exact CDF beside the learned fields' first step."""
-    from benchmarks.button_exact import summarise
+    from benchmarks.button_exact import format_cell, summarise
 
     cfg = run.config
     fields = [f for f in cfg.get("fields", []) if run.rows and f"{f}_start" in run.rows[0]]
     lines = summarise(run.rows, fields, float(cfg.get("contact_tol", 0.005)), float(cfg.get("max_step", 1.5)))
     header = list(lines[0])
-    return md_table(header, [[_cell(line[k]) for k in header] for line in lines])
-
-
-def _cell(x) -> str:
-    if x is None:
-        return "–"
-    return f"{x:.2f}" if isinstance(x, float) else str(x)
+    return md_table(header, [[format_cell(line[k]) for k in header] for line in lines])
 
 
 def document(runs: list[Run], png_dir: Path, out: Path, command: str, head: str | None,
