@@ -3,8 +3,8 @@
 When the drive from the start is stuck, drive from the goal to the start (the reverse problem), then alternately
 from one path's end to the other path's node nearest to it, at most ``rounds`` drives, until one ends within
 ``goal_tol`` of its node (as RRT-Connect, with two paths instead of trees). The path is then the start's run up
-to the meeting node followed by the goal's run reversed; with the Drake safety filter the joining segment must
-also pass its dense segment check. ``ReactivePlanner.plan`` composes it from ``ReactiveOptions`` (``connect``,
+to the meeting node followed by the goal's run reversed; with a segment checker (the Drake safety filter or the
+field's ``FieldGuard``) the joining segment must also pass its check. ``ReactivePlanner.plan`` composes it from ``ReactiveOptions`` (``connect``,
 ``seed``) around the escapes; on its own::
 
     escapes = Escapes(n=5, radius=0.5, steps=25, growth=1.0)
@@ -28,7 +28,7 @@ Drive = Callable[[RunState, np.ndarray], Failure | None]
 ends within ``goal_tol`` of the aim, else the ``Failure``."""
 
 JOIN_COLLIDES = "the two ends met but the joining segment collides"
-"""The failure reason when the drives meet on a segment that the safety filter's dense check rejects."""
+"""The failure reason when the drives meet on a segment that the run's segment checker rejects."""
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,7 @@ class Connect:
         round r is drive r) instead of ``drive``, so that the connect starts at the first stuck and the escapes
         come in the later rounds. On success ``fwd.path`` is the joined path (start to goal) and None is
         returned; else the last drive's failure. ``fwd.n_connect_rounds`` counts the rounds started; the goal's
-        counters are added to ``fwd``'s. All drives share ``fwd.k`` (the step counter) and ``fwd.safety``."""
+        counters are added to ``fwd``'s. All drives share ``fwd.k`` (the step counter), ``fwd.safety`` and ``fwd.guard``."""
 
         def drive_no(i: int) -> Drive:
             return plain_drive if plain_drive is not None and i < self.plain else drive
@@ -68,10 +68,10 @@ class Connect:
         failure = drive_no(0)(fwd, goal)
         if failure is None or failure.status is not PlanStatus.STUCK or self.rounds == 0:
             return failure
-        safety = fwd.safety
+        guard = fwd.guard
         bwd = RunState(
             path=[goal.copy()], rng=np.random.default_rng(self.seed + 1), goal=fwd.goal, floor=fwd.floor,
-            safety=safety, k=fwd.k,
+            safety=fwd.safety, guard=guard, k=fwd.k,
         )
         for rounds in range(1, self.rounds + 1):
             fwd.n_connect_rounds = rounds
@@ -84,7 +84,7 @@ class Connect:
             why = drive_no(rounds)(mover, nodes[j].copy())
             fwd.k = bwd.k = mover.k
             if why is None:
-                if safety is None or safety.segment_free(mover.path[-1], nodes[j]):
+                if guard is None or guard.segment_free(mover.path[-1], nodes[j]):
                     other.path = other.path[: j + 1]
                     fwd.path += bwd.path[::-1]
                     failure = None

@@ -21,6 +21,7 @@ from .status import Failure, PlanStatus
 if TYPE_CHECKING:
     from ..constraints.evaluator import FieldEvaluator
     from ..limits import JointLimits
+    from .field_guard import FieldGuard
     from .safety import SafetyFilter
 
 
@@ -66,7 +67,8 @@ class RunState:
         rng: the direction's random stream (escape waypoints).
         goal: the problem's goal (7,), rad: margins relax near it whatever a leg's target (None: never).
         floor: the field's margin floor at the goal (field units).
-        safety: the Drake safety filter (None: off).
+        safety: the Drake safety filter (None: off): its rows join every step.
+        guard: the segment checker of the steps, joins and connect (the safety filter, a ``FieldGuard``, or None).
         k: the step counter, shared by all drives of a run (``max_steps`` caps it).
         u_prev: the last step's velocity (7,), rad/s: the next step's warm start (reset by ``begin_drive``).
         n_connect_rounds: the ``Connect`` rounds started (on the start's state).
@@ -78,6 +80,7 @@ class RunState:
     goal: np.ndarray | None = None
     floor: float = 0.0
     safety: SafetyFilter | None = None
+    guard: SafetyFilter | FieldGuard | None = None
     k: int = 0
     u_prev: np.ndarray = field(default_factory=lambda: np.zeros(7))
     n_connect_rounds: int = 0

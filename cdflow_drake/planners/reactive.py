@@ -68,6 +68,7 @@ from .connect import Connect
 from .escapes import ESCAPE_CANDIDATES as ESCAPE_CANDIDATES
 from .escapes import Escapes
 from .field_backtrack import FieldBacktrack
+from .field_guard import LIPSCHITZ, FieldGuard
 from .leg import STEP_CAP, Leg, LegEnd, RunState
 from .refine import resample_steps, shortcut_steps
 from .registry import resolve_options
@@ -112,6 +113,11 @@ REACTIVE_PRESETS: dict[str, dict] = {
     "field": {
         "escapes": 5, "escape_growth": 1.0, "connect": 4, "max_steps": 4000,
         "lookahead": 2, "margin": FIELD_MARGIN, "u_max": 1.0, "row_conflict": "relax",
+    },
+    "field-robust": {
+        "field_guard": True, "escapes": 5, "escape_growth": 1.0, "connect": 72, "plain_drives": 2,
+        "max_steps": 24000, "dt": ROBUST_DT, "shortcut": True, "join_radius": 0.2,
+        "lookahead": 2, "margin": FIELD_MARGIN, "row_conflict": "relax",
     },
     "robust": {
         "safety": True, "escapes": 5, "escape_growth": 1.0, "connect": 72, "plain_drives": 2, "max_steps": 24000,
@@ -267,6 +273,15 @@ class ReactiveOptions:
             the ``DrakeOracle`` passed to ``plan``; the time counts in
             the plan time (``extra["shortcut_time_s"]``, ``extra["length_before_shortcut_rad"]``). Drake geometry:
             never in a field-alone preset.
+        field_guard: the field's own segment check (``planners.field_guard.FieldGuard``) in the Drake filter's
+            place, the field still the only collision constraint: each step is halved until the field along
+            it, certified by its Lipschitz bound, stays at the guard's requirement (``guard_fraction`` of the step
+            margin; a step from below that may lower the field by a tenth of the margin), and the joins
+            (``join_radius``), the connect's joining segment and the shortcuts (``shortcut``) are accepted when it
+            does along all of them. No Drake query until the judge. Excludes ``safety``.
+        guard_fraction: the guard's requirement as a fraction of the step margin (in (0, 1]).
+        lipschitz: the field's Lipschitz bound for the guard's certificate, field units per rad (None:
+            ``LIPSCHITZ`` by units; a mapping {units: value} picks by the field's units).
         solver_options: extra CasADi options for the QP (``conic``) or NLP (``nlpsol``) solver.
     """
 
@@ -304,6 +319,9 @@ class ReactiveOptions:
     memory: int = 0
     memory_activation: float = 0.05
     shortcut: bool = False
+    field_guard: bool = False
+    guard_fraction: float = 0.5
+    lipschitz: float | dict | None = None
     solver_options: dict = field(default_factory=dict)
 
     @classmethod
@@ -353,11 +371,19 @@ class ReactivePlanner:
         self._plain = Escapes(0, o.escape_radius, o.escape_steps, o.escape_growth)
         if not o.join_radius >= 0:
             raise ValueError(f"join_radius must be >= 0 rad (0: off), got {o.join_radius}")
-        if o.join_radius > 0 and not o.safety:
+        if o.join_radius > 0 and not (o.safety or o.field_guard):
             raise ValueError(
-                f"join_radius={o.join_radius} needs the Drake safety filter (safety=True), which checks the joining "
-                "steps; the field-alone presets never join"
+                f"join_radius={o.join_radius} needs a segment check of the joining steps: the Drake safety filter "
+                "(safety=True) or the field's guard (field_guard=True)"
             )
+        if o.safety and o.field_guard:
+            raise ValueError(
+                "safety=True and field_guard=True exclude each other: the Drake filter checks segments with Drake's "
+                "geometry, the guard with the field alone; choose one"
+            )
+        self.lipschitz = resolve_margin(o.lipschitz if o.lipschitz is not None else LIPSCHITZ, self.evaluator.units)
+        if not self.lipschitz > 0:
+            raise ValueError(f"lipschitz must be > 0 (field units per rad), got {self.lipschitz}")
         if o.safety and not 0 <= o.safety_margin < o.safety_activation:
             raise ValueError("safety: need 0 <= safety_margin < safety_activation")
         if int(o.safety_check_every) != o.safety_check_every or o.safety_check_every < 1:
@@ -586,6 +612,8 @@ class ReactivePlanner:
                 u = self._backtrack.apply(q, np.clip(u, ctx.lb, ctx.ub), ctx)
             if safety is not None:
                 u = safety.backtrack(q, np.clip(u, ctx.lb, ctx.ub), dt, self.limits.clip)
+            elif st.guard is not None:
+                u = st.guard.backtrack(q, np.clip(u, ctx.lb, ctx.ub), dt, self.limits.clip, sample.c)
             q = self.limits.clip(q + dt * np.clip(u, ctx.lb, ctx.ub))
             st.path.append(q.copy())
             st.k += 1
@@ -594,13 +622,14 @@ class ReactivePlanner:
 
     def _join(self, state: RunState, stop: np.ndarray, d: float) -> bool:
         """End a stuck leg with the straight segment from ``state.path[-1]`` to ``stop`` (7,) rad, ``d`` rad long,
-        if ``join_radius`` allows it, the steps fit in ``max_steps`` and the safety filter finds those steps free
-        at every one of the judge's samples; appends them to ``state.path``. Returns whether it joined."""
-        o, safety = self.opt, state.safety
-        if safety is None or d > o.join_radius:
+        if ``join_radius`` allows it, the steps fit in ``max_steps`` and the run's segment checker (the safety
+        filter, or the field's guard) passes those steps at every one of the judge's samples; appends them to
+        ``state.path``. Returns whether it joined."""
+        o, guard = self.opt, state.guard
+        if guard is None or o.join_radius <= 0 or d > o.join_radius:
             return False
         seg = resample_steps(np.stack([state.path[-1], stop]), o.dt * self.u_max)
-        if state.k + len(seg) - 1 > o.max_steps or not safety.path_free(seg):
+        if state.k + len(seg) - 1 > o.max_steps or not guard.path_free(seg):
             return False
         state.path.extend(q.copy() for q in seg[1:])
         state.k += len(seg) - 1
@@ -622,11 +651,15 @@ class ReactivePlanner:
                 oracle, margin=o.safety_margin, activation=o.safety_activation, max_rows=SAFETY_ROWS,
                 check_every=every,
             )
-        fwd = RunState(path=[start.copy()], rng=np.random.default_rng(o.seed), goal=goal, safety=safety)
+        fwd = RunState(path=[start.copy()], rng=np.random.default_rng(o.seed), goal=goal, safety=safety, guard=safety)
         failure = None
         try:
             vg, _ = ev(goal[None])
             fwd.floor = min(0.0, float(vg[0])) if ev.error is None and np.isfinite(vg[0]) else 0.0
+            if o.field_guard:
+                fwd.guard = FieldGuard(
+                    ev, self.margin, o.guard_fraction, self.lipschitz, o.goal_relax_radius, goal, fwd.floor
+                )
             failure = self.connect.drive(
                 partial(self.escapes.drive, self), fwd, goal, plain_drive=partial(self._plain.drive, self)
             )
@@ -640,8 +673,9 @@ class ReactivePlanner:
         if o.shortcut and reached:
             t_sc = time.perf_counter()
             before = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+            checker = fwd.guard if o.field_guard else oracle  # the field alone, or Drake's geometry
             path, steps = shortcut_steps(
-                path, oracle, o.dt * self.u_max, DENSE_STEP_RAD, return_original=True, every=every
+                path, checker, o.dt * self.u_max, DENSE_STEP_RAD, return_original=True, every=every
             )
             shortcut = (time.perf_counter() - t_sc, before)
         lazy_ok = True
@@ -667,7 +701,7 @@ class ReactivePlanner:
         self._step.n_shortcut = 0
         if self._backtrack is not None:
             self._backtrack.reset()
-        if o.shortcut and oracle is None:
+        if o.shortcut and not o.field_guard and oracle is None:
             raise ValueError("shortcut=True checks the shortcuts with Drake: pass oracle=DrakeOracle.for_problem(problem)")
         every = o.safety_check_every if o.safety else 1
         try:
@@ -709,6 +743,12 @@ class ReactivePlanner:
         if self._backtrack is not None:
             res.extra["field_backtracks"] = self._backtrack.n_shortened
             res.extra["field_stays"] = self._backtrack.n_stayed
+        if o.field_guard and isinstance(fwd.guard, FieldGuard):
+            res.extra.update(
+                guard_checks=fwd.guard.n_checks, guard_refused=fwd.guard.n_refused,
+                guard_halvings=fwd.guard.n_halvings, guard_uncertified=fwd.guard.n_uncertified,
+                guard_samples=fwd.guard.n_samples, n_joins=fwd.n_joins,
+            )
         if safety is not None:
             res.extra.update(
                 safety_rows_added=safety.n_rows_added,

@@ -120,12 +120,17 @@ def shortcut_path(
     (``resample_steps``, then ``max_step`` within each step), so that the cut path needs no second check.
     With ``every`` = k > 1 the search checks its candidates at every k-th of those samples (``coarse_samples``)
     and then the shortcut it picks at all of them; if that fails, the search is made again with every sample.
+    An ``oracle`` with ``checks_segments = True`` (``planners.field_guard.FieldGuard``) checks each candidate
+    segment itself (``oracle.segment_free``).
     Returns (V, 7), V <= K, the same ends (and, with ``return_indices``, the kept vertices' (V,) indices into
     ``path``).
     """
     path = check_q(path)
+    own = bool(getattr(oracle, "checks_segments", False))
 
     def free(a: np.ndarray, b: np.ndarray, k: int) -> bool:
+        if own:  # a segment checker of its own (the field's FieldGuard): the straight segment a -> b
+            return oracle.segment_free(a, b)
         if step is None:
             return segment_free(oracle, a, b, max_step, every=k)
         return samples_free(oracle, densify(resample_steps(np.stack([a, b]), step), max_step)[0], k)
