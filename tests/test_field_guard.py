@@ -98,7 +98,7 @@ def test_a_step_from_below_the_requirement_may_dip_a_little():
 
 def test_path_checks_and_free_prefix():
     g = guard()
-    path = np.stack([START, START + [0.2, 0, 0, 0, 0, 0, 0], GOAL])
+    path = np.stack([START, START + np.array([0.2, 0, 0, 0, 0, 0, 0]), GOAL])
     assert g.path_free(path[:2]) and not g.path_free(path)
     np.testing.assert_array_equal(g.free_prefix(path), path[:2])
     assert g.path_free(path, np.array([True, False]))
