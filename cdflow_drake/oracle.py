@@ -129,6 +129,16 @@ class DrakeOracle:
         kwargs.setdefault("finger_opening", float(problem.start_fingers[0]))
         return cls(problem.obstacles, **kwargs)
 
+    @classmethod
+    def for_scene(cls, scene, **kwargs) -> DrakeOracle:
+        """Oracle for a field ``Scene``'s obstacles (``Scene.from_meshes``, ``from_plant``, ``from_problem``; the
+        fingers at MBM's opening unless ``finger_opening`` is given). A point-cloud scene (``Scene.from_points``)
+        has no geometry to judge with: ValueError."""
+        from .scene import require_geometry
+
+        require_geometry(scene, "DrakeOracle")
+        return cls(scene.obstacles, **kwargs)
+
     def _query(self, q: np.ndarray):
         self._plant.SetPositions(self._plant_context, self._model, q)
         return self._port.Eval(self._sg_context)

@@ -25,23 +25,126 @@ the field's own conservative bias must absorb (docs/fields.md, "Scene points")."
 class Scene:
     """What a field needs to know of the world.
 
+    Build one with ``from_problem`` (an MBM problem), ``from_meshes`` (trimesh objects or mesh files),
+    ``from_plant`` (the anchored collision geometry of a Drake diagram), ``from_obstacles`` (obstacle objects) or
+    ``from_points`` (a point cloud: no exact geometry, so only the learned fields take it).
+
     Attributes:
-        obstacles: ``motionbenchmaker_data`` obstacles (world frame); used by Drake-based fields.
+        obstacles: ``motionbenchmaker_data`` obstacles (world frame); used by Drake-based fields and
+            ``DrakeOracle.for_scene``. Empty for a point cloud.
         points: (M, 3) float64 obstacle surface points (world frame, metres); used by learned fields.
+        normals: (M, 3) float64 unit normals at ``points`` when given to ``from_points``, else None
+            (kept for the caller; the shipped fields use the points only).
     """
 
     obstacles: tuple = ()
     points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    normals: np.ndarray | None = None
+
+    @property
+    def is_point_cloud(self) -> bool:
+        """True for a scene of bare points (no obstacle geometry for Drake)."""
+        return not self.obstacles and len(self.points) > 0
 
     @classmethod
     def from_problem(cls, problem, density: float = DEFAULT_DENSITY, seed: int = 0, method: str = "lattice") -> Scene:
         """Obstacles of an MBM problem and their surface points at ``density`` points/m^2 (default
         ``DEFAULT_DENSITY``, on a lattice with a stated covering radius; see ``DEFAULT_DENSITY``). ``seed`` is
         kept for ``method="random"`` (the paper's sampler); the lattice is deterministic."""
+        return cls.from_obstacles(problem.obstacles, density=density, seed=seed, method=method)
+
+    @classmethod
+    def from_obstacles(
+        cls, obstacles, density: float = DEFAULT_DENSITY, seed: int = 0, method: str = "lattice"
+    ) -> Scene:
+        """``motionbenchmaker_data`` obstacles (``Box``, ``Cylinder``, ``Sphere``, ``MeshObstacle``; world-frame
+        poses, metres) and their surface points, sampled as ``from_problem`` samples them."""
         from ..scene import sample_surface_points
 
-        points = sample_surface_points(problem, density=density, seed=seed, method=method)
-        return cls(tuple(problem.obstacles), points)
+        obstacles = tuple(obstacles)
+        return cls(obstacles, sample_surface_points(obstacles, density=density, seed=seed, method=method))
+
+    @classmethod
+    def from_points(cls, points, normals=None) -> Scene:
+        """A point cloud: (N, 3) obstacle surface points (world frame, metres), optionally (N, 3) normals.
+
+        The learned fields (``cdf``, ``cdflow``, ``cdflow-mc``) take it as is; Drake-based fields (``sdf``,
+        ``sdf-ee``, ``cdf-first-order``) and ``DrakeOracle.for_scene`` refuse it (no exact geometry). Normals are
+        scaled to unit length. Raises ValueError for a wrong shape, an empty cloud, NaN/inf or zero normals.
+        """
+        arr = np.asarray(points, dtype=np.float64)
+        if arr.ndim != 2 or arr.shape[1] != 3:
+            raise ValueError(f"points must have shape (N, 3) (world frame, metres), got {arr.shape}")
+        if len(arr) == 0:
+            raise ValueError("the point cloud is empty: a scene needs at least one obstacle point")
+        bad = ~np.all(np.isfinite(arr), axis=1)
+        if bad.any():
+            raise ValueError(f"points contain NaN or inf ({int(bad.sum())} of {len(arr)} rows, first at row "
+                             f"{int(np.argmax(bad))}); drop or fill them first")
+        n = None
+        if normals is not None:
+            n = np.asarray(normals, dtype=np.float64)
+            if n.shape != arr.shape:
+                raise ValueError(f"normals must have the points' shape {arr.shape}, got {n.shape}")
+            norm = np.linalg.norm(n, axis=1)
+            if not np.all(np.isfinite(norm)) or not np.all(norm > 0):
+                raise ValueError("normals must be finite and non-zero")
+            n = n / norm[:, None]
+        return cls((), arr.copy(), n)
+
+    @classmethod
+    def from_meshes(
+        cls,
+        meshes,
+        poses=None,
+        names=None,
+        density: float = DEFAULT_DENSITY,
+        seed: int = 0,
+        method: str = "lattice",
+    ) -> Scene:
+        """Triangle meshes as obstacles, sampled as ``from_problem`` samples a problem's.
+
+        Args:
+            meshes: one or a sequence of ``trimesh.Trimesh`` objects or mesh file paths (.obj, .stl, .ply, ...),
+                vertices in metres; non-convex meshes are split exactly into convex pieces for Drake.
+            poses: None (already in the world frame) or one (4, 4) transform world <- mesh per mesh.
+            names: one obstacle name per mesh (default: the file's stem or ``mesh<k>``).
+            density, seed, method: as ``from_problem``.
+
+        Raises ValueError (a missing file: ``scene.MeshFileNotFoundError``, also a FileNotFoundError) for bad input.
+        """
+        from ..scene import obstacles_from_meshes
+
+        return cls.from_obstacles(obstacles_from_meshes(meshes, poses, names), density=density, seed=seed, method=method)
+
+    @classmethod
+    def from_plant(
+        cls,
+        plant,
+        scene_graph,
+        plant_context=None,
+        exclude_models=None,
+        density: float = DEFAULT_DENSITY,
+        seed: int = 0,
+        method: str = "lattice",
+    ) -> Scene:
+        """The collision geometry anchored to the world of a Drake ``MultibodyPlant`` + ``SceneGraph`` (geometry on
+        the world body or on bodies welded to it; boxes, spheres, cylinders, meshes and convex shapes), sampled as
+        ``from_problem`` samples a problem's.
+
+        Args:
+            plant: the finalized ``MultibodyPlant`` (None: the geometry anchored to the world frame only).
+            scene_graph: its ``SceneGraph`` (or its ``model_inspector()``).
+            plant_context: context for the welded bodies' poses (default: the plant's default context).
+            exclude_models: model instances to skip (None: those with a body ``panda_link0``, the robot).
+            density, seed, method: as ``from_problem``.
+
+        See ``scene.obstacles_from_plant`` (and ``scene.PLANT_SHAPES``) for how each shape is read.
+        """
+        from ..scene import obstacles_from_plant
+
+        obstacles = obstacles_from_plant(plant, scene_graph, plant_context, exclude_models)
+        return cls.from_obstacles(obstacles, density=density, seed=seed, method=method)
 
 
 @dataclass

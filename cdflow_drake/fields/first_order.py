@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..oracle import DrakeOracle
+from ..scene import require_geometry
 from .base import FieldResult, Scene, SceneField
 from .null import NULL_VALUE
 
@@ -44,8 +45,7 @@ class FirstOrderCdfField(SceneField):
 
     def __init__(self, scene: Scene, max_distance: float = 0.3) -> None:
         super().__init__(scene)
-        if not scene.obstacles:
-            raise ValueError(f"field {self.name!r} needs the scene's obstacles (Scene.from_problem(problem))")
+        require_geometry(scene, f"field {self.name!r}")
         if not max_distance > 0:
             raise ValueError(f"max_distance must be > 0 m, got {max_distance}")
         self.oracle = DrakeOracle(scene.obstacles)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..oracle import DrakeOracle
+from ..scene import require_geometry
 from .base import FieldResult, Scene, SceneField
 
 EE_BODIES = ("panda_hand", "panda_leftfinger", "panda_rightfinger")
@@ -29,8 +30,7 @@ class SdfField(SceneField):
 
     def __init__(self, scene: Scene, max_distance: float = 1.0, bodies: tuple[str, ...] | None = None) -> None:
         super().__init__(scene)
-        if not scene.obstacles:
-            raise ValueError(f"field {self.name!r} needs the scene's obstacles (Scene.from_problem(problem))")
+        require_geometry(scene, f"field {self.name!r}")
         self.max_distance = max_distance
         self.oracle = DrakeOracle(scene.obstacles)
         self.bodies = bodies
