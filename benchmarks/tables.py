@@ -27,10 +27,11 @@ from cdflow_drake.planners.status import PlanStatus, row_status
 SOLVER_ORDER = tuple(dict.fromkeys([*SOLVERS, *(s for p in planner_names() for s in get_planner(p).solvers)]))
 """The registry's solvers, then the field-less planners' solver columns (``ompl``)."""
 SOLVER_LABEL = {"ipopt": "IPOPT", "qrqp": "QRQP", "osqp": "OSQP", "qpoases": "qpOASES", "ompl": "OMPL"}
-FIELD_ORDER = ("none", "sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "cdf-first-order", "exact")
+FIELD_ORDER = ("none", "sdf", "sdf-points", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "cdf-first-order", "exact")
 FIELD_LABEL = {
     "none": "None (null field)",
     "sdf": "SDF",
+    "sdf-points": "SDF (points)",
     "sdf-ee": "SDF-EE",
     "cdf": "CDF",
     "cdflow": "CDFlow",
@@ -43,6 +44,7 @@ PLANNER_ORDER = planner_names()
 BUTTON_FIELD_LABEL = {
     "sdf-ee": "SDF-based (EE only)",
     "sdf": "SDF (whole body)",
+    "sdf-points": "SDF points (whole body)",
     "cdf": "CDF (Li et al.)",
     "cdflow": "CDFlow",
     "cdflow-mc": "CDFlow (MC gradient)",

@@ -28,7 +28,7 @@ def _fd_grad(field, q, h=1e-6):
 def test_unknown_field_lists_valid_names(box_scene):
     with pytest.raises(ValueError, match="valid fields: sdf, sdf-ee, cdf, cdflow, cdflow-mc, none"):
         make_field("cdf2", box_scene)
-    assert FIELD_NAMES == ("sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "none")
+    assert FIELD_NAMES == ("sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "none", "sdf-points")
 
 
 def test_bad_q_errors():

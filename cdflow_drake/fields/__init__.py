@@ -1,5 +1,6 @@
-"""Scene fields by name: ``sdf``, ``sdf-ee``, ``cdf``, ``cdflow``, ``cdflow-mc``, ``none`` (the null field), and the
-reference ``cdf-first-order`` (the CDF to first order from Drake's exact geometry)."""
+"""Scene fields by name: ``sdf``, ``sdf-ee``, ``cdf``, ``cdflow``, ``cdflow-mc``, ``none`` (the null field),
+``sdf-points`` (the exact SDF on the learned fields' points), and the reference ``cdf-first-order`` (the CDF to first
+order from Drake's exact geometry)."""
 
 from .base import FieldResult, JointSpaceBallField, Scene, SceneField, check_points, check_q
 from .registry import (

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from .base import Scene, SceneField
 
-FIELD_NAMES: tuple[str, ...] = ("sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "none")
+FIELD_NAMES: tuple[str, ...] = ("sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "none", "sdf-points")
 REFERENCE_FIELDS: tuple[str, ...] = ("cdf-first-order",)
 """Built-in references beside ``FIELD_NAMES``: ``cdf-first-order`` (``fields.first_order``: the CDF to first order
 from Drake's exact geometry, what a learned field without error near contact gives a planner). Its gradient is
@@ -32,6 +32,12 @@ def _sdf_ee(scene: Scene, **kw) -> SceneField:
     from .sdf import SdfEEField
 
     return SdfEEField(scene, **kw)
+
+
+def _sdf_points(scene: Scene, **kw) -> SceneField:
+    from .sdf_points import SdfPointsField
+
+    return SdfPointsField(scene, **kw)
 
 
 def _first_order(scene: Scene, **kw) -> SceneField:
@@ -62,6 +68,7 @@ _FACTORIES: dict[str, Callable[..., SceneField]] = {
     "cdflow": _learned("cdflow"),
     "cdflow-mc": _learned("cdflow-mc"),
     "none": _none,
+    "sdf-points": _sdf_points,
     "cdf-first-order": _first_order,
 }
 
