@@ -9,8 +9,16 @@ each line is flushed and fsync'ed as soon as its problem finishes, so a killed r
 flight, and ``--resume`` runs only the missing lines (a truncated last line is cut off). ``run.json`` records
 versions, git commit, machine, command line and start/end time (earlier invocations under ``history``).
 ``extras.jsonl`` has each line's diagnostics (time split, solver status, the planner's ``extra``: e.g.
-trajopt's seed time and path lengths), keyed the same way. At the end Table II (rows: solvers; for each field: Succ. %, Track. rad, Opt Steps) and a per-set breakdown
-are printed and saved as ``table2.csv``, ``per_set.csv`` and ``summary.csv`` (every aggregate, incl. times).
+trajopt's seed time and path lengths), keyed the same way. At the end Table II (rows: solvers; for each field: Succ. %, Track. rad, Opt Steps), the
+outcomes, the step times (median solver time per step) and a per-set breakdown are printed and saved as
+``table2.csv``, ``outcomes.csv``, ``step_times.csv``, ``per_set.csv`` and ``summary.csv`` (every aggregate,
+incl. times).
+
+Solvers (``--solver``): ``all`` (the default) is CasADi's four, Table II's (IPOPT, QRQP, OSQP, qpOASES);
+``qpsolvers`` is the reactive step QP through qpsolvers with each solver installed here (``qp-daqp``,
+``qp-proxqp``, ...; ``pip install -e '.[qp]'``); names may be mixed, e.g. ``--solver osqp qrqp qpoases
+qpsolvers`` measures them all in one run. Trajopt takes CasADi's only (its lines for a qpsolvers name are not
+made).
 
 Work unit: one problem with one (planner, field): the worker loads the problem, builds its Drake oracle (the
 judge), its surface points (``--density`` points/m^2, ``--seed``) and the field once, and runs every requested
@@ -89,6 +97,9 @@ RESULT_KEYS: tuple[str, ...] = (
 )
 KEY_FIELDS: tuple[str, ...] = ("set", "index", "solver", "field", "planner")
 SOLVERS: tuple[str, ...] = registry.SOLVERS
+SOLVER_GROUPS: dict[str, tuple[str, ...]] = {"all": registry.CASADI_SOLVERS, "qpsolvers": registry.QPSOLVERS_SOLVERS}
+"""``--solver`` shorthands: ``all`` is CasADi's four (Table II's solvers, the default), ``qpsolvers`` the
+qpsolvers step backends whose packages are installed here (``pip install -e '.[qp]'``)."""
 PLANNERS: tuple[str, ...] = registry.planner_names()
 """Every registered planner (``cdflow_drake.planners.registry``: light, it imports no planner module)."""
 FIELD_PLANNERS: tuple[str, ...] = registry.planner_names(takes_field=True)
@@ -390,8 +401,9 @@ def build_units(
         for planner in planners:
             if planner in FIELDLESS:
                 combos = [(FIELDLESS[planner][0], [FIELDLESS[planner][1]])]
-            else:
-                combos = [(f, solvers) for f in fields]
+            else:  # the planner's own solvers (trajopt takes no qpsolvers step backend)
+                takes = registry.get_planner(planner).solvers
+                combos = [(f, [s for s in solvers if s in takes]) for f in fields]
             for field, sols in combos:
                 missing = [s for s in sols if (set_name, index, s, field, planner) not in done]
                 if missing:
@@ -409,6 +421,41 @@ def build_units(
                         }
                     )
     return units
+
+
+def choose_solvers(values: list[str] | None) -> list[str]:
+    """The ``--solver`` names: registered names, ``all`` (CasADi's four, also the default) and ``qpsolvers`` (the
+    qpsolvers step backends installed here; the missing ones are named on stderr). A named solver whose package
+    is missing raises ``UsageError`` saying what to install."""
+    from cdflow_drake.planners.backends import get_solver
+
+    expanded: list[str] = []
+    for v in values or ["all"]:
+        for part in v.split(","):
+            part = part.strip()
+            if part == "qpsolvers":
+                have = [s for s in SOLVER_GROUPS["qpsolvers"] if get_solver(s).installed()]
+                missing = [s for s in SOLVER_GROUPS["qpsolvers"] if s not in have]
+                if not have:
+                    raise UsageError(f"--solver qpsolvers: none of {', '.join(missing)} is installed: "
+                                     "pip install -e '.[qp]'")
+                if missing:
+                    print(f"--solver qpsolvers: {', '.join(missing)} not installed (pip install -e '.[qp]'); "
+                          f"running {', '.join(have)}", file=sys.stderr)
+                expanded += have
+            elif part == "all":
+                expanded += SOLVER_GROUPS["all"]
+            elif part:
+                expanded.append(part)
+    solvers = choose_names(expanded, SOLVERS, "solver", SOLVER_GROUPS["all"])
+    for name in solvers:
+        spec = get_solver(name)
+        if spec.group == "qpsolvers":
+            try:
+                spec.load()
+            except ImportError as exc:
+                raise UsageError(str(exc)) from None
+    return solvers
 
 
 def preflight_fields(fields: list[str], problem, density: float, seed: int) -> None:
@@ -455,6 +502,26 @@ def load_statuses(path: Path) -> dict[tuple, str]:
     return out
 
 
+def with_extra_values(rows: list[dict], extras: Path, keys: tuple[str, ...]) -> list[dict]:
+    """``rows`` with the values of ``keys`` recorded in ``extras`` (copies; the last line of a key counts; a
+    missing value is None)."""
+    import json
+
+    found: dict[tuple, dict] = {}
+    try:
+        lines = Path(extras).read_text(encoding="utf-8").splitlines()
+    except OSError:
+        lines = []
+    for line in lines:
+        try:
+            d = json.loads(line)
+            found[tuple(d[k] for k in KEY_FIELDS)] = {k: d.get(k) for k in keys}
+        except (ValueError, KeyError, TypeError):
+            continue
+    empty = dict.fromkeys(keys)
+    return [{**r, **found.get(tuple(r[f] for f in KEY_FIELDS), empty)} for r in rows]
+
+
 def with_statuses(rows: list[dict], extras: Path) -> list[dict]:
     """``rows`` with the ``status`` recorded in ``extras`` (copies; rows without one are left as they are)."""
     statuses = load_statuses(extras)
@@ -467,9 +534,11 @@ def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
     text, t2 = tables.table2(rows)
     otext, oc = tables.outcomes(rows)
     ptext, ps = tables.per_set(rows)
+    stext, st = tables.step_times(with_extra_values(rows, out / EXTRAS_FILE, ("solver_time_s",)))
     tables.write_csv(out / "table2.csv", t2)
     tables.write_csv(out / "outcomes.csv", oc)
     tables.write_csv(out / "per_set.csv", ps)
+    tables.write_csv(out / "step_times.csv", st)
     summ = tables.summary(rows)
     tables.write_csv(out / "summary.csv", summ)
     if not quiet:
@@ -477,8 +546,11 @@ def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
         print()
         print(otext)
         print()
+        print(stext)
+        print()
         print(ptext)
-        print(f"\nCSV: {out / 'table2.csv'}, {out / 'outcomes.csv'}, {out / 'per_set.csv'}, {out / 'summary.csv'}")
+        print(f"\nCSV: {out / 'table2.csv'}, {out / 'outcomes.csv'}, {out / 'step_times.csv'}, {out / 'per_set.csv'}, "
+              f"{out / 'summary.csv'}")
     n_problems = {
         p: len({(r["set"], r["index"]) for r in rows if r["planner"] == p}) for p in {r["planner"] for r in rows}
     }
@@ -516,7 +588,11 @@ def make_parser() -> argparse.ArgumentParser:
     ap = _Parser(
         prog="python -m benchmarks.mbm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--solver", "--solvers", nargs="+", default=None, help=f"{' '.join(SOLVERS)} or all (default: all)")
+    ap.add_argument(
+        "--solver", "--solvers", nargs="+", default=None,
+        help=f"{' '.join(SOLVERS)}; all (CasADi's {' '.join(SOLVER_GROUPS['all'])}: Table II's; the default) or "
+        "qpsolvers (the qpsolvers step backends installed here: pip install -e '.[qp]'; reactive only)",
+    )
     ap.add_argument(
         "--field", "--fields", nargs="+", default=None, help=f"field names (default: {' '.join(DEFAULT_FIELDS)})"
     )
@@ -570,7 +646,7 @@ def main(argv: list[str] | None = None) -> int:
 def _main(args, argv) -> int:
     t_run = time.perf_counter()
     use_weights(args.weights)
-    solvers = choose_names(args.solver, SOLVERS, "solver", SOLVERS)
+    solvers = choose_solvers(args.solver)
     fields = choose_names(args.field, field_names(), "field", DEFAULT_FIELDS)
     planners = choose_names(args.planner, PLANNERS, "planner", ("reactive",))
     if args.executor not in EXECUTORS:

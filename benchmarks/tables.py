@@ -26,7 +26,20 @@ from cdflow_drake.planners.status import PlanStatus, row_status
 
 SOLVER_ORDER = tuple(dict.fromkeys([*SOLVERS, *(s for p in planner_names() for s in get_planner(p).solvers)]))
 """The registry's solvers, then the field-less planners' solver columns (``ompl``)."""
-SOLVER_LABEL = {"ipopt": "IPOPT", "qrqp": "QRQP", "osqp": "OSQP", "qpoases": "qpOASES", "ompl": "OMPL"}
+SOLVER_LABEL = {
+    "ipopt": "IPOPT",
+    "qrqp": "QRQP",
+    "osqp": "OSQP",
+    "qpoases": "qpOASES",
+    "ompl": "OMPL",
+    "qp-daqp": "DAQP (qps)",
+    "qp-proxqp": "ProxQP (qps)",
+    "qp-quadprog": "quadprog (qps)",
+    "qp-piqp": "PIQP (qps)",
+    "qp-clarabel": "Clarabel (qps)",
+    "qp-highs": "HiGHS (qps)",
+}
+"""Display names; ``(qps)``: the step QP through qpsolvers (``planners.backends.qpsolvers_qp``)."""
 FIELD_ORDER = ("none", "sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "cdf-first-order", "exact")
 FIELD_LABEL = {
     "none": "None (null field)",
@@ -167,6 +180,44 @@ def _wide_table(rows: Sequence[dict], title: str, columns) -> tuple[str, list[di
     return "\n".join(lines), csv_rows
 
 
+def step_times(rows: Sequence[dict]) -> tuple[str, list[dict]]:
+    """Per-step solver time: rows = (planner,) solver; for each field, the median over runs of
+    ``solver_time_s / opt_steps`` in ms (the solver alone: field calls inside it excluded; reactive: all solves
+    of a control step; trajopt: per iteration). Rows need ``solver_time_s`` (``extras.jsonl``); runs without it
+    or without steps are left out.
+
+    Returns (printable text, CSV rows: one per (planner, solver, field) with ``step_ms_median``, ``step_ms_mean``
+    and ``n`` runs).
+    """
+    timed = [
+        {**r, "step_ms": 1e3 * float(r["solver_time_s"]) / r["opt_steps"]}
+        for r in rows
+        if r.get("solver_time_s") is not None and (r.get("opt_steps") or 0) > 0
+    ]
+    if not timed:
+        return "(no step times)", []
+    fields = _order({r["field"] for r in timed}, FIELD_ORDER)
+    planners = _order({r["planner"] for r in timed}, PLANNER_ORDER)
+    groups = _group(timed, ("planner", "solver", "field"))
+    method_w = 18 if len(planners) == 1 else 28
+    head = f"{'Method':{method_w}s}" + "".join(f"| {FIELD_LABEL.get(f, f)[:14]:>14s} " for f in fields)
+    lines = ["Step time (median ms of solver time / steps over the runs; field calls excluded)", head, "-" * len(head)]
+    csv_rows = []
+    for planner in planners:
+        for solver in _order({r["solver"] for r in timed if r["planner"] == planner}, SOLVER_ORDER):
+            label = SOLVER_LABEL.get(solver, solver)
+            line = f"{(label if len(planners) == 1 else f'{planner} / {label}'):{method_w}s}"
+            for f in fields:
+                cell = groups.get((planner, solver, f))
+                med = _median(r["step_ms"] for r in cell) if cell else None
+                line += f"| {_fmt(med, '.3f', 14)} "
+                if cell:
+                    csv_rows.append({"planner": planner, "solver": solver, "field": f, "n": len(cell),
+                                     "step_ms_median": med, "step_ms_mean": _mean(r["step_ms"] for r in cell)})
+            lines.append(line)
+    return "\n".join(lines), csv_rows
+
+
 def summary(rows: Sequence[dict]) -> list[dict]:
     """Long form: one row per (planner, solver, field) with every aggregate of ``cell_stats``."""
     out = []
@@ -194,26 +245,28 @@ def per_set(rows: Sequence[dict]) -> tuple[str, list[dict]]:
     for planner in _order({r["planner"] for r in rows}, PLANNER_ORDER):
         for f in _order({r["field"] for r in rows if r["planner"] == planner}, FIELD_ORDER):
             solvers = _order({r["solver"] for r in rows if r["planner"] == planner and r["field"] == f}, SOLVER_ORDER)
-            head = f"{'set':26s} {'n':>4s}" + "".join(f" {SOLVER_LABEL.get(s, s):>8s}" for s in solvers)
+            labels = [SOLVER_LABEL.get(s, s) for s in solvers]
+            widths = [max(8, len(label)) for label in labels]
+            head = f"{'set':26s} {'n':>4s}" + "".join(f" {label:>{w}s}" for label, w in zip(labels, widths))
             lines = [f"Per set, success % ({planner}, field {FIELD_LABEL.get(f, f)}):", head, "-" * len(head)]
             for st in [*sets, None]:
                 line = f"{st or 'all':26s}"
                 n_shown = False
                 cells = ""
-                for s in solvers:
+                for s, w in zip(solvers, widths):
                     cell = (
                         groups.get((st, planner, s, f), [])
                         if st is not None
                         else [r for r in rows if (r["planner"], r["solver"], r["field"]) == (planner, s, f)]
                     )
                     if not cell:
-                        cells += f" {'-':>8s}"
+                        cells += f" {'-':>{w}s}"
                         continue
                     stt = cell_stats(cell)
                     if not n_shown:
                         line += f" {stt['n']:4d}"
                         n_shown = True
-                    cells += f" {stt['success_pct']:8.1f}"
+                    cells += f" {stt['success_pct']:{w}.1f}"
                     if st is not None:
                         csv_rows.append({"set": st, "planner": planner, "solver": s, "field": f, **stt})
                 if not n_shown:

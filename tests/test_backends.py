@@ -29,10 +29,11 @@ def _qp_step(solver: str, n_rows: int = 2):
 
 
 def test_the_registry_reads_the_one_list_of_solver_names():
-    assert registry.SOLVERS == solver_names() == ("ipopt", "qrqp", "osqp", "qpoases")
+    assert registry.SOLVERS == solver_names() == registry.CASADI_SOLVERS + registry.QPSOLVERS_SOLVERS
+    assert registry.CASADI_SOLVERS == solver_names(group="casadi") == ("ipopt", "qrqp", "osqp", "qpoases")
     assert registry.QP_SOLVERS == solver_names("qp") and solver_names("nlp") == ("ipopt",)
     assert {get_solver(n).family for n in registry.QP_SOLVERS} == {"qp"}
-    with pytest.raises(ValueError, match="unknown solver 'gurobi'; valid solvers: ipopt, qrqp, osqp, qpoases"):
+    with pytest.raises(ValueError, match="unknown solver 'gurobi'; valid solvers: ipopt, qrqp, osqp, qpoases, qp-daqp"):
         load_backend("gurobi")
 
 

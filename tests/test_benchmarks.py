@@ -251,7 +251,7 @@ def _synthetic_rows() -> list[dict]:
     for s in ("box_panda", "cage_panda"):
         for i in (1, 2, 3, 4):
             for f, p_ok in (("sdf", 0.25), ("cdf", 0.5), ("cdflow", 1.0)):
-                for solver in mbm.SOLVERS:
+                for solver in mbm.SOLVER_GROUPS["all"]:  # a Table II run (--solver all)
                     ok = i <= 4 * p_ok
                     rows.append(
                         mbm._row(

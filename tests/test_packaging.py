@@ -75,6 +75,13 @@ def test_optional_packages_are_extras_not_dependencies():
     assert "numba" in extras["fast"] and "numba" in extras["dev"]  # CI keeps the compiled paths and their tests
     assert "ray" in extras["ray"] and "ray" not in extras["dev"]
     assert "ompl" in extras["peers"] and "notebooks" in extras
+    # qpsolvers is the design's QP layer (a dependency); its solvers are the qp extra, and in dev so CI tests them
+    assert "qpsolvers" in deps and "qpsolvers" not in extras["qp"]
+    from cdflow_drake.planners.backends import get_solver, solver_names
+
+    packages = {get_solver(n).requires for n in solver_names(group="qpsolvers")}
+    assert packages == {d.split(">")[0] for d in project["optional-dependencies"]["qp"]}
+    assert packages <= {d.split(">")[0] for d in project["optional-dependencies"]["dev"]}
 
 
 def _field_values() -> dict:

@@ -1,5 +1,6 @@
 """Planners with the field as the collision constraint: reactive step planner and trajectory optimisation,
-each solver (ipopt, qrqp, osqp, qpoases), on a joint-space ball with a known answer and on a real MBM problem
+each CasADi solver (ipopt, qrqp, osqp, qpoases; the qpsolvers step backends: tests/test_qpsolvers_backends.py),
+on a joint-space ball with a known answer and on a real MBM problem
 (Drake-verified)."""
 
 from __future__ import annotations
@@ -12,9 +13,9 @@ import pytest
 from cdflow_drake.constraints import FieldEvaluator
 from cdflow_drake.fields import FIELD_NAMES, JointSpaceBallField
 from cdflow_drake.planners import (
+    CASADI_SOLVERS,
     PLANNERS,
     REACTIVE_PRESETS,
-    SOLVERS,
     FieldOracle,
     PlanResult,
     PlanStatus,
@@ -48,7 +49,7 @@ def test_straight_line_crosses_the_ball():
     assert not chk.free and chk.min_clearance < -0.25
 
 
-@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("solver", CASADI_SOLVERS)
 def test_reactive_goes_around_the_ball(solver):
     field = ball_field()
     r = plan((START, GOAL), field, solver=solver, planner="reactive", oracle=FieldOracle(field))
@@ -66,7 +67,7 @@ def test_reactive_goes_around_the_ball(solver):
     assert r.n_field_calls >= r.steps
 
 
-@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("solver", CASADI_SOLVERS)
 def test_trajopt_goes_around_the_ball(solver):
     field = ball_field()
     r = plan((START, GOAL), field, solver=solver, planner="trajopt", oracle=FieldOracle(field), n_knots=12)

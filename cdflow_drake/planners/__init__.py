@@ -2,7 +2,8 @@
 and their exact-geometry peers.
 
 ``plan(problem_or_start_goal, field, solver=..., planner=...) -> PlanResult``; solvers: ``SOLVERS``
-(ipopt, qrqp, osqp, qpoases); planners (``planners.registry``, the one list): ``PLANNERS`` (reactive,
+(CasADi's ``CASADI_SOLVERS``: ipopt, qrqp, osqp, qpoases; the qpsolvers step backends ``QPSOLVERS_SOLVERS``:
+qp-daqp, qp-proxqp, ...); planners (``planners.registry``, the one list): ``PLANNERS`` (reactive,
 trajopt), and the field-less peers ``PEER_PLANNERS`` (drake-kto, ompl-rrtconnect, ompl-bitstar, ompl-aorrtc:
 Drake's exact geometry, ``field=None``); ``ALL_PLANNERS`` is both. ``PlanResult.status`` is a ``PlanStatus``. The reactive planner's drive strategies,
 ``Escapes`` and ``Connect``, wrap its legs (``ReactivePlanner.drive_leg``, ``planners.leg``).
@@ -50,7 +51,9 @@ _EXPORTS: dict[str, str] = {
     "ALL_PLANNERS": "solvers",
     "PEER_PLANNERS": "solvers",
     "PLANNERS": "solvers",
+    "CASADI_SOLVERS": "solvers",
     "QP_SOLVERS": "solvers",
+    "QPSOLVERS_SOLVERS": "solvers",
     "SOLVERS": "solvers",
     "check_planner_name": "solvers",
     "check_solver_name": "solvers",

@@ -3,7 +3,7 @@
 Single integrator ``q_{k+1} = q_k + u dt``. Each step solves
 
     min_u  (q_{k+1} - q_goal)^T Q (q_{k+1} - q_goal) + u^T R u
-    s.t.   C(q_k) + grad C(q_k) . u dt >= m_k          (QP solvers: qrqp, osqp, qpoases; CasADi ``conic``)
+    s.t.   C(q_k) + grad C(q_k) . u dt >= m_k          (QP solvers: CasADi ``conic`` qrqp/osqp/qpoases, qp-*: qpsolvers)
            C(q_k + u dt)             >= m_k          (IPOPT: the true nonlinear constraint, ``FieldCallback``)
            -u_max <= u <= u_max,  lower <= q_k + u dt <= upper   (velocity bounds and joint limits)
 
@@ -267,7 +267,8 @@ class ReactiveOptions:
             the ``DrakeOracle`` passed to ``plan``; the time counts in
             the plan time (``extra["shortcut_time_s"]``, ``extra["length_before_shortcut_rad"]``). Drake geometry:
             never in a field-alone preset.
-        solver_options: extra CasADi options for the QP (``conic``) or NLP (``nlpsol``) solver.
+        solver_options: extra CasADi options for the QP (``conic``) or NLP (``nlpsol``) solver; for a qpsolvers
+            backend, keyword options of its solver (e.g. ``{"eps_abs": 1e-8}`` for qp-proxqp).
     """
 
     dt: float = 0.02
@@ -311,12 +312,20 @@ class ReactiveOptions:
         return tuple(f.name for f in fields(cls))
 
 
+def _solver_split(step) -> dict[str, float]:
+    """A qpsolvers step's running totals (``QpsolversStep``: build and solve times, solves); {} for the others."""
+    if not hasattr(step, "solve_time_s"):
+        return {}
+    return {"qp_build_time_s": step.build_time_s, "qp_solve_time_s": step.solve_time_s, "n_qp_solves": step.n_solves}
+
+
 class ReactivePlanner:
     """The reactive step planner with one solver; the CasADi solver object is built once and reused.
 
     Args:
         field: a ``SceneField`` (or torch callable, or ``FieldEvaluator``).
-        solver: ``ipopt`` (NLP, true constraint) or ``qrqp``/``osqp``/``qpoases`` (QP, linearised).
+        solver: ``ipopt`` (NLP, true constraint) or ``qrqp``/``osqp``/``qpoases`` (QP, linearised), or a
+            qpsolvers step backend (``qp-daqp``, ``qp-proxqp``, ...: the same linearised QP; ``SOLVERS``).
         options: ``ReactiveOptions`` (or keyword arguments with the same names).
     """
 
@@ -665,6 +674,7 @@ class ReactivePlanner:
         ev.soft_fail = True
         self._step.n_fallback = 0
         self._step.n_shortcut = 0
+        split0 = _solver_split(self._step)
         if self._backtrack is not None:
             self._backtrack.reset()
         if o.shortcut and oracle is None:
@@ -697,6 +707,8 @@ class ReactivePlanner:
         )
         if shortcut is not None:
             res.extra["shortcut_time_s"], res.extra["length_before_shortcut_rad"] = shortcut
+        if split0:  # the qpsolvers step's own split of its time (qpsolvers' conversion, the solver)
+            res.extra.update({k: v - split0[k] for k, v in _solver_split(self._step).items()})
         res.extra["n_ipopt_fallback"] = self._step.n_fallback
         res.extra["n_ipopt_shortcut"] = self._step.n_shortcut
         res.extra["n_escapes"] = fwd.n_escapes

@@ -7,7 +7,8 @@ Every planner class follows the ``Planner`` protocol: ``create(name, field, solv
 one (the CasADi or Drake objects are made once and reused), ``plan(start, goal, oracle)`` runs it and returns a
 ``PlanResult`` (with its ``PlanStatus``). A new planner is its own module in ``cdflow_drake/planners/`` plus one
 ``register(PlannerSpec(...))`` below; a new solver is one module in ``planners/backends/`` plus one
-``register_solver`` line in ``planners.backends.base`` (``SOLVERS`` and ``QP_SOLVERS`` read that list).
+``register_solver`` line in ``planners.backends.base`` (``SOLVERS``, ``QP_SOLVERS``, ``CASADI_SOLVERS`` and
+``QPSOLVERS_SOLVERS`` read that list).
 """
 
 from __future__ import annotations
@@ -20,9 +21,14 @@ from typing import Any, Protocol
 from .backends.base import solver_names
 
 SOLVERS: tuple[str, ...] = solver_names()
-"""The solvers of the field planners (``planners.backends``): IPOPT (NLP) and the QP solvers (CasADi
-``conic``/``sqpmethod``)."""
+"""Every registered solver of the field planners (``planners.backends``): CasADi's IPOPT (NLP) and QP solvers,
+then the qpsolvers step backends (``qp-daqp``, ...; whether or not their packages are installed here)."""
 QP_SOLVERS: tuple[str, ...] = solver_names("qp")
+"""The linearised-step (QP) solvers, CasADi's and qpsolvers'."""
+CASADI_SOLVERS: tuple[str, ...] = solver_names(group="casadi")
+"""CasADi's solvers: the paper's Table II solvers (``--solver all``), the ones trajectory optimisation takes."""
+QPSOLVERS_SOLVERS: tuple[str, ...] = solver_names(group="qpsolvers")
+"""The step QP through qpsolvers (``pip install -e '.[qp]'``; ``--solver qpsolvers``): reactive steps only."""
 
 
 class Planner(Protocol):
@@ -153,7 +159,8 @@ def resolve_options(name: str, options=None, kwargs: dict | None = None):
 
 
 def check_solver_name(name: str) -> str:
-    """``name`` if it is a known solver, else a ValueError listing the valid ones."""
+    """``name`` if it is a registered solver, else a ValueError listing the valid ones (its package may still be
+    missing: ``SolverSpec.load`` says what to install)."""
     if name not in SOLVERS:
         raise ValueError(f"unknown solver {name!r}; valid solvers: {', '.join(SOLVERS)}")
     return name
@@ -182,7 +189,7 @@ register(PlannerSpec(
 register(PlannerSpec(
     "trajopt", "trajopt", "TrajoptPlanner", "TrajoptOptions",
     "trajectory optimisation over knots, the field at the knots and between them",
-    presets="TRAJOPT_PRESETS",
+    solvers=CASADI_SOLVERS, presets="TRAJOPT_PRESETS",
 ))
 register(PlannerSpec(
     "drake-kto", "kto", "KtoPlanner", "KtoOptions",

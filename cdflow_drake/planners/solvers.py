@@ -15,9 +15,12 @@ from .backends.common import iteration_count as iteration_count
 from .backends.common import nlpsol_extra
 from .backends.common import quiet_stdout as quiet_stdout
 from .backends.common import solve_ok as solve_ok
-from .registry import QP_SOLVERS, get_planner, planner_names
+from .registry import CASADI_SOLVERS as CASADI_SOLVERS
+from .registry import QP_SOLVERS as QP_SOLVERS
+from .registry import QPSOLVERS_SOLVERS as QPSOLVERS_SOLVERS
 from .registry import SOLVERS as SOLVERS  # the one list of solver names, re-exported
 from .registry import check_solver_name as check_solver_name
+from .registry import get_planner, planner_names
 
 PLANNERS: tuple[str, ...] = planner_names(takes_field=True)
 """The planners that take a field (the collision constraint); from ``planners.registry``."""
@@ -35,9 +38,14 @@ def check_planner_name(name: str) -> str:
     return get_planner(name).name
 
 
+CONIC_SOLVERS: tuple[str, ...] = tuple(s for s in QP_SOLVERS if s in CASADI_SOLVERS)
+"""CasADi's QP solvers (``conic``, and ``sqpmethod``'s QP): qrqp, osqp, qpoases."""
+
+
 def _qp_backend(solver: str):
-    if solver not in QP_SOLVERS:
-        raise ValueError(f"unknown QP solver {solver!r}; valid QP solvers: {', '.join(QP_SOLVERS)}")
+    if solver not in CONIC_SOLVERS:
+        what = " (a qpsolvers step backend, not a CasADi conic)" if solver in QPSOLVERS_SOLVERS else ""
+        raise ValueError(f"unknown QP solver {solver!r}{what}; valid QP solvers: {', '.join(CONIC_SOLVERS)}")
     return load_backend(solver)
 
 

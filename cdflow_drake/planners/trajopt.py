@@ -50,7 +50,15 @@ from .reactive import REACTIVE_PRESETS, ReactiveOptions, ReactivePlanner, resolv
 from .refine import ExactClearance, colliding_samples, knots_on_polyline, resample_path, shortcut_path
 from .registry import resolve_options
 from .result import PlanResult, verify
-from .solvers import SOLVER_ERRORS, AbortCallback, check_solver_name, iteration_count, make_nlpsol, solve_ok
+from .solvers import (
+    CASADI_SOLVERS,
+    SOLVER_ERRORS,
+    AbortCallback,
+    check_solver_name,
+    iteration_count,
+    make_nlpsol,
+    solve_ok,
+)
 from .status import Failure, PlanStatus
 
 INIT_PATHS: tuple[str, ...] = ("line", "reactive")
@@ -217,7 +225,8 @@ class TrajoptPlanner:
 
     Args:
         field: a ``SceneField`` (or torch callable, or ``FieldEvaluator``).
-        solver: ``ipopt``, or ``qrqp``/``osqp``/``qpoases`` (``sqpmethod`` with that QP solver).
+        solver: ``ipopt``, or ``qrqp``/``osqp``/``qpoases`` (``sqpmethod`` with that QP solver); the qpsolvers
+            step backends are refused (``seed_solver`` may be one).
         options: ``TrajoptOptions`` (or keyword arguments with the same names).
         seed_planner: the planner whose path seeds the knots with ``init_path="reactive"`` (a ``Planner``:
             ``plan(start, goal, oracle) -> PlanResult``, its own time limit); None: ``default_seed_planner``.
@@ -229,6 +238,11 @@ class TrajoptPlanner:
         self, field, solver: str = "ipopt", options: TrajoptOptions | None = None, seed_planner=None, **kwargs
     ) -> None:
         self.solver = check_solver_name(solver)
+        if solver not in CASADI_SOLVERS:
+            raise ValueError(
+                f"trajopt runs with {', '.join(CASADI_SOLVERS)} (CasADi's nlpsol), not {solver!r}, a step backend "
+                "(it may be the reactive seed's: seed_solver)"
+            )
         o = self.opt = resolve_options(self.planner_name, options, kwargs)
         if o.n_knots < 3 or o.between < 0:
             raise ValueError("n_knots must be >= 3 and between >= 0")

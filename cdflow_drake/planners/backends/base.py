@@ -4,12 +4,16 @@ A **step** minimises ``(q + u dt - target)^T Q (q + u dt - target) + u^T R u`` o
 rad/s inside the box ``lb <= u <= ub``, subject to the field row and linear rows ``A u >= b``
 (``StepProblem``). A QP backend linearises the field row (``dt grad . u >= need``); the NLP backend (IPOPT)
 keeps it nonlinear (``C(q + u dt) >= c + need``). Every backend builds a ``StepSolver`` once per planner
-(``Backend.make_step``) and the CasADi solvers for trajectory optimisation (``Backend.make_nlpsol``).
+(``Backend.make_step``); the CasADi ones (``group="casadi"``) also build the solvers of trajectory optimisation
+(``Backend.make_nlpsol``). The ``qpsolvers`` group is the QP step through ``qpsolvers.solve_problem`` with one
+of the solvers that install from PyPI (``qp-daqp``, ``qp-proxqp``, ...): steps only, each optional (its
+package is imported when the solver is named; a missing one raises ``ImportError`` saying what to install).
 """
 
 from __future__ import annotations
 
 import importlib
+import importlib.util
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -17,7 +21,12 @@ if TYPE_CHECKING:  # pragma: no cover
     import numpy as np
 
 FAMILIES: tuple[str, ...] = ("nlp", "qp")
-"""``nlp``: the true field constraint (CasADi ``nlpsol``); ``qp``: the linearised one (CasADi ``conic``)."""
+"""``nlp``: the true field constraint (CasADi ``nlpsol``); ``qp``: the linearised one (a QP)."""
+GROUPS: tuple[str, ...] = ("casadi", "qpsolvers")
+"""Where a solver comes from. ``casadi``: a CasADi plugin (``nlpsol``/``conic``), the paper's Table II solvers,
+steps and trajectory optimisation; ``qpsolvers``: the QP step through ``qpsolvers.solve_problem``, steps only."""
+QP_EXTRA = "pip install -e '.[qp]'"
+"""The extra that installs every qpsolvers backend's solver."""
 
 StepAnswer = tuple["np.ndarray", bool, str, int]
 """(u (7,) rad/s, ok, solver status, iterations)."""
@@ -85,17 +94,39 @@ class Backend(Protocol):
 
 @dataclass(frozen=True)
 class SolverSpec:
-    """One registered solver: its name (``solver=...``, ``--solver``, the ``solver`` column), its module in
-    this package (holding ``BACKEND``) and its family (``FAMILIES``)."""
+    """One registered solver.
+
+    Attributes:
+        name: ``solver=...``, ``--solver``, the ``solver`` column.
+        module: its module in this package: holding ``BACKEND``, or ``backend(variant)`` where ``variant`` is set.
+        family: ``FAMILIES``. summary: one line for ``--help`` and the docs.
+        group: ``GROUPS`` (``casadi``: also builds trajectory optimisation's ``nlpsol``).
+        variant: the solver inside a module serving several (qpsolvers' solver name), None: ``BACKEND``.
+        requires: the package it needs beyond the core dependencies (its pip and import name), None: none.
+    """
 
     name: str
     module: str
     family: str
     summary: str
+    group: str = "casadi"
+    variant: str | None = None
+    requires: str | None = None
+
+    def installed(self) -> bool:
+        """Its package is importable here (looked up, not imported)."""
+        return self.requires is None or importlib.util.find_spec(self.requires) is not None
 
     def load(self) -> Backend:
-        """The backend object (imports its module, and CasADi)."""
-        return importlib.import_module(f"{__package__}.{self.module}").BACKEND
+        """The backend object (imports its module, and CasADi or qpsolvers); ``ImportError`` (saying what to
+        install) when its package is missing."""
+        if not self.installed():
+            raise ImportError(
+                f"solver {self.name!r} needs the {self.requires!r} package: pip install {self.requires} "
+                f"(or {QP_EXTRA}, every qpsolvers backend)"
+            )
+        module = importlib.import_module(f"{__package__}.{self.module}")
+        return module.BACKEND if self.variant is None else module.backend(self.variant)
 
 
 _SOLVERS: dict[str, SolverSpec] = {}
@@ -107,13 +138,20 @@ def register_solver(spec: SolverSpec) -> SolverSpec:
         raise ValueError(f"solver {spec.name!r} is already registered")
     if spec.family not in FAMILIES:
         raise ValueError(f"solver {spec.name!r}: unknown family {spec.family!r}; valid: {', '.join(FAMILIES)}")
+    if spec.group not in GROUPS:
+        raise ValueError(f"solver {spec.name!r}: unknown group {spec.group!r}; valid: {', '.join(GROUPS)}")
     _SOLVERS[spec.name] = spec
     return spec
 
 
-def solver_names(family: str | None = None) -> tuple[str, ...]:
-    """Registered solver names in registration order; ``family`` filters."""
-    return tuple(n for n, s in _SOLVERS.items() if family is None or s.family == family)
+def solver_names(family: str | None = None, group: str | None = None, installed: bool = False) -> tuple[str, ...]:
+    """Registered solver names in registration order; ``family`` and ``group`` filter, ``installed`` keeps those
+    whose package is importable here."""
+    return tuple(
+        n for n, s in _SOLVERS.items()
+        if (family is None or s.family == family) and (group is None or s.group == group)
+        and (not installed or s.installed())
+    )
 
 
 def get_solver(name: str) -> SolverSpec:
@@ -134,3 +172,15 @@ register_solver(SolverSpec("ipopt", "ipopt", "nlp", "IPOPT: the true field const
 register_solver(SolverSpec("qrqp", "qrqp", "qp", "CasADi's QRQP active-set QP solver (false success checked, retried)"))
 register_solver(SolverSpec("osqp", "osqp", "qp", "OSQP, the ADMM QP solver (warm-started primal)"))
 register_solver(SolverSpec("qpoases", "qpoases", "qp", "qpOASES, the online active-set QP solver (rebuilt after a failure)"))
+# The step QP through qpsolvers (``qpsolvers_qp``): one entry per solver that installs from PyPI (``.[qp]``).
+# qpOASES is not on qpsolvers' PyPI list (CasADi's above is); OSQP is CasADi's above.
+for _name, _package, _what in (
+    ("daqp", "daqp", "DAQP, the dual active-set QP solver"),
+    ("proxqp", "proxsuite", "ProxQP (proxsuite), the proximal augmented-Lagrangian QP solver"),
+    ("quadprog", "quadprog", "quadprog, Goldfarb-Idnani's dual active-set solver"),
+    ("piqp", "piqp", "PIQP, the proximal interior-point QP solver"),
+    ("clarabel", "clarabel", "Clarabel, the interior-point conic solver (sparse matrices)"),
+    ("highs", "highspy", "HiGHS's QP solver (highspy; sparse matrices)"),
+):
+    register_solver(SolverSpec(f"qp-{_name}", "qpsolvers_qp", "qp", f"{_what}, through qpsolvers (steps only)",
+                               group="qpsolvers", variant=_name, requires=_package))

@@ -3,7 +3,8 @@
 A QP backend (``osqp``, ``qrqp``, ``qpoases``) subclasses ``QPBackend``: its ``conic_options`` and, where the
 solver has quirks, the hooks ``hints`` (the warm starts to try, in order), ``call`` (one solve), ``accepted``
 (after a valid answer) and ``failed`` (after a failed solve). Every answer is checked against its rows and
-box: a solver that reports success at an infeasible point does not pass.
+box (``linear.accept``, as the qpsolvers backends' are): a solver that reports success at an infeasible point
+does not pass.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 
 from .base import StepAnswer, StepProblem
 from .common import iteration_count, quiet_stdout, solve_ok
+from .linear import accept, gradient, hessian, linear_rows
 
 Hint = dict | Callable[[np.ndarray], dict]
 """Warm-start arguments for one solve (``lam_a0``, ``lam_x0``, ...), or a function of the last bad answer u."""
@@ -33,21 +35,6 @@ class QPData:
     lb: np.ndarray
     ub: np.ndarray
     k: int
-
-
-def linear_rows(problem: StepProblem, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """The step's rows ``A u >= b``: the linearised field row first (if any), then ``problem``'s rows; one
-    unbounded row when there are none."""
-    rows_a, rows_b = [], []
-    f = problem.field
-    if f is not None and np.isfinite(f.need):
-        rows_a.append(dt * f.grad)
-        rows_b.append(f.need)
-    rows_a += list(problem.A)
-    rows_b += list(problem.b)
-    if not rows_b:
-        rows_a, rows_b = [np.zeros(7)], [-np.inf]
-    return np.asarray(rows_a), np.asarray(rows_b, dtype=np.float64)
 
 
 class QPBackend:
@@ -125,7 +112,7 @@ class QPStep:
     def __init__(self, backend: QPBackend, Q: np.ndarray, R: np.ndarray, dt: float, n_rows: int, options: dict) -> None:
         self.backend, self.solver = backend, backend.name
         self.Q, self.dt, self.n_rows, self.options = Q, dt, n_rows, options
-        self.H = 2.0 * (dt**2 * Q + R)
+        self.H = hessian(Q, R, dt)
         self.warm = None  # the backend's warm start from the last accepted answer
         self.n_fallback = self.n_shortcut = 0  # (IPOPT's counters; a QP step has neither)
         self.qp = self._make()
@@ -154,13 +141,12 @@ class QPStep:
         Af[:k] = A
         lba = np.full(n_rows, -np.inf)
         lba[:k] = b
-        g = 2.0 * dt * (self.Q @ (q - target))
+        g = gradient(self.Q, dt, q, target)
         data = QPData(self.H, g, Af, lba, lb, ub, k)
         kw = {"h": self.H, "g": g, "a": Af, "lba": lba, "uba": np.inf, "lbx": lb, "ubx": ub, "x0": u0}
         its = 0
         status = ""
         u = u0
-        tol = 1e-5 * (1.0 + float(np.max(np.abs(b))))
         for hint in self.backend.hints(self, data):
             if callable(hint):  # a guess from the last bad answer
                 hint = hint(u)
@@ -169,8 +155,8 @@ class QPStep:
             its += iteration_count(stats)
             status = str(stats.get("return_status", ""))
             u = np.asarray(sol["x"], dtype=np.float64).reshape(7)
-            viol = max(float(np.max(b - A @ u)), float(np.max(u - ub)), float(np.max(lb - u)))
-            if solve_ok(stats) and np.all(np.isfinite(u)) and viol <= tol:
+            passed, viol = accept(A, b, lb, ub, u)
+            if solve_ok(stats) and passed:
                 self.backend.accepted(self, sol, data)
                 return u, True, status, its
             if solve_ok(stats):
