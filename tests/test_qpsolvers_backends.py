@@ -221,7 +221,11 @@ def test_mbm_solver_groups(capsys, monkeypatch):
     from benchmarks.common import UsageError
 
     assert mbm.choose_solvers(None) == mbm.choose_solvers(["all"]) == list(registry.CASADI_SOLVERS)
-    assert mbm.choose_solvers(["osqp", "qpsolvers"]) == ["osqp", *INSTALLED]
+    if INSTALLED:
+        assert mbm.choose_solvers(["osqp", "qpsolvers"]) == ["osqp", *INSTALLED]
+    else:
+        with pytest.raises(UsageError, match=r"pip install -e '\.\[qp\]'"):
+            mbm.choose_solvers(["qpsolvers"])
     if "qp-daqp" in INSTALLED:
         assert mbm.choose_solvers(["qp-daqp,osqp", "all"]) == ["qp-daqp", "osqp", "ipopt", "qrqp", "qpoases"]
     with pytest.raises(UsageError, match="unknown solver 'qp-nope'"):
@@ -230,10 +234,15 @@ def test_mbm_solver_groups(capsys, monkeypatch):
 
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "highspy" else real(name, *a))
-    assert "qp-highs" not in mbm.choose_solvers(["qpsolvers"])
-    assert "qp-highs not installed" in capsys.readouterr().err
+    if set(INSTALLED) - {"qp-highs"}:
+        assert "qp-highs" not in mbm.choose_solvers(["qpsolvers"])
+        assert "qp-highs not installed" in capsys.readouterr().err
     with pytest.raises(UsageError, match="pip install highspy"):
         mbm.choose_solvers(["qp-highs"])
+    packages = {get_solver(n).requires for n in QPSOLVERS}
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name in packages else real(name, *a))
+    with pytest.raises(UsageError, match=r"--solver qpsolvers: none of qp-daqp, .* is installed: pip install -e"):
+        mbm.choose_solvers(["qpsolvers"])
     # trajopt's units leave the qpsolvers names out; the reactive planner's keep them
     units = mbm.build_units([("box_panda", 1)], ["reactive", "trajopt"], ["sdf"], ["osqp", "qp-daqp"], set(), 300.0,
                             0, 60.0, {})
