@@ -75,6 +75,7 @@ from benchmarks.runner import (
 )
 from cdflow_drake.fields.base import DEFAULT_DENSITY
 from cdflow_drake.planners import registry
+from cdflow_drake.planners.registry import DEFAULT_PRESET
 
 EXTRAS_FILE = "extras.jsonl"
 """Per-line diagnostics beside ``results.jsonl`` (``result_extras``; the last line of a key is the current one)."""
@@ -618,11 +619,13 @@ def make_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument(
         "--preset",
-        default="paper",
-        help="planner preset: paper (the field alone, the paper's planner; default), field (reactive: still the "
-        "field alone, with escapes from local minima, the bidirectional connect, lookahead rows, margin 0.05 rad, "
-        "1 rad/s) or robust (reactive: Drake safety filter, escapes, connect; trajopt: knots seeded by the robust "
-        "reactive planner, exact rows where the dense check collides); --opt overrides single options",
+        default=None,
+        help=f"planner preset: {DEFAULT_PRESET} (reactive, the default: the field alone as the only collision "
+        "constraint, with the connect first, escapes, a 0.08 s step, joins and shortcuts, every segment certified "
+        "by the field's Lipschitz bound; planners without it run their paper preset), paper (the paper's planner: "
+        "one drive), field (the field alone, escapes, the connect, lookahead rows, margin 0.05 rad, 1 rad/s) or "
+        "robust (reactive: Drake safety filter, escapes, connect; trajopt: knots seeded by the robust reactive "
+        "planner, exact rows where the dense check collides); --opt overrides single options",
     )
     add_output_options(ap, "results/mbm", "results.jsonl")
     ap.add_argument(
@@ -665,16 +668,20 @@ def _main(args, argv) -> int:
     options = parse_options(args.opt, planners)
     with_presets = [registry.get_planner(p) for p in PLANNERS if registry.get_planner(p).presets]
     valid_presets = tuple(dict.fromkeys(n for spec in with_presets for n in spec.preset_names()))
-    if args.preset not in valid_presets:
-        raise UsageError(f"unknown preset {args.preset!r}; valid presets: {', '.join(valid_presets)}")
+    preset = DEFAULT_PRESET if args.preset is None else args.preset
+    if preset not in valid_presets:
+        raise UsageError(f"unknown preset {preset!r}; valid presets: {', '.join(valid_presets)}")
     for spec in with_presets:
-        if spec.name in options and args.preset not in spec.preset_names():
+        own = preset
+        if args.preset is None and preset not in spec.preset_names():
+            own = "paper"  # the default preset is the reactive planner's; the others run their paper preset
+        if spec.name in options and own not in spec.preset_names():
             raise UsageError(
-                f"preset {args.preset!r} is not one of {spec.name}'s; valid presets for {spec.name}: "
+                f"preset {own!r} is not one of {spec.name}'s; valid presets for {spec.name}: "
                 f"{', '.join(spec.preset_names())}"
             )
         if spec.name in options:
-            options[spec.name] = {**spec.preset(args.preset), **options[spec.name]}
+            options[spec.name] = {**spec.preset(own), **options[spec.name]}
     limit_time = None if args.limit_time is None or args.limit_time <= 0 else float(args.limit_time)
     out: Path = args.out
     results = out / "results.jsonl"

@@ -50,7 +50,7 @@ def _lines(path: Path) -> list[dict]:
         (["--opt", "ipopt_shortcut=maybe"], "expected a bool"),
         (["--opt", "dt=fast"], "--opt dt='fast': expected float"),
         (["--opt", "max_steps=2.5"], "expected int"),
-        (["--preset", "fast"], "valid presets: paper, field, robust"),
+        (["--preset", "fast"], "valid presets: paper, field, field-robust, robust"),
         (["--planner", "trajopt", "--preset", "field"], "valid presets for trajopt: paper, robust"),
         (["--weights", "cdflow"], "use cdf=PATH, cdflow=PATH or LABEL=PATH"),
         (["--weights", "sdf=/no/such/cdflow.pt"], "'sdf' is a built-in field; use cdf=, cdflow= or a new label"),
@@ -526,7 +526,7 @@ def test_sigkill_then_resume_loses_and_duplicates_nothing(tmp_path):
 
 def test_retry_failed_reruns_only_the_failed_lines_with_a_raised_step_cap(tmp_path, capsys):
     out = tmp_path / "run"
-    base = ["--field", "sdf", "--solver", "osqp", "--sets", EASY[0], "--problems", "1,4", "--density", "50"]
+    base = ["--preset", "paper", "--field", "sdf", "--solver", "osqp", "--sets", EASY[0], "--problems", "1,4", "--density", "50"]
     base += ["--out", str(out), "--workers", "0", "--no-progress", "--quiet"]
     assert mbm.main([*base, "--opt", "max_steps=60"]) == 0  # problem 4 needs 57 steps, problem 1 needs 67
     first = {r["index"]: r for r in _lines(out / "results.jsonl")}

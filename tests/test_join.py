@@ -81,7 +81,7 @@ def test_bad_join_radius_is_refused_by_name():
     field = JointSpaceBallField([Q0 + 1], [0.1])
     with pytest.raises(ValueError, match="join_radius must be >= 0"):
         ReactivePlanner(field, "osqp", safety=True, join_radius=-0.1)
-    with pytest.raises(ValueError, match=r"needs the Drake safety filter \(safety=True\)"):
+    with pytest.raises(ValueError, match=r"needs a segment check of the joining steps: the Drake safety filter \(safety=True\)"):
         ReactivePlanner(field, "osqp", join_radius=0.2)
     with pytest.raises(ValueError, match="join_radius must be >= 0"):
         ReactivePlanner(field, "osqp", safety=True, join_radius=float("nan"))

@@ -20,7 +20,7 @@ def mbm_run(tmp_path_factory) -> Path:
     from benchmarks import mbm
 
     out = tmp_path_factory.mktemp("runs") / "t2-tiny"
-    argv = ["--field", "none", "sdf", "--solver", "osqp", "--problems", "1", "--sets", "box_panda",
+    argv = ["--preset", "paper", "--field", "none", "sdf", "--solver", "osqp", "--problems", "1", "--sets", "box_panda",
             "--workers", "0", "--out", str(out), "--no-progress", "--quiet"]
     assert mbm.main(argv) == 0
     return out
@@ -118,7 +118,9 @@ def test_readme_markers_replaced_and_outside_kept(mbm_run, tmp_path, capsys):
     assert sdf_ee[1:] == ["75.0 %", f"{(4 + 14 + 9) / 3:.2f}", f"{(0.72 + 3.77 + 0.95 + 1.10) / 4:.3f}", "4", "0"]
     cdflow = _table_rows(block1, "CDFlow")[0]
     assert cdflow[1:] == ["75.0 %", "4.00", f"{(5.10 + 5.60 + 5.02 + 5.31) / 4:.3f}", "4", "1"]
-    assert "4 placements:" in block1
+    assert "- 4 placements (provenance: [docs/results.md](docs/results.md))" in block1
+    # No run folders, commits or stale marks in the README: they are the results document's
+    assert "t2-tiny" not in block2 and "commit" not in block2 + block1 and "STALE" not in block2 + block1
     # a second run gives the same file (nothing accumulates between the markers)
     assert report.main([str(mbm_run), str(button), "--out", str(out), "--readme", str(readme)]) == 0
     assert readme.read_bytes().decode() == new

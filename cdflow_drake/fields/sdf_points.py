@@ -30,9 +30,10 @@ import torch
 
 from ..compiled import HAVE_NUMBA, INSTALL_HINT, njit
 from ..fk_kernel import fill_slots, mul4
+from ..torch_robot import default_panda
 from .base import FieldResult, Scene, SceneField, check_points, check_q
 from .culling import SphereCuller
-from .learned import _torch_panda, drop_base_points
+from .learned import drop_base_points
 
 
 @njit
@@ -262,7 +263,7 @@ class SdfPointsField(SceneField):
         from ..sampling.core import link_groups
 
         self.max_distance, self.k, self.geometry, self.threads = float(max_distance), int(k), geometry, int(threads)
-        self.robot = tp = _torch_panda(torch.float64)
+        self.robot = tp = default_panda(torch.float64)
         self.points = pts
         self._pts_t = torch.as_tensor(pts, dtype=torch.float64)
         self._culler = SphereCuller(tp, pts, compiled=self.compiled)

@@ -96,6 +96,10 @@ class RunState:
     n_joins: int = 0
     status: str = ""
 
+    def __post_init__(self) -> None:
+        if self.guard is None:  # the Drake safety filter checks the run's segments unless another guard is given
+            self.guard = self.safety
+
     def merge_counts(self, other: RunState) -> None:
         """Add ``other``'s counters to this state's (the path, ``k`` and the warm start stay)."""
         for name in ("solver_time", "field_in_solver", "iterations", "n_relaxed", "n_escapes", "n_field_dropped",

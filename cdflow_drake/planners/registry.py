@@ -24,6 +24,10 @@ SOLVERS: tuple[str, ...] = solver_names()
 """Every registered solver of the field planners (``planners.backends``): CasADi's IPOPT (NLP) and QP solvers,
 then the qpsolvers step backends (``qp-daqp``, ...; whether or not their packages are installed here)."""
 QP_SOLVERS: tuple[str, ...] = solver_names("qp")
+
+DEFAULT_PRESET = "field-robust"
+"""The preset ``benchmarks.mbm`` runs without ``--preset`` (the reactive planner's ``REACTIVE_PRESETS`` entry: the
+field as the only collision constraint); a planner without it runs its ``paper`` preset."""
 """The linearised-step (QP) solvers, CasADi's and qpsolvers'."""
 CASADI_SOLVERS: tuple[str, ...] = solver_names(group="casadi")
 """CasADi's solvers: the paper's Table II solvers (``--solver all``), the ones trajectory optimisation takes."""
