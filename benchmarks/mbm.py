@@ -484,7 +484,7 @@ def selected_rows(rows, problems, planners, fields, solvers) -> list[dict]:
 
 def load_statuses(path: Path) -> dict[tuple, str]:
     """The ``status`` of each line in an ``extras.jsonl`` (key fields -> status; the last line of a key counts).
-    Lines written before statuses were recorded have none."""
+    Lines without a ``status`` are left out."""
     import json
 
     out: dict[tuple, str] = {}

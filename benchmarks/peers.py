@@ -9,8 +9,8 @@ configuration (preset, planner, field, solver); runs of one configuration on dif
 by sets over two processes) are merged into its row, a problem in two runs counted once. Every row is measured on
 the problems that all rows share (their count is in the sentence above the table), so a folder of problems 1-8 next
 to one of all 800 compares problems 1-8. Path lengths (the executed path's joint-space length, rad: ``length_rad``
-in ``extras.jsonl``, recorded since 2026-12-18) are the medians over each row's successes; a run made before that
-has none ("–").
+in ``extras.jsonl``) are the medians over each row's successes; a row with no ``length_rad`` recorded for its
+successes shows "–".
 """
 
 from __future__ import annotations

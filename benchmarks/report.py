@@ -261,7 +261,7 @@ def load_run(path: Path) -> Run:
                 f"{path}: no results.jsonl (benchmarks.mbm), trials.jsonl (benchmarks.button) or "
                 f"`cdflow_drake.evaluate --mbm` JSON in it (found: {found}); pass the --out folder of a finished run"
             )
-        meta = checks[0]["doc"].get("meta")  # evaluate --mbm records run metadata since 2026-12-17
+        meta = checks[0]["doc"].get("meta")  # run metadata; a file without it gets {} (check_staleness says so)
         return Run(path, "check", checks, meta if isinstance(meta, dict) else {})
     if dup:
         run.notes.append(f"{dup} duplicate line(s) ignored (the first of each key counts, as in benchmarks.runner)")
@@ -809,7 +809,7 @@ def _check_section(item: dict) -> str:
     mtime = _dt.datetime.fromtimestamp(f.stat().st_mtime, _dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     sets = list(first.get("by_set", {}))
     meta = item["doc"].get("meta") if isinstance(item["doc"].get("meta"), dict) else None
-    if meta:  # recorded since 2026-12-17
+    if meta:  # else the file's own date stands in, and commit and machine are unknown
         commits = _commits(meta)
         recorded = [_dates(meta), "commit " + (", ".join(f"`{c[:7]}`" for c, _ in commits) or "not recorded"),
                     _machine(meta), f"wall {_duration(_wall_s(meta))}"]

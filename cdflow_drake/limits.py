@@ -2,7 +2,7 @@
 
 ``DATASHEET`` are Franka's datasheet limits (the URDF's). ``MBM`` are the limits MotionBenchMaker's problems
 respect: its MoveIt model allowed joint 4 slightly past the datasheet's upper bound (3 visible goals reach
-+0.0166 rad, the datasheet stops at -0.0698 rad). We could not read MBM's robowflex URDF here, so ``MBM``
++0.0166 rad, the datasheet stops at -0.0698 rad). MBM's robowflex URDF is not available here, so ``MBM``
 widens only joint 4's upper bound, to +0.0175 rad, the smallest round bound that holds every visible
 start, goal and reference waypoint; all other joints equal the datasheet's.
 """

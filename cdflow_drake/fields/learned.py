@@ -157,7 +157,7 @@ class LearnedField(SceneField):
             points nearest its own links' bounding spheres).
         cull: per-link networks' values on the numpy path: ``groups`` (default) = each group over its own
             ``k_link`` nearest points (the per-link values' own candidates, so ``C`` = their minimum);
-            ``union`` = every group over the ``k_nearest`` points nearest to any link (before 2026-12-17).
+            ``union`` = every group over the ``k_nearest`` points nearest to any link.
     """
 
     def __init__(

@@ -1,6 +1,6 @@
 """A torch callable ``(q: Tensor (B, 7)) -> Tensor (B,)`` as a ``SceneField``: the fast path of ``FieldEvaluator``.
 
-(Formerly in ``cdflow_drake.constraints.evaluator``, which still re-exports it.)
+``cdflow_drake.constraints.evaluator`` re-exports it.
 """
 
 from __future__ import annotations
@@ -17,9 +17,8 @@ def default_torch_threads(batch: int) -> int:
     """Threads for a torch field call of ``batch`` configurations.
 
     Up to 64 configurations (the reactive planner's one per step, trajectory knots) the call is dominated by
-    thread start-up and synchronisation, and on a loaded machine extra threads make it erratic (measured
-    here: a 32-configuration MLP call went from 0.2 ms to 20 ms with 2 threads on 2 busy cores), so one
-    thread; larger batches get up to 4 of the machine's cores.
+    thread start-up and synchronisation, and on a loaded machine extra threads make it erratic (docs/design.md,
+    "Measured facts"), so one thread; larger batches get up to 4 of the machine's cores.
     """
     if batch <= 64:
         return 1

@@ -73,7 +73,7 @@ def generate_pool(out: str | Path, preset: PoolPreset, seed: int = 0, workers: i
     out = Path(out)
     if (out / "manifest.json").is_file():
         old = json.loads((out / "manifest.json").read_text())
-        have = {"link_uniform": 0.0, **old.get("config", {})}  # pools made before link_uniform drew links by area
+        have = {"link_uniform": 0.0, **old.get("config", {})}  # a manifest without link_uniform: drawn by area
         want = config_dict(cfg)
         differ = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
         if differ or old.get("seed") != seed:
@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--link-uniform", type=float, default=ZeroSetConfig.link_uniform,
                     help="share of contacts whose link is drawn uniformly within its group, the rest by surface "
-                         f"area (default {ZeroSetConfig.link_uniform}; 0: by area, the pool of 2026-12-17)")
+                         f"area (default {ZeroSetConfig.link_uniform}; 0: by area only)")
     a = ap.parse_args(argv)
     if not 0.0 <= a.link_uniform <= 1.0:
         ap.error(f"--link-uniform must be in [0, 1], got {a.link_uniform}")
