@@ -23,7 +23,8 @@ from cdflow_drake.planners import (
     TrajoptPlanner,
     plan,
 )
-from cdflow_drake.planners.step import FieldRowValue, IpoptStep, StepProblem
+from cdflow_drake.planners.backends.base import FieldRowValue, StepProblem
+from cdflow_drake.planners.backends.ipopt import IpoptStep
 
 START = np.array([-1.0, 0.0, 0.0, -1.5, 0.0, 1.5, 0.0])
 GOAL = np.array([1.0, 0.0, 0.0, -1.5, 0.0, 1.5, 0.0])

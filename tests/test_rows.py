@@ -11,10 +11,8 @@ from cdflow_drake.fields import Scene, make_field
 from cdflow_drake.planners.rows import (
     N_LINK_ROWS,
     FieldRow,
-    FieldSample,
     LinkRows,
     LookaheadRow,
-    MemoryRows,
     StepContext,
     no_rows,
     read_field,
@@ -131,31 +129,3 @@ def test_stack_rows_keeps_the_order():
     A, bb = stack_rows(a, no_rows(), b)
     assert A.shape == (3, 7) and list(bb) == [1.0, 2.0, 3.0]
     assert stack_rows()[0].shape == (0, 7)
-
-
-def test_memory_rows_carry_the_last_steps_rows_by_first_order():
-    """Two groups: group 0 switched minimiser (its gradient turned), group 1 did not (left out: this step's own row
-    holds it); the carried row is c + g . (q - q_j) + dt g . u >= m, and nothing before a sample or after reset."""
-    mem = MemoryRows(depth=1, activation=0.05)
-    q0, q1 = np.zeros(7), np.full(7, 0.01)
-    g_a, g_b = np.eye(7)[0], np.eye(7)[1]
-    assert len(mem.rows(q1, _ctx(margin=0.02))[1]) == 0
-    mem.remember(q0, FieldSample(np.array([0.03, 0.04]), np.stack([g_a, g_b])))
-    now = FieldSample(np.array([0.05, 0.05]), np.stack([g_b, g_b]))  # group 0's minimiser switched: grad a -> b
-    A, b = mem.rows(q1, _ctx(now, margin=0.02))
-    np.testing.assert_allclose(A, DT * g_a[None])
-    np.testing.assert_allclose(b, [0.02 - (0.03 + 0.01)])
-    far = MemoryRows(depth=1, activation=0.005)
-    far.remember(q0, FieldSample(np.array([0.03, 0.04]), np.stack([g_a, g_b])))
-    assert len(far.rows(q1, _ctx(now, margin=0.02))[1]) == 0  # carried 0.04 > 0.02 + 0.005: not near
-    mem.reset()
-    assert len(mem.rows(q1, _ctx(now, margin=0.02))[1]) == 0
-
-
-def test_memory_keeps_only_the_last_depth_steps():
-    mem = MemoryRows(depth=2, activation=1.0, same_cos=2.0)  # same_cos > 1: nothing counts as the same point
-    for k in range(4):
-        mem.remember(np.zeros(7), FieldSample(np.array([0.01 * k]), np.eye(7)[k][None]))
-    A, b = mem.rows(np.zeros(7), _ctx(FieldSample(np.array([0.0]), np.eye(7)[6][None]), margin=0.02))
-    np.testing.assert_allclose(A, DT * np.eye(7)[[2, 3]])  # steps 2 and 3, closest first
-    np.testing.assert_allclose(b, [0.0, -0.01])

@@ -67,7 +67,6 @@ from .backends.base import FieldRowValue, StepAnswer, StepProblem
 from .connect import Connect
 from .escapes import ESCAPE_CANDIDATES as ESCAPE_CANDIDATES
 from .escapes import Escapes
-from .field_backtrack import FieldBacktrack
 from .field_guard import LIPSCHITZ, FieldGuard
 from .leg import STEP_CAP, Leg, LegEnd, RunState
 from .refine import resample_steps, shortcut_steps
@@ -80,7 +79,6 @@ from .rows import (
     FieldSample,
     LinkRows,
     LookaheadRow,
-    MemoryRows,
     Rows,
     StepContext,
     no_rows,
@@ -154,9 +152,6 @@ def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> Failur
         PlanStatus.FIELD_ERROR, f"field evaluation failed in step {step}: {type(ev.error).__name__}: {ev.error}"
     )
 
-
-N_MEMORY_ROWS = 7
-"""Rows carried from earlier steps (``ReactiveOptions.memory``) at most, per step."""
 
 SAFETY_ROWS = 8
 """The Drake safety filter's rows at most (closest pairs) at ``q_k``, and as many again at the tentative ``q_{k+1}``."""
@@ -256,16 +251,6 @@ class ReactiveOptions:
             link rows are dropped if the relaxed step still fails. ``extra["link_rows_relaxed"]`` and
             ``extra["link_rows_dropped"]`` count the steps. The ``field`` preset relaxes: with cdflow and OSQP on
             MBM problems 1-8 it turned 46 successes of 80 into 50, with no success lost.
-        field_backtrack: check the field at the end of every step and shorten a step that falls short of the
-            margin (``planners.field_backtrack``: half, a quarter, an eighth, else stay; the field alone, no
-            Drake geometry). ``extra["field_backtracks"]`` and ``extra["field_stays"]`` count them. Off in every
-            preset: with the ``field`` preset (OSQP, cdflow retrained 2026-12-18 with 0.95 group offsets, MBM problems 1-8) it turned 30 colliding paths of 80
-            into 10 but 4 successes into stuck runs (43 against 47), and tripled the plan time.
-        memory: carry the field rows of the last ``memory`` steps into each step (``planners.rows.MemoryRows``:
-            each remembered group row moved to the step's ``q`` by first order, kept when within
-            ``memory_activation`` (rad) of the margin and not parallel to that group's row now), with the link
-            rows (relaxed or dropped with them). For a link whose nearest scene point switches from step to step.
-            0 = off (every preset).
         shortcut: after a drive that reached the goal, shorten the path by greedy shortcuts
             (``planners.refine.shortcut_steps``, as OMPL simplifies its paths), each cut into steps of at most the
             step bound (``u_max dt`` per joint), so that the result is still a sequence of admissible steps, and
@@ -316,9 +301,6 @@ class ReactiveOptions:
     link_rows: bool | None = None
     link_activation: float = 0.3
     row_conflict: str = "drop"
-    field_backtrack: bool = False
-    memory: int = 0
-    memory_activation: float = 0.05
     shortcut: bool = False
     field_guard: bool = False
     guard_fraction: float = 0.5
@@ -407,11 +389,6 @@ class ReactivePlanner:
         self._field_row = FieldRow()
         self._link_provider = LinkRows(o.link_activation)
         self._lookahead_row = LookaheadRow(self.evaluator)
-        self._backtrack = FieldBacktrack(self.evaluator, self.limits.clip) if o.field_backtrack else None
-        if o.memory < 0:
-            raise ValueError(f"memory must be >= 0 (steps whose field rows are carried), got {o.memory}")
-        self._memory = MemoryRows(int(o.memory), o.memory_activation, max_rows=N_MEMORY_ROWS) if o.memory else None
-        self._n_safe += N_MEMORY_ROWS if self._memory is not None else 0
         # The QP step also holds the lookahead rows; IPOPT's keeps the field row nonlinear and has no lookahead.
         n_rows = self._n_safe + (int(o.lookahead) if self.solver in QP_SOLVERS else 0)
         self._step = make_step(
@@ -498,8 +475,6 @@ class ReactivePlanner:
         fr, relaxed = self._field_row.value(q, ctx)
         st.n_relaxed += relaxed
         link = self._link_provider.rows(q, ctx) if self.link_rows else no_rows()
-        if self._memory is not None:  # the last steps' rows join the link rows (relaxed or dropped with them)
-            link = stack_rows(link, self._memory.rows(q, ctx))
         safe = safety.rows(q, ctx) if safety is not None else no_rows()
         t0 = time.perf_counter()
         f0 = self.evaluator.time_s
@@ -539,8 +514,6 @@ class ReactivePlanner:
         """A new drive: forget the warm start (``state.u_prev`` and the step solver's, ``StepSolver.reset``)."""
         state.u_prev = np.zeros(7)
         self._step.reset()
-        if self._memory is not None:
-            self._memory.reset()
 
     def drive_leg(
         self, state: RunState, target: np.ndarray, stop: np.ndarray, *, budget: float | None = None,
@@ -591,8 +564,6 @@ class ReactivePlanner:
             ctx = self._context(q, goal, floor, sample)
             u0 = np.clip(u_prev, ctx.lb, ctx.ub)
             u, ok, its, blocks = self._step_velocity(q, target, ctx, st, u0)
-            if self._memory is not None:
-                self._memory.remember(q, sample)
             st.iterations += its
             if ev.error is not None:
                 return Leg(LegEnd.FAILED, _field_failure(ev, k, o.time_limit_s))
@@ -617,8 +588,6 @@ class ReactivePlanner:
                     st.n_field_dropped += 1
                     if not ok or not np.all(np.isfinite(u)):
                         u = np.zeros(7)
-            if self._backtrack is not None:
-                u = self._backtrack.apply(q, np.clip(u, ctx.lb, ctx.ub), ctx)
             if safety is not None:
                 u = safety.backtrack(q, np.clip(u, ctx.lb, ctx.ub), dt, self.limits.clip)
             elif st.guard is not None:
@@ -709,8 +678,6 @@ class ReactivePlanner:
         self._step.n_fallback = 0
         self._step.n_shortcut = 0
         split0 = _solver_split(self._step)
-        if self._backtrack is not None:
-            self._backtrack.reset()
         if o.shortcut and not o.field_guard and oracle is None:
             raise ValueError("shortcut=True checks the shortcuts with Drake: pass oracle=DrakeOracle.for_problem(problem)")
         every = o.safety_check_every if o.safety else 1
@@ -752,9 +719,6 @@ class ReactivePlanner:
             res.extra["link_rows_relaxed"] = fwd.n_link_relaxed
         if o.escapes and safety is None:
             res.extra["failed_steps"] = fwd.n_failed_steps
-        if self._backtrack is not None:
-            res.extra["field_backtracks"] = self._backtrack.n_shortened
-            res.extra["field_stays"] = self._backtrack.n_stayed
         if o.field_guard and isinstance(fwd.guard, FieldGuard):
             res.extra.update(
                 guard_checks=fwd.guard.n_checks, guard_refused=fwd.guard.n_refused,

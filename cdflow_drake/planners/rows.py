@@ -4,16 +4,14 @@ the rows ``A u >= b`` (A (k, 7), b (k,)) on the velocity ``u`` (rad/s) of the st
 The step is the objective plus the union of its providers' rows plus the velocity/joint-limit box
 (``backends.StepProblem``). Providers here read the field: ``FieldRow`` (the linearised field row of the
 group that holds the scene minimum), ``LinkRows`` (one row per other link group near the margin) and
-``LookaheadRow`` (the field re-linearised at the tentative next configuration), ``MemoryRows`` (the field rows of
-the last steps, carried to this one); the Drake exact-distance rows
+``LookaheadRow`` (the field re-linearised at the tentative next configuration); the Drake exact-distance rows
 are ``planners.safety.SafetyFilter``. Providers linearised at a tentative configuration ``qn = q + u dt``
 have ``rows_at(qn, u, ctx)``: rows in the step's ``u``, linearised about ``u``.
 """
 
 from __future__ import annotations
 
-from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -182,56 +180,3 @@ class LookaheadRow:
             return no_rows()
         return (dt * gn[0])[None], np.array([m_n - vn[0] + float(dt * gn[0] @ u)])
 
-
-@dataclass
-class MemoryRows:
-    """The field's rows of the last ``depth`` steps, carried to this one by first order: for each remembered sample
-    (``q_j``, values ``c_j`` (G,), gradients ``G_j`` (G, 7)) and group g whose carried value
-    ``c_jg + G_jg . (q - q_j)`` is within ``activation`` of the margin ``m(q)``, the row
-    ``c_jg + G_jg . (q - q_j) + dt G_jg . u >= m(q)``; at most ``max_rows``, closest first.
-
-    Why: when a link sits between two scene points (or two obstacles), the minimum of its group switches between
-    them from one step to the next, and each step's linearisation alone lets the next step move towards the
-    other point: the path chatters into the obstacle while the field reads inside every other step. The rows
-    remembered from the last steps keep the other points' constraints in force. ``reset`` at a new drive (the
-    path is no longer continuous); ``remember`` after each step.
-    """
-
-    depth: int = 1
-    activation: float = 0.05
-    max_rows: int = 7
-    same_cos: float = 0.99
-    """A remembered row whose gradient is this parallel to its group's gradient now is left out (the same
-    minimising point, already this step's row)."""
-    _past: deque = field(default_factory=deque, init=False, repr=False)
-
-    def reset(self) -> None:
-        self._past.clear()
-
-    def remember(self, q: np.ndarray, sample: FieldSample) -> None:
-        """Keep the step's sample (taken at ``q`` (7,)) for the next ``depth`` steps."""
-        if self.depth <= 0:
-            return
-        self._past.append((np.array(q, dtype=np.float64), sample))
-        while len(self._past) > self.depth:
-            self._past.popleft()
-
-    def rows(self, q: np.ndarray, ctx: StepContext) -> Rows:
-        if not self._past:
-            return no_rows()
-        m_k = ctx.margin_at(q)
-        vals = np.concatenate([s.values + s.grads @ (q - qj) for qj, s in self._past])  # carried values (D G,)
-        grads = np.concatenate([s.grads for _, s in self._past])  # (D G, 7)
-        now = ctx.field.grads if ctx.field is not None else None
-        pairs = []
-        for i in np.argsort(vals):
-            if len(pairs) >= self.max_rows or not vals[i] <= m_k + self.activation:
-                break
-            if now is not None and len(now) == len(self._past[0][1].grads):
-                g_now = now[i % len(now)]  # the same group's gradient now: the same minimiser if parallel
-                cos = float(grads[i] @ g_now) / max(float(np.linalg.norm(grads[i]) * np.linalg.norm(g_now)), 1e-12)
-                if cos > self.same_cos:
-                    continue  # this step's own row of that group holds it already
-            need, _ = ctx.within_reach(m_k - vals[i], grads[i])
-            pairs.append((ctx.dt * grads[i], need))
-        return rows_from(pairs)
