@@ -31,8 +31,8 @@ Choices (defaults in ``ReactiveOptions``):
   after a failed solve (its hot start needs a solved previous QP). IPOPT first solves the linearised step (a
   QP, by IPOPT, no field calls), then the true constraint warm-started from it (at most 10 iterations); an
   unconverged step is used if it is feasible to 1 % of the margin, else the linearised step is
-  (``extra["n_ipopt_fallback"]``): where the closest point switches the scene minimum is non-smooth and
-  IPOPT can cycle at its iteration cap, which before this ended 80 % of the IPOPT runs on MBM.
+  (``extra["n_ipopt_fallback"]``): where the closest point switches, the scene minimum is non-smooth and
+  IPOPT can cycle at its iteration cap (docs/design.md, "Measured facts").
 - Beyond the paper's planner (all off by default; ``REACTIVE_PRESETS["robust"]`` turns them on):
   ``safety`` (``planners.safety``: Drake's exact geometry adds rows near contact and backtracks colliding
   steps, so the executed path is collision-free by construction), ``escapes`` (random waypoints out of local
@@ -103,8 +103,9 @@ FIELD_MARGIN = {"m": 0.02, "rad": 0.05}
 """The ``field`` preset's margins: 2.5 times the defaults, for a learned field whose error near contact is ~0.02 rad."""
 
 ROBUST_DT = 0.08
-"""The ``robust`` preset's control period, s (since 2026-12-18, fourth stop; 0.02 before): with the Drake filter
-in every step a coarser step is safe, and each plan takes a quarter of the steps (same velocity bound)."""
+"""The ``robust`` and ``field-robust`` presets' control period, s (four times the default ``dt``, same velocity
+bound): with every step's segment checked a coarser step is safe, and a plan takes a quarter of the steps
+(docs/design.md, "The robust preset")."""
 
 REACTIVE_PRESETS: dict[str, dict] = {
     "paper": {},
@@ -122,27 +123,21 @@ REACTIVE_PRESETS: dict[str, dict] = {
         "dt": ROBUST_DT, "shortcut": True, "safety_check_every": 4, "join_radius": 0.2,
     },
 }
-"""Named option sets: ``paper`` = the defaults (the paper's planner: the field alone, one drive, 300 steps);
-``field`` = still the field as the only collision constraint (no Drake geometry until the judge's check), with the
-random escapes and the connect, two lookahead rows, the margin of ``FIELD_MARGIN``, half the velocity bound
-(1 rad/s: 0.02 rad per joint and step), conflicting link rows relaxed together (``row_conflict``, since
-2026-12-18); ``robust`` = the Drake safety filter, the escapes and the connect, 24000
-steps for all drives together (1500 before 2026-12-16, 4000 before 2026-12-18, sixth stop: raising it changes
-only the runs that reached it), a
-0.08 s step (``ROBUST_DT``) and the Drake-checked shortcut of the path (``shortcut``) since 2026-12-18 (fourth
-stop: on MBM problems 1-8 with cdflow and OSQP, 80 successes of 80 against 79, median plan 0.85 s against
-1.31 s, median length 4.98 rad against 5.55 on the problems both ran), and since 2026-12-18 (fifth stop) the
-connect first: the forward drive and the drive from the goal make no escapes (``plain_drives=2``), the later
-of the 12 connect rounds (4 before) have theirs (on MBM problems 41-48, cdflow and OSQP, run side by side: 79
-successes of 80 against 78, median plan 0.37 s against 1.02 s; rounds 7-12 change only runs that would fail
-after 6: on all 800 problems they turned 5 of 11 such failures into successes); since 2026-12-18 (sixth stop) the
-filter checks every 4th of the judge's samples of a step while driving and the final path's steps at all of them
-(``safety_check_every``), and the budget is 72 connect rounds and 24000 steps (12 and 4000 before: a failing run
-now ends within about a minute, as OMPL's 60 s limit; on all 800 problems the larger budget turned 4 of the 6
-failures into successes, at 8-34 s each; a larger budget changes only runs that exhaust the smaller); since
-2026-12-18 (seventh stop) a leg stuck within 0.2 rad of its aim joins it by a straight, Drake-checked segment
-(``join_radius``: the two cage problems that all 800 failed, 38 and 40, were stuck 0.03-0.04 rad from the goal
-behind the learned field's margin row, with Drake's clearance 8-19 mm)."""
+"""Named option sets (why each is set so: docs/design.md, "The robust preset" and "The field preset"):
+
+- ``paper``: the defaults, the paper's planner: the field alone, one drive, 300 steps.
+- ``field``: the field still the only collision constraint (no Drake geometry until the judge's check), with the
+  random escapes and the connect, two lookahead rows, the margin of ``FIELD_MARGIN``, half the velocity bound
+  (1 rad/s: 0.02 rad per joint and step) and conflicting link rows relaxed together (``row_conflict``).
+- ``robust``: the Drake safety filter, the escapes and the connect, 24000 steps for all drives together, a
+  0.08 s step (``ROBUST_DT``) and the Drake-checked shortcut of the path (``shortcut``). The connect comes first:
+  the forward drive and the drive from the goal make no escapes (``plain_drives=2``), the later of the 72
+  connect rounds have theirs. The filter checks every 4th of the judge's samples of a step while driving and the
+  final path's steps at all of them (``safety_check_every``), and a leg stuck within 0.2 rad of its aim joins it
+  by a straight, Drake-checked segment (``join_radius``).
+- ``field-robust``: the robust preset's drives, step, shortcut and join with the field's own segment check
+  (``field_guard``) in the Drake filter's place, and the field preset's lookahead rows, margin and relaxed
+  link rows: no Drake query until the judge's check."""
 
 
 def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> Failure:
@@ -223,7 +218,7 @@ class ReactiveOptions:
             goal's run reversed. 0 = off. All drives share ``max_steps``.
         plain_drives: with ``connect``, the first this many drives (the run from the start, then the connect's
             rounds in order) make no escapes, so that the connect starts at the first stuck and the escapes come
-            in the later rounds (0: every drive has its escapes, the presets until 2026-12-18).
+            in the later rounds (0: every drive has its escapes).
         safety: add the Drake safety filter (``planners.safety``): exact-geometry rows near contact and
             backtracking of colliding steps, so the executed path is collision-free by construction. Needs a
             ``DrakeOracle`` passed to ``plan``. Off by default (the paper's setting: the field alone).
@@ -233,12 +228,11 @@ class ReactiveOptions:
             (and its end); the control steps left in the final path (after the shortcut) are then checked at every
             sample, and if one collides the whole plan is made again with every sample checked
             (``extra["safety_replanned"]``; its time counts). 1 = every sample while driving (the reference).
-        join_radius: with the safety filter: a leg that is stuck within this distance of its aim (rad) ends
-            with the straight segment to the aim, cut into steps of at most ``u_max dt`` per joint, when Drake's
-            check passes those steps at every one of the judge's samples (``extra["n_joins"]`` counts them). For
-            a learned field that is wrong near a goal in a tight spot (cage 38: C -0.008 to -0.016 rad along the
-            last 0.03 rad, where Drake's clearance is 8-14 mm, and the margin row stops the robot). 0 = off
-            (the paper and field presets: the field alone never joins).
+        join_radius: with a segment check (the safety filter or ``field_guard``): a leg that is stuck within
+            this distance of its aim (rad) ends with the straight segment to the aim, cut into steps of at most
+            ``u_max dt`` per joint, when the check passes those steps at every one of the judge's samples
+            (``extra["n_joins"]`` counts them). For a learned field that reads below its margin next to a goal
+            in a tight spot, where the margin row holds the robot back. 0 = off (the paper and field presets).
         link_rows: one linearised row per link group besides the scene minimum's (``c_j(q_k) + grad c_j .
             u dt >= m_k`` for each group j within ``link_activation`` of the margin), so that another link
             cannot enter an obstacle while the minimum switches. None: on when the field has per-link values
@@ -249,8 +243,8 @@ class ReactiveOptions:
             ``relax`` lowers them all by the least common shortfall (``planners.relax``, one LP) and re-solves;
             ``drop`` (the default: the paper and robust presets) solves with the field row alone; either way the
             link rows are dropped if the relaxed step still fails. ``extra["link_rows_relaxed"]`` and
-            ``extra["link_rows_dropped"]`` count the steps. The ``field`` preset relaxes: with cdflow and OSQP on
-            MBM problems 1-8 it turned 46 successes of 80 into 50, with no success lost.
+            ``extra["link_rows_dropped"]`` count the steps. The ``field`` and ``field-robust`` presets relax
+            (docs/planners.md, "Conflicting field rows").
         shortcut: after a drive that reached the goal, shorten the path by greedy shortcuts
             (``planners.refine.shortcut_steps``, as OMPL simplifies its paths), each cut into steps of at most the
             step bound (``u_max dt`` per joint), so that the result is still a sequence of admissible steps, and
@@ -436,9 +430,7 @@ class ReactivePlanner:
     def _lookahead(self, q, target, ctx: StepContext, fr: FieldRowValue, blocks: list[Rows], u) -> tuple[np.ndarray, int]:
         """QP solvers, ``lookahead > 0``: add the field row re-linearised at the tentative next configuration
         while it falls short (module docstring), at most ``lookahead`` times; the step and the extra iterations.
-        (Lowering these rows together with the others when they contradict each other, as ``row_conflict``
-        does for the link rows, was measured: 49 successes against 50 without, on the field preset's problems
-        1-8 with OSQP, and 15 changed outcomes against 4.)"""
+        These rows are not relaxed with the link rows (``row_conflict``): a contradicting one ends the loop."""
         rows, its = no_rows(), 0
         for _ in range(self.opt.lookahead):
             new = self._lookahead_row.rows_at(self.limits.clip(q + ctx.dt * u), u, ctx)

@@ -4,7 +4,7 @@ Near a narrow passage two link groups can both sit below the margin with gradien
 hand against a shelf's floor, link 6 against its top): no velocity in the box meets every row, and the step is
 infeasible. Dropping the other groups' rows then lets them sink while the minimising group is lifted; on MBM with
 the ``field`` preset the scene minimum then alternates between two groups and walks into the obstacle within a
-few dozen steps (bookshelf_small 2: 211 of 298 steps dropped their link rows before it collided).
+few dozen steps.
 
 ``joint_shortfall`` instead finds the least uniform shortfall ``delta >= 0`` (field units) such that
 ``A u >= b - delta`` has a solution in the box: one small LP (HiGHS, 8 variables). The step is then solved with

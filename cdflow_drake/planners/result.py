@@ -16,12 +16,13 @@ __all__ = ["DENSE_STEP_RAD", "GUARD_STEP_RAD", "FieldOracle", "PlanResult", "Pla
 
 DENSE_STEP_RAD = 0.005
 """Joint step (rad, per joint) between the configurations of the dense path check, the judge (docs/design.md,
-"Success and the dense check"). Until 2026-12-17 it was 0.01, the planners' own step (``GUARD_STEP_RAD``)."""
+"Success and the dense check"); the Drake safety filter and the reactive shortcut check their segments at these
+same samples."""
 
 GUARD_STEP_RAD = 0.01
-"""Joint step (rad) of the planners' own collision filters: the safety filter's backtracking and connect
-checks, the shortcut and the colliding-sample search of trajopt's exact rows (``planners.refine``). Twice the
-judge's, so that no planner passes the dense check by construction."""
+"""Joint step (rad) of trajopt's own Drake checks (its seed's check and the colliding-sample search of its exact
+rows, ``planners.refine.colliding_samples``) and the default of ``planners.refine``'s segment checks. Twice the
+judge's step, so that these checks do not pass the dense check by construction."""
 
 
 @dataclass

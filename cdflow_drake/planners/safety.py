@@ -10,10 +10,8 @@ under Drake's exact geometry, the same geometry the dense check judges by:
    closest, because in tight spots (a hand between two cage bars) a single row sends the robot from one
    obstacle into the next. After solving, the tentative next configuration is checked the same way and the
    pairs there that fall short are added (linearised about the tentative step) before one re-solve.
-2. **Backtracking**: the segment ``q -> q + u dt`` is checked densely at the judge's own samples (``DENSE_STEP_RAD``,
-   since 2026-12-18: at twice the judge's step, ``GUARD_STEP_RAD``, a 0.16 rad step of the robust preset's 0.08 s
-   period passed the filter and collided under the judge on 1 of 800 MBM problems); while it
-   collides, the step is halved (at most ``max_halvings`` times, then the robot stays where it is).
+2. **Backtracking**: the segment ``q -> q + u dt`` is checked densely at the judge's own samples (``DENSE_STEP_RAD``;
+   docs/design.md, "Success and the dense check", says why not coarser); while it collides, the step is halved (at most ``max_halvings`` times, then the robot stays where it is).
    With ``check_every`` = k > 1 only every k-th of those samples (and the step's end) is checked while driving;
    the steps that stay in the final path are checked at every sample afterwards (``path_free``; the planner
    plans again with ``check_every`` = 1 if one fails), so the steps of the drives that are thrown away cost a

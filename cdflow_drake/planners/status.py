@@ -56,8 +56,8 @@ _PREFIXES: tuple[tuple[str, PlanStatus], ...] = (
 
 
 def status_from_reason(reason: str | None, success: bool) -> PlanStatus:
-    """The status of a result line written before ``PlanStatus`` existed (no ``status`` recorded): read from
-    its ``failure_reason`` text. Only for such old lines; new results carry their status."""
+    """The status that a result line's ``failure_reason`` text implies, for a line with no ``status`` recorded
+    (``benchmarks.mbm`` keeps the status in ``extras.jsonl``; a line without an extras entry has none)."""
     if success:
         return PlanStatus.SUCCEEDED
     text = str(reason or "")
@@ -70,7 +70,7 @@ def status_from_reason(reason: str | None, success: bool) -> PlanStatus:
 
 
 def row_status(row: dict) -> PlanStatus:
-    """A result row's status: its ``status`` entry, else (an old line) derived by ``status_from_reason``."""
+    """A result row's status: its ``status`` entry, else derived by ``status_from_reason``."""
     s = row.get("status")
     if s is not None:
         return PlanStatus(s)

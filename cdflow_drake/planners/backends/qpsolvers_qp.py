@@ -38,7 +38,7 @@ from .linear import accept, gradient, hessian, linear_rows
 
 try:
     import qpsolvers
-except ImportError as exc:  # a core dependency: an environment installed before it was one
+except ImportError as exc:  # a core dependency, missing only from a stale environment
     raise ImportError(
         f"the qpsolvers step backends need the qpsolvers package: pip install qpsolvers (or {QP_EXTRA}): {exc}"
     ) from exc
