@@ -31,8 +31,8 @@ Choices (defaults in ``ReactiveOptions``):
   after a failed solve (its hot start needs a solved previous QP). IPOPT first solves the linearised step (a
   QP, by IPOPT, no field calls), then the true constraint warm-started from it (at most 10 iterations); an
   unconverged step is used if it is feasible to 1 % of the margin, else the linearised step is
-  (``extra["n_ipopt_fallback"]``): where the closest point switches the scene minimum is non-smooth and
-  IPOPT can cycle at its iteration cap, which before this ended 80 % of the IPOPT runs on MBM.
+  (``extra["n_ipopt_fallback"]``): where the closest point switches, the scene minimum is non-smooth and
+  IPOPT can cycle at its iteration cap (docs/design.md, "Measured facts").
 - Beyond the paper's planner (all off by default; ``REACTIVE_PRESETS["robust"]`` turns them on):
   ``safety`` (``planners.safety``: Drake's exact geometry adds rows near contact and backtracks colliding
   steps, so the executed path is collision-free by construction), ``escapes`` (random waypoints out of local
@@ -67,7 +67,6 @@ from .backends.base import FieldRowValue, StepAnswer, StepProblem
 from .connect import Connect
 from .escapes import ESCAPE_CANDIDATES as ESCAPE_CANDIDATES
 from .escapes import Escapes
-from .field_backtrack import FieldBacktrack
 from .field_guard import LIPSCHITZ, FieldGuard
 from .leg import STEP_CAP, Leg, LegEnd, RunState
 from .refine import resample_steps, shortcut_steps
@@ -80,7 +79,6 @@ from .rows import (
     FieldSample,
     LinkRows,
     LookaheadRow,
-    MemoryRows,
     Rows,
     StepContext,
     no_rows,
@@ -105,8 +103,9 @@ FIELD_MARGIN = {"m": 0.02, "rad": 0.05}
 """The ``field`` preset's margins: 2.5 times the defaults, for a learned field whose error near contact is ~0.02 rad."""
 
 ROBUST_DT = 0.08
-"""The ``robust`` preset's control period, s (since 2026-12-18, fourth stop; 0.02 before): with the Drake filter
-in every step a coarser step is safe, and each plan takes a quarter of the steps (same velocity bound)."""
+"""The ``robust`` and ``field-robust`` presets' control period, s (four times the default ``dt``, same velocity
+bound): with every step's segment checked a coarser step is safe, and a plan takes a quarter of the steps
+(docs/design.md, "The robust preset")."""
 
 REACTIVE_PRESETS: dict[str, dict] = {
     "paper": {},
@@ -124,27 +123,21 @@ REACTIVE_PRESETS: dict[str, dict] = {
         "dt": ROBUST_DT, "shortcut": True, "safety_check_every": 4, "join_radius": 0.2,
     },
 }
-"""Named option sets: ``paper`` = the defaults (the paper's planner: the field alone, one drive, 300 steps);
-``field`` = still the field as the only collision constraint (no Drake geometry until the judge's check), with the
-random escapes and the connect, two lookahead rows, the margin of ``FIELD_MARGIN``, half the velocity bound
-(1 rad/s: 0.02 rad per joint and step), conflicting link rows relaxed together (``row_conflict``, since
-2026-12-18); ``robust`` = the Drake safety filter, the escapes and the connect, 24000
-steps for all drives together (1500 before 2026-12-16, 4000 before 2026-12-18, sixth stop: raising it changes
-only the runs that reached it), a
-0.08 s step (``ROBUST_DT``) and the Drake-checked shortcut of the path (``shortcut``) since 2026-12-18 (fourth
-stop: on MBM problems 1-8 with cdflow and OSQP, 80 successes of 80 against 79, median plan 0.85 s against
-1.31 s, median length 4.98 rad against 5.55 on the problems both ran), and since 2026-12-18 (fifth stop) the
-connect first: the forward drive and the drive from the goal make no escapes (``plain_drives=2``), the later
-of the 12 connect rounds (4 before) have theirs (on MBM problems 41-48, cdflow and OSQP, run side by side: 79
-successes of 80 against 78, median plan 0.37 s against 1.02 s; rounds 7-12 change only runs that would fail
-after 6: on all 800 problems they turned 5 of 11 such failures into successes); since 2026-12-18 (sixth stop) the
-filter checks every 4th of the judge's samples of a step while driving and the final path's steps at all of them
-(``safety_check_every``), and the budget is 72 connect rounds and 24000 steps (12 and 4000 before: a failing run
-now ends within about a minute, as OMPL's 60 s limit; on all 800 problems the larger budget turned 4 of the 6
-failures into successes, at 8-34 s each; a larger budget changes only runs that exhaust the smaller); since
-2026-12-18 (seventh stop) a leg stuck within 0.2 rad of its aim joins it by a straight, Drake-checked segment
-(``join_radius``: the two cage problems that all 800 failed, 38 and 40, were stuck 0.03-0.04 rad from the goal
-behind the learned field's margin row, with Drake's clearance 8-19 mm)."""
+"""Named option sets (why each is set so: docs/design.md, "The robust preset" and "The field preset"):
+
+- ``paper``: the defaults, the paper's planner: the field alone, one drive, 300 steps.
+- ``field``: the field still the only collision constraint (no Drake geometry until the judge's check), with the
+  random escapes and the connect, two lookahead rows, the margin of ``FIELD_MARGIN``, half the velocity bound
+  (1 rad/s: 0.02 rad per joint and step) and conflicting link rows relaxed together (``row_conflict``).
+- ``robust``: the Drake safety filter, the escapes and the connect, 24000 steps for all drives together, a
+  0.08 s step (``ROBUST_DT``) and the Drake-checked shortcut of the path (``shortcut``). The connect comes first:
+  the forward drive and the drive from the goal make no escapes (``plain_drives=2``), the later of the 72
+  connect rounds have theirs. The filter checks every 4th of the judge's samples of a step while driving and the
+  final path's steps at all of them (``safety_check_every``), and a leg stuck within 0.2 rad of its aim joins it
+  by a straight, Drake-checked segment (``join_radius``).
+- ``field-robust``: the robust preset's drives, step, shortcut and join with the field's own segment check
+  (``field_guard``) in the Drake filter's place, and the field preset's lookahead rows, margin and relaxed
+  link rows: no Drake query until the judge's check."""
 
 
 def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> Failure:
@@ -154,9 +147,6 @@ def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> Failur
         PlanStatus.FIELD_ERROR, f"field evaluation failed in step {step}: {type(ev.error).__name__}: {ev.error}"
     )
 
-
-N_MEMORY_ROWS = 7
-"""Rows carried from earlier steps (``ReactiveOptions.memory``) at most, per step."""
 
 SAFETY_ROWS = 8
 """The Drake safety filter's rows at most (closest pairs) at ``q_k``, and as many again at the tentative ``q_{k+1}``."""
@@ -228,7 +218,7 @@ class ReactiveOptions:
             goal's run reversed. 0 = off. All drives share ``max_steps``.
         plain_drives: with ``connect``, the first this many drives (the run from the start, then the connect's
             rounds in order) make no escapes, so that the connect starts at the first stuck and the escapes come
-            in the later rounds (0: every drive has its escapes, the presets until 2026-12-18).
+            in the later rounds (0: every drive has its escapes).
         safety: add the Drake safety filter (``planners.safety``): exact-geometry rows near contact and
             backtracking of colliding steps, so the executed path is collision-free by construction. Needs a
             ``DrakeOracle`` passed to ``plan``. Off by default (the paper's setting: the field alone).
@@ -238,12 +228,11 @@ class ReactiveOptions:
             (and its end); the control steps left in the final path (after the shortcut) are then checked at every
             sample, and if one collides the whole plan is made again with every sample checked
             (``extra["safety_replanned"]``; its time counts). 1 = every sample while driving (the reference).
-        join_radius: with the safety filter: a leg that is stuck within this distance of its aim (rad) ends
-            with the straight segment to the aim, cut into steps of at most ``u_max dt`` per joint, when Drake's
-            check passes those steps at every one of the judge's samples (``extra["n_joins"]`` counts them). For
-            a learned field that is wrong near a goal in a tight spot (cage 38: C -0.008 to -0.016 rad along the
-            last 0.03 rad, where Drake's clearance is 8-14 mm, and the margin row stops the robot). 0 = off
-            (the paper and field presets: the field alone never joins).
+        join_radius: with a segment check (the safety filter or ``field_guard``): a leg that is stuck within
+            this distance of its aim (rad) ends with the straight segment to the aim, cut into steps of at most
+            ``u_max dt`` per joint, when the check passes those steps at every one of the judge's samples
+            (``extra["n_joins"]`` counts them). For a learned field that reads below its margin next to a goal
+            in a tight spot, where the margin row holds the robot back. 0 = off (the paper and field presets).
         link_rows: one linearised row per link group besides the scene minimum's (``c_j(q_k) + grad c_j .
             u dt >= m_k`` for each group j within ``link_activation`` of the margin), so that another link
             cannot enter an obstacle while the minimum switches. None: on when the field has per-link values
@@ -254,18 +243,8 @@ class ReactiveOptions:
             ``relax`` lowers them all by the least common shortfall (``planners.relax``, one LP) and re-solves;
             ``drop`` (the default: the paper and robust presets) solves with the field row alone; either way the
             link rows are dropped if the relaxed step still fails. ``extra["link_rows_relaxed"]`` and
-            ``extra["link_rows_dropped"]`` count the steps. The ``field`` preset relaxes: with cdflow and OSQP on
-            MBM problems 1-8 it turned 46 successes of 80 into 50, with no success lost.
-        field_backtrack: check the field at the end of every step and shorten a step that falls short of the
-            margin (``planners.field_backtrack``: half, a quarter, an eighth, else stay; the field alone, no
-            Drake geometry). ``extra["field_backtracks"]`` and ``extra["field_stays"]`` count them. Off in every
-            preset: with the ``field`` preset (OSQP, cdflow retrained 2026-12-18 with 0.95 group offsets, MBM problems 1-8) it turned 30 colliding paths of 80
-            into 10 but 4 successes into stuck runs (43 against 47), and tripled the plan time.
-        memory: carry the field rows of the last ``memory`` steps into each step (``planners.rows.MemoryRows``:
-            each remembered group row moved to the step's ``q`` by first order, kept when within
-            ``memory_activation`` (rad) of the margin and not parallel to that group's row now), with the link
-            rows (relaxed or dropped with them). For a link whose nearest scene point switches from step to step.
-            0 = off (every preset).
+            ``extra["link_rows_dropped"]`` count the steps. The ``field`` and ``field-robust`` presets relax
+            (docs/planners.md, "Conflicting field rows").
         shortcut: after a drive that reached the goal, shorten the path by greedy shortcuts
             (``planners.refine.shortcut_steps``, as OMPL simplifies its paths), each cut into steps of at most the
             step bound (``u_max dt`` per joint), so that the result is still a sequence of admissible steps, and
@@ -316,9 +295,6 @@ class ReactiveOptions:
     link_rows: bool | None = None
     link_activation: float = 0.3
     row_conflict: str = "drop"
-    field_backtrack: bool = False
-    memory: int = 0
-    memory_activation: float = 0.05
     shortcut: bool = False
     field_guard: bool = False
     guard_fraction: float = 0.5
@@ -407,11 +383,6 @@ class ReactivePlanner:
         self._field_row = FieldRow()
         self._link_provider = LinkRows(o.link_activation)
         self._lookahead_row = LookaheadRow(self.evaluator)
-        self._backtrack = FieldBacktrack(self.evaluator, self.limits.clip) if o.field_backtrack else None
-        if o.memory < 0:
-            raise ValueError(f"memory must be >= 0 (steps whose field rows are carried), got {o.memory}")
-        self._memory = MemoryRows(int(o.memory), o.memory_activation, max_rows=N_MEMORY_ROWS) if o.memory else None
-        self._n_safe += N_MEMORY_ROWS if self._memory is not None else 0
         # The QP step also holds the lookahead rows; IPOPT's keeps the field row nonlinear and has no lookahead.
         n_rows = self._n_safe + (int(o.lookahead) if self.solver in QP_SOLVERS else 0)
         self._step = make_step(
@@ -459,9 +430,7 @@ class ReactivePlanner:
     def _lookahead(self, q, target, ctx: StepContext, fr: FieldRowValue, blocks: list[Rows], u) -> tuple[np.ndarray, int]:
         """QP solvers, ``lookahead > 0``: add the field row re-linearised at the tentative next configuration
         while it falls short (module docstring), at most ``lookahead`` times; the step and the extra iterations.
-        (Lowering these rows together with the others when they contradict each other, as ``row_conflict``
-        does for the link rows, was measured: 49 successes against 50 without, on the field preset's problems
-        1-8 with OSQP, and 15 changed outcomes against 4.)"""
+        These rows are not relaxed with the link rows (``row_conflict``): a contradicting one ends the loop."""
         rows, its = no_rows(), 0
         for _ in range(self.opt.lookahead):
             new = self._lookahead_row.rows_at(self.limits.clip(q + ctx.dt * u), u, ctx)
@@ -498,8 +467,6 @@ class ReactivePlanner:
         fr, relaxed = self._field_row.value(q, ctx)
         st.n_relaxed += relaxed
         link = self._link_provider.rows(q, ctx) if self.link_rows else no_rows()
-        if self._memory is not None:  # the last steps' rows join the link rows (relaxed or dropped with them)
-            link = stack_rows(link, self._memory.rows(q, ctx))
         safe = safety.rows(q, ctx) if safety is not None else no_rows()
         t0 = time.perf_counter()
         f0 = self.evaluator.time_s
@@ -539,8 +506,6 @@ class ReactivePlanner:
         """A new drive: forget the warm start (``state.u_prev`` and the step solver's, ``StepSolver.reset``)."""
         state.u_prev = np.zeros(7)
         self._step.reset()
-        if self._memory is not None:
-            self._memory.reset()
 
     def drive_leg(
         self, state: RunState, target: np.ndarray, stop: np.ndarray, *, budget: float | None = None,
@@ -591,8 +556,6 @@ class ReactivePlanner:
             ctx = self._context(q, goal, floor, sample)
             u0 = np.clip(u_prev, ctx.lb, ctx.ub)
             u, ok, its, blocks = self._step_velocity(q, target, ctx, st, u0)
-            if self._memory is not None:
-                self._memory.remember(q, sample)
             st.iterations += its
             if ev.error is not None:
                 return Leg(LegEnd.FAILED, _field_failure(ev, k, o.time_limit_s))
@@ -617,8 +580,6 @@ class ReactivePlanner:
                     st.n_field_dropped += 1
                     if not ok or not np.all(np.isfinite(u)):
                         u = np.zeros(7)
-            if self._backtrack is not None:
-                u = self._backtrack.apply(q, np.clip(u, ctx.lb, ctx.ub), ctx)
             if safety is not None:
                 u = safety.backtrack(q, np.clip(u, ctx.lb, ctx.ub), dt, self.limits.clip)
             elif st.guard is not None:
@@ -709,8 +670,6 @@ class ReactivePlanner:
         self._step.n_fallback = 0
         self._step.n_shortcut = 0
         split0 = _solver_split(self._step)
-        if self._backtrack is not None:
-            self._backtrack.reset()
         if o.shortcut and not o.field_guard and oracle is None:
             raise ValueError("shortcut=True checks the shortcuts with Drake: pass oracle=DrakeOracle.for_problem(problem)")
         every = o.safety_check_every if o.safety else 1
@@ -752,9 +711,6 @@ class ReactivePlanner:
             res.extra["link_rows_relaxed"] = fwd.n_link_relaxed
         if o.escapes and safety is None:
             res.extra["failed_steps"] = fwd.n_failed_steps
-        if self._backtrack is not None:
-            res.extra["field_backtracks"] = self._backtrack.n_shortened
-            res.extra["field_stays"] = self._backtrack.n_stayed
         if o.field_guard and isinstance(fwd.guard, FieldGuard):
             res.extra.update(
                 guard_checks=fwd.guard.n_checks, guard_refused=fwd.guard.n_refused,
