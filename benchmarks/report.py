@@ -821,7 +821,7 @@ def _check_section(item: dict) -> str:
             f"{len(sets)} sets, problems {args.get('problems')}",
             f"{first.get('configurations')} configurations ({args.get('perturb')} perturbations of σ "
             f"{args.get('sigma')} rad per waypoint)",
-            f"{float(args.get('density', 0)):g} points/m² ({args.get('sampling', 'random, before 2026-12-18')})",
+            f"{float(args.get('density', 0)):g} points/m² ({args.get('sampling', 'sampling not recorded')})",
             f"fields {', '.join(res)}",
             f"command (from its args) `{_check_command(args)}`",
         ]
