@@ -4,9 +4,10 @@
 
 For each button placement of ``benchmarks.button`` (same ``--seed``, same placements) and the start ``HOME_Q``:
 
-- **The exact CDF**: the paper's Algorithm 1 (``sampling.core.adaptive_refinement_sampling``, the torch mirror of
-  the Drake geometry, the datasheet joint limits, joint 1 not periodic) over the button's surface points gives
-  ``d* = min_p c(HOME_Q, p)`` and the nearest contact configuration ``q*``. An exact CDF has a unit gradient
+- **The exact CDF** (``cdflow_drake.button.exact_projection``): the paper's Algorithm 1
+  (``sampling.core.adaptive_refinement_sampling``, the torch mirror of the Drake geometry, the datasheet joint
+  limits, joint 1 not periodic) over the button's surface points gives ``d* = min_p c(HOME_Q, p)`` and the nearest
+  contact configuration ``q*``. An exact CDF has a unit gradient
   pointing from ``q*``, so ``benchmarks.button``'s Newton projection goes straight to ``q*``: in one step, or in
   ``ceil(d* / max_step)`` steps under the ``--max-step`` cap (every point of the segment to ``q*`` has ``q*`` as
   a nearest contact). Drake judges ``q*`` as it judges a trial: contact (robot-button distance <= ``--contact-tol``)
@@ -32,37 +33,23 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks import tables
-from benchmarks.button import (
+from benchmarks.button import write_placements
+from benchmarks.common import UsageError, add_output_options, add_weights_option, run_cli, use_weights
+from benchmarks.runner import ResultLog, check_config, run_metadata, update_run_json, write_json_atomic
+from cdflow_drake.button import (
     BUTTON_RADIUS,
     CATEGORIES,
     HOME_Q,
-    _robot_alone,
     button_scene,
+    exact_projection,
     generate_placements,
+    robot_alone,
     run_trial,
-    write_placements,
 )
-from benchmarks.common import UsageError, add_output_options, add_weights_option, run_cli, use_weights
-from benchmarks.runner import ResultLog, check_config, run_metadata, update_run_json, write_json_atomic
 
 TRUNCATION = 1.0
 """rad: the learned fields' labels are clipped here (``sampling.zero_set.ZeroSetConfig.truncate``)."""
 KEYS = ("trial", "category", "d_exact", "contact_mm_exact", "self_collision_exact", "time_s")
-
-
-def exact_projection(robot, q0: np.ndarray, points: np.ndarray, n_global: int = 4, seed: int = 0):
-    """The exact CDF at ``q0`` (7,) over the (M, 3) ``points``: ``(d*, q*)`` (rad, (7,)); (nan, None) if Algorithm 1
-    finds no contact configuration (every link group out of reach)."""
-    from cdflow_drake.limits import DATASHEET
-    from cdflow_drake.sampling.core import adaptive_refinement_sampling
-
-    q = np.repeat(np.asarray(q0, dtype=np.float64).reshape(1, 7), len(points), axis=0)
-    r = adaptive_refinement_sampling(robot, q, points, n_global=n_global, limits=DATASHEET, periodic_q1=False, seed=seed)
-    if not np.isfinite(r.d_min).any():
-        return math.nan, None
-    i = int(np.nanargmin(r.d_min))
-    d = np.where(r.mask[i], np.linalg.norm(r.qp[i] - q[i], axis=1), np.inf)
-    return float(r.d_min[i]), r.qp[i][int(np.argmin(d))].copy()
 
 
 def run_placement(robot, placement: dict, fields: list[str], args) -> dict:
@@ -72,7 +59,7 @@ def run_placement(robot, placement: dict, fields: list[str], args) -> dict:
     t0 = time.perf_counter()
     scene = button_scene(np.asarray(placement["center"]), args.button_points)
     oracle = DrakeOracle(scene.obstacles)
-    alone = _robot_alone()
+    alone = robot_alone()
     d, qs = exact_projection(robot, HOME_Q, np.asarray(scene.points), args.n_global, args.seed)
     row = {"trial": int(placement["trial"]), "category": placement["category"], "d_exact": d}
     if qs is None:
@@ -83,8 +70,17 @@ def run_placement(robot, placement: dict, fields: list[str], args) -> dict:
     row["time_s"] = time.perf_counter() - t0
     for name in fields:  # benchmarks.button's trial cut at one step: its projection, its Drake contact check
         field = make_field(name, scene)
-        one = run_trial(field, oracle, alone, HOME_Q, contact_tol=args.contact_tol, time_limit=math.inf, max_steps=1,
-                        max_step=args.max_step, zero_level=field.zero_level)
+        one = run_trial(
+            field,
+            oracle,
+            alone,
+            HOME_Q,
+            contact_tol=args.contact_tol,
+            time_limit=math.inf,
+            max_steps=1,
+            max_step=args.max_step,
+            zero_level=field.zero_level,
+        )
         row[f"{name}_start"] = one["final_field_value"]
         row[f"{name}_step1_mm"] = 1000.0 * one["contact_distance_m"]
         row[f"{name}_step1_contact"] = bool(one["success"])
@@ -136,9 +132,16 @@ def summarise(rows: list[dict], fields: list[str], contact_tol: float, max_step:
 
 def make_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.button_exact", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--trials", type=int, default=100, help="placements: those of benchmarks.button --trials N --seed S (default 100)")
+    ap.add_argument(
+        "--trials",
+        type=int,
+        default=100,
+        help="placements: those of benchmarks.button --trials N --seed S (default 100)",
+    )
     ap.add_argument("--seed", type=int, default=0, help="placement seed (benchmarks.button's; default 0)")
-    ap.add_argument("--fields", nargs="*", default=["cdf", "cdflow"], help="learned fields beside it (default cdf cdflow)")
+    ap.add_argument(
+        "--fields", nargs="*", default=["cdf", "cdflow"], help="learned fields beside it (default cdf cdflow)"
+    )
     ap.add_argument("--button-points", type=int, default=32, help="points on the button's surface (default 32)")
     ap.add_argument("--n-global", type=int, default=4, help="Algorithm 1's global seeds per link group (default 4)")
     ap.add_argument("--contact-tol", type=float, default=0.005, help="contact: distance <= this, m (default 0.005)")
@@ -176,7 +179,10 @@ def _main(args, argv) -> int:
         if not args.overwrite:
             raise UsageError(f"{path} exists: pass --resume to continue that run or --overwrite to start over")
         path.unlink()
-    config = {k: getattr(args, k) for k in ("seed", "trials", "fields", "button_points", "n_global", "contact_tol", "max_step")}
+    config = {
+        k: getattr(args, k)
+        for k in ("seed", "trials", "fields", "button_points", "n_global", "contact_tol", "max_step")
+    }
     if args.resume and path.exists():
         diffs = check_config(out, config, tuple(config))
         if diffs:

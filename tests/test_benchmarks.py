@@ -661,7 +661,7 @@ def test_outcomes_table_splits_success_into_reached_and_collision_free():
 def test_warm_up_evaluates_once_per_field_name():
     """The benchmarks' untimed first query runs once per field name and process, at the given configuration."""
     from benchmarks import common
-    from benchmarks.button import HOME_Q, button_scene
+    from cdflow_drake.button import HOME_Q, button_scene
     from cdflow_drake.fields import make_field
 
     field = make_field("sdf-ee", button_scene(np.array([0.5, 0.0, 0.4]), 8))

@@ -1,4 +1,5 @@
-"""benchmarks.button: placements, the projection rule, Drake contact, the CLI on a handful of trials."""
+"""cdflow_drake.button (placements, the projection rule, Drake contact) and benchmarks.button (the CLI on a handful
+of trials)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from benchmarks import button, tables
+from benchmarks import button as cli
+from benchmarks import tables
+from cdflow_drake import button
 from cdflow_drake.fields import JointSpaceBallField, make_field
 from cdflow_drake.oracle import DrakeOracle
 
@@ -31,7 +34,7 @@ def test_placements_are_seeded_proportioned_and_touchable(placements, alone):
     assert sorted(p["trial"] for p in placements) == list(range(20))
     for p in placements:
         c = p["center"]
-        assert button._in_region(c, p["category"])
+        assert button.in_region(c, p["category"])
         # Drake, the button as obstacle: touching at the target configuration, > 2 cm away at the start
         oracle = DrakeOracle(button.button_scene(c, 0).obstacles)
         at_target = oracle.min_distance(p["target_q"], max_distance=1.0)
@@ -46,7 +49,7 @@ def test_placements_are_seeded_proportioned_and_touchable(placements, alone):
             assert np.linalg.norm(c - button.SHOULDER) >= button.SINGULAR_REACH
     # the sphere-obstacle distance equals the point distance to the robot less the radius (panda_link0 aside:
     # it is welded to the world, so Drake never pairs it with an anchored obstacle; it never moves either)
-    w = button._Witness(alone)
+    w = button.Witness(alone)
     moving = tuple(b for b in set(w.body_of.values()) if b != "panda_link0")
     for p in placements[:5]:
         oracle = DrakeOracle(button.button_scene(p["center"], 0).obstacles)
@@ -149,8 +152,8 @@ def test_search_step_picks_the_multiple_nearest_the_zero_level():
     dq = np.full(7, 1.0)
     step, _ = button.search_step(_NanBeyond([center], [0.2]), q, dq, 0.0, DATASHEET)
     np.testing.assert_array_equal(step, dq)
-    assert button.describe_options({"step": "search", "zero_level": "field"}) == "--step search --zero-level field"
-    assert button.describe_options({"step": "newton", "zero_level": "0"}) == ""
+    assert cli.describe_options({"step": "search", "zero_level": "field"}) == "--step search --zero-level field"
+    assert cli.describe_options({"step": "newton", "zero_level": "0"}) == ""
 
 
 def test_creep_reaches_contact_a_conservative_field_stops_short_of():
@@ -301,21 +304,21 @@ def test_self_safe_step_rows_keep_the_linearised_margin(alone):
 
 
 def test_button_cli_refuses_a_self_margin_beyond_the_activation(capsys):
-    assert button.main(["--fields", "sdf-ee", "--trials", "1", "--self-margin", "0.05", "--no-progress"]) == 2
+    assert cli.main(["--fields", "sdf-ee", "--trials", "1", "--self-margin", "0.05", "--no-progress"]) == 2
     assert "--self-margin must be below 0.05 m" in capsys.readouterr().err
 
 
 def test_button_cli_small_run_and_resume(tmp_path, capsys):
     out = tmp_path / "b"
     args = ["--fields", "sdf-ee", "--trials", "6", "--seed", "3", "--out", str(out), "--workers", "0", "--no-progress"]
-    assert button.main(args) == 0
+    assert cli.main(args) == 0
     printed = capsys.readouterr().out
     rows = [json.loads(x) for x in (out / "trials.jsonl").read_text().splitlines()]
     assert sorted(r["trial"] for r in rows) == list(range(6))
-    assert all(tuple(r) == button.TRIAL_KEYS and r["field"] == "sdf-ee" for r in rows)
+    assert all(tuple(r) == cli.TRIAL_KEYS and r["field"] == "sdf-ee" for r in rows)
     assert "Table I" in printed and "SDF-based (EE only)" in printed and "Query Time (ms)" in printed
     assert "(6 placements, --zero-level field)" in printed  # the default options only: the calibrated zero level
-    assert button.describe_options({"self_margin": 0.005, "mc_samples": 512, "verify_samples": True, "creep": 0}) == (
+    assert cli.describe_options({"self_margin": 0.005, "mc_samples": 512, "verify_samples": True, "creep": 0}) == (
         "--self-margin 0.005 --mc-samples 512 --verify-samples"
     )
     for name in ("table1.csv", "table1_by_category.csv", "placements.csv", "run.json", "table1.png"):
@@ -323,32 +326,32 @@ def test_button_cli_small_run_and_resume(tmp_path, capsys):
     assert (out / "table1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len((out / "placements.csv").read_text().splitlines()) == 7
     # resume: nothing left to run, no new lines
-    assert button.main([*args, "--resume", "--quiet"]) == 0
+    assert cli.main([*args, "--resume", "--quiet"]) == 0
     assert len((out / "trials.jsonl").read_text().splitlines()) == 6
     err = capsys.readouterr().err
     assert "6 trials done, 0 to run" in err
     # a different placement seed cannot resume this run
-    assert button.main([*args[:-5], "--seed", "4", "--out", str(out), "--resume", "--workers", "0"]) == 2
+    assert cli.main([*args[:-5], "--seed", "4", "--out", str(out), "--resume", "--workers", "0"]) == 2
     assert "differ" in capsys.readouterr().err
     # nor can sample-and-verify or another sample count
-    assert button.main([*args, "--resume", "--verify-samples"]) == 2
+    assert cli.main([*args, "--resume", "--verify-samples"]) == 2
     assert "verify_samples: False" in capsys.readouterr().err
-    assert button.main([*args, "--resume", "--mc-samples", "64"]) == 2
+    assert cli.main([*args, "--resume", "--mc-samples", "64"]) == 2
     assert "mc_samples: None" in capsys.readouterr().err
     # a run made before these options existed (no key in run.json) resumes as it was made
     doc = json.loads((out / "run.json").read_text())
     del doc["config"]["verify_samples"], doc["config"]["mc_samples"]
     (out / "run.json").write_text(json.dumps(doc))
-    assert button.main([*args, "--resume", "--quiet"]) == 0
-    assert button.main([*args, "--resume", "--verify-samples"]) == 2
+    assert cli.main([*args, "--resume", "--quiet"]) == 0
+    assert cli.main([*args, "--resume", "--verify-samples"]) == 2
 
 
 def test_button_cli_errors(tmp_path, capsys):
-    assert button.main(["--fields", "nerf", "--out", str(tmp_path)]) == 2
+    assert cli.main(["--fields", "nerf", "--out", str(tmp_path)]) == 2
     assert "valid fields: sdf, sdf-ee, cdf, cdflow, cdflow-mc" in capsys.readouterr().err
-    assert button.main(["--step", "leap", "--out", str(tmp_path)]) == 2
+    assert cli.main(["--step", "leap", "--out", str(tmp_path)]) == 2
     assert "valid: newton, gradient" in capsys.readouterr().err
-    assert button.main(["--mc-samples", "0", "--out", str(tmp_path)]) == 2
+    assert cli.main(["--mc-samples", "0", "--out", str(tmp_path)]) == 2
     assert "--mc-samples must be >= 1" in capsys.readouterr().err
 
 

@@ -1,4 +1,5 @@
-"""benchmarks.button_exact: the exact CDF's projection (Algorithm 1 from the start), judged by Drake; the CLI."""
+"""cdflow_drake.button.exact_projection (Algorithm 1 from the start), judged by Drake; benchmarks.button_exact, the
+CLI."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from benchmarks import button, button_exact
+from benchmarks import button_exact
+from cdflow_drake import button
 from cdflow_drake.oracle import DrakeOracle
 from cdflow_drake.torch_robot import default_panda
 
@@ -20,7 +22,7 @@ def placements():
 def test_exact_projection_touches_the_button_no_farther_than_the_placements_own_contact(placements):
     p = placements[0]
     scene = button.button_scene(p["center"], 16)
-    d, qs = button_exact.exact_projection(default_panda(), button.HOME_Q, np.asarray(scene.points), n_global=4)
+    d, qs = button.exact_projection(default_panda(), button.HOME_Q, np.asarray(scene.points), n_global=4)
     assert qs is not None and np.isfinite(d)
     assert abs(np.linalg.norm(qs - button.HOME_Q) - d) < 1e-9
     # Drake: q* touches the button (within the mirror's 1e-7 tolerance; the judge's contact tolerance is 5 mm)
@@ -32,8 +34,19 @@ def test_exact_projection_touches_the_button_no_farther_than_the_placements_own_
 
 def test_button_exact_cli_run_resume_and_report(tmp_path, capsys):
     out = tmp_path / "ex"
-    args = ["--trials", "1", "--fields", "cdflow", "--button-points", "8", "--n-global", "2", "--out", str(out),
-            "--no-progress"]
+    args = [
+        "--trials",
+        "1",
+        "--fields",
+        "cdflow",
+        "--button-points",
+        "8",
+        "--n-global",
+        "2",
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
     assert button_exact.main(args) == 0
     lines = [json.loads(x) for x in (out / "exact.jsonl").read_text().splitlines()]
     assert len(lines) == 1 and set(button_exact.KEYS) <= set(lines[0])
