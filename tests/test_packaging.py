@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import fnmatch
 import importlib
 import importlib.metadata as md
 import inspect
 import json
 import os
+import re
 import subprocess
 import sys
 import sysconfig
@@ -39,7 +41,9 @@ def _blocker(*names: str) -> str:
 # ----------------------------------------------------------------------------------------------- console scripts
 def test_installed_scripts_are_the_ones_in_pyproject():
     scripts = _pyproject()["project"]["scripts"]
-    installed = {ep.name: ep.value for ep in md.distribution("cdflow-drake").entry_points if ep.group == "console_scripts"}
+    installed = {
+        ep.name: ep.value for ep in md.distribution("cdflow-drake").entry_points if ep.group == "console_scripts"
+    }
     assert installed == scripts, f"the installed console scripts are stale: {REINSTALL}"
 
 
@@ -114,8 +118,13 @@ def test_fields_without_numba_match_the_compiled_paths():
     code = _blocker("numba", "llvmlite") + inspect.getsource(_field_values) + "print(json.dumps(_field_values()))"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     env.pop("CDFLOW_DRAKE_NO_NUMBA", None)
-    proc = subprocess.Popen([sys.executable, "-c", "import json\n" + code], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "import json\n" + code],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     ref = _field_values()  # meanwhile, in this process with numba
     out, err = proc.communicate(timeout=180)
     assert proc.returncode == 0, err[-3000:]
@@ -141,3 +150,50 @@ def test_ray_executor_without_ray_says_how_to_install(tmp_path, monkeypatch, cap
     assert rc == 2, err
     assert "the ray executor needs ray: pip install -e '.[ray]'" in err and "Traceback" not in err
     assert not (tmp_path / "results.jsonl").exists()
+
+
+# ----------------------------------------------------------------------------------------------- layout and docs
+_LINK = re.compile(r"!?\[[^\]]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
+"""A markdown link or image: ``[text](target)``, ``![alt](target "title")``."""
+
+
+def _relative_links(path: Path) -> list[str]:
+    """The relative link targets (no URL, no anchor-only link) of a markdown file, fenced code blocks aside."""
+    text = re.sub(r"^```.*?^```", "", path.read_text(encoding="utf-8"), flags=re.S | re.M)
+    targets = (m.group(1) for m in _LINK.finditer(text))
+    return [t for t in targets if not re.match(r"[a-z][a-z0-9+.-]*:|#", t)]
+
+
+def _markdown_pages() -> list[Path]:
+    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "research").rglob("*.md"))]
+
+
+def test_the_link_check_reads_links_and_finds_a_broken_one(tmp_path):
+    page = tmp_path / "page.md"
+    page.write_text("[a](a.md#x) ![b](img/b.png) [c](https://x.org) [d](#top)\n```\n[e](in-code.md)\n```\n")
+    assert _relative_links(page) == ["a.md#x", "img/b.png"]
+    (tmp_path / "a.md").write_text("")
+    broken = [t for t in _relative_links(page) if not (tmp_path / t.partition("#")[0]).exists()]
+    assert broken == ["img/b.png"]
+
+
+def test_every_relative_link_in_the_readme_docs_and_research_notes_resolves():
+    pages = _markdown_pages()
+    assert ROOT / "docs" / "index.md" in pages and ROOT / "research" / "README.md" in pages
+    broken = [
+        f"{page.relative_to(ROOT)}: {target}"
+        for page in pages
+        for target in _relative_links(page)
+        if not (page.parent / target.partition("#")[0]).exists()
+    ]
+    assert sum(len(_relative_links(p)) for p in pages) > 50  # the links were read
+    assert not broken, broken
+
+
+def test_research_is_not_installed_and_has_no_console_script():
+    """``research/`` (measuring tools, notes) is outside the package: not found by setuptools, no script runs it."""
+    project = _pyproject()
+    include = project["tool"]["setuptools"]["packages"]["find"]["include"]
+    assert not any(fnmatch.fnmatch(name, pattern) for name in ("research", "research.tools") for pattern in include)
+    assert not [v for v in project["project"]["scripts"].values() if v.startswith("research")]
+    assert (ROOT / "research" / "tools" / "__init__.py").is_file()

@@ -67,12 +67,3 @@ def test_lattice_points_of_one_triangle():
 def test_unknown_sampling_method_lists_the_valid_ones(box_problem):
     with pytest.raises(ValueError, match="valid: " + ", ".join(SAMPLING_METHODS)):
         sample_surface_points(box_problem, density=100, method="poisson")
-
-
-def test_scene_points_benchmark_measures_holes(box_problem):
-    from benchmarks.scene_points import measure_holes
-
-    lat = measure_holes(box_problem, 300, "lattice", probes=20_000)
-    rnd = measure_holes(box_problem, 300, "random", probes=20_000)
-    assert lat["max_m"] <= covering_radius(lattice_spacing(300)) < rnd["max_m"]
-    assert lat["points"] > 0 and lat["area_m2"] == pytest.approx(rnd["area_m2"])

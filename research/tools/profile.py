@@ -1,6 +1,6 @@
 """Where a plan's time goes: one cProfile'd plan per (planner, preset), its wall time split into categories.
 
-    python -m benchmarks.profile [--planner reactive trajopt drake-kto ompl-rrtconnect] [--preset paper robust]
+    python -m research.tools.profile [--planner reactive trajopt drake-kto ompl-rrtconnect] [--preset paper robust]
                                  [--field cdflow] [--solver osqp] [--set box_panda] [--index 1]
                                  [--time-limit S] [--no-unprofiled] [--top 15] [--cuts] [--out results/profile]
 
@@ -33,7 +33,7 @@ Output (``--out``): ``profile.csv`` (one line per plan: milliseconds and shares 
 ``field_time_s``/``solver_time_s``/``check_time_s``), ``top_functions.csv`` (the ``--top`` functions by self time
 per plan), ``profile.md`` (both tables) and ``profile.json``. The machine's load average is printed and saved.
 ``--cuts`` (with reactive/robust among the cases) also measures what the cuts the profile points to would save
-(``benchmarks.profile_cuts``: a rerun of that plan with recording QP and oracle), in ``profile.md`` and
+(``research.tools.profile_cuts``: a rerun of that plan with recording QP and oracle), in ``profile.md`` and
 ``cuts.json``.
 """
 
@@ -262,7 +262,7 @@ def profile_call(run: Callable[[], object], top: int = 15) -> tuple[object, floa
 
 
 def call_summary(stats: pstats.Stats) -> dict:
-    """Calls and cumulative seconds of the functions the cuts in docs/performance.md are measured on."""
+    """Calls and cumulative seconds of the functions the cuts in research/notes/performance.md are measured on."""
     want = {
         "Function_call": lambda f: f[0] == "~" and "Function_call" in f[2],
         "FieldEvaluator.__call__": lambda f: f[0].endswith("constraints/evaluator.py") and f[2] == "__call__",
@@ -434,7 +434,7 @@ def write_outputs(out: Path, profiles: list[PlanProfile], meta: dict, cuts: dict
               f"{meta['load_after']} after; commit {meta['commit']}.")
     text = markdown_tables(profiles, header)
     if cuts is not None:
-        from benchmarks.profile_cuts import cuts_markdown
+        from research.tools.profile_cuts import cuts_markdown
 
         text += "\n" + cuts_markdown(cuts)
         (out / "cuts.json").write_text(json.dumps(cuts, indent=1, default=str))
@@ -520,7 +520,7 @@ def _body(args, argv) -> int:
     cuts = None
     robust = next((p for p in profiles if p.planner == "reactive" and p.preset == "robust"), None)
     if args.cuts and robust is not None:
-        from benchmarks.profile_cuts import cuts_markdown, measure_cuts
+        from research.tools.profile_cuts import cuts_markdown, measure_cuts
 
         cuts = measure_cuts(problem, field_obj, oracle, robust, solver)
     elif args.cuts:
@@ -541,7 +541,7 @@ def _body(args, argv) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m benchmarks.profile", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="python -m research.tools.profile", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--planner", nargs="+", default=None, help=f"{', '.join(PROFILE_PLANNERS)} (default reactive)")
     ap.add_argument("--preset", nargs="+", default=None, help="paper, robust (where the planner has them; default paper)")

@@ -1,6 +1,6 @@
 """How the field scales: query time against scene points and batch size, and plan time against the scene.
 
-    python -m benchmarks.scaling [--fields cdflow cdf sdf] [--points 1000 3000 10000 30000 100000]
+    python -m research.tools.scaling [--fields cdflow cdf sdf] [--points 1000 3000 10000 30000 100000]
                                  [--batch 1 8 64 512] [--sets all] [--problems 1-2] [--repeats 7]
                                  [--scene bookshelf_tall_panda] [--index 1] [--time-limit 30]
                                  [--no-plans] [--out results/scaling]
@@ -246,9 +246,9 @@ def _body(args, argv) -> int:
     import torch
 
     import motionbenchmaker_data as mbm
-    from benchmarks.profile import commit, machine
     from cdflow_drake.fields import FIELD_NAMES
     from cdflow_drake.planners import SOLVERS
+    from research.tools.profile import commit, machine
 
     fields = choose_names(args.fields, FIELD_NAMES, "field", ("cdflow", "cdf", "sdf"))
     all_sets = mbm.list_sets()
@@ -296,7 +296,7 @@ def _body(args, argv) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m benchmarks.scaling", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="python -m research.tools.scaling", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--fields", nargs="+", default=None, help="fields to time (default cdflow cdf sdf)")
     ap.add_argument("--points", nargs="+", type=int, default=list(DEFAULT_POINTS), help="scene point counts")

@@ -8,7 +8,7 @@ link group + the query itself, no local refinement), one after the other in one 
   ``s(x, p) = 0`` with ``s`` from Drake's ``ComputeSignedDistanceToPoint`` (``DrakeOracle.point_distances``),
   finite-difference constraint Jacobian, joint bounds; d_min = the best converged solution.
 
-``python -m benchmarks.sampling_throughput [--queries 200] [--baseline-queries 4]`` prints pairs/s of both and
+``python -m research.tools.sampling_throughput [--queries 200] [--baseline-queries 4]`` prints pairs/s of both and
 the ratio, and how often the two agree on d_min (within 0.01 rad) on the baseline's queries.
 """
 

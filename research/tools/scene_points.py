@@ -1,6 +1,6 @@
 """How well a scene's surface points cover its obstacles: point count and the largest hole, per sampler.
 
-    python -m benchmarks.scene_points [--sets ...] [--index 1] [--densities 300 1500] [--probes 300000]
+    python -m research.tools.scene_points [--sets ...] [--index 1] [--densities 300 1500] [--probes 300000]
 
 For problem ``--index`` of every set, and each sampler (``lattice``, ``random``) at each density: the number of
 points, and the distance from ``--probes`` random surface points to the nearest scene point (max and 99.9 %

@@ -1,6 +1,6 @@
 """Validity of the MBM problems under Drake: starts, goals and reference paths, plus query timings.
 
-    python -m benchmarks.validity [--sets ...] [--problems 1-80] [--workers 2] [--out results/validity]
+    python -m research.tools.validity [--sets ...] [--problems 1-80] [--workers 2] [--out results/validity]
 
 Per set: starts and goals collision-free against the scene and against the robot itself (SRDF filters),
 inside the datasheet and MBM joint limits; the reference paths dense-checked (0.01 rad); the median time

@@ -1,4 +1,4 @@
-"""benchmarks.profile and benchmarks.scaling on real parts: one short plan profiled, a few field queries timed."""
+"""research.tools.profile and research.tools.scaling on real parts: one short plan profiled, a few field queries timed."""
 
 from __future__ import annotations
 
@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 import motionbenchmaker_data as mbm
-from benchmarks import profile, scaling
 from cdflow_drake.fields import Scene, make_field
 from cdflow_drake.limits import MBM
 from cdflow_drake.oracle import DrakeOracle
+from research.tools import profile, scaling
 
 
 @pytest.fixture(scope="module")

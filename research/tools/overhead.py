@@ -1,6 +1,6 @@
 """Overhead of the Drake and CasADi constraint wrappers against a raw field call, microseconds per evaluation.
 
-    python -m benchmarks.overhead [--repeats 2000] [--batches 1 32] [--no-sdf] [--learned] [--json out.json]
+    python -m research.tools.overhead [--repeats 2000] [--batches 1 32] [--no-sdf] [--learned] [--json out.json]
 
 For each field and batch size B, the median time per evaluation of:
 

@@ -1,4 +1,4 @@
-"""What the cuts that the profile points to would save, measured on the same plan (``benchmarks.profile --cuts``).
+"""What the cuts that the profile points to would save, measured on the same plan (``research.tools.profile --cuts``).
 
 Each cut is measured, not assumed, and given as a share of the unprofiled plan's wall time:
 
