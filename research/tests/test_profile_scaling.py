@@ -45,8 +45,18 @@ def test_profile_of_a_reactive_plan_adds_up_and_matches_its_timers(box):
 def test_profile_of_ompl_is_drake_not_field(box):
     pytest.importorskip("ompl")
     problem, _, oracle = box
-    p = profile.profile_case("ompl-rrtconnect", profile.NO_PRESET, problem, None, "cdflow", oracle, "osqp",
-                             time_limit=10.0, unprofiled=False, top=5)
+    p = profile.profile_case(
+        "ompl-rrtconnect",
+        profile.NO_PRESET,
+        problem,
+        None,
+        "cdflow",
+        oracle,
+        "osqp",
+        time_limit=10.0,
+        unprofiled=False,
+        top=5,
+    )
     assert p.field == "exact" and p.categories_s["field"] == 0.0
     assert p.share("drake") > 0.5  # OMPL's time is Drake's validity checks
     assert abs(p.categories_s["check"] - p.check_time_s) <= 0.2 * p.check_time_s + 0.002
@@ -54,7 +64,10 @@ def test_profile_of_ompl_is_drake_not_field(box):
 
 def test_cases_take_presets_only_where_the_planner_has_them():
     assert profile.cases(["reactive", "drake-kto"], ["paper", "robust"]) == [
-        ("reactive", "paper"), ("reactive", "robust"), ("drake-kto", profile.NO_PRESET)]
+        ("reactive", "paper"),
+        ("reactive", "robust"),
+        ("drake-kto", profile.NO_PRESET),
+    ]
     with pytest.raises(ValueError, match="valid presets: paper, robust"):
         profile.cases(["trajopt"], ["fast"])
 
@@ -79,8 +92,18 @@ def test_scaling_samples_the_point_counts_asked_for_and_times_every_batch(box, t
     png = scaling.plot_queries(rows + exact, tmp_path / "q.png")
     if png is not None:
         assert png.stat().st_size > 5000
-    md = scaling.markdown(rows + exact, [], {"scene": "s", "machine": "m", "load_before": "1", "load_after": "1",
-                                             "plan_field": "cdflow", "plan_solver": "osqp"})
+    md = scaling.markdown(
+        rows + exact,
+        [],
+        {
+            "scene": "s",
+            "machine": "m",
+            "load_before": "1",
+            "load_after": "1",
+            "plan_field": "cdflow",
+            "plan_solver": "osqp",
+        },
+    )
     assert "| sdf | exact |" in md and "| cdflow | " in md
 
 

@@ -66,15 +66,40 @@ CATEGORY_TITLES = {
     "check": "dense check (verify)",
     "python": "Python overhead",
 }
-PROFILE_PLANNERS: tuple[str, ...] = ("reactive", "trajopt", "drake-kto", "ompl-rrtconnect", "ompl-bitstar", "ompl-aorrtc")
+PROFILE_PLANNERS: tuple[str, ...] = (
+    "reactive",
+    "trajopt",
+    "drake-kto",
+    "ompl-rrtconnect",
+    "ompl-bitstar",
+    "ompl-aorrtc",
+)
 FIELD_PLANNERS: tuple[str, ...] = ("reactive", "trajopt")
 NO_PRESET = "-"
 
 _PKG = "cdflow_drake/"
 _BUILD_FUNCS = {
-    "__init__", "_make", "_build", "_solve", "_bounds", "_context", "within_reach", "value", "rows", "rows_at",
-    "linear_rows", "solve_rows", "hints", "margins",
-    "make_conic", "make_nlpsol", "qp_options", "ipopt_options", "sqp_options", "_constraint", "bounds",
+    "__init__",
+    "_make",
+    "_build",
+    "_solve",
+    "_bounds",
+    "_context",
+    "within_reach",
+    "value",
+    "rows",
+    "rows_at",
+    "linear_rows",
+    "solve_rows",
+    "hints",
+    "margins",
+    "make_conic",
+    "make_nlpsol",
+    "qp_options",
+    "ipopt_options",
+    "sqp_options",
+    "_constraint",
+    "bounds",
 }
 _FIELD_FUNCS = {"evaluate", "_evaluate", "_evaluate_links", "value_and_grad", "value_and_grad_fast"}
 _CASADI_BUILD = re.compile(r"\b(conic|qpsol|nlpsol|Function_new|Callback|sym|Sparsity)\b|casadi\._casadi\.new_")
@@ -256,8 +281,16 @@ def profile_call(run: Callable[[], object], top: int = 15) -> tuple[object, floa
     rows = []
     for f, (_, nc, tt, ct, _) in sorted(stats.stats.items(), key=lambda kv: -kv[1][2])[:top]:
         cat = max(shares[f].items(), key=lambda kv: kv[1])[0]
-        rows.append({"function": func_label(f), "category": cat, "calls": nc, "self_ms": 1e3 * tt,
-                     "self_pct": 100 * tt / total if total else 0.0, "cum_ms": 1e3 * ct})
+        rows.append(
+            {
+                "function": func_label(f),
+                "category": cat,
+                "calls": nc,
+                "self_ms": 1e3 * tt,
+                "self_pct": 100 * tt / total if total else 0.0,
+                "cum_ms": 1e3 * ct,
+            }
+        )
     return res, wall, stats, per_cat, rows
 
 
@@ -302,8 +335,18 @@ def plan_runner(planner: str, problem, field_obj, oracle, solver: str, options: 
     return lambda: pl.plan(problem, None, solver=solver_name, planner=planner, oracle=oracle, **options)
 
 
-def profile_case(planner: str, preset: str, problem, field_obj, field_name: str, oracle, solver: str,
-                 time_limit: float | None = None, unprofiled: bool = True, top: int = 15) -> PlanProfile:
+def profile_case(
+    planner: str,
+    preset: str,
+    problem,
+    field_obj,
+    field_name: str,
+    oracle,
+    solver: str,
+    time_limit: float | None = None,
+    unprofiled: bool = True,
+    top: int = 15,
+) -> PlanProfile:
     """Profile one plan of ``planner`` with ``preset`` (``NO_PRESET`` for the planners without presets)."""
     presets = presets_of(planner)
     options = dict(presets[preset]) if presets is not None else {}
@@ -348,14 +391,25 @@ def category_table(profiles: list[PlanProfile]) -> list[dict]:
     """One row per plan: wall times and each category in ms and % of the profiled total."""
     out = []
     for p in profiles:
-        row = {"planner": p.planner, "preset": p.preset, "field": p.field, "solver": p.solver,
-               "success": p.success, "wall_ms": 1e3 * p.profiled_wall_s,
-               "unprofiled_ms": None if p.unprofiled_wall_s is None else 1e3 * p.unprofiled_wall_s}
+        row = {
+            "planner": p.planner,
+            "preset": p.preset,
+            "field": p.field,
+            "solver": p.solver,
+            "success": p.success,
+            "wall_ms": 1e3 * p.profiled_wall_s,
+            "unprofiled_ms": None if p.unprofiled_wall_s is None else 1e3 * p.unprofiled_wall_s,
+        }
         for c in CATEGORIES:
             row[f"{c}_ms"] = 1e3 * p.categories_s[c]
             row[f"{c}_pct"] = 100 * p.share(c)
-        row.update(sum_ms=1e3 * p.profile_total_s, plan_field_ms=1e3 * p.field_time_s,
-                   plan_solver_ms=1e3 * p.solver_time_s, plan_check_ms=1e3 * p.check_time_s, steps=p.steps)
+        row.update(
+            sum_ms=1e3 * p.profile_total_s,
+            plan_field_ms=1e3 * p.field_time_s,
+            plan_solver_ms=1e3 * p.solver_time_s,
+            plan_check_ms=1e3 * p.check_time_s,
+            steps=p.steps,
+        )
         out.append(row)
     return out
 
@@ -370,40 +424,60 @@ def _fmt(v) -> str:
 
 def markdown_tables(profiles: list[PlanProfile], header: str) -> str:
     """The category table, the cross-check against the plans' own timers, and the top functions per plan."""
-    lines = [header, "", "| planner | preset | ok | wall ms (unprofiled) | "
-             + " | ".join(CATEGORY_TITLES[c] for c in CATEGORIES) + " |",
-             "|---|---|---|---:|" + "---:|" * len(CATEGORIES)]
+    lines = [
+        header,
+        "",
+        "| planner | preset | ok | wall ms (unprofiled) | " + " | ".join(CATEGORY_TITLES[c] for c in CATEGORIES) + " |",
+        "|---|---|---|---:|" + "---:|" * len(CATEGORIES),
+    ]
     for p in profiles:
         cells = [f"{1e3 * p.categories_s[c]:.0f} ({100 * p.share(c):.0f} %)" for c in CATEGORIES]
         un = "-" if p.unprofiled_wall_s is None else f"{1e3 * p.unprofiled_wall_s:.0f}"
-        lines.append(f"| {p.planner} | {p.preset} | {'yes' if p.success else 'no'} | "
-                     f"{1e3 * p.profiled_wall_s:.0f} ({un}) | " + " | ".join(cells) + " |")
-    lines += ["", "Cross-check against the plan's own timers, ms: the profiled run's categories against its "
-              "`field_time_s`, `solver_time_s` (reactive: build + solve and the Drake rows at the tentative step; "
-              "OMPL: the whole search, its Drake checks included) and `check_time_s`; then the same timers of the "
-              "unprofiled run, as shares of its wall time.", "",
-              "| planner | preset | field / field_time_s | build+solve / solver_time_s | check / check_time_s "
-              "| unprofiled: field, solver, check |",
-              "|---|---|---:|---:|---:|---:|"]
+        lines.append(
+            f"| {p.planner} | {p.preset} | {'yes' if p.success else 'no'} | "
+            f"{1e3 * p.profiled_wall_s:.0f} ({un}) | " + " | ".join(cells) + " |"
+        )
+    lines += [
+        "",
+        "Cross-check against the plan's own timers, ms: the profiled run's categories against its "
+        "`field_time_s`, `solver_time_s` (reactive: build + solve and the Drake rows at the tentative step; "
+        "OMPL: the whole search, its Drake checks included) and `check_time_s`; then the same timers of the "
+        "unprofiled run, as shares of its wall time.",
+        "",
+        "| planner | preset | field / field_time_s | build+solve / solver_time_s | check / check_time_s "
+        "| unprofiled: field, solver, check |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
     for p in profiles:
         c = p.categories_s
         t = p.unprofiled_timers
         un = "-"
         if t is not None and p.unprofiled_wall_s:
             w = p.unprofiled_wall_s
-            un = (f"{1e3 * t['field_time_s']:.0f} ({100 * t['field_time_s'] / w:.0f} %), "
-                  f"{1e3 * t['solver_time_s']:.0f} ({100 * t['solver_time_s'] / w:.0f} %), "
-                  f"{1e3 * t['check_time_s']:.0f} ({100 * t['check_time_s'] / w:.0f} %)")
-        lines.append(f"| {p.planner} | {p.preset} | {1e3 * c['field']:.0f} / {1e3 * p.field_time_s:.0f} | "
-                     f"{1e3 * (c['build'] + c['solve']):.0f} / {1e3 * p.solver_time_s:.0f} | "
-                     f"{1e3 * c['check']:.0f} / {1e3 * p.check_time_s:.0f} | {un} |")
+            un = (
+                f"{1e3 * t['field_time_s']:.0f} ({100 * t['field_time_s'] / w:.0f} %), "
+                f"{1e3 * t['solver_time_s']:.0f} ({100 * t['solver_time_s'] / w:.0f} %), "
+                f"{1e3 * t['check_time_s']:.0f} ({100 * t['check_time_s'] / w:.0f} %)"
+            )
+        lines.append(
+            f"| {p.planner} | {p.preset} | {1e3 * c['field']:.0f} / {1e3 * p.field_time_s:.0f} | "
+            f"{1e3 * (c['build'] + c['solve']):.0f} / {1e3 * p.solver_time_s:.0f} | "
+            f"{1e3 * c['check']:.0f} / {1e3 * p.check_time_s:.0f} | {un} |"
+        )
     for p in profiles:
-        lines += ["", f"Top {len(p.top)} functions by self time: {p.planner} / {p.preset} "
-                  f"({1e3 * p.profile_total_s:.0f} ms profiled)", "",
-                  "| function | category | calls | self ms | self % | cum ms |", "|---|---|---:|---:|---:|---:|"]
+        lines += [
+            "",
+            f"Top {len(p.top)} functions by self time: {p.planner} / {p.preset} "
+            f"({1e3 * p.profile_total_s:.0f} ms profiled)",
+            "",
+            "| function | category | calls | self ms | self % | cum ms |",
+            "|---|---|---:|---:|---:|---:|",
+        ]
         for r in p.top:
-            lines.append(f"| `{r['function']}` | {r['category']} | {r['calls']} | {r['self_ms']:.0f} | "
-                         f"{r['self_pct']:.1f} | {r['cum_ms']:.0f} |")
+            lines.append(
+                f"| `{r['function']}` | {r['category']} | {r['calls']} | {r['self_ms']:.0f} | "
+                f"{r['self_pct']:.1f} | {r['cum_ms']:.0f} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -423,15 +497,18 @@ def write_outputs(out: Path, profiles: list[PlanProfile], meta: dict, cuts: dict
         w.writeheader()
         w.writerows(rows)
     with open(out / "top_functions.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=["planner", "preset", "function", "category", "calls", "self_ms",
-                                           "self_pct", "cum_ms"])
+        w = csv.DictWriter(
+            fh, fieldnames=["planner", "preset", "function", "category", "calls", "self_ms", "self_pct", "cum_ms"]
+        )
         w.writeheader()
         for p in profiles:
             for r in p.top:
                 w.writerow({"planner": p.planner, "preset": p.preset, **r})
-    header = (f"Profile of one plan per planner and preset: {meta['problem']}, field {meta['field']}, solver "
-              f"{meta['solver']}; {meta['machine']}; load average {meta['load_before']} before, "
-              f"{meta['load_after']} after; commit {meta['commit']}.")
+    header = (
+        f"Profile of one plan per planner and preset: {meta['problem']}, field {meta['field']}, solver "
+        f"{meta['solver']}; {meta['machine']}; load average {meta['load_before']} before, "
+        f"{meta['load_after']} after; commit {meta['commit']}."
+    )
     text = markdown_tables(profiles, header)
     if cuts is not None:
         from research.tools.profile_cuts import cuts_markdown
@@ -439,8 +516,9 @@ def write_outputs(out: Path, profiles: list[PlanProfile], meta: dict, cuts: dict
         text += "\n" + cuts_markdown(cuts)
         (out / "cuts.json").write_text(json.dumps(cuts, indent=1, default=str))
     (out / "profile.md").write_text(text)
-    (out / "profile.json").write_text(json.dumps({"meta": meta, "plans": [asdict(p) for p in profiles]}, indent=1,
-                                                 default=str))
+    (out / "profile.json").write_text(
+        json.dumps({"meta": meta, "plans": [asdict(p) for p in profiles]}, indent=1, default=str)
+    )
 
 
 def machine() -> str:
@@ -451,8 +529,16 @@ def commit() -> str:
     import subprocess
 
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, timeout=10).stdout.strip() or "unknown"
+        return (
+            subprocess.run(
+                ["git", "rev-parse", "--short", "HEAD"],
+                capture_output=True,
+                text=True,
+                cwd=Path(__file__).parent,
+                timeout=10,
+            ).stdout.strip()
+            or "unknown"
+        )
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
@@ -497,9 +583,19 @@ def _body(args, argv) -> int:
     except mbm.MBMDataError as exc:
         raise UsageError(f"{exc} (valid indices of {set_name}: see motionbenchmaker_data.list_indices)") from None
     torch.set_num_threads(1)
-    meta = {"problem": f"{set_name} #{args.index}", "field": fld, "solver": solver, "machine": machine(),
-            "load_before": load(), "commit": commit(), "argv": argv or sys.argv[1:], "torch_threads": 1}
-    print(f"{set_name} #{args.index}, field {fld}, solver {solver}; {meta['machine']}; load average {meta['load_before']}")
+    meta = {
+        "problem": f"{set_name} #{args.index}",
+        "field": fld,
+        "solver": solver,
+        "machine": machine(),
+        "load_before": load(),
+        "commit": commit(),
+        "argv": argv or sys.argv[1:],
+        "torch_threads": 1,
+    }
+    print(
+        f"{set_name} #{args.index}, field {fld}, solver {solver}; {meta['machine']}; load average {meta['load_before']}"
+    )
     field_obj = None
     if any(pl in FIELD_PLANNERS for pl, _ in todo):
         field_obj = make_field(fld, Scene.from_problem(problem))
@@ -511,12 +607,16 @@ def _body(args, argv) -> int:
     profiles = []
     t0 = time.perf_counter()
     for pl, pr in todo:
-        p = profile_case(pl, pr, problem, field_obj, fld, oracle, solver, args.time_limit, not args.no_unprofiled,
-                         args.top)
+        p = profile_case(
+            pl, pr, problem, field_obj, fld, oracle, solver, args.time_limit, not args.no_unprofiled, args.top
+        )
         profiles.append(p)
         un = "" if p.unprofiled_wall_s is None else f", {p.unprofiled_wall_s:.2f} s unprofiled"
-        print(f"  {pl}/{pr}: {'success' if p.success else 'failed'}, {p.profiled_wall_s:.2f} s profiled{un}, "
-              f"categories sum to {p.profile_total_s:.2f} s; load {load()}", flush=True)
+        print(
+            f"  {pl}/{pr}: {'success' if p.success else 'failed'}, {p.profiled_wall_s:.2f} s profiled{un}, "
+            f"categories sum to {p.profile_total_s:.2f} s; load {load()}",
+            flush=True,
+        )
     cuts = None
     robust = next((p for p in profiles if p.planner == "reactive" and p.preset == "robust"), None)
     if args.cuts and robust is not None:
@@ -530,26 +630,36 @@ def _body(args, argv) -> int:
     for p in profiles:
         print(f"top {len(p.top)} by self time, {p.planner}/{p.preset}:")
         for r in p.top:
-            print(f"  {r['self_ms']:8.1f} ms {r['self_pct']:5.1f} % {r['category']:6s} {r['calls']:7d}  {r['function']}")
+            print(
+                f"  {r['self_ms']:8.1f} ms {r['self_pct']:5.1f} % {r['category']:6s} {r['calls']:7d}  {r['function']}"
+            )
     if cuts is not None:
         print(cuts_markdown(cuts))
     write_outputs(args.out, profiles, meta, cuts)
-    print(f"wrote {args.out}/profile.csv, top_functions.csv, profile.md, profile.json "
-          f"({meta['wall_s']:.0f} s; load average {meta['load_after']})")
+    print(
+        f"wrote {args.out}/profile.csv, top_functions.csv, profile.md, profile.json "
+        f"({meta['wall_s']:.0f} s; load average {meta['load_after']})"
+    )
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m research.tools.profile", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="python -m research.tools.profile",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     ap.add_argument("--planner", nargs="+", default=None, help=f"{', '.join(PROFILE_PLANNERS)} (default reactive)")
-    ap.add_argument("--preset", nargs="+", default=None, help="paper, robust (where the planner has them; default paper)")
+    ap.add_argument(
+        "--preset", nargs="+", default=None, help="paper, robust (where the planner has them; default paper)"
+    )
     ap.add_argument("--field", default="cdflow", help="the field of reactive/trajopt (default cdflow)")
     ap.add_argument("--solver", default="osqp", help="the solver of reactive/trajopt (default osqp)")
     ap.add_argument("--set", default="box_panda", help="MBM set (default box_panda)")
     ap.add_argument("--index", type=int, default=1, help="problem index in the set (default 1)")
-    ap.add_argument("--time-limit", type=float, default=None, help="time_limit_s of every plan (default: the planners')")
+    ap.add_argument(
+        "--time-limit", type=float, default=None, help="time_limit_s of every plan (default: the planners')"
+    )
     ap.add_argument("--no-unprofiled", action="store_true", help="skip the unprofiled run before each profiled one")
     ap.add_argument("--top", type=int, default=15, help="functions by self time listed per plan (default 15)")
     ap.add_argument("--cuts", action="store_true", help="also measure the cuts on the reactive/robust plan")

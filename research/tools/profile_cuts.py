@@ -48,8 +48,13 @@ class RecordingQP:
         t0 = time.perf_counter()
         out = self.qp(**kw)
         secs = time.perf_counter() - t0
-        self.calls.append(({k: np.array(v, dtype=np.float64) for k, v in kw.items()}, secs,
-                           np.asarray(out["x"], dtype=np.float64).reshape(-1)))
+        self.calls.append(
+            (
+                {k: np.array(v, dtype=np.float64) for k, v in kw.items()},
+                secs,
+                np.asarray(out["x"], dtype=np.float64).reshape(-1),
+            )
+        )
         return out
 
     def stats(self) -> dict:
@@ -80,8 +85,19 @@ def replay_osqp(calls: list[tuple[dict, float, np.ndarray]]) -> dict:
     Ax, lo, hi, g = parts(kw0)
     P = sparse.triu(sparse.csc_matrix(np.asarray(kw0["h"]).reshape(7, 7)), format="csc")
     prob = osqp.OSQP()
-    prob.setup(P, g, sparse.csc_matrix((Ax, indices, indptr), shape=(n + 7, 7)), lo, hi, verbose=False,
-               eps_abs=1e-6, eps_rel=1e-6, max_iter=10000, polish=False, warm_starting=True)
+    prob.setup(
+        P,
+        g,
+        sparse.csc_matrix((Ax, indices, indptr), shape=(n + 7, 7)),
+        lo,
+        hi,
+        verbose=False,
+        eps_abs=1e-6,
+        eps_rel=1e-6,
+        max_iter=10000,
+        polish=False,
+        warm_starting=True,
+    )
     ts, diffs = [], []
     for kw, _, x_casadi in calls:
         t0 = time.perf_counter()
@@ -94,9 +110,15 @@ def replay_osqp(calls: list[tuple[dict, float, np.ndarray]]) -> dict:
             diffs.append(float(np.max(np.abs(np.asarray(res.x) - x_casadi))))
     ts = np.asarray(ts)
     casadi = np.asarray([s for _, s, _ in calls])
-    return {"n_solves": len(calls), "casadi_s": float(casadi.sum()), "osqp_s": float(ts.sum()),
-            "casadi_median_us": 1e6 * float(np.median(casadi)), "osqp_median_us": 1e6 * float(np.median(ts)),
-            "max_abs_diff_u": max(diffs, default=float("nan")), "n_compared": len(diffs)}
+    return {
+        "n_solves": len(calls),
+        "casadi_s": float(casadi.sum()),
+        "osqp_s": float(ts.sum()),
+        "casadi_median_us": 1e6 * float(np.median(casadi)),
+        "osqp_median_us": 1e6 * float(np.median(ts)),
+        "max_abs_diff_u": max(diffs, default=float("nan")),
+        "n_compared": len(diffs),
+    }
 
 
 class RecordingOracle:
@@ -134,8 +156,9 @@ def record_plan(problem, field, oracle, solver: str = "osqp") -> dict:
     if qp is not None:
         step.qp = qp
     t0 = time.perf_counter()
-    res = planner.plan(np.asarray(problem.start, dtype=np.float64), np.asarray(problem.goal, dtype=np.float64),
-                       oracle=rec)
+    res = planner.plan(
+        np.asarray(problem.start, dtype=np.float64), np.asarray(problem.goal, dtype=np.float64), oracle=rec
+    )
     return {"result": res, "wall_s": time.perf_counter() - t0, "oracle": rec, "qp": qp}
 
 
@@ -150,8 +173,14 @@ def drake_gate(rec: RecordingOracle, field, wall: float) -> dict:
     gate = float(np.max(c[n > 0])) if np.any(n > 0) else float(np.min(c))
     seg_s = np.array([s for _, s in rec.collisions])
     seg_c = np.array([float(np.min(field.evaluate(q).value)) for q, _ in rec.collisions])
-    out = {"n_pair_calls": len(n), "pair_calls_s": float(secs.sum()), "empty_fraction": float(np.mean(n == 0)),
-           "gate_rad": gate, "in_collision_calls": len(seg_s), "in_collision_s": float(seg_s.sum())}
+    out = {
+        "n_pair_calls": len(n),
+        "pair_calls_s": float(secs.sum()),
+        "empty_fraction": float(np.mean(n == 0)),
+        "gate_rad": gate,
+        "in_collision_calls": len(seg_s),
+        "in_collision_s": float(seg_s.sum()),
+    }
     for tag, thr in (("", gate), ("_slack", gate + SLACK_RAD)):
         skip = c > thr
         out[f"skipped_calls{tag}"] = int(skip.sum())
@@ -200,16 +229,21 @@ def cuts_markdown(cuts: dict) -> str:
     g, m, b = cuts["drake_gate"], cuts["merge_value_call"], cuts["field_batching"]
     links = b["links_us"] or b["value_us"]
     per = {k: v / k for k, v in links.items()}
-    lines = [f"Cuts measured on a rerun of the robust reactive plan ({cuts['wall_s']:.2f} s, "
-             f"{'success' if cuts['success'] else 'failed'}): the share of its wall time each would save.", "",
-             "| cut | measured | saves |", "|---|---|---:|"]
+    lines = [
+        f"Cuts measured on a rerun of the robust reactive plan ({cuts['wall_s']:.2f} s, "
+        f"{'success' if cuts['success'] else 'failed'}): the share of its wall time each would save.",
+        "",
+        "| cut | measured | saves |",
+        "|---|---|---:|",
+    ]
     q = cuts.get("qp_calls")
     if q:
         lines.append(
             f"| solver object built once and updated (OSQP's own object: `update` + warm start, not CasADi's "
             f"`conic` call) | the plan's {q['n_solves']} QPs replayed: {1e3 * q['casadi_s']:.0f} ms by CasADi, "
             f"{1e3 * q['osqp_s']:.0f} ms by OSQP (median {q['casadi_median_us']:.0f} vs {q['osqp_median_us']:.0f} us); "
-            f"answers agree to {q['max_abs_diff_u']:.1e} rad/s | {100 * q['share']:.1f} % |")
+            f"answers agree to {q['max_abs_diff_u']:.1e} rad/s | {100 * q['share']:.1f} % |"
+        )
     else:
         lines.append("| solver object built once and updated | not measured (no recorded OSQP step QP) | - |")
     lines += [

@@ -47,9 +47,15 @@ def baseline_slsqp(q, p, n_global: int, seed: int = 0, maxiter: int = 100) -> np
         seeds[0] = q[i]
         best = np.inf
         for x0 in seeds:
-            res = minimize(lambda x, qi=q[i]: float(np.sum((x - qi) ** 2)), x0, jac=lambda x, qi=q[i]: 2 * (x - qi),
-                           method="SLSQP", bounds=bounds, options={"maxiter": maxiter},
-                           constraints=[{"type": "eq", "fun": lambda x, pi=p[i]: oracle.point_distances(x, pi[None])[0]}])
+            res = minimize(
+                lambda x, qi=q[i]: float(np.sum((x - qi) ** 2)),
+                x0,
+                jac=lambda x, qi=q[i]: 2 * (x - qi),
+                method="SLSQP",
+                bounds=bounds,
+                options={"maxiter": maxiter},
+                constraints=[{"type": "eq", "fun": lambda x, pi=p[i]: oracle.point_distances(x, pi[None])[0]}],
+            )
             s = oracle.point_distances(res.x, p[i][None])[0, 0]
             if abs(s) < 1e-5:
                 best = min(best, float(np.linalg.norm(res.x - q[i])))
@@ -84,11 +90,19 @@ def main(argv=None) -> int:
     d_ours = res.d_min[:nb]
     both = np.isfinite(d_ours) & np.isfinite(d_base)
     out = {
-        "ours_pairs_per_s": ours, "baseline_pairs_per_s": base, "ratio": ours / base,
-        "ours_queries": a.queries, "ours_seconds": t_ours, "baseline_queries": nb, "baseline_seconds": t_base,
-        "seeds_per_query": 7 * a.n_global + 1, "threads": 1,
-        "d_min_ours_minus_baseline": (d_ours - d_base).tolist(), "agree_within_0.01": int((np.abs(d_ours - d_base)[both] < 0.01).sum()),
-        "found_ours": int(np.isfinite(d_ours).sum()), "found_baseline": int(np.isfinite(d_base).sum()),
+        "ours_pairs_per_s": ours,
+        "baseline_pairs_per_s": base,
+        "ratio": ours / base,
+        "ours_queries": a.queries,
+        "ours_seconds": t_ours,
+        "baseline_queries": nb,
+        "baseline_seconds": t_base,
+        "seeds_per_query": 7 * a.n_global + 1,
+        "threads": 1,
+        "d_min_ours_minus_baseline": (d_ours - d_base).tolist(),
+        "agree_within_0.01": int((np.abs(d_ours - d_base)[both] < 0.01).sum()),
+        "found_ours": int(np.isfinite(d_ours).sum()),
+        "found_baseline": int(np.isfinite(d_base).sum()),
     }
     print(json.dumps(out, indent=1))
     print(f"ours {ours:.2f} pairs/s, baseline {base:.3f} pairs/s, ratio {ours / base:.1f}x")

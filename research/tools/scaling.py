@@ -99,8 +99,9 @@ def time_calls(fn, inputs: list, repeats: int, warmup: int = 2) -> float:
     return float(np.median(times))
 
 
-def query_rows(field_name: str, problem, points: list[int], batches: list[int], repeats: int, seed: int = 0,
-               log=print) -> list[QueryRow]:
+def query_rows(
+    field_name: str, problem, points: list[int], batches: list[int], repeats: int, seed: int = 0, log=print
+) -> list[QueryRow]:
     """Query times of ``field_name`` on ``problem``'s scene at each point count and batch size."""
     from cdflow_drake.fields import Scene, make_field
     from cdflow_drake.limits import MBM
@@ -124,13 +125,16 @@ def query_rows(field_name: str, problem, points: list[int], batches: list[int], 
             reps = max(3, min(repeats, int(repeats * 8 / b) if b > 8 else repeats))
             med = time_calls(fld.evaluate, qs[b], reps)
             rows.append(QueryRow(field_name, n, target, density, b, 1e3 * med, 1e6 * med / b, reps, 1e3 * build))
-            log(f"  {field_name:7s} {'exact' if n is None else n:>7} points  batch {b:4d}: {1e3 * med:9.3f} ms "
-                f"({1e6 * med / b:8.1f} us/config, {reps} calls)")
+            log(
+                f"  {field_name:7s} {'exact' if n is None else n:>7} points  batch {b:4d}: {1e3 * med:9.3f} ms "
+                f"({1e6 * med / b:8.1f} us/config, {reps} calls)"
+            )
     return rows
 
 
-def plan_rows(sets: list[str], indices_spec: str, field_name: str, solver: str, time_limit: float | None,
-              log=print) -> list[PlanRow]:
+def plan_rows(
+    sets: list[str], indices_spec: str, field_name: str, solver: str, time_limit: float | None, log=print
+) -> list[PlanRow]:
     """The robust reactive planner on problems ``indices_spec`` of each set: median plan time per set."""
     import motionbenchmaker_data as mbm
     from cdflow_drake.fields import Scene, make_field
@@ -157,10 +161,23 @@ def plan_rows(sets: list[str], indices_spec: str, field_name: str, solver: str, 
             ok += bool(res.success)
             pts.append(len(scene.points))
             n_obs = len(problem.obstacles)
-            log(f"  {s} #{i}: {'success' if res.success else 'failed'}, {res.plan_time_s:.2f} s "
-                f"(field {res.field_time_s:.2f} s), {len(scene.points)} points; load {load()}")
-        rows.append(PlanRow(s, indices_spec, int(np.median(pts)), n_obs, len(idx), ok, float(np.median(times)),
-                            float(np.max(times)), float(np.median(field_times))))
+            log(
+                f"  {s} #{i}: {'success' if res.success else 'failed'}, {res.plan_time_s:.2f} s "
+                f"(field {res.field_time_s:.2f} s), {len(scene.points)} points; load {load()}"
+            )
+        rows.append(
+            PlanRow(
+                s,
+                indices_spec,
+                int(np.median(pts)),
+                n_obs,
+                len(idx),
+                ok,
+                float(np.median(times)),
+                float(np.max(times)),
+                float(np.median(field_times)),
+            )
+        )
     return rows
 
 
@@ -205,11 +222,14 @@ def _num(x: float) -> str:
 
 def markdown(query: list[QueryRow], plans: list[PlanRow], meta: dict) -> str:
     batches = sorted({r.batch for r in query})
-    lines = [f"Field query time (value + gradient, 1 torch thread, median ms per call; us per configuration in "
-             f"brackets): scene {meta['scene']} sampled at the density that gives each point count; "
-             f"{meta['machine']}; load average {meta['load_before']} before, {meta['load_after']} after.", "",
-             "| field | points | " + " | ".join(f"B={b}" for b in batches) + " | build ms |",
-             "|---|---:|" + "---:|" * len(batches) + "---:|"]
+    lines = [
+        f"Field query time (value + gradient, 1 torch thread, median ms per call; us per configuration in "
+        f"brackets): scene {meta['scene']} sampled at the density that gives each point count; "
+        f"{meta['machine']}; load average {meta['load_before']} before, {meta['load_after']} after.",
+        "",
+        "| field | points | " + " | ".join(f"B={b}" for b in batches) + " | build ms |",
+        "|---|---:|" + "---:|" * len(batches) + "---:|",
+    ]
     keys = list(dict.fromkeys((r.field, r.points) for r in query))
     for f, n in keys:
         cells = []
@@ -219,13 +239,19 @@ def markdown(query: list[QueryRow], plans: list[PlanRow], meta: dict) -> str:
         build = next(x.build_ms for x in query if x.field == f and x.points == n)
         lines.append(f"| {f} | {'exact' if n is None else n} | " + " | ".join(cells) + f" | {build:.0f} |")
     if plans:
-        lines += ["", f"Plan time per set: reactive, robust preset, {meta['plan_field']}, {meta['plan_solver']}, "
-                  f"problems {plans[0].problems}; median over the problems.", "",
-                  "| set | points | obstacles | problems | successes | median plan s | max plan s | median field s |",
-                  "|---|---:|---:|---:|---:|---:|---:|---:|"]
+        lines += [
+            "",
+            f"Plan time per set: reactive, robust preset, {meta['plan_field']}, {meta['plan_solver']}, "
+            f"problems {plans[0].problems}; median over the problems.",
+            "",
+            "| set | points | obstacles | problems | successes | median plan s | max plan s | median field s |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|",
+        ]
         for p in plans:
-            lines.append(f"| {p.set} | {p.points} | {p.obstacles} | {p.n} | {p.successes} | {p.median_plan_s:.2f} | "
-                         f"{p.max_plan_s:.2f} | {p.median_field_s:.2f} |")
+            lines.append(
+                f"| {p.set} | {p.points} | {p.obstacles} | {p.n} | {p.successes} | {p.median_plan_s:.2f} | "
+                f"{p.max_plan_s:.2f} | {p.median_field_s:.2f} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -265,9 +291,16 @@ def _body(args, argv) -> int:
     except (ValueError, mbm.MBMDataError) as exc:
         raise UsageError(str(exc)) from None
     torch.set_num_threads(1)
-    meta = {"scene": f"{scene_set} #{args.index} ({surface_area(problem):.2f} m^2)", "machine": machine(),
-            "load_before": load(), "commit": commit(), "argv": argv or sys.argv[1:], "plan_field": plan_field,
-            "plan_solver": plan_solver, "torch_threads": 1}
+    meta = {
+        "scene": f"{scene_set} #{args.index} ({surface_area(problem):.2f} m^2)",
+        "machine": machine(),
+        "load_before": load(),
+        "commit": commit(),
+        "argv": argv or sys.argv[1:],
+        "plan_field": plan_field,
+        "plan_solver": plan_solver,
+        "torch_threads": 1,
+    }
     print(f"query times on {meta['scene']}; {meta['machine']}; load average {meta['load_before']}", flush=True)
     t0 = time.perf_counter()
     query = []
@@ -286,17 +319,23 @@ def _body(args, argv) -> int:
     _write_csv(out / "query.csv", query)
     _write_csv(out / "plans.csv", plans)
     (out / "scaling.md").write_text(text)
-    (out / "scaling.json").write_text(json.dumps(
-        {"meta": meta, "query": [asdict(r) for r in query], "plans": [asdict(r) for r in plans]}, indent=1))
+    (out / "scaling.json").write_text(
+        json.dumps({"meta": meta, "query": [asdict(r) for r in query], "plans": [asdict(r) for r in plans]}, indent=1)
+    )
     png = plot_queries(query, out / "query_vs_points.png")
-    print(f"wrote {out}/query.csv, plans.csv, scaling.md, scaling.json" + (f", {png}" if png else " (no plot: "
-          "pip install matplotlib)") + f" ({meta['wall_s']:.0f} s; load average {meta['load_after']})")
+    print(
+        f"wrote {out}/query.csv, plans.csv, scaling.md, scaling.json"
+        + (f", {png}" if png else " (no plot: pip install matplotlib)")
+        + f" ({meta['wall_s']:.0f} s; load average {meta['load_after']})"
+    )
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m research.tools.scaling", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="python -m research.tools.scaling",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     ap.add_argument("--fields", nargs="+", default=None, help="fields to time (default cdflow cdf sdf)")
     ap.add_argument("--points", nargs="+", type=int, default=list(DEFAULT_POINTS), help="scene point counts")

@@ -35,8 +35,14 @@ def surface_probes(problem, probes: int = 300_000, seed: int = 1) -> tuple[np.nd
     return np.asarray(test), float(surface.area)
 
 
-def measure_holes(problem, density: float, method: str, probes: int = 300_000, seed: int = 1,
-                  surface: tuple[np.ndarray, float] | None = None) -> dict:
+def measure_holes(
+    problem,
+    density: float,
+    method: str,
+    probes: int = 300_000,
+    seed: int = 1,
+    surface: tuple[np.ndarray, float] | None = None,
+) -> dict:
     """Point count, sampling time (s) and hole sizes (m) of one problem's scene points (``surface``: the probes
     of ``surface_probes``, reused across samplers and densities)."""
     from scipy.spatial import cKDTree
@@ -46,8 +52,13 @@ def measure_holes(problem, density: float, method: str, probes: int = 300_000, s
     points = sample_surface_points(problem, density=density, method=method, seed=0)
     elapsed = time.perf_counter() - t0
     d = cKDTree(points).query(test)[0]
-    return {"points": len(points), "area_m2": area, "time_s": elapsed,
-            "max_m": float(d.max()), "q999_m": float(np.quantile(d, 0.999))}
+    return {
+        "points": len(points),
+        "area_m2": area,
+        "time_s": elapsed,
+        "max_m": float(d.max()),
+        "q999_m": float(np.quantile(d, 0.999)),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -70,19 +70,21 @@ def summarise(rows: list[dict]) -> list[dict]:
     table = []
     for s in sorted({r["set"] for r in rows}):
         rs = [r for r in rows if r["set"] == s]
-        table.append({
-            "set": s,
-            "problems": len(rs),
-            "starts_free": sum(r["start_free"] for r in rs),
-            "goals_free": sum(r["goal_free"] for r in rs),
-            "self_free": sum(r["start_self_free"] and r["goal_self_free"] for r in rs),
-            "goals_outside_datasheet": sum(not r["goal_in_datasheet"] for r in rs),
-            "min_goal_clearance_mm": 1000 * min(r["goal_clearance_m"] for r in rs),
-            "paths_free_pct": 100.0 * sum(r["path_free"] for r in rs) / len(rs),
-            "collision_check_us": 1e6 * float(np.median([r["collision_check_s"] for r in rs])),
-            "min_distance_us": 1e6 * float(np.median([r["min_distance_s"] for r in rs])),
-            "geometries": rs[0]["n_geometries"],
-        })
+        table.append(
+            {
+                "set": s,
+                "problems": len(rs),
+                "starts_free": sum(r["start_free"] for r in rs),
+                "goals_free": sum(r["goal_free"] for r in rs),
+                "self_free": sum(r["start_self_free"] and r["goal_self_free"] for r in rs),
+                "goals_outside_datasheet": sum(not r["goal_in_datasheet"] for r in rs),
+                "min_goal_clearance_mm": 1000 * min(r["goal_clearance_m"] for r in rs),
+                "paths_free_pct": 100.0 * sum(r["path_free"] for r in rs) / len(rs),
+                "collision_check_us": 1e6 * float(np.median([r["collision_check_s"] for r in rs])),
+                "min_distance_us": 1e6 * float(np.median([r["min_distance_s"] for r in rs])),
+                "geometries": rs[0]["n_geometries"],
+            }
+        )
     return table
 
 
@@ -118,13 +120,20 @@ def main(argv: list[str] | None = None) -> int:
     hdr = f"{'set':24s} {'n':>4s} {'start ok':>8s} {'goal ok':>8s} {'self ok':>8s} {'goal>ds':>7s} {'min goal mm':>11s} {'paths ok %':>10s} {'coll us':>8s} {'dist us':>8s} {'geoms':>5s}"
     print(hdr)
     for t in table:
-        print(f"{t['set']:24s} {t['problems']:4d} {t['starts_free']:8d} {t['goals_free']:8d} {t['self_free']:8d} "
-              f"{t['goals_outside_datasheet']:7d} {t['min_goal_clearance_mm']:11.2f} {t['paths_free_pct']:10.1f} "
-              f"{t['collision_check_us']:8.1f} {t['min_distance_us']:8.1f} {t['geometries']:5d}")
-    tot = {k: sum(t[k] for t in table) for k in ("problems", "starts_free", "goals_free", "self_free", "goals_outside_datasheet")}
+        print(
+            f"{t['set']:24s} {t['problems']:4d} {t['starts_free']:8d} {t['goals_free']:8d} {t['self_free']:8d} "
+            f"{t['goals_outside_datasheet']:7d} {t['min_goal_clearance_mm']:11.2f} {t['paths_free_pct']:10.1f} "
+            f"{t['collision_check_us']:8.1f} {t['min_distance_us']:8.1f} {t['geometries']:5d}"
+        )
+    tot = {
+        k: sum(t[k] for t in table)
+        for k in ("problems", "starts_free", "goals_free", "self_free", "goals_outside_datasheet")
+    }
     paths = sum(r["path_free"] for r in rows)
-    print(f"{'all':24s} {tot['problems']:4d} {tot['starts_free']:8d} {tot['goals_free']:8d} {tot['self_free']:8d} "
-          f"{tot['goals_outside_datasheet']:7d} {'':11s} {100.0 * paths / len(rows):10.1f}  ({paths}/{len(rows)} paths free)")
+    print(
+        f"{'all':24s} {tot['problems']:4d} {tot['starts_free']:8d} {tot['goals_free']:8d} {tot['self_free']:8d} "
+        f"{tot['goals_outside_datasheet']:7d} {'':11s} {100.0 * paths / len(rows):10.1f}  ({paths}/{len(rows)} paths free)"
+    )
     return 0
 
 
