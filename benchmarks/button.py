@@ -81,10 +81,10 @@ from benchmarks.runner import (
     import_ray,
     load_config,
     run_and_log,
-    run_metadata,
     update_run_json,
     write_json_atomic,
 )
+from cdflow_drake.provenance import run_metadata
 
 BUTTON_RADIUS = 0.01
 HOME_Q = np.array([0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4])

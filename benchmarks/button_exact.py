@@ -43,7 +43,9 @@ from benchmarks.button import (
     write_placements,
 )
 from benchmarks.common import UsageError, add_output_options, add_weights_option, run_cli, use_weights
-from benchmarks.runner import ResultLog, check_config, run_metadata, update_run_json, write_json_atomic
+from benchmarks.runner import ResultLog, check_config, update_run_json, write_json_atomic
+from cdflow_drake import source_hashes
+from cdflow_drake.provenance import run_metadata
 
 TRUNCATION = 1.0
 """rad: the learned fields' labels are clipped here (``sampling.zero_set.ZeroSetConfig.truncate``)."""
@@ -198,6 +200,7 @@ def _main(args, argv) -> int:
         done = log.load()
         doc = json.loads((out / "run.json").read_text())
         doc["wall_s"] = round(time.perf_counter() - t_run, 3)
+        doc["modules"] = {**source_hashes.loaded_hashes(), **(doc.get("modules") or {})}  # those the work loaded too
         write_json_atomic(out / "run.json", doc)
     rows = sorted((r for r in done.values() if r["trial"] < args.trials), key=lambda r: r["trial"])
     if not rows:

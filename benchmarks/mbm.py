@@ -56,7 +56,6 @@ from benchmarks.common import (
     add_execution_options,
     add_output_options,
     choose_names,
-    parse_indices,
     plot_message,
     run_cli,
     use_weights,
@@ -70,12 +69,14 @@ from benchmarks.runner import (
     error_extras,
     load_config,
     run_and_log,
-    run_metadata,
     update_run_json,
+    write_json_atomic,
 )
 from cdflow_drake.fields.base import DEFAULT_DENSITY
 from cdflow_drake.planners import registry
 from cdflow_drake.planners.registry import DEFAULT_PRESET
+from cdflow_drake.provenance import run_metadata
+from motionbenchmaker_data import parse_indices
 
 EXTRAS_FILE = "extras.jsonl"
 """Per-line diagnostics beside ``results.jsonl`` (``result_extras``; the last line of a key is the current one)."""
@@ -101,12 +102,6 @@ SOLVERS: tuple[str, ...] = registry.SOLVERS
 SOLVER_GROUPS: dict[str, tuple[str, ...]] = {"all": registry.CASADI_SOLVERS, "qpsolvers": registry.QPSOLVERS_SOLVERS}
 """``--solver`` shorthands: ``all`` is CasADi's four (Table II's solvers, the default), ``qpsolvers`` the
 qpsolvers step backends whose packages are installed here (``pip install -e '.[qp]'``)."""
-PLANNERS: tuple[str, ...] = registry.planner_names()
-"""Every registered planner (``cdflow_drake.planners.registry``: light, it imports no planner module)."""
-FIELD_PLANNERS: tuple[str, ...] = registry.planner_names(takes_field=True)
-FIELDLESS: dict[str, tuple[str, str]] = registry.fieldless_columns()
-"""The planners without a field: planner -> the (field, solver) columns of their lines."""
-OMPL_PLANNERS: tuple[str, ...] = tuple(p for p in FIELDLESS if registry.get_planner(p).module == "ompl")
 DEFAULT_FIELDS: tuple[str, ...] = ("none", "sdf", "cdf", "cdflow")
 
 
@@ -189,15 +184,15 @@ def parse_options(items: list[str] | None, planners: list[str]) -> dict[str, dic
     return out
 
 
-RAISABLE_OPTIONS: dict[str, tuple[str, ...]] = registry.raisable_options()
-"""Budgets that act only once a run has used up the old value (reactive: the step cap, the escapes per drive,
-the connect rounds; ``PlannerSpec.raisable``): raising one cannot change a line that succeeded, as the planner
-is deterministic, so ``--retry-failed`` may raise them (plus ``--limit-time``) and rerun only the failed lines."""
-RAISABLE_TEXT = ", ".join(f"{p}.{k}" for p, keys in RAISABLE_OPTIONS.items() for k in keys)
+def raisable_text() -> str:
+    """The budgets ``--retry-failed`` may raise (``registry.raisable_options``: options that act only once a run
+    has used up the old value, e.g. the reactive planner's step cap; raising one cannot change a line that
+    succeeded, as the planners are deterministic), as ``planner.option, ...``."""
+    return ", ".join(f"{p}.{k}" for p, keys in registry.raisable_options().items() for k in keys)
 
 
 def retry_config_diffs(old: dict, new: dict) -> tuple[list[str], list[str]]:
-    """``(raised, other)``: the budgets of ``RAISABLE_OPTIONS`` (and ``limit_time``) that ``new`` raises over
+    """``(raised, other)``: the budgets of ``registry.raisable_options`` (and ``limit_time``) that ``new`` raises over
     ``old`` (run configs, as in ``run.json``), and every other difference in ``density``, ``seed``,
     ``limit_time`` or the planner options, which ``--retry-failed`` refuses."""
     raised, other = [], []
@@ -212,6 +207,7 @@ def retry_config_diffs(old: dict, new: dict) -> tuple[list[str], list[str]]:
             else:
                 other.append(f"limit_time: {a!r} before, now {b!r} (only a longer limit keeps the successes valid)")
     old_opts, new_opts = old.get("options", {}) or {}, new.get("options", {}) or {}
+    raisable = registry.raisable_options()
     for planner in sorted(set(old_opts) | set(new_opts)):
         defaults = {f.name: f.default for f in dataclasses.fields(planner_options_class(planner))}
         a_opts, b_opts = old_opts.get(planner, {}), new_opts.get(planner, {})
@@ -219,9 +215,9 @@ def retry_config_diffs(old: dict, new: dict) -> tuple[list[str], list[str]]:
             a, b = a_opts.get(key, defaults.get(key)), b_opts.get(key, defaults.get(key))
             if a == b:
                 continue
-            if key in RAISABLE_OPTIONS.get(planner, ()) and b > a:
+            if key in raisable.get(planner, ()) and b > a:
                 raised.append(f"{planner}.{key} {a} -> {b}")
-            elif key in RAISABLE_OPTIONS.get(planner, ()):
+            elif key in raisable.get(planner, ()):
                 other.append(f"{planner}.{key}: {a!r} before, now {b!r} (only a raise keeps the successes valid)")
             else:
                 other.append(f"{planner}.{key}: {a!r} before, now {b!r}")
@@ -345,10 +341,11 @@ def run_unit(unit: dict) -> list[dict]:
     if unit.get("limit_time") is not None:
         opts["time_limit_s"] = float(unit["limit_time"])
     rows = []
-    if unit["planner"] in FIELDLESS:  # Drake's exact geometry, one solver column
+    fieldless = registry.fieldless_columns()
+    if unit["planner"] in fieldless:  # Drake's exact geometry, one solver column
         from cdflow_drake.planners import plan
 
-        solver = FIELDLESS[unit["planner"]][1]
+        solver = fieldless[unit["planner"]][1]
         try:
             res = plan(problem, None, solver=solver, planner=unit["planner"], oracle=oracle, **opts)
             rows.append(_with_extras(result_row(unit, solver, res), res))
@@ -398,10 +395,11 @@ def build_units(
 ) -> list[dict]:
     """The work still to do: one unit per (problem, planner, field) with its missing solvers."""
     units = []
+    fieldless = registry.fieldless_columns()
     for set_name, index in problems:
         for planner in planners:
-            if planner in FIELDLESS:
-                combos = [(FIELDLESS[planner][0], [FIELDLESS[planner][1]])]
+            if planner in fieldless:
+                combos = [(fieldless[planner][0], [fieldless[planner][1]])]
             else:  # the planner's own solvers (trajopt takes no qpsolvers step backend)
                 takes = registry.get_planner(planner).solvers
                 combos = [(f, [s for s in solvers if s in takes]) for f in fields]
@@ -473,11 +471,12 @@ def preflight_fields(fields: list[str], problem, density: float, seed: int) -> N
 
 def selected_rows(rows, problems, planners, fields, solvers) -> list[dict]:
     ps = set(problems)
+    fieldless = registry.fieldless_columns()
     out = []
     for r in rows:
         if (r["set"], r["index"]) not in ps or r["planner"] not in planners:
             continue
-        if r["planner"] in FIELDLESS or (r["field"] in fields and r["solver"] in solvers):
+        if r["planner"] in fieldless or (r["field"] in fields and r["solver"] in solvers):
             out.append(r)
     return out
 
@@ -565,7 +564,7 @@ def planners_help() -> str:
     import textwrap
 
     lines = ["", "planners (--planner; options: --opt KEY=VALUE or --opt PLANNER.KEY=VALUE):"]
-    for name in PLANNERS:
+    for name in registry.planner_names():
         spec = registry.get_planner(name)
         cols = f"field {spec.field_column}, solver {spec.solvers[0]}" if not spec.takes_field else (
             f"solvers {' '.join(spec.solvers)}")
@@ -586,6 +585,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 def make_parser() -> argparse.ArgumentParser:
+    """The command line (the planners, solvers and fields as registered now)."""
+    planners = registry.planner_names()
     ap = _Parser(
         prog="python -m benchmarks.mbm", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -598,7 +599,7 @@ def make_parser() -> argparse.ArgumentParser:
         "--field", "--fields", nargs="+", default=None, help=f"field names (default: {' '.join(DEFAULT_FIELDS)})"
     )
     ap.add_argument(
-        "--planner", "--planners", nargs="+", default=None, help=f"{' '.join(PLANNERS)} or all (default: reactive)"
+        "--planner", "--planners", nargs="+", default=None, help=f"{' '.join(planners)} or all (default: reactive)"
     )
     ap.add_argument("--sets", nargs="+", default=None, help="MBM sets (default: all 10; 'box' means box_panda)")
     ap.add_argument("--problems", default=None, help="problem indices per set, e.g. 1-20 or 1,5,7 (default: all)")
@@ -614,7 +615,7 @@ def make_parser() -> argparse.ArgumentParser:
         action="append",
         default=None,
         metavar="KEY=VALUE",
-        help=f"planner option ({'/'.join(dict.fromkeys(registry.get_planner(p).options for p in PLANNERS))} "
+        help=f"planner option ({'/'.join(dict.fromkeys(registry.get_planner(p).options for p in planners))} "
         "field; listed below), e.g. dt=0.02, reactive.margin=0.03, ompl-bitstar.improve_time_s=10",
     )
     ap.add_argument(
@@ -635,7 +636,7 @@ def make_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="REASON",
         help="with --resume: rerun the selected lines that failed (moved to results.retried-TIME.jsonl first), "
-        f"e.g. after raising a budget (--opt {RAISABLE_TEXT}, --limit-time); other "
+        f"e.g. after raising a budget (--opt {raisable_text()}, --limit-time); other "
         "settings must be the run's own. REASON: only the failures whose failure_reason contains it (e.g. "
         "'timeout', to re-measure runs stopped by the time limit on a busy machine)",
     )
@@ -651,7 +652,8 @@ def _main(args, argv) -> int:
     use_weights(args.weights)
     solvers = choose_solvers(args.solver)
     fields = choose_names(args.field, field_names(), "field", DEFAULT_FIELDS)
-    planners = choose_names(args.planner, PLANNERS, "planner", ("reactive",))
+    planners = choose_names(args.planner, registry.planner_names(), "planner", ("reactive",))
+    fieldless = registry.fieldless_columns()
     if args.executor not in EXECUTORS:
         raise UsageError(f"unknown executor {args.executor!r}; valid executors: {', '.join(EXECUTORS)}")
     sets = resolve_sets(args.sets, mbm.list_sets())
@@ -666,7 +668,7 @@ def _main(args, argv) -> int:
     if args.workers is not None and args.workers < 0:
         raise UsageError("--workers must be >= 0")
     options = parse_options(args.opt, planners)
-    with_presets = [registry.get_planner(p) for p in PLANNERS if registry.get_planner(p).presets]
+    with_presets = [registry.get_planner(p) for p in registry.preset_planners()]
     valid_presets = tuple(dict.fromkeys(n for spec in with_presets for n in spec.preset_names()))
     preset = DEFAULT_PRESET if args.preset is None else args.preset
     if preset not in valid_presets:
@@ -717,7 +719,7 @@ def _main(args, argv) -> int:
             if diffs:
                 raise UsageError(
                     f"--retry-failed with settings that differ from the run in {out} (beyond raising "
-                    f"{RAISABLE_TEXT} or --limit-time): " + "; ".join(diffs)
+                    f"{raisable_text()} or --limit-time): " + "; ".join(diffs)
                 )
         else:
             diffs = check_config(out, config, ("density", "seed", "options"))
@@ -755,7 +757,7 @@ def _main(args, argv) -> int:
     units = build_units(problems, planners, fields, solvers, done, args.density, args.seed, limit_time, options)
     n_lines = sum(len(u["solvers"]) for u in units)
     if units:
-        field_units = [u for u in units if u["planner"] not in FIELDLESS]
+        field_units = [u for u in units if u["planner"] not in fieldless]
         if field_units:
             preflight_fields(
                 sorted({u["field"] for u in field_units}),
@@ -763,7 +765,7 @@ def _main(args, argv) -> int:
                 args.density,
                 args.seed,
             )
-        for name in dict.fromkeys(u["planner"] for u in units if u["planner"] in FIELDLESS):
+        for name in dict.fromkeys(u["planner"] for u in units if u["planner"] in fieldless):
             try:
                 registry.get_planner(name).check_available()
             except ImportError as exc:
@@ -793,7 +795,7 @@ def _main(args, argv) -> int:
         meta["retried_failed"] = retried
     update_run_json(out, meta, config)
     combos = [
-        f"{p}/{'/'.join(FIELDLESS[p])}" if p in FIELDLESS else f"{p} x ({', '.join(fields)}) x ({', '.join(solvers)})"
+        f"{p}/{'/'.join(fieldless[p])}" if p in fieldless else f"{p} x ({', '.join(fields)}) x ({', '.join(solvers)})"
         for p in planners
     ]
     print(
@@ -819,8 +821,6 @@ def _main(args, argv) -> int:
 
 def _rewrite_run_json(out: Path, meta: dict, config: dict) -> None:
     import json
-
-    from benchmarks.runner import write_json_atomic
 
     path = out / "run.json"
     try:

@@ -1,11 +1,12 @@
 """Planners side by side on the same problems: success, plan time (median, 95th percentile) and path length.
 
-The project's planners against OMPL's (issue #21's table), from ``benchmarks.mbm`` result folders, never retyped:
+The project's planners against their field-less peers (OMPL's, Drake's KTO: the registry's planners that take no
+field; issue #21's table), from ``benchmarks.mbm`` result folders, never retyped:
 
     python -m benchmarks.report results/ompl-800 results/all800-robust results/all800-field --out docs/results.md
 
-puts this table in the document whenever the folders hold an ``ompl-*`` planner and another planner. A row is one
-configuration (preset, planner, field, solver); runs of one configuration on different problems (a benchmark split
+puts this table in the document whenever the folders hold a field-less planner and another planner (the peers'
+rows first). A row is one configuration (preset, planner, field, solver); runs of one configuration on different problems (a benchmark split
 by sets over two processes) are merged into its row, a problem in two runs counted once. Every row is measured on
 the problems that all rows share (their count is in the sentence above the table), so a folder of problems 1-8 next
 to one of all 800 compares problems 1-8. Path lengths (the executed path's joint-space length, rad: ``length_rad``
@@ -20,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from cdflow_drake.planners.registry import planner_names, preset_planners
+
 KEY = ("set", "index", "solver", "field", "planner")
-PRESET_PLANNERS = ("reactive", "trajopt")
-"""Planners that ``--preset`` configures (the others' rows show no preset)."""
 COLUMNS = ("Runs", "Preset", "Planner", "Field", "Solver", "Succ. %", "Median time s", "p95 time s",
            "Median length rad")
 
@@ -49,10 +50,11 @@ def _groups(runs, preset_of) -> dict[tuple, list[dict]]:
     different problems are one row; a problem in two runs counts once, the first given); the run names in each."""
     groups: dict[tuple, dict[tuple, dict]] = {}
     names: dict[tuple, list[str]] = {}
+    with_presets = set(preset_planners())  # the planners --preset configures (the others' rows show none)
     for run in runs:
         lengths = read_lengths(run.path)
         for row in run.rows:
-            preset = preset_of(run) if row["planner"] in PRESET_PLANNERS else "–"  # the peers have no preset
+            preset = preset_of(run) if row["planner"] in with_presets else "–"
             g = (preset, row["planner"], row["field"], row["solver"])
             rows = groups.setdefault(g, {})
             if (row["set"], row["index"]) in rows:
@@ -64,16 +66,17 @@ def _groups(runs, preset_of) -> dict[tuple, list[dict]]:
 
 
 def side_by_side(runs, preset_of) -> tuple[int, list[list[str]]] | None:
-    """(number of shared problems, table rows) for the ``mbm`` ``runs``; None unless they hold an ``ompl-*`` planner
-    and another one. ``preset_of(run)``: the run's preset name."""
+    """(number of shared problems, table rows) for the ``mbm`` ``runs``; None unless they hold a field-less planner
+    (``planner_names(takes_field=False)``) and another one. ``preset_of(run)``: the run's preset name."""
     groups = _groups([r for r in runs if r.kind == "mbm"], preset_of)
     planners = {g[2] for g in groups}
-    if not any(p.startswith("ompl") for p in planners) or len(planners) < 2:
+    peers = set(planner_names(takes_field=False))
+    if not planners & peers or len(planners) < 2:
         return None
     shared = set.intersection(*({(r["set"], r["index"]) for r in rows} for rows in groups.values()))
     table = []
-    ompl_first = sorted(groups, key=lambda g: (not g[2].startswith("ompl"), g[1:], g))
-    for g in ompl_first:
+    peers_first = sorted(groups, key=lambda g: (g[2] not in peers, g[1:], g))
+    for g in peers_first:
         rows = [r for r in groups[g] if (r["set"], r["index"]) in shared]
         if not rows:
             continue

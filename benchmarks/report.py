@@ -16,11 +16,14 @@ The document has one section per run: a provenance line (date, commit, machine, 
 trial count, preset, planners, fields, solvers), a staleness line, the tables (computed with ``benchmarks.tables``
 from the result lines) and a PNG (``benchmarks.plots``, in ``--png-dir``, linked relatively).
 
-Staleness: a run is compared with the current code: its git commit(s) against HEAD (the files under
-``cdflow_drake/`` and ``benchmarks/`` changed since, by ``git diff --stat``), the shipped weights (the hash in
-``run.json`` if it records one, else "weights not recorded", and whether ``cdflow_drake/weights/`` changed since
-its commit) and its planner options against today's preset. A stale run gets a ``STALE: ...`` line in the
-document and on stderr.
+Staleness: a run is compared with the current code by hash. ``run.json`` records, for each invocation, the
+SHA-256 of the source of every project module the run loaded (``modules``, in the main process and its workers:
+``cdflow_drake.source_hashes``) and of the weights its learned fields loaded (``weights``). A module whose source
+differs now, or that is gone, makes the run stale (the report's own modules, ``RENDER_MODULES``, excepted: the
+tables are recomputed with them), and so does a weights file whose hash differs; a ``run.json`` without module or
+weights hashes cannot be checked and says so ("rerun to check staleness"). An mbm run's planner options are also
+compared with today's preset of the same name. A stale run gets a ``STALE: ...`` line in the document and on
+stderr.
 
 ``--readme FILE`` rewrites only the text between ``<!-- BEGIN report:table2 -->`` and ``<!-- END report:table2 -->``
 (the headline Table II: the ``benchmarks.mbm`` runs with the shipped weights, one row group per preset) and
@@ -34,59 +37,27 @@ the file and the fix, with exit code 2.
 from __future__ import annotations
 
 import argparse
-import ast
 import datetime as _dt
-import functools
-import hashlib
 import json
 import os
 import shlex
-import subprocess
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cdflow_drake.weights as shipped_weights
 from benchmarks import tables
 from benchmarks.common import UsageError, plot_message, run_cli
-from cdflow_drake.planners.registry import DEFAULT_PRESET
+from cdflow_drake import source_hashes
+from cdflow_drake.fields.registry import weights_of
+from cdflow_drake.planners.registry import DEFAULT_PRESET, get_planner, planner_names, preset_planners
+from cdflow_drake.provenance import head_commit
 
-REPO = Path(__file__).resolve().parents[1]
-"""The checkout whose HEAD the runs are compared against."""
-WEIGHTS_DIR = REPO / "cdflow_drake" / "weights"
-LEARNED_FIELDS = {"cdf": "cdf", "cdflow": "cdflow", "cdflow-mc": "cdflow"}
-"""Field name -> the shipped weights file (``cdflow_drake/weights/<net>.pt``) it loads."""
-RENDER_ONLY = ("benchmarks/report.py", "benchmarks/plots.py", "benchmarks/tables.py", "benchmarks/peers.py")
-"""Files whose changes cannot make a run stale: the report recomputes its tables and plots with them."""
-NOT_RUN = (
-    *RENDER_ONLY,
-    "benchmarks/query.py", "benchmarks/validity.py", "benchmarks/overhead.py", "benchmarks/sampling_throughput.py",
-    "benchmarks/profile.py", "benchmarks/profile_cuts.py", "benchmarks/scaling.py", "benchmarks/scene_points.py",
-    "cdflow_drake/train.py", "cdflow_drake/evaluate.py", "cdflow_drake/viz.py", "cdflow_drake/sampling/__main__.py",
-    "cdflow_drake/sampling/dataset.py", "cdflow_drake/sampling/pool.py", "cdflow_drake/sampling/verify.py",
-)
-"""Files no benchmark run executes (other tools, training); the weights' model cards are skipped too (the
-``.pt`` files are compared on their own)."""
-NOT_RUN_BY = {
-    "mbm": ("benchmarks/button.py", "benchmarks/button_exact.py"),
-    # the button's self-distance correction runs the planners' step backends, row providers and safety filter
-    "button": ("benchmarks/mbm.py", "benchmarks/button_exact.py", "cdflow_drake/planners/reactive.py", "cdflow_drake/planners/trajopt.py",
-               "cdflow_drake/planners/kto.py", "cdflow_drake/planners/ompl.py",
-               "cdflow_drake/constraints/"),
-    "check": ("benchmarks/", "cdflow_drake/planners/", "cdflow_drake/constraints/"),
-    "exact": ("benchmarks/mbm.py", "cdflow_drake/planners/", "cdflow_drake/constraints/"),
-}
-"""Files (or folders) one kind of run does not execute."""
-PLANNER_FILES = {"drake-kto": "kto.py", "trajopt": "trajopt.py", "ompl": "ompl.py"}
-"""Planner modules an mbm run executes only when it ran that planner (``ompl``: any ``ompl-*`` planner)."""
-FIELDLESS_PLANNERS = {"drake-kto", "ompl"}
-"""Planners (``ompl``: any ``ompl-*``) that use Drake's exact geometry and no field."""
-FIELD_ONLY_FILES = ("cdflow_drake/fields/", "cdflow_drake/models/", "cdflow_drake/compiled.py",
-                    "cdflow_drake/fk_kernel.py", "cdflow_drake/torch_robot.py", "cdflow_drake/constraints/")
-"""Files only a field evaluation executes."""
-REACTIVE_ONLY_FILES = tuple(f"cdflow_drake/planners/{n}" for n in (
-    "reactive.py", "rows.py", "relax.py", "leg.py", "escapes.py", "connect.py", "field_backtrack.py", "safety.py",
-    "step.py", "backends/"))
-"""Files only the reactive planner (and trajopt, which seeds from it) executes."""
+RENDER_MODULES = ("benchmarks.report", "benchmarks.tables", "benchmarks.plots", "benchmarks.peers")
+"""The report's own modules (what ``run.json``'s ``modules`` may list of them is not compared): it recomputes the
+tables and plots with them, so their changes cannot make a run stale."""
+WEIGHTS_DIR = Path(shipped_weights.__file__).resolve().parent
+"""The shipped weights (``cdflow_drake/weights/<net>.pt``) a run without ``--weights`` is compared with."""
 MARKERS = ("table2", "table1")
 OPTIONAL_MARKERS = ("peers",)
 """Filled when the file has them: ``peers`` (the planners side by side, ``benchmarks.peers``)."""
@@ -269,19 +240,6 @@ def load_run(path: Path) -> Run:
 
 
 # ----------------------------------------------------------------------------------------------- provenance
-def _git(*args: str) -> tuple[int, str]:
-    try:
-        out = subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, timeout=30)
-    except (OSError, subprocess.SubprocessError) as exc:
-        return 1, str(exc)
-    return out.returncode, out.stdout.strip()
-
-
-def head_commit() -> str | None:
-    rc, out = _git("rev-parse", "HEAD")
-    return out if rc == 0 and out else None
-
-
 def _invocations(meta: dict) -> list[dict]:
     """Every invocation of a run, oldest first (``history`` then the last one)."""
     return [*[h for h in meta.get("history", []) if isinstance(h, dict)], meta]
@@ -454,198 +412,148 @@ def provenance(run: Run) -> str:
 
 
 # ----------------------------------------------------------------------------------------------- staleness
-def weights_hash(net: str) -> str | None:
-    """SHA-256 of the shipped ``cdflow_drake/weights/<net>.pt`` (None if absent)."""
-    p = WEIGHTS_DIR / f"{net}.pt"
-    if not p.is_file():
-        return None
-    return hashlib.sha256(p.read_bytes()).hexdigest()
+def _shown(names: list[str], n: int = 8) -> str:
+    return ", ".join(names[:n]) + (f" and {len(names) - n} more" if len(names) > n else "")
 
 
-def matters(path: str, run: Run) -> bool:
-    """Whether a change of the repository file ``path`` can change the results of ``run``."""
-    if path in NOT_RUN or path.startswith("cdflow_drake/weights/"):
-        return False  # weights files: the .pt of each net the run used is compared by hash (check_staleness)
-    if any(path == x or (x.endswith("/") and path.startswith(x)) for x in NOT_RUN_BY.get(run.kind, ())):
-        return False
-    if run.kind == "mbm":
-        used = {p.split("-")[0] if p.startswith("ompl") else p for p in _planners(run)}
-        for planner, name in PLANNER_FILES.items():
-            if path == f"cdflow_drake/planners/{name}" and planner not in used:
-                return False
-        if used <= FIELDLESS_PLANNERS and path.startswith(FIELD_ONLY_FILES):
-            return False  # a run of field-free planners (drake-kto, OMPL) evaluates no field
-        if "reactive" not in used and "trajopt" not in used and path.startswith(REACTIVE_ONLY_FILES):
-            return False
-    return True
-
-
-def _code_of(source: str) -> str | None:
-    """The code of a Python module without its docstrings and comments (``ast.dump``), None if it does not parse.
-
-    Docstrings are every statement that is a bare string: the module's, classes' and functions' first ones and the
-    attribute docstrings that follow assignments (``REACTIVE_PRESETS = {...}`` and the string after it); a bare
-    string does nothing when it runs."""
-    try:
-        tree = ast.parse(source)
-    except SyntaxError:
-        return None
-    for node in ast.walk(tree):
-        body = getattr(node, "body", None)
-        if isinstance(body, list) and body:
-            kept = [s for s in body if not (isinstance(s, ast.Expr) and isinstance(s.value, ast.Constant)
-                                            and isinstance(s.value.value, str))]
-            node.body = kept or [ast.Pass()]
-    return ast.dump(tree)
-
-
-@functools.cache
-def only_docs_changed(commit: str, path: str) -> bool:
-    """Whether the Python file ``path`` differs between ``commit`` and HEAD in docstrings and comments only (the
-    same code, so the same results; cached per report, as every run made at ``commit`` asks again)."""
-    if not path.endswith(".py"):
-        return False
-    rc_old, old = _git("show", f"{commit}:{path}")
-    rc_new, new = _git("show", f"HEAD:{path}")
-    if rc_old != 0 or rc_new != 0:
-        return False
-    a, b = _code_of(old), _code_of(new)
-    return a is not None and a == b
-
-
-def changed_files(commit: str, run: Run) -> tuple[list[str] | None, int, str]:
-    """Files under cdflow_drake/ and benchmarks/ changed between ``commit`` and HEAD that can change ``run``'s
-    results, as ``path (+a -b)`` (``git diff --numstat``, the numbers of ``git diff --stat``), and how many
-    other files changed (files the run does not execute, and Python files changed in docstrings and comments
-    only: ``only_docs_changed``); None and why when git cannot tell."""
-    rc, _ = _git("cat-file", "-e", f"{commit}^{{commit}}")
-    if rc != 0:
-        return None, 0, f"commit `{commit[:7]}` is not in this repository (another clone, or a shallow history)"
-    rc, out = _git("diff", "--numstat", commit, "HEAD", "--", "cdflow_drake", "benchmarks")
-    if rc != 0:
-        return None, 0, f"`git diff {commit[:7]} HEAD` failed"
-    files, others = [], 0
-    for line in out.splitlines():
-        added, removed, name = [*line.split("\t", 2), "", "", ""][:3]
-        if not name:
+def check_modules(run: Run) -> None:
+    """Compare the module hashes every invocation of ``run`` recorded (``run.json``'s ``modules``) with the
+    sources as they are now (``source_hashes.current_hash``): a changed or gone module makes the run stale; an
+    invocation without them cannot be checked (stale too: rerun to check)."""
+    invs = _invocations(run.meta)
+    recorded: dict[str, set[str]] = {}
+    missing = 0
+    for inv in invs:
+        mods = inv.get("modules")
+        if not isinstance(mods, dict):
+            missing += 1
             continue
-        if not matters(name, run) or only_docs_changed(commit, name):
-            others += 1
-        else:
-            files.append(f"{name} (binary)" if added == "-" else f"{name} (+{added} -{removed})")
-    return files, others, ""
+        for name, h in mods.items():
+            if str(name) not in RENDER_MODULES:
+                recorded.setdefault(str(name), set()).add(str(h))
+    if missing == len(invs):
+        run.stale.append(("module hashes not recorded (run.json has no `modules`): rerun to check staleness",
+                          "module hashes not recorded"))
+        return
+    if missing:
+        run.stale.append((f"module hashes not recorded for {missing} of its {len(invs)} invocations (run.json's "
+                          "history): rerun to check staleness", f"module hashes not recorded for {missing} invocation(s)"))
+    changed, gone = [], []
+    for name in sorted(recorded):
+        now = source_hashes.current_hash(name)
+        if now is None:
+            gone.append(name)
+        elif recorded[name] != {now}:
+            changed.append(name)
+    if changed or gone:
+        parts = [f"{len(changed)} module(s) it loaded changed since: {_shown(changed)}"] if changed else []
+        parts += [f"{len(gone)} module(s) it loaded are gone: {_shown(gone)}"] if gone else []
+        short = [f"{len(changed)} module(s) changed"] if changed else []
+        short += [f"{len(gone)} module(s) gone"] if gone else []
+        run.stale.append(("; ".join(parts), ", ".join(short)))
+    else:
+        run.current.append(f"the {len(recorded)} project modules it loaded are unchanged")
 
 
-def _used_nets(run: Run) -> list[str]:
+def _used_weights(run: Run) -> list[str]:
+    """The weights the run's fields load (``fields.registry.weights_of``): networks and ``--weights`` labels."""
     if run.kind == "check":
-        fields = list(run.rows[0]["doc"].get("results", {}))
+        fields = set(run.rows[0]["doc"].get("results", {}))
     elif run.kind == "exact":
         fields = set(run.config.get("fields") or [])
     else:
         fields = {r["field"] for r in run.rows}
-    return sorted({LEARNED_FIELDS[f] for f in fields if f in LEARNED_FIELDS})
+    labels = run_weights(run)
+    return sorted({w for f in fields if (w := weights_of(f, labels)) is not None})
 
 
-def _recorded_hashes(meta: dict) -> dict[str, str]:
-    """Weights hashes a run.json records (``weights: {net: sha256}`` or ``{net: {"sha256": ...}}``)."""
-    w = meta.get("weights")
-    if not isinstance(w, dict):
-        return {}
-    out = {}
-    for net, v in w.items():
-        h = v.get("sha256") if isinstance(v, dict) else v
-        if isinstance(h, str):
-            out[net] = h
+def _recorded_weights(meta: dict, name: str) -> list[dict]:
+    """What each invocation recorded of the weights ``name`` (``{"path", "sha256"}``; an older ``run.json``'s bare
+    hash as ``{"sha256"}``); invocations that recorded none are left out."""
+    out = []
+    for inv in _invocations(meta):
+        w = inv.get("weights")
+        v = w.get(name) if isinstance(w, dict) else None
+        if isinstance(v, str):
+            v = {"sha256": v}
+        if isinstance(v, dict) and isinstance(v.get("sha256"), str):
+            out.append(v)
     return out
 
 
-def _preset_diffs(run: Run) -> list[str]:
-    """Differences between the run's planner options and today's preset of the same name."""
-    from cdflow_drake.planners import REACTIVE_PRESETS, TRAJOPT_PRESETS
+def _weights_file(run: Run, name: str) -> Path:
+    """The file the weights ``name`` are compared with: the one ``--weights NAME=PATH`` named (relative to the
+    run's working directory), else the shipped one."""
+    given = run_weights(run).get(name)
+    if given is None:
+        return WEIGHTS_DIR / f"{name}.pt"
+    p = Path(given)
+    return p if p.is_absolute() else Path(str(run.meta.get("cwd") or ".")) / p
 
+
+def check_weights(run: Run) -> None:
+    """Compare the recorded hash of each weights file the run's fields loaded with that file now: the shipped
+    ``cdflow_drake/weights/<net>.pt``, or for ``--weights NAME=PATH`` the file it named (only a record of that
+    file counts for it)."""
+    other = run_weights(run)
+    for name in _used_weights(run):
+        path = _weights_file(run, name)
+        recorded = _recorded_weights(run.meta, name)
+        if name in other:
+            recorded = [r for r in recorded if r.get("path") and Path(r["path"]).resolve() == path.resolve()]
+        what = f"{name}: weights {path} (by --weights)" if name in other else f"shipped {name}.pt"
+        if not recorded:
+            run.stale.append((f"{what}: hash not recorded: rerun to check staleness", f"{name} weights not recorded"))
+            continue
+        now = source_hashes.file_hash(path) if path.is_file() else None
+        old = [r["sha256"] for r in recorded if r["sha256"] != now]
+        if old:
+            run.stale.append((f"{what} changed: run {old[0][:12]}, now {now[:12] if now else 'missing'}",
+                              f"{path.name} changed"))
+        else:
+            run.current.append(f"{what} hash {now[:12]} unchanged")
+
+
+def _preset_diffs(run: Run) -> list[str]:
+    """Differences between the run's planner options and today's preset of the same name (every registered
+    planner with presets that the run used)."""
     vals = _flag_values(run.argv, "--preset")
     preset = vals[-1] if vals else DEFAULT_PRESET
     overridden = {o.split("=", 1)[0].split(".")[-1] for o in _flag_values(run.argv, "--opt")}
     opts = run.config.get("options") or {}
+    used = set(_planners(run))
     diffs = []
-    for planner, presets in (("reactive", REACTIVE_PRESETS), ("trajopt", TRAJOPT_PRESETS)):
-        if planner not in _planners(run):
+    for planner in preset_planners():
+        if planner not in used:
             continue
-        own = preset if vals or preset in presets else "paper"  # without --preset: the planner's paper preset
-        if own not in presets:
-            diffs.append(f"preset {preset!r} no longer exists (valid: {', '.join(presets)})")
+        spec = get_planner(planner)
+        names = spec.preset_names()
+        own = preset if vals or preset in names else "paper"  # without --preset: the planner's paper preset
+        if own not in names:
+            diffs.append(f"preset {preset!r} no longer exists (valid: {', '.join(names)})")
             continue
-        now, had = presets[own], opts.get(planner, {})
+        now, had = spec.preset(own), opts.get(planner, {})
         for key in sorted((set(now) | set(had)) - overridden):
             if now.get(key) != had.get(key):
                 diffs.append(f"{planner} preset {own!r} {key}: run {had.get(key)!r}, now {now.get(key)!r}")
     return diffs
 
 
-def check_staleness(run: Run, head: str | None) -> None:
+def check_staleness(run: Run) -> None:
     """Fill ``run.stale`` (why the results may not hold for the current code, each ``(long, short)``) and
-    ``run.current`` (what was checked and holds)."""
-    stale = run.stale
+    ``run.current`` (what was checked and holds): its modules (``check_modules``), its weights
+    (``check_weights``) and, for an mbm run, its planner options against today's presets."""
     if run.kind == "check" and not run.meta:
-        stale.append((
+        run.stale.append((
             "no commit, date or machine recorded (cdflow_drake.evaluate --mbm writes none), so it cannot be "
             "checked against the current code; rerun the check to be sure",
             "no commit recorded",
         ))
         return
-    commits = _commits(run.meta)
-    if head is None:
-        stale.append(("the current commit is unknown (not a git checkout): cannot compare", "HEAD unknown"))
-    elif not commits:
-        stale.append(("run.json records no git commit: cannot compare with the current code", "no commit recorded"))
-    else:
-        made = ", ".join(f"`{c[:7]}`" + (" (with uncommitted changes)" if d else "") for c, d in commits)
-        old = [c for c, _ in commits if c != head]
-        if not old:
-            run.current.append(f"made at HEAD {made}")
-        else:
-            files, others, why = changed_files(old[0], run)  # the oldest: its lines have seen every change since
-            rest = f" ({others} other changed file(s) cannot change these results)" if others else ""
-            if files is None:
-                stale.append((f"made at {made}; {why}", f"commit `{old[0][:7]}` unknown here"))
-            elif files:
-                shown = ", ".join(files[:10]) + (f" and {len(files) - 10} more" if len(files) > 10 else "")
-                stale.append((
-                    f"made at {made}, HEAD is `{head[:7]}`: {len(files)} file(s) under cdflow_drake/, benchmarks/ "
-                    f"that this run executes changed since `{old[0][:7]}`: {shown}{rest}",
-                    f"{len(files)} code file(s) changed since `{old[0][:7]}`",
-                ))
-            else:
-                run.current.append(f"made at {made}: no file it executes changed since{rest}")
-    other = run_weights(run)
-    recorded = _recorded_hashes(run.meta)
-    unrecorded, changed_since = [], {}
-    for net in _used_nets(run):
-        if net in other:
-            run.current.append(f"{net}: weights {other[net]} (not the shipped ones, by --weights)")
-            continue
-        now = weights_hash(net)
-        if net in recorded:
-            if recorded[net] != now:
-                stale.append((f"shipped {net}.pt changed: run {recorded[net][:12]}, now {str(now)[:12]}",
-                              f"{net}.pt changed"))
-            else:
-                run.current.append(f"{net}.pt hash {now[:12]} unchanged")
-            continue
-        unrecorded.append(net)
-        path = f"cdflow_drake/weights/{net}.pt"
-        since = [c for c, _ in commits if c != head and _git("diff", "--quiet", c, "HEAD", "--", path)[0] == 1]
-        if since:
-            changed_since[net] = since[0]
-    if changed_since:
-        first = next(iter(changed_since.values()))
-        nets = ", ".join(f"{n}.pt" for n in changed_since)
-        stale.append((f"weights not recorded, and the shipped {nets} changed since `{first[:7]}`",
-                      f"weights not recorded; {nets} changed since `{first[:7]}`"))
-    elif unrecorded:
-        run.current.append(f"{', '.join(unrecorded)}: weights not recorded (run.json has no hash)")
+    check_modules(run)
+    check_weights(run)
     if run.kind == "mbm":
-        stale.extend((d, d) for d in _preset_diffs(run))
+        run.stale.extend((d, d) for d in _preset_diffs(run))
 
 
 def staleness_line(run: Run, short: bool = False) -> str:
@@ -891,7 +799,8 @@ def document(runs: list[Run], png_dir: Path, out: Path, command: str, head: str 
 
 
 def peers_section(runs: list[Run], heading: bool = True) -> str | None:
-    """The planners side by side on their shared problems (``benchmarks.peers``), or None without an OMPL run."""
+    """The planners side by side on their shared problems (``benchmarks.peers``), or None without a run of a
+    field-less planner beside another planner."""
     from benchmarks import peers
 
     made = peers.side_by_side(runs, run_preset)
@@ -1024,7 +933,7 @@ def update_readme(path: Path, runs: list[Run], out: Path, peer_runs: list[Run] |
         made["peers"] = (peers_section(runs if peer_runs is None else peer_runs, heading=False), [])
     blocks, notes = {}, []
     what = {"table2": "benchmarks.mbm run with the shipped weights", "table1": "benchmarks.button run",
-            "peers": "ompl-* run beside another planner"}
+            "peers": f"run of a field-less planner ({', '.join(planner_names(takes_field=False))}) beside another"}
     for name, (block, n) in made.items():
         notes += n
         if block is None:
@@ -1078,7 +987,7 @@ def _main(args, argv) -> int:
     command = " ".join(["python -m benchmarks.report", *(shlex.quote(a) for a in shown)])
     head = head_commit()
     for r in [*runs, *(peer_runs or [])]:
-        check_staleness(r, head)
+        check_staleness(r)
         if r.stale:
             print(f"report: {r.path}: {staleness_line(r)}", file=sys.stderr)
     out: Path = args.out

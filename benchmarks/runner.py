@@ -11,19 +11,17 @@
   retried once, each alone, so that a task in flight during two crashes (the culprit) is recorded as failed and
   the tasks it took down with it are not blamed. Workers exit by themselves when the main process dies (a
   watchdog thread polls the parent pid), so a SIGKILL of the run leaves no orphans.
-- ``run_metadata``: versions, git commit, machine, command line, start time (``run.json``).
+- Provenance: ``update_run_json`` writes ``run.json`` (``cdflow_drake.provenance.run_metadata`` on top, earlier
+  invocations under ``history``). ``run_and_log``'s workers send the project modules they loaded (their source
+  hashes, ``cdflow_drake.source_hashes``) with their results, and these are added to the run's ``modules``.
 """
 
 from __future__ import annotations
 
 import contextlib
-import datetime as _dt
 import json
 import math
 import os
-import platform
-import socket
-import subprocess
 import sys
 import threading
 import time
@@ -31,6 +29,8 @@ from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
+
+from cdflow_drake import source_hashes
 
 EXECUTORS = ("process", "ray")
 
@@ -196,86 +196,9 @@ def write_json_atomic(path: Path, obj: Any) -> None:
 
 
 # ----------------------------------------------------------------------------------------------- run.json
-def _version(dist: str) -> str | None:
-    from importlib import metadata
-
-    try:
-        return metadata.version(dist)
-    except metadata.PackageNotFoundError:
-        return None
-
-
-def _git(*args: str) -> str | None:
-    try:
-        out = subprocess.run(
-            ["git", *args], cwd=Path(__file__).resolve().parent, capture_output=True, text=True, timeout=10
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return out.stdout.strip() if out.returncode == 0 else None
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def run_metadata(argv: Sequence[str] | None = None) -> dict:
-    """Versions, git commit, machine, command line and start time of this invocation."""
-    argv = list(sys.argv if argv is None else argv)
-    status = _git("status", "--porcelain", "--", "cdflow_drake", "benchmarks", "motionbenchmaker_data")
-    return {
-        "start_time": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "command": " ".join([Path(sys.executable).name, "-m", *argv[:1], *argv[1:]]) if argv else "",
-        "argv": argv,
-        "cwd": os.getcwd(),
-        "versions": {
-            "python": platform.python_version(),
-            **{k: _version(k) for k in ("drake", "torch", "casadi", "numpy", "scipy", "osqp", "ray", "cdflow-drake")},
-        },
-        "git": {"commit": _git("rev-parse", "HEAD"), "dirty": bool(status) if status is not None else None},
-        "weights": weights_metadata(),
-        "machine": {
-            "hostname": socket.gethostname(),
-            "platform": platform.platform(),
-            "cpu_model": cpu_model(),
-            "cores": os.cpu_count(),
-            "affinity_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-            "memory_gb": _memory_gb(),
-        },
-    }
-
-
-def weights_metadata() -> dict:
-    """Path and SHA-256 of the weights each learned network (and each ``--weights LABEL=PATH`` field) loads now."""
-    import hashlib
-
-    from cdflow_drake.fields import labelled_weights
-    from cdflow_drake.fields.learned import WEIGHTS_ENV, weights_path
-
-    out = {}
-    for net in WEIGHTS_ENV:
-        p = weights_path(net)
-        out[net] = {"path": str(p), "sha256": hashlib.sha256(p.read_bytes()).hexdigest()} if p.is_file() else None
-    for label, (net, path) in labelled_weights().items():  # --weights LABEL=PATH: extra fields beside the shipped
-        p = Path(path)
-        out[label] = {"net": net, "path": path, "sha256": hashlib.sha256(p.read_bytes()).hexdigest()} if p.is_file() else None
-    return out
-
-
-def _memory_gb() -> float | None:
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemTotal:"):
-                return round(int(line.split()[1]) / 2**20, 1)
-    except (OSError, ValueError):
-        pass
-    return None
+HISTORY_KEYS = ("start_time", "end_time", "command", "git", "machine", "versions", "weights", "modules", "summary")
+"""What ``run.json`` keeps of each earlier invocation (``history``): the report checks every invocation's weights
+and modules, as the lines each one wrote were made by its code."""
 
 
 def update_run_json(out: Path, meta: dict, config: dict) -> dict:
@@ -287,7 +210,7 @@ def update_run_json(out: Path, meta: dict, config: dict) -> dict:
             old = json.loads(path.read_text())
             history = [
                 *old.get("history", []),
-                {k: old.get(k) for k in ("start_time", "end_time", "command", "git", "machine", "versions", "summary")},
+                {k: old.get(k) for k in HISTORY_KEYS},
             ]
         except (ValueError, OSError):
             history = []
@@ -659,6 +582,34 @@ def error_extras(exc: BaseException | None) -> dict:
     return out
 
 
+MODULES_KEY = "_modules"
+"""A worker's row may carry the project modules it loaded under this key (name -> sha256): ``run_and_log`` adds
+them to the run's record (``run.json``'s ``modules``)."""
+
+
+def reporting_modules(fn: Callable[[Any], list[dict]], token: str, task: Any) -> list[dict]:
+    """``fn(task)`` with, on its first row, the project modules this process loaded that it has not reported
+    for the run ``token`` yet (``MODULES_KEY``): how a worker process tells the main one which code made its rows."""
+    rows = fn(task)
+    if rows:
+        new = source_hashes.new_hashes(token)
+        if new:
+            rows[0][MODULES_KEY] = new
+    return rows
+
+
+def add_modules(path: Path, modules: dict[str, str]) -> None:
+    """Add ``modules`` (name -> sha256) to the ``modules`` of the ``run.json`` at ``path`` (if there is one) as
+    they come in, so that a run killed before its end still records the code its lines came from."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return
+    if isinstance(doc, dict) and isinstance(doc.get("modules"), dict):
+        doc["modules"] = {**modules, **doc["modules"]}
+        write_json_atomic(path, doc)
+
+
 def run_and_log(
     units: list,
     worker_module: str,
@@ -674,12 +625,16 @@ def run_and_log(
 
     A row's ``EXTRA_KEY`` entry (diagnostics beyond the result keys) is removed from it and appended to the
     ``extras`` file (JSON lines: the key fields plus the diagnostics; a rerun's line comes later, and the last
-    line of a key is the current one), or dropped when ``extras`` is None.
+    line of a key is the current one), or dropped when ``extras`` is None. The project modules each worker loaded
+    (``reporting_modules``; ``--workers 0``: this process) are added to the run's record of its modules (the
+    ``modules`` of the ``run_metadata`` made last in this process).
     A progress bar counts rows and successes; SIGTERM or Ctrl-C stop cleanly (what was written stays, ``--resume``
     finishes). Returns ``complete`` or ``interrupted``.
     """
+    import functools
     import importlib
     import signal
+    import uuid
 
     if not units:
         return "complete"
@@ -693,11 +648,16 @@ def run_and_log(
     extras_fh = None if extras is None else open(extras, "a", encoding="utf-8")
 
     def on_rows(unit, rows):
+        modules = {}
         for r in rows:
+            modules.update(r.pop(MODULES_KEY, None) or {})
             extra = r.pop(EXTRA_KEY, None)
             if log.write(r) and extras_fh is not None and extra is not None:
                 extras_fh.write(ResultLog._line({**{k: r[k] for k in log.key_fields}, **extra}))
                 extras_fh.flush()
+        if modules:
+            source_hashes.add_to_run(modules)
+            add_modules(log.path.parent / "run.json", modules)
         counts["n"] += len(rows)
         counts["ok"] += sum(bool(r["success"]) for r in rows)
         bar.update(len(rows))
@@ -712,7 +672,7 @@ def run_and_log(
     try:
         # the importable function (not __main__'s): Ray pickles __main__ functions by value
         worker = importlib.import_module(worker_module).run_unit
-        execute(units, worker, executor, on_rows, failure_rows)
+        execute(units, functools.partial(reporting_modules, worker, uuid.uuid4().hex), executor, on_rows, failure_rows)
     except KeyboardInterrupt:
         status = "interrupted"
         print(f"\ninterrupted: {counts['n']} {noun} written; rerun with --resume to finish", file=sys.stderr)

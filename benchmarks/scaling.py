@@ -34,7 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import UsageError, choose_names, parse_indices, run_cli
+from benchmarks.common import UsageError, choose_names, run_cli
+from motionbenchmaker_data import parse_indices
 
 DEFAULT_POINTS: tuple[int, ...] = (1000, 3000, 10000, 30000, 100000)
 DEFAULT_BATCHES: tuple[int, ...] = (1, 8, 64, 512)

@@ -21,7 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 import motionbenchmaker_data as mbm
-from benchmarks.common import parse_indices
+from motionbenchmaker_data import parse_indices
 
 
 def check_problem(set_name: str, index: int) -> dict:

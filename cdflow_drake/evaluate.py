@@ -299,17 +299,16 @@ def mbm_check(fields: dict, sets: list[str], problems: list[int], n_perturb: int
 
 def _field_makers(names: list[str], weights: dict[str, str]) -> dict:
     """label -> make(scene): shipped fields by name; ``LABEL=PATH`` weights files as extra labelled fields."""
-    from .fields import make_field, register_weights
+    from .fields import LEARNED_WEIGHTS, make_field, register_weights
     from .fields.learned import make_learned_field
 
     makers = {}
     for name in names:
-        base = "cdf" if name == "cdf" else "cdflow"
-        path = weights.get(base) if name in ("cdf", "cdflow", "cdflow-mc") else None
+        path = weights.get(LEARNED_WEIGHTS[name]) if name in LEARNED_WEIGHTS else None
         makers[name] = (lambda scene, n=name, w=path: make_learned_field(n, scene, weights=w)) if path else (
             lambda scene, n=name: make_field(n, scene))
     for label, path in weights.items():
-        if label in ("cdf", "cdflow"):
+        if label in LEARNED_WEIGHTS.values():
             continue
         register_weights(label, path)  # the network kind is read from the file
         makers[label] = lambda scene, n=label: make_field(n, scene)
@@ -427,6 +426,7 @@ def main(argv: list[str] | None = None) -> int:
         weights = _parse_weights(args.weights)
         if args.mbm:
             import motionbenchmaker_data as mbm
+            from motionbenchmaker_data import parse_indices
 
             from .fields import FIELD_NAMES
 
@@ -438,8 +438,6 @@ def main(argv: list[str] | None = None) -> int:
             unknown = [s for s in sets if s not in mbm.list_sets()]
             if unknown:
                 raise ValueError(f"unknown set(s) {unknown}; installed: {', '.join(mbm.list_sets())}")
-            from benchmarks.common import parse_indices
-
             available = sorted(set.intersection(*(set(mbm.list_indices(s)) for s in sets)))
             log = args.out.with_suffix(".jsonl") if args.out else None
             if log is not None and log.is_file() and not args.resume:
@@ -449,7 +447,7 @@ def main(argv: list[str] | None = None) -> int:
                             sampling=args.sampling)
             _print_mbm(res, MARGIN)
             if args.out:
-                from benchmarks.runner import run_metadata
+                from .provenance import run_metadata
 
                 meta = run_metadata(["cdflow_drake.evaluate", *(sys.argv[1:] if argv is None else argv)])
                 meta.update(end_time=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -491,7 +489,9 @@ def main(argv: list[str] | None = None) -> int:
             if args.out:
                 args.out.write_text(json.dumps(rows, indent=1))
             return 0
-        valid = ("sdf", "cdf", "cdflow", "cdflow-mc")
+        from .fields import LEARNED_WEIGHTS
+
+        valid = ("sdf", *LEARNED_WEIGHTS)
         fields = args.fields or list(valid)
         bad = [f for f in fields if f not in valid]
         if bad:
@@ -499,8 +499,8 @@ def main(argv: list[str] | None = None) -> int:
         held = load_batch(args.data, "test")
         rows = {}
         for f in fields:
-            base = "cdf" if f == "cdf" else "cdflow"
-            net = None if f == "sdf" else load_network(base, weights.get(base))
+            base = LEARNED_WEIGHTS.get(f)
+            net = None if base is None else load_network(base, weights.get(base))
             rows[f] = evaluate_network(net, held, f, n=args.n)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)

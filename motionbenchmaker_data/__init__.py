@@ -1,6 +1,7 @@
 """MotionBenchMaker problems as typed Python objects."""
 
 from .errors import CorruptedFileError, DataNotFoundError, InvalidDatasetError, MalformedFileError, MBMDataError
+from .indices import parse_indices
 from .install import install
 from .problem import FINGER_NAMES, JOINT_NAMES, Box, Cylinder, MeshObstacle, Obstacle, Pose, Problem, Sphere
 from .store import data_home, iter_problems, list_indices, list_sets, load_problem
@@ -26,4 +27,5 @@ __all__ = [
     "list_indices",
     "list_sets",
     "load_problem",
+    "parse_indices",
 ]

@@ -428,6 +428,44 @@ def test_serial_executor():
     assert got[0]["task"] == "x" and got[1]["err"].startswith("error: RuntimeError")
 
 
+def test_a_worker_reports_the_modules_it_loaded_once_per_run():
+    """``reporting_modules``: a worker's first rows of a run carry the project modules it loaded (name -> the
+    hash of its source), later rows only those it loaded since; a task without rows marks nothing as sent."""
+    from benchmarks.runner import MODULES_KEY, reporting_modules
+    from cdflow_drake.source_hashes import file_hash
+
+    (first,) = reporting_modules(probe_task, "run-a", "x")
+    sent = first[MODULES_KEY]
+    assert {"benchmarks.runner", "cdflow_drake.source_hashes"} <= set(sent)
+    assert sent["benchmarks.runner"] == file_hash(sys.modules["benchmarks.runner"].__file__)
+    assert MODULES_KEY not in reporting_modules(probe_task, "run-a", "y")[0]  # nothing new since
+    assert reporting_modules(lambda task: [], "run-b", "z") == []
+    assert set(reporting_modules(probe_task, "run-b", "x")[0][MODULES_KEY]) >= set(sent)  # another run: all again
+
+
+def test_a_run_records_the_modules_its_worker_processes_loaded(tmp_path):
+    """A reactive run on the sdf field with one worker process: run.json's ``modules`` has the planner's, the
+    field's and the step solver's modules, the last loaded only in the worker (never in the main process)."""
+    from cdflow_drake.source_hashes import current_hash
+
+    code = (
+        "import json, sys\n"
+        "from benchmarks import mbm\n"
+        f"argv = ['--planner', 'reactive', '--preset', 'paper', '--field', 'sdf', '--solver', 'osqp', '--sets', 'box', "
+        f"'--problems', '1', '--workers', '1', '--out', {str(tmp_path)!r}, '--no-progress', '--quiet']\n"
+        "assert mbm.main(argv) == 0\n"
+        "print(json.dumps(sorted(m for m in sys.modules if m.startswith('cdflow_drake'))))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    in_main = set(json.loads(out.stdout.strip().splitlines()[-1]))
+    modules = json.loads((tmp_path / "run.json").read_text())["modules"]
+    worker_only = "cdflow_drake.planners.backends.osqp"
+    assert worker_only in modules and worker_only not in in_main
+    for name in ("cdflow_drake.planners.reactive", "cdflow_drake.fields.sdf", worker_only, "benchmarks.mbm"):
+        assert modules[name] == current_hash(name)
+
+
 def test_ray_executor_runs_the_benchmark(tmp_path, capsys):
     ray = pytest.importorskip("ray", reason="ray is not installed (pip install -e '.[ray]')")
     ray.init(num_cpus=1, include_dashboard=False, configure_logging=False, log_to_driver=False)
@@ -522,6 +560,8 @@ def test_sigkill_then_resume_loses_and_duplicates_nothing(tmp_path):
     assert rows[: len(first)] == first  # what was written before the kill is kept as it was
     run = json.loads((out / "run.json").read_text())
     assert run["lines_before"] == len(first) and len(run["history"]) == 1
+    # the killed invocation still records the modules its worker loaded (run.json is updated as they come in)
+    assert "cdflow_drake.planners.backends.osqp" in run["history"][0]["modules"]
 
 
 def test_retry_failed_reruns_only_the_failed_lines_with_a_raised_step_cap(tmp_path, capsys):
@@ -694,10 +734,11 @@ def test_the_cli_reads_the_planner_registry(capsys):
     from cdflow_drake.planners import ALL_PLANNERS, registry
 
     names = registry.planner_names()
-    assert mbm.PLANNERS == names == tables.PLANNER_ORDER == ALL_PLANNERS
-    assert mbm.FIELDLESS == {p: (registry.get_planner(p).field_column, registry.get_planner(p).solvers[0])
-                             for p in names if not registry.get_planner(p).takes_field}
-    assert mbm.RAISABLE_OPTIONS == {"reactive": ("max_steps", "escapes", "connect")}
+    assert names == tables.PLANNER_ORDER == ALL_PLANNERS
+    assert registry.fieldless_columns() == {p: (registry.get_planner(p).field_column, registry.get_planner(p).solvers[0])
+                                            for p in names if not registry.get_planner(p).takes_field}
+    assert registry.raisable_options() == {"reactive": ("max_steps", "escapes", "connect")}
+    assert mbm.raisable_text() == "reactive.max_steps, reactive.escapes, reactive.connect"
     with pytest.raises(SystemExit):
         mbm.main(["--help"])
     text = capsys.readouterr().out

@@ -320,6 +320,7 @@ def test_button_cli_small_run_and_resume(tmp_path, capsys):
     )
     for name in ("table1.csv", "table1_by_category.csv", "placements.csv", "run.json", "table1.png"):
         assert (out / name).is_file()
+    assert {"benchmarks.button", "cdflow_drake.fields.sdf"} <= set(json.loads((out / "run.json").read_text())["modules"])
     assert (out / "table1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len((out / "placements.csv").read_text().splitlines()) == 7
     # resume: nothing left to run, no new lines

@@ -39,7 +39,9 @@ def test_button_exact_cli_run_resume_and_report(tmp_path, capsys):
     assert len(lines) == 1 and set(button_exact.KEYS) <= set(lines[0])
     assert {"cdflow_start", "cdflow_step1_mm", "cdflow_step1_contact"} <= set(lines[0])
     assert "exact succ. %" in capsys.readouterr().out
-    assert json.loads((out / "run.json").read_text())["config"]["n_global"] == 2
+    run = json.loads((out / "run.json").read_text())
+    assert run["config"]["n_global"] == 2
+    assert {"benchmarks.button_exact", "cdflow_drake.sampling.core"} <= set(run["modules"])  # Algorithm 1's too
     assert button_exact.main(args) == 2  # exists: --resume or --overwrite
     assert button_exact.main([*args, "--resume", "--seed", "4"]) == 2  # other placements: refused
     assert "seed" in capsys.readouterr().err
@@ -55,3 +57,4 @@ def test_button_exact_cli_run_resume_and_report(tmp_path, capsys):
     text = doc.read_text()
     assert "Table I reference, the exact CDF" in text and "| category | n | median d* rad |" in text
     assert "cdflow one-step succ. %" in text and "2 global seeds per link group" in text
+    assert "project modules it loaded are unchanged" in text

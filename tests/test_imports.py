@@ -1,5 +1,6 @@
 """The package's module graph: no import cycles, no module importing another's private names, no module reading
-the oracle's private state, and every module importable on its own in a fresh interpreter."""
+the oracle's private state, no library module importing ``benchmarks``, and every module importable on its own in
+a fresh interpreter."""
 
 from __future__ import annotations
 
@@ -102,6 +103,24 @@ def test_no_module_imports_another_modules_private_names():
             if target.startswith(PKG):
                 bad |= {(m, target, n) for n in names if n.startswith("_") and not n.startswith("__")}
     assert bad == KNOWN_PRIVATE_IMPORTS
+
+
+LIBRARY = ("cdflow_drake", "motionbenchmaker_data")
+"""The installed library packages: the benchmark CLIs (``benchmarks``) build on them, never the other way."""
+
+
+def test_no_library_module_imports_benchmarks():
+    """Every import of every module of the library (in functions too) names no ``benchmarks`` module."""
+    bad, n = [], 0
+    for lib in LIBRARY:
+        for path in sorted((ROOT / lib).rglob("*.py")):
+            n += 1
+            name = _module_name(path)
+            for target, names in _imports(name, path):
+                if target.partition(".")[0] == "benchmarks":
+                    bad.append(f"{name}: {target} ({', '.join(names) or 'import'})")
+    assert n > 50  # the modules were read
+    assert not bad, bad
 
 
 def test_no_module_reads_the_oracles_private_state():

@@ -13,7 +13,15 @@ import motionbenchmaker_data as mbm_data
 from benchmarks import mbm, tables
 from cdflow_drake.limits import MBM
 from cdflow_drake.oracle import DrakeOracle
-from cdflow_drake.planners import ALL_PLANNERS, PEER_PLANNERS, PlanResult, PlanStatus, check_planner_name, plan
+from cdflow_drake.planners import (
+    ALL_PLANNERS,
+    PEER_PLANNERS,
+    PlanResult,
+    PlanStatus,
+    check_planner_name,
+    plan,
+    registry,
+)
 from cdflow_drake.planners.ompl import (
     MISSING_OMPL,
     OMPL_FIELD,
@@ -46,9 +54,9 @@ def box():
 def test_the_registry_lists_the_ompl_planners():
     assert set(OMPL_PLANNERS) == {"ompl-rrtconnect", "ompl-bitstar", "ompl-aorrtc"}
     assert PEER_PLANNERS == ("drake-kto", *OMPL_PLANNERS)
-    assert set(PEER_PLANNERS) <= set(ALL_PLANNERS) and set(PEER_PLANNERS) <= set(mbm.PLANNERS)
-    assert mbm.OMPL_PLANNERS == tuple(OMPL_PLANNERS)  # read from the registry (which imports no planner)
-    assert all(mbm.FIELDLESS[p] == (OMPL_FIELD, OMPL_SOLVER) for p in OMPL_PLANNERS)
+    assert set(PEER_PLANNERS) <= set(ALL_PLANNERS) == set(registry.planner_names())
+    assert tuple(p for p in PEER_PLANNERS if registry.get_planner(p).module == ".ompl") == tuple(OMPL_PLANNERS)
+    assert all(registry.fieldless_columns()[p] == (OMPL_FIELD, OMPL_SOLVER) for p in OMPL_PLANNERS)
     assert set(OMPL_PLANNERS) <= set(tables.PLANNER_ORDER)
     with pytest.raises(ValueError, match="valid planners: reactive, trajopt, drake-kto, ompl-rrtconnect, ompl-bitstar, ompl-aorrtc"):
         check_planner_name("rrt")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import subprocess
@@ -137,88 +138,112 @@ def test_readme_without_markers_is_left_untouched(mbm_run, tmp_path, capsys):
     assert readme.read_bytes() == original and not out.exists()
 
 
-def test_stale_commit_and_preset_flagged(mbm_run, tmp_path, capsys):
+def test_a_fresh_run_is_current_and_a_changed_preset_is_stale(mbm_run, tmp_path, capsys):
     out = tmp_path / "results.md"
-    head0 = report.head_commit()
     assert report.main([str(mbm_run), "--out", str(out)]) == 0
     fresh = out.read_text()
-    made_at = json.loads((mbm_run / "run.json").read_text())["git"]["commit"]
-    if made_at == head0 == report.head_commit():  # nobody committed meanwhile: the run is HEAD's
-        assert "STALE" not in fresh and "Current: made at HEAD" in fresh
+    modules = json.loads((mbm_run / "run.json").read_text())["modules"]
+    assert {"cdflow_drake.planners.reactive", "cdflow_drake.fields.sdf", "cdflow_drake.fields.null"} <= set(modules)
+    n = len(set(modules) - set(report.RENDER_MODULES))
+    assert "STALE" not in fresh and f"Current: the {n} project modules it loaded are unchanged" in fresh
 
-    unknown = _copy(mbm_run, tmp_path / "unknown-commit")
-    meta = json.loads((unknown / "run.json").read_text())
-    meta["git"]["commit"] = "0" * 40
+    changed = _copy(mbm_run, tmp_path / "changed-preset")
+    meta = json.loads((changed / "run.json").read_text())
     meta["config"]["options"] = {"reactive": {"safety": True}}  # not what the paper preset is today
-    (unknown / "run.json").write_text(json.dumps(meta))
+    (changed / "run.json").write_text(json.dumps(meta))
     capsys.readouterr()
-    assert report.main([str(unknown), "--out", str(out)]) == 0
+    assert report.main([str(changed), "--out", str(out)]) == 0
     md, err = out.read_text(), capsys.readouterr().err
     for text in (md, err):
-        assert "STALE: made at `0000000`" in text and "not in this repository" in text
-        assert "reactive preset 'paper' safety: run True, now None" in text
+        assert "STALE: reactive preset 'paper' safety: run True, now None" in text
 
-    executed = ["cdflow_drake/fields", "cdflow_drake/oracle.py", "cdflow_drake/planners/reactive.py", "benchmarks/mbm.py"]
-    git = subprocess.run(["git", "log", "-n", "1", "--format=%H", "--", *executed], cwd=REPO,
-                         capture_output=True, text=True).stdout.strip()
-    parent = subprocess.run(["git", "rev-parse", f"{git}~1"], cwd=REPO, capture_output=True, text=True)
-    if parent.returncode != 0:
-        pytest.skip("shallow git history: no commit before the last change of the fields to compare against")
-    old = parent.stdout.strip()
-    changed = subprocess.run(["git", "diff", "--name-only", old, "HEAD", "--", "cdflow_drake", "benchmarks"],
-                             cwd=REPO, capture_output=True, text=True).stdout.split()
-    run = report.load_run(unknown)
-    changed = [f for f in changed if report.matters(f, run) and not report.only_docs_changed(old, f)]
-    meta["git"]["commit"] = old
-    meta["config"]["options"] = {}
-    (unknown / "run.json").write_text(json.dumps(meta))
-    assert report.main([str(unknown), "--out", str(out)]) == 0
+
+def _with_meta(run: Path, dest: Path, edit) -> Path:
+    """A copy of ``run`` whose run.json ``edit(meta)`` changed."""
+    copy = _copy(run, dest)
+    meta = json.loads((copy / "run.json").read_text())
+    edit(meta)
+    (copy / "run.json").write_text(json.dumps(meta))
+    return copy
+
+
+def test_a_changed_or_gone_module_makes_a_run_stale(mbm_run, tmp_path, capsys):
+    out = tmp_path / "results.md"
+
+    def fake_hash(meta):
+        meta["modules"]["cdflow_drake.planners.reactive"] = "0" * 64  # as if the run had loaded other code
+        meta["modules"]["cdflow_drake.planners.gone_since"] = "1" * 64  # a module that no longer exists
+        meta["modules"]["benchmarks.tables"] = "2" * 64  # the report's own: recomputed, never stale
+
+    stale = _with_meta(mbm_run, tmp_path / "stale", fake_hash)
+    capsys.readouterr()
+    assert report.main([str(stale), "--out", str(out)]) == 0
+    md, err = out.read_text(), capsys.readouterr().err
+    for text in (md, err):
+        assert "STALE: 1 module(s) it loaded changed since: cdflow_drake.planners.reactive; " in text
+        assert "1 module(s) it loaded are gone: cdflow_drake.planners.gone_since" in text  # 1: not benchmarks.tables
+    assert f"- `{stale}`: STALE: 1 module(s) changed, 1 module(s) gone" in md
+
+    # an earlier invocation (history) made with other code: its lines are stale too
+    def old_invocation(meta):
+        meta["history"] = [{"start_time": meta["start_time"], "modules": {"cdflow_drake.oracle": "3" * 64}}]
+
+    earlier = _with_meta(mbm_run, tmp_path / "earlier", old_invocation)
+    assert report.main([str(earlier), "--out", str(out)]) == 0
+    assert "STALE: 1 module(s) it loaded changed since: cdflow_drake.oracle" in out.read_text()
+
+
+def test_a_run_without_module_hashes_says_so(mbm_run, tmp_path, capsys):
+    """Older runs (no ``modules`` in run.json, nor weights) cannot be checked: a clear line, not a crash."""
+
+    def strip(meta):
+        del meta["modules"], meta["weights"]
+        meta["history"] = [{"start_time": meta["start_time"], "modules": None}]
+
+    old = _with_meta(mbm_run, tmp_path / "old", strip)
+    out = tmp_path / "results.md"
+    assert report.main([str(old), "--out", str(out)]) == 0
     md = out.read_text()
-    if changed:
-        since = f"{len(changed)} file(s) under cdflow_drake/, benchmarks/ that this run executes changed since"
-        assert f"{since} `{old[:7]}`: {changed[0]} (" in md
-    else:  # the last change was to docstrings or comments only: the run is current
-        assert "no file it executes changed since" in md and "STALE" not in md
-    assert "preset 'paper'" not in md
+    assert "STALE: module hashes not recorded (run.json has no `modules`): rerun to check staleness" in md
+    assert f"- `{old}`: STALE: module hashes not recorded" in md
+
+    def half(meta):  # one invocation with hashes, an earlier one without
+        meta["history"] = [{"start_time": meta["start_time"], "modules": None}]
+
+    mixed = _with_meta(mbm_run, tmp_path / "mixed", half)
+    assert report.main([str(mixed), "--out", str(out)]) == 0
+    assert "STALE: module hashes not recorded for 1 of its 2 invocations" in out.read_text()
 
 
-def test_only_files_a_run_executes_make_it_stale(mbm_run, tmp_path):
-    mbm_kind = report.load_run(mbm_run)  # reactive planner only
-    button = report.load_run(_button_run(tmp_path / "button"))
-    for path in ("cdflow_drake/fields/learned.py", "benchmarks/runner.py"):
-        assert report.matters(path, mbm_kind) and report.matters(path, button)
-    # weights are compared by hash, for the nets a run used only (a run without cdf is not stale when cdf.pt changes)
-    assert not report.matters("cdflow_drake/weights/cdf.pt", mbm_kind)
-    assert report.matters("cdflow_drake/planners/reactive.py", mbm_kind)
-    assert not report.matters("cdflow_drake/planners/reactive.py", button)
-    assert not report.matters("cdflow_drake/planners/ompl.py", mbm_kind)
-    assert not report.matters("benchmarks/button.py", mbm_kind) and report.matters("benchmarks/button.py", button)
-    for path in ("benchmarks/report.py", "benchmarks/tables.py", "cdflow_drake/train.py", "cdflow_drake/weights/cdf.md"):
-        assert not report.matters(path, mbm_kind) and not report.matters(path, button)
+def test_changed_weights_make_a_run_stale(tmp_path, capsys):
+    """The weights a run's learned fields loaded are compared by hash: the shipped file, or a --weights file."""
+    from cdflow_drake.provenance import run_metadata
 
+    button = _button_run(tmp_path / "button")  # fields sdf-ee and cdflow
+    meta = json.loads((button / "run.json").read_text())
+    meta.update({k: v for k, v in run_metadata(["benchmarks.button"]).items() if k in ("weights", "modules")})
+    (button / "run.json").write_text(json.dumps(meta))
+    out = tmp_path / "results.md"
+    assert report.main([str(button), "--out", str(out)]) == 0
+    md = out.read_text()
+    assert "shipped cdflow.pt hash" in md and "cdf.pt" not in md and "STALE" not in md  # cdf: not used
 
-def test_changes_in_docstrings_and_comments_only_do_not_make_a_run_stale(monkeypatch):
-    before = '"""Module."""\n\n\ndef f(x):\n    """Old words."""\n    return x + 1  # one\n'
-    docs = '"""Module, reworded."""\n\n\ndef f(x):\n    """New words,\n    two lines."""\n    # a comment\n    return x + 1\n'
-    code = '"""Module."""\n\n\ndef f(x):\n    """Old words."""\n    return x + 2  # one\n'
-    assert report._code_of(before) == report._code_of(docs) != report._code_of(code)
-    assert report._code_of("def f(:\n") is None
-    # a function whose body is only its docstring keeps a body
-    assert report._code_of('def g():\n    """Doc."""\n') == report._code_of('def g():\n    """Other."""\n')
-    # an attribute docstring (a bare string after an assignment) is documentation too; the value is code
-    attr = 'X = {"a": 1}\n"""What X is."""\n'
-    assert report._code_of(attr) == report._code_of('X = {"a": 1}\n"""Reworded."""\n') != report._code_of('X = {"a": 2}\n')
-    versions = {"old": before, "HEAD": docs}
-    monkeypatch.setattr(report, "_git", lambda *a: (0, versions[a[1].split(":")[0]]))
-    report.only_docs_changed.cache_clear()
-    assert report.only_docs_changed("old", "cdflow_drake/planners/reactive.py")
-    assert not report.only_docs_changed("old", "cdflow_drake/weights/cdf.md")  # not Python: compared as text
-    versions["HEAD"] = code
-    report.only_docs_changed.cache_clear()  # another HEAD: the cache is per report run
-    assert not report.only_docs_changed("old", "cdflow_drake/planners/reactive.py")
-    monkeypatch.setattr(report, "_git", lambda *a: (128, "fatal: path not in commit"))
-    assert not report.only_docs_changed("old", "cdflow_drake/planners/new_module.py")
-    report.only_docs_changed.cache_clear()  # leave no monkeypatched answers behind
+    meta["weights"]["cdflow"]["sha256"] = "f" * 64
+    (button / "run.json").write_text(json.dumps(meta))
+    assert report.main([str(button), "--out", str(out)]) == 0
+    assert "STALE: shipped cdflow.pt changed: run ffffffffffff, now " in out.read_text()
+
+    other = tmp_path / "other.pt"  # --weights cdflow=PATH: that file is compared, and its record must be of it
+    other.write_bytes(b"weights")
+    meta["command"] += f" --weights cdflow={other}"
+    meta["argv"] = meta["command"].split()[2:]
+    meta["weights"]["cdflow"] = {"path": str(other), "sha256": hashlib.sha256(b"weights").hexdigest()}
+    (button / "run.json").write_text(json.dumps(meta))
+    assert report.main([str(button), "--out", str(out)]) == 0
+    assert f"cdflow: weights {other} (by --weights) hash " in out.read_text()
+    other.write_bytes(b"retrained")
+    assert report.main([str(button), "--out", str(out)]) == 0
+    assert f"STALE: cdflow: weights {other} (by --weights) changed" in out.read_text()
 
 
 def test_check_file_without_metadata_is_unverifiable_with_it_is_checked(tmp_path, capsys):
@@ -235,7 +260,7 @@ def test_check_file_without_metadata_is_unverifiable_with_it_is_checked(tmp_path
     assert "| cdflow | 120 | 30 | 10.0 % | 90.0 % | 2.0 % |" in md
     assert "STALE: no commit, date or machine recorded" in md and "--problems 1" in md
     # a check made at HEAD with its run metadata (evaluate --mbm writes "meta"): dated, current, its weights checked
-    from benchmarks.runner import run_metadata
+    from cdflow_drake.provenance import run_metadata
 
     meta = run_metadata(["cdflow_drake.evaluate", "--mbm"])
     meta.update(end_time=meta["start_time"], wall_s=12.0)
@@ -289,7 +314,7 @@ def test_bad_folders_give_clear_errors(mbm_run, tmp_path, capsys):
 def test_planners_side_by_side_with_ompl(mbm_run, tmp_path):
     """``benchmarks.peers``: with an OMPL run beside a reactive one, the document gets the side-by-side table on
     their shared problem (success, median and 95th-percentile time, median length of the successes from
-    ``extras.jsonl``); without an OMPL run it has none; a field-free run is not made stale by field code."""
+    ``extras.jsonl``); without an OMPL run it has none; the OMPL run records the OMPL planner's module."""
     pytest.importorskip("ompl", reason="the OMPL peers need ompl: pip install -e '.[peers]'")
     import numpy as np
 
@@ -323,7 +348,5 @@ def test_planners_side_by_side_with_ompl(mbm_run, tmp_path):
     assert report.main([str(mbm_run), "--peers", str(mbm_run), str(ompl_run), "--out", str(out)]) == 0
     md = out.read_text()
     assert "Planners side by side" in md and _table_rows(md, "ompl-tiny") and "## ompl-tiny:" not in md
-    ompl = report.load_run(ompl_run)
-    assert not report.matters("cdflow_drake/fields/learned.py", ompl)
-    assert not report.matters("cdflow_drake/planners/reactive.py", ompl)
-    assert report.matters("cdflow_drake/oracle.py", ompl) and report.matters("cdflow_drake/planners/ompl.py", ompl)
+    modules = json.loads((ompl_run / "run.json").read_text())["modules"]
+    assert {"cdflow_drake.planners.ompl", "cdflow_drake.oracle"} <= set(modules)

@@ -5,16 +5,19 @@ order from Drake's exact geometry)."""
 from .base import FieldResult, JointSpaceBallField, Scene, SceneField, check_points, check_q
 from .registry import (
     FIELD_NAMES,
+    LEARNED_WEIGHTS,
     REFERENCE_FIELDS,
     check_field_name,
     field_names,
     labelled_weights,
     make_field,
     register_weights,
+    weights_of,
 )
 
 __all__ = [
     "FIELD_NAMES",
+    "LEARNED_WEIGHTS",
     "REFERENCE_FIELDS",
     "FieldResult",
     "JointSpaceBallField",
@@ -27,4 +30,5 @@ __all__ = [
     "check_q",
     "make_field",
     "register_weights",
+    "weights_of",
 ]

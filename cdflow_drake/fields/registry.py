@@ -1,4 +1,5 @@
-"""Fields by name: the built-in ones (``FIELD_NAMES``) and weights files registered under a label.
+"""Fields by name: the built-in ones (``FIELD_NAMES``, from their factories) and weights files registered under a
+label. ``LEARNED_WEIGHTS`` says which network's weights each learned field loads (``weights_of``: also a label's).
 
 A label (``register_weights("cdflow-old", "OLD/cdflow.pt")``) is a learned field of the network kind the file
 holds, with those weights: ``make_field("cdflow-old", scene)``. Labels live in the environment variable
@@ -15,11 +16,13 @@ from pathlib import Path
 
 from .base import Scene, SceneField
 
-FIELD_NAMES: tuple[str, ...] = ("sdf", "sdf-ee", "cdf", "cdflow", "cdflow-mc", "none", "sdf-points")
 REFERENCE_FIELDS: tuple[str, ...] = ("cdf-first-order",)
 """Built-in references beside ``FIELD_NAMES``: ``cdf-first-order`` (``fields.first_order``: the CDF to first order
 from Drake's exact geometry, what a learned field without error near contact gives a planner). Its gradient is
 the first-order one, not the derivative of its value, so the fields' contract tests do not cover it."""
+LEARNED_WEIGHTS: dict[str, str] = {"cdf": "cdf", "cdflow": "cdflow", "cdflow-mc": "cdflow"}
+"""The learned fields -> the network whose weights each loads (``cdflow_drake/weights/<net>.pt``, or the file
+``$CDFLOW_DRAKE_<NET>_WEIGHTS`` / ``--weights NET=PATH`` names); a registered label loads its own file."""
 
 
 def _sdf(scene: Scene, **kw) -> SceneField:
@@ -64,13 +67,15 @@ def _learned(name: str) -> Callable[..., SceneField]:
 _FACTORIES: dict[str, Callable[..., SceneField]] = {
     "sdf": _sdf,
     "sdf-ee": _sdf_ee,
-    "cdf": _learned("cdf"),
-    "cdflow": _learned("cdflow"),
-    "cdflow-mc": _learned("cdflow-mc"),
+    **{name: _learned(name) for name in LEARNED_WEIGHTS},
     "none": _none,
     "sdf-points": _sdf_points,
     "cdf-first-order": _first_order,
 }
+"""Every built-in field's factory ``(scene, **kwargs) -> SceneField``: the one list of field names."""
+FIELD_NAMES: tuple[str, ...] = tuple(n for n in _FACTORIES if n not in REFERENCE_FIELDS)
+"""The built-in fields (``sdf``, ``sdf-ee``, ``cdf``, ``cdflow``, ``cdflow-mc``, ``none``, ``sdf-points``): the
+factories less the references."""
 
 
 LABELLED_WEIGHTS_ENV = "CDFLOW_DRAKE_LABELLED_WEIGHTS"
@@ -108,6 +113,14 @@ def register_weights(label: str, path: str | os.PathLike) -> str:
     table[label] = [net, str(p)]
     os.environ[LABELLED_WEIGHTS_ENV] = json.dumps(table)
     return net
+
+
+def weights_of(name: str, labels: dict | None = None) -> str | None:
+    """The weights a field loads: its network (``LEARNED_WEIGHTS``), its own label for a registered label (in
+    ``labels``, default the registered ones), None for a field without weights."""
+    if name in LEARNED_WEIGHTS:
+        return LEARNED_WEIGHTS[name]
+    return name if name in (labelled_weights() if labels is None else labels) else None
 
 
 def field_names() -> tuple[str, ...]:

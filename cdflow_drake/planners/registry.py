@@ -5,8 +5,12 @@ by module path, and they are imported only when used (``PlannerSpec.load``, ``Pl
 
 Every planner class follows the ``Planner`` protocol: ``create(name, field, solver, oracle, options)`` builds
 one (the CasADi or Drake objects are made once and reused), ``plan(start, goal, oracle)`` runs it and returns a
-``PlanResult`` (with its ``PlanStatus``). A new planner is its own module in ``cdflow_drake/planners/`` plus one
-``register(PlannerSpec(...))`` below; a new solver is one module in ``planners/backends/`` plus one
+``PlanResult`` (with its ``PlanStatus``). A new planner is its own module plus one ``register(PlannerSpec(...))``:
+below for a module in ``cdflow_drake/planners/`` (``module=".name"``, relative), or in one's own code for a module
+elsewhere (``module="my_planner"`` or ``"my_package.my_planner"``, its absolute name); ``plan()``, ``benchmarks.mbm`` (``--planner``, in its
+process: ``--workers 0``, or in worker processes when the registration runs on importing a module they import),
+its tables, ``benchmarks.peers`` and ``benchmarks.report`` then take it, as they read this list when they run
+(``tests/test_registry_toy.py`` shows it). A new solver is one module in ``planners/backends/`` plus one
 ``register_solver`` line in ``planners.backends.base`` (``SOLVERS``, ``QP_SOLVERS``, ``CASADI_SOLVERS`` and
 ``QPSOLVERS_SOLVERS`` read that list).
 """
@@ -15,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import importlib.util
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -55,7 +60,9 @@ class PlannerSpec:
 
     Attributes:
         name: the planner's name (``plan(planner=...)``, ``--planner``, the ``planner`` column).
-        module: its module, relative to ``cdflow_drake.planners``.
+        module: its module, as an import names it: relative to ``cdflow_drake.planners`` with a leading dot
+            (``.reactive``), else absolute (``my_package.my_planner``: a planner of one's own); ``module_name`` is
+            the absolute name.
         cls: the planner class in ``module`` (a ``Planner``).
         options: the options dataclass in ``module`` (one per planner; its fields are the ``--opt`` names).
         summary: one line for ``--help``.
@@ -81,8 +88,13 @@ class PlannerSpec:
     raisable: tuple[str, ...] = ()
     check: str | None = None
 
+    @property
+    def module_name(self) -> str:
+        """The absolute name of the planner's module."""
+        return importlib.util.resolve_name(self.module, __package__)
+
     def _attr(self, name: str) -> Any:
-        return getattr(importlib.import_module(f"{__package__}.{self.module}"), name)
+        return getattr(importlib.import_module(self.module_name), name)
 
     def load(self) -> type:
         """The planner class (imports its module)."""
@@ -133,13 +145,19 @@ _REGISTRY: dict[str, PlannerSpec] = {}
 
 
 def register(spec: PlannerSpec) -> PlannerSpec:
-    """Add a planner (its name must be new)."""
+    """Add a planner (its name must be new; ``unregister`` takes it out again)."""
     if spec.name in _REGISTRY:
         raise ValueError(f"planner {spec.name!r} is already registered")
     if not spec.takes_field and (len(spec.solvers) != 1 or spec.field_column is None):
         raise ValueError(f"field-less planner {spec.name!r} needs one solver column and a field column")
     _REGISTRY[spec.name] = spec
     return spec
+
+
+def unregister(name: str) -> PlannerSpec:
+    """Take the planner ``name`` out of the registry (e.g. a test's own planner); returns its entry."""
+    get_planner(name)
+    return _REGISTRY.pop(name)
 
 
 def planner_names(takes_field: bool | None = None) -> tuple[str, ...]:
@@ -179,6 +197,11 @@ def fieldless_columns() -> dict[str, tuple[str, str]]:
     return {n: (s.field_column, s.solvers[0]) for n, s in _REGISTRY.items() if not s.takes_field}
 
 
+def preset_planners() -> tuple[str, ...]:
+    """The planners that have presets (``--preset`` configures them), in registration order."""
+    return tuple(n for n, s in _REGISTRY.items() if s.presets)
+
+
 def raisable_options() -> dict[str, tuple[str, ...]]:
     """Planner -> its budgets that ``--retry-failed`` may raise (planners that have some)."""
     return {n: s.raisable for n, s in _REGISTRY.items() if s.raisable}
@@ -186,17 +209,17 @@ def raisable_options() -> dict[str, tuple[str, ...]]:
 
 # ------------------------------------------------------------------------------------------- the planners
 register(PlannerSpec(
-    "reactive", "reactive", "ReactivePlanner", "ReactiveOptions",
+    "reactive", ".reactive", "ReactivePlanner", "ReactiveOptions",
     "the reactive step planner: one QP (or IPOPT NLP) per control step, the field as its constraint",
     presets="REACTIVE_PRESETS", raisable=("max_steps", "escapes", "connect"),
 ))
 register(PlannerSpec(
-    "trajopt", "trajopt", "TrajoptPlanner", "TrajoptOptions",
+    "trajopt", ".trajopt", "TrajoptPlanner", "TrajoptOptions",
     "trajectory optimisation over knots, the field at the knots and between them",
     solvers=CASADI_SOLVERS, presets="TRAJOPT_PRESETS",
 ))
 register(PlannerSpec(
-    "drake-kto", "kto", "KtoPlanner", "KtoOptions",
+    "drake-kto", ".kto", "KtoPlanner", "KtoOptions",
     "Drake's KinematicTrajectoryOptimization on the exact geometry (no field)",
     takes_field=False, solvers=("ipopt",), field_column="exact",
 ))
@@ -206,7 +229,7 @@ for _name, _what in (
     ("ompl-aorrtc", "AORRTC (asymptotically optimal RRT-Connect)"),
 ):
     register(PlannerSpec(
-        _name, "ompl", "OmplPlanner", "OmplOptions",
+        _name, ".ompl", "OmplPlanner", "OmplOptions",
         f"OMPL's {_what} with Drake's exact geometry as the collision checker (no field; pip install -e '.[peers]')",
         takes_field=False, solvers=("ompl",), field_column="exact", check="import_ompl",
     ))
