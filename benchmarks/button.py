@@ -57,7 +57,6 @@ from benchmarks.runner import (
     import_ray,
     load_config,
     run_and_log,
-    run_metadata,
     update_run_json,
     write_json_atomic,
 )
@@ -71,6 +70,7 @@ from cdflow_drake.button import (
     robot_alone,
     run_trial,
 )
+from cdflow_drake.provenance import run_metadata
 
 DEFAULT_FIELDS = ("sdf-ee", "cdf", "cdflow", "cdflow-mc")
 ZERO_LEVELS = ("field", "0")
