@@ -210,14 +210,15 @@ def test_verify_samples_jumps_to_the_nearest_touching_candidate():
 def test_verify_samples_with_cdflow_mc_on_a_real_placement(placements, alone):
     """The shipped CDFlow's samples, checked by Drake: regular placements touched free of self-collision.
 
-    (Of the first four regular placements at least one must succeed in 20 steps, and every success must hold up.
-    The per-link weights of 2026-12-17 touched none of them, an expected failure until the weights retrained on
-    2026-12-18, which pass.)"""
+    (Of the first four regular placements at least one must succeed in 20 steps, and every success must hold up;
+    the step cap decides, not the wall clock.)"""
     n_ok = 0
     for p in [p for p in placements if p["category"] == "regular"][:4]:
         scene = button.button_scene(p["center"])
         oracle = DrakeOracle(scene.obstacles)
-        res = button.run_trial(make_field("cdflow-mc", scene), oracle, alone, verify_samples=True, max_steps=20)
+        res = button.run_trial(
+            make_field("cdflow-mc", scene), oracle, alone, verify_samples=True, max_steps=20, time_limit=600.0
+        )
         if res["success"]:
             n_ok += 1
             d = oracle.min_distance(res["q"], max_distance=1.0).distance[0]
@@ -323,7 +324,9 @@ def test_button_cli_small_run_and_resume(tmp_path, capsys):
     )
     for name in ("table1.csv", "table1_by_category.csv", "placements.csv", "run.json", "table1.png"):
         assert (out / name).is_file()
-    assert {"benchmarks.button", "cdflow_drake.fields.sdf"} <= set(json.loads((out / "run.json").read_text())["modules"])
+    assert {"benchmarks.button", "cdflow_drake.fields.sdf"} <= set(
+        json.loads((out / "run.json").read_text())["modules"]
+    )
     assert (out / "table1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len((out / "placements.csv").read_text().splitlines()) == 7
     # resume: nothing left to run, no new lines
