@@ -389,11 +389,10 @@ def cage3_case():
 
 @pytest.mark.parametrize("solver", ["osqp", "qpoases"])
 def test_safety_filter_keeps_a_learned_field_out_of_collision(cage3_case, solver):
-    """cage_panda/0003 with the shipped cdflow: the field alone does not make it (the whole-robot weights reached
-    the goal through a cage bar with qpOASES, which the dense check found; the per-link ones stop in front of
-    it); with the Drake safety filter (the robust preset: with the escapes and the connect, as the per-link
-    weights of 2026-12-18 stick in a local minimum of the filtered single drive) the same planner reaches the goal
-    collision-free."""
+    """cage_panda/0003 with the shipped cdflow: the field alone does not make it (it stops short of the goal, or a
+    path that reaches it through a cage bar is caught by the dense check); with the Drake safety filter in the
+    robust preset (with the escapes and the connect, since the filtered single drive can stick in a local minimum)
+    the same planner reaches the goal collision-free, with the filter's rows in use."""
     problem, oracle, field = cage3_case
     alone = plan(problem, field, solver=solver, oracle=oracle)
     assert not alone.success

@@ -203,10 +203,10 @@ def test_replay_in_chromium_shows_the_orange_robot_framed(problem, tmp_path):
     assert n_meshes >= n_geometries
     robot = color_mask(img, ROBOT_RGBA)
     share = robot.mean()
-    # measured 2026-12-17 (Chromium 156, SwiftShader): 4.7 % of the pixels; 0.01 % before the fix (the robot
-    # grey, only the world axes' x line orange). The upper bound fails if the obstacles (the table top among
-    # them) took the robot's colour too.
+    # The robot covers about 4.7 % of the pixels (Chromium 156, SwiftShader); a robot left grey (only the world
+    # axes' x line orange) gives about 0.01 %, under the lower bound. The upper bound fails if the obstacles (the
+    # table top among them) took the robot's colour too.
     assert 0.02 < share < 0.25, f"{100 * share:.2f} % of the pixels have the robot's colour"
     width, height = robust_box(robot)
-    # measured: the robot's box 0.22 x 0.51 of the frame (before the fix, Meshcat's default camera: ~0.08 x 0.11)
+    # the robot's box is about 0.22 x 0.51 of the frame (~0.08 x 0.11 under Meshcat's default camera, unframed)
     assert height > 0.3 and width * height > 0.06, f"robot box {width:.2f} x {height:.2f} of the frame"
