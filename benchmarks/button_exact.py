@@ -16,9 +16,10 @@ For each button placement of ``benchmarks.button`` (same ``--seed``, same placem
   head reads where the start is far from contact) and where their first Newton step lands (Drake's distance to the
   button there, and whether it is a contact: a one-step success).
 
-``exact.jsonl`` (one line per trial, resumable), ``table.csv`` and the printed table: per category, the share of
-placements with ``d*`` beyond 1 rad (the learned fields' label truncation, ``ZeroSetConfig.truncate``) and beyond
-the step cap, the exact CDF's success and steps, and the learned fields' one-step successes.
+``exact.jsonl`` (one line per trial, resumable), ``table.csv`` and the printed table
+(``cdflow_drake.metrics.exact_reference_stats``): per category, the share of placements with ``d*`` beyond 1 rad
+(the learned fields' label truncation, ``ZeroSetConfig.truncate``) and beyond the step cap, the exact CDF's
+success and steps, and the learned fields' one-step successes.
 """
 
 from __future__ import annotations
@@ -38,7 +39,6 @@ from benchmarks.common import UsageError, add_output_options, add_weights_option
 from benchmarks.runner import ResultLog, check_config, run_metadata, update_run_json, write_json_atomic
 from cdflow_drake.button import (
     BUTTON_RADIUS,
-    CATEGORIES,
     HOME_Q,
     button_scene,
     exact_projection,
@@ -46,9 +46,8 @@ from cdflow_drake.button import (
     robot_alone,
     run_trial,
 )
+from cdflow_drake.metrics import exact_reference_stats
 
-TRUNCATION = 1.0
-"""rad: the learned fields' labels are clipped here (``sampling.zero_set.ZeroSetConfig.truncate``)."""
 KEYS = ("trial", "category", "d_exact", "contact_mm_exact", "self_collision_exact", "time_s")
 
 
@@ -92,42 +91,6 @@ def format_cell(x) -> str:
     if x is None:
         return "–"
     return f"{x:.2f}" if isinstance(x, float) else str(x)
-
-
-def exact_success(row: dict, contact_tol: float) -> bool:
-    return bool(
-        row["contact_mm_exact"] is not None
-        and row["contact_mm_exact"] <= 1000.0 * contact_tol
-        and not row["self_collision_exact"]
-    )
-
-
-def summarise(rows: list[dict], fields: list[str], contact_tol: float, max_step: float) -> list[dict]:
-    """One row per category and one for all: the shares and means of the module doc."""
-    out = []
-    for cat in (*CATEGORIES, "all"):
-        rs = [r for r in rows if cat == "all" or r["category"] == cat]
-        if not rs:
-            continue
-        d = np.array([r["d_exact"] if r["d_exact"] is not None else np.nan for r in rs], dtype=np.float64)
-        ok = [exact_success(r, contact_tol) for r in rs]
-        steps = [math.ceil(r["d_exact"] / max_step) for r, s in zip(rs, ok, strict=True) if s]
-        line = {
-            "category": cat,
-            "n": len(rs),
-            "median d* rad": float(np.nanmedian(d)) if np.isfinite(d).any() else None,
-            "d* > 1 rad %": 100.0 * float(np.mean(d > TRUNCATION)),
-            f"d* > {max_step:g} rad %": 100.0 * float(np.mean(d > max_step)),
-            "exact succ. %": 100.0 * float(np.mean(ok)),
-            "exact steps (cap)": float(np.mean(steps)) if steps else None,
-            "exact steps (no cap)": 1.0 if steps else None,
-        }
-        for name in fields:
-            v = np.array([r[f"{name}_start"] for r in rs], dtype=np.float64)
-            line[f"{name} C(start) median rad"] = float(np.median(v))
-            line[f"{name} one-step succ. %"] = 100.0 * float(np.mean([r[f"{name}_step1_contact"] for r in rs]))
-        out.append(line)
-    return out
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -208,7 +171,9 @@ def _main(args, argv) -> int:
     rows = sorted((r for r in done.values() if r["trial"] < args.trials), key=lambda r: r["trial"])
     if not rows:
         raise UsageError(f"no results in {path}")
-    summary = summarise(rows, [f for f in args.fields if f"{f}_start" in rows[0]], args.contact_tol, args.max_step)
+    summary = exact_reference_stats(
+        rows, [f for f in args.fields if f"{f}_start" in rows[0]], args.contact_tol, args.max_step
+    )
     tables.write_csv(out / "table.csv", summary)
     if not args.quiet:
         keys = list(summary[0])

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks import tables
+from cdflow_drake.metrics import FIELD_ORDER, PLANNER_ORDER, SOLVER_ORDER, order
 
 
 def _pyplot():
@@ -44,17 +45,17 @@ def save_table2_plot(
 ) -> Path | None:
     """Success % per solver and field (one panel per planner), and per set (a heatmap per field), as a PNG.
 
-    ``summary_rows`` and ``per_set_rows`` are the long rows of ``tables.summary`` and ``tables.per_set``;
+    ``summary_rows`` and ``per_set_rows`` are the long rows of ``metrics.summary`` and ``metrics.per_set_stats``;
     ``n_problems`` maps each planner to its number of problems (for the titles).
     """
     plt = _pyplot()
     if plt is None or not summary_rows:
         return None
     stats = {(s["planner"], s["solver"], s["field"]): s for s in summary_rows}
-    planners = tables._order({k[0] for k in stats}, tables.PLANNER_ORDER)
-    fields = tables._order({k[2] for k in stats}, tables.FIELD_ORDER)
+    planners = order({k[0] for k in stats}, PLANNER_ORDER)
+    fields = order({k[2] for k in stats}, FIELD_ORDER)
     sets = sorted({r["set"] for r in per_set_rows})
-    columns = [(p, s) for p in planners for s in tables._order({k[1] for k in stats if k[0] == p}, tables.SOLVER_ORDER)]
+    columns = [(p, s) for p in planners for s in order({k[1] for k in stats if k[0] == p}, SOLVER_ORDER)]
     fig, axes = plt.subplots(
         2, max(len(planners), len(fields)), figsize=(4.5 * max(len(planners), len(fields)), 8.5), squeeze=False
     )

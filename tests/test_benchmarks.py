@@ -17,6 +17,7 @@ import motionbenchmaker_data as mbm_data
 from benchmarks import mbm, tables
 from benchmarks.common import choose_names
 from benchmarks.runner import ProcessExecutor, ResultLog, SerialExecutor, execute, probe_task
+from cdflow_drake import metrics
 from cdflow_drake.fields.base import DEFAULT_DENSITY
 from cdflow_drake.planners.status import PlanStatus, row_status, status_from_reason
 
@@ -303,16 +304,16 @@ def test_statuses_of_old_lines_are_read_from_their_reasons():
 def test_tables_count_errors_by_status(tmp_path):
     rows = _synthetic_rows()[:3]
     rows[0] = {**rows[0], "success": False, "failure_reason": "error: RuntimeError: boom"}  # an old line
-    assert tables.cell_stats(rows)["errors"] == 1
+    assert metrics.cell_stats(rows)["errors"] == 1
     rows[1] = {**rows[1], "success": False, "status": "error", "failure_reason": "error: TypeError: bug"}
-    assert tables.cell_stats(rows)["errors"] == 2
+    assert metrics.cell_stats(rows)["errors"] == 2
     # mbm's report reads the statuses from extras.jsonl (last line of a key counts)
     key = {k: rows[2][k] for k in mbm.KEY_FIELDS}
     (tmp_path / mbm.EXTRAS_FILE).write_text(
         json.dumps({**key, "status": "succeeded"}) + "\n" + json.dumps({**key, "status": "error"}) + "\n"
     )
     merged = mbm.with_statuses(rows, tmp_path / mbm.EXTRAS_FILE)
-    assert merged[2]["status"] == "error" and "status" not in rows[2] and tables.cell_stats(merged)["errors"] == 3
+    assert merged[2]["status"] == "error" and "status" not in rows[2] and metrics.cell_stats(merged)["errors"] == 3
 
 
 def test_table2_layout_from_synthetic_rows():
@@ -694,7 +695,7 @@ def test_the_cli_reads_the_planner_registry(capsys):
     from cdflow_drake.planners import ALL_PLANNERS, registry
 
     names = registry.planner_names()
-    assert mbm.PLANNERS == names == tables.PLANNER_ORDER == ALL_PLANNERS
+    assert mbm.PLANNERS == names == metrics.PLANNER_ORDER == ALL_PLANNERS
     assert mbm.FIELDLESS == {p: (registry.get_planner(p).field_column, registry.get_planner(p).solvers[0])
                              for p in names if not registry.get_planner(p).takes_field}
     assert mbm.RAISABLE_OPTIONS == {"reactive": ("max_steps", "escapes", "connect")}

@@ -160,10 +160,10 @@ def test_every_module_imports_in_a_fresh_interpreter():
     assert out.stdout.strip().splitlines()[-1] == "FAILED", out.stdout[-3000:]
 
 
-def test_the_planner_registry_and_tables_do_not_pull_in_drake():
+def test_the_planner_registry_metrics_and_tables_do_not_pull_in_drake():
     """What the benchmark CLI reads at import time stays light (no Drake, CasADi or torch)."""
     code = (
-        "import sys, benchmarks.mbm, benchmarks.tables, cdflow_drake.planners.status;"
+        "import sys, benchmarks.mbm, benchmarks.tables, cdflow_drake.metrics, cdflow_drake.planners.status;"
         "heavy = [m for m in ('pydrake', 'casadi', 'torch') if m in sys.modules]; print(heavy)"
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)

@@ -10,7 +10,8 @@ import pytest
 pytest.importorskip("ompl", reason="the OMPL peers need ompl: pip install -e '.[peers]'")
 
 import motionbenchmaker_data as mbm_data
-from benchmarks import mbm, tables
+from benchmarks import mbm
+from cdflow_drake import metrics
 from cdflow_drake.limits import MBM
 from cdflow_drake.oracle import DrakeOracle
 from cdflow_drake.planners import ALL_PLANNERS, PEER_PLANNERS, PlanResult, PlanStatus, check_planner_name, plan
@@ -49,7 +50,7 @@ def test_the_registry_lists_the_ompl_planners():
     assert set(PEER_PLANNERS) <= set(ALL_PLANNERS) and set(PEER_PLANNERS) <= set(mbm.PLANNERS)
     assert mbm.OMPL_PLANNERS == tuple(OMPL_PLANNERS)  # read from the registry (which imports no planner)
     assert all(mbm.FIELDLESS[p] == (OMPL_FIELD, OMPL_SOLVER) for p in OMPL_PLANNERS)
-    assert set(OMPL_PLANNERS) <= set(tables.PLANNER_ORDER)
+    assert set(OMPL_PLANNERS) <= set(metrics.PLANNER_ORDER)
     with pytest.raises(ValueError, match="valid planners: reactive, trajopt, drake-kto, ompl-rrtconnect, ompl-bitstar, ompl-aorrtc"):
         check_planner_name("rrt")
 

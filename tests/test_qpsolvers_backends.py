@@ -251,6 +251,7 @@ def test_mbm_solver_groups(capsys, monkeypatch):
 
 def test_step_times_table_and_labels():
     from benchmarks import tables
+    from cdflow_drake import metrics
 
     rows = [
         {"set": "box_panda", "index": i, "planner": "reactive", "field": "cdflow", "solver": s, "opt_steps": 100,
@@ -264,6 +265,6 @@ def test_step_times_table_and_labels():
     by = {r["solver"]: r for r in csv_rows}
     assert by["osqp"]["step_ms_median"] == pytest.approx(2.0) and by["qp-daqp"]["step_ms_median"] == pytest.approx(1.0)
     assert by["osqp"]["n"] == 3
-    assert set(QPSOLVERS) <= set(tables.SOLVER_LABEL) and set(QPSOLVERS) <= set(tables.SOLVER_ORDER)
+    assert set(QPSOLVERS) <= set(tables.SOLVER_LABEL) and set(QPSOLVERS) <= set(metrics.SOLVER_ORDER)
     t2, _ = tables.table2(rows)
     assert "DAQP (qps)" in t2

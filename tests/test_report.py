@@ -76,7 +76,7 @@ def test_table2_numbers_from_results(mbm_run, tmp_path, capsys):
     lines = [json.loads(x) for x in (mbm_run / "results.jsonl").read_text().splitlines()]
     assert {r["field"] for r in lines} == {"none", "sdf"} and len(lines) == 2
     expected = ["OSQP"]
-    for field in ("none", "sdf"):  # tables.FIELD_ORDER: the null field first
+    for field in ("none", "sdf"):  # metrics.FIELD_ORDER: the null field first
         (r,) = [x for x in lines if x["field"] == field]
         expected += [f"{100.0 * r['success']:.1f}", f"{r['track_error_rad']:.2f}", f"{r['opt_steps']:.0f}"]
     table2, outcomes = _table_rows(md, "OSQP")
