@@ -55,7 +55,7 @@ REPO = Path(__file__).resolve().parents[1]
 WEIGHTS_DIR = REPO / "cdflow_drake" / "weights"
 LEARNED_FIELDS = {"cdf": "cdf", "cdflow": "cdflow", "cdflow-mc": "cdflow"}
 """Field name -> the shipped weights file (``cdflow_drake/weights/<net>.pt``) it loads."""
-RENDER_ONLY = ("benchmarks/report.py", "benchmarks/plots.py", "benchmarks/tables.py", "benchmarks/peers.py")
+RENDER_ONLY = ("benchmarks/report.py", "benchmarks/plots.py", "benchmarks/tables.py", "benchmarks/peers.py", "cdflow_drake/metrics.py")
 """Files whose changes cannot make a run stale: the report recomputes its tables and plots with them."""
 NOT_RUN = (
     *RENDER_ONLY,

@@ -193,7 +193,13 @@ def test_only_files_a_run_executes_make_it_stale(mbm_run, tmp_path):
     assert not report.matters("cdflow_drake/planners/reactive.py", button)
     assert not report.matters("cdflow_drake/planners/ompl.py", mbm_kind)
     assert not report.matters("benchmarks/button.py", mbm_kind) and report.matters("benchmarks/button.py", button)
-    for path in ("benchmarks/report.py", "benchmarks/tables.py", "cdflow_drake/train.py", "cdflow_drake/weights/cdf.md"):
+    for path in (
+        "benchmarks/report.py",
+        "benchmarks/tables.py",
+        "cdflow_drake/metrics.py",
+        "cdflow_drake/train.py",
+        "cdflow_drake/weights/cdf.md",
+    ):
         assert not report.matters(path, mbm_kind) and not report.matters(path, button)
 
 
