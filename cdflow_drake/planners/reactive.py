@@ -110,17 +110,40 @@ bound): with every step's segment checked a coarser step is safe, and a plan tak
 REACTIVE_PRESETS: dict[str, dict] = {
     "paper": {},
     "field": {
-        "escapes": 5, "escape_growth": 1.0, "connect": 4, "max_steps": 4000,
-        "lookahead": 2, "margin": FIELD_MARGIN, "u_max": 1.0, "row_conflict": "relax",
+        "escapes": 5,
+        "escape_growth": 1.0,
+        "connect": 4,
+        "max_steps": 4000,
+        "lookahead": 2,
+        "margin": FIELD_MARGIN,
+        "u_max": 1.0,
+        "row_conflict": "relax",
     },
     "field-robust": {
-        "field_guard": True, "escapes": 5, "escape_growth": 1.0, "connect": 72, "plain_drives": 2,
-        "max_steps": 24000, "dt": ROBUST_DT, "shortcut": True, "join_radius": 0.2,
-        "lookahead": 2, "margin": FIELD_MARGIN, "row_conflict": "relax",
+        "field_guard": True,
+        "escapes": 5,
+        "escape_growth": 1.0,
+        "connect": 72,
+        "plain_drives": 2,
+        "max_steps": 24000,
+        "dt": ROBUST_DT,
+        "shortcut": True,
+        "join_radius": 0.2,
+        "lookahead": 2,
+        "margin": FIELD_MARGIN,
+        "row_conflict": "relax",
     },
     "robust": {
-        "safety": True, "escapes": 5, "escape_growth": 1.0, "connect": 72, "plain_drives": 2, "max_steps": 24000,
-        "dt": ROBUST_DT, "shortcut": True, "safety_check_every": 4, "join_radius": 0.2,
+        "safety": True,
+        "escapes": 5,
+        "escape_growth": 1.0,
+        "connect": 72,
+        "plain_drives": 2,
+        "max_steps": 24000,
+        "dt": ROBUST_DT,
+        "shortcut": True,
+        "safety_check_every": 4,
+        "join_radius": 0.2,
     },
 }
 """Named option sets (why each is set so: docs/design.md, "The robust preset" and "The field preset"):
@@ -158,7 +181,9 @@ def resolve_margin(margin: float | dict | None, units: str) -> float:
         return default_margin(units)
     if isinstance(margin, dict):
         if units not in margin:
-            raise ValueError(f"margin {margin} has no entry for the field's units {units!r}; give one, e.g. {{{units!r}: 0.05}}")
+            raise ValueError(
+                f"margin {margin} has no entry for the field's units {units!r}; give one, e.g. {{{units!r}: 0.05}}"
+            )
         margin = margin[units]
     return float(margin)
 
@@ -372,7 +397,9 @@ class ReactivePlanner:
         if o.safety and not 0 <= o.safety_margin < o.safety_activation:
             raise ValueError("safety: need 0 <= safety_margin < safety_activation")
         if int(o.safety_check_every) != o.safety_check_every or o.safety_check_every < 1:
-            raise ValueError(f"safety_check_every must be an integer >= 1 (1: every sample), got {o.safety_check_every}")
+            raise ValueError(
+                f"safety_check_every must be an integer >= 1 (1: every sample), got {o.safety_check_every}"
+            )
         self._n_safe = 2 * SAFETY_ROWS if o.safety else 0  # rows at q_k, rows at the tentative q_{k+1}
         if o.link_rows and not self.evaluator.has_per_link:
             raise ValueError(f"link_rows=True needs a field with per-link values; {self.evaluator.name!r} has none")
@@ -386,8 +413,15 @@ class ReactivePlanner:
         # The QP step also holds the lookahead rows; IPOPT's keeps the field row nonlinear and has no lookahead.
         n_rows = self._n_safe + (int(o.lookahead) if self.solver in QP_SOLVERS else 0)
         self._step = make_step(
-            self.solver, Q=self.Q, R=self.R, dt=o.dt, n_rows=n_rows, options=o.solver_options,
-            evaluator=self.evaluator, should_stop=self._should_stop, hessian=o.ipopt_hessian,
+            self.solver,
+            Q=self.Q,
+            R=self.R,
+            dt=o.dt,
+            n_rows=n_rows,
+            options=o.solver_options,
+            evaluator=self.evaluator,
+            should_stop=self._should_stop,
+            hessian=o.ipopt_hessian,
             shortcut=o.ipopt_shortcut,
         )
 
@@ -417,8 +451,15 @@ class ReactivePlanner:
         lb, ub = self._bounds(q)
         o = self.opt
         return StepContext(
-            dt=o.dt, lb=lb, ub=ub, goal=goal, relax_radius=o.goal_relax_radius, margin=self.margin, floor=floor,
-            relax_fraction=self.relax_fraction, field=sample,
+            dt=o.dt,
+            lb=lb,
+            ub=ub,
+            goal=goal,
+            relax_radius=o.goal_relax_radius,
+            margin=self.margin,
+            floor=floor,
+            relax_fraction=self.relax_fraction,
+            field=sample,
         )
 
     def _solve(self, q, target, ctx: StepContext, fr: FieldRowValue, blocks: list[Rows], u0) -> StepAnswer:
@@ -427,7 +468,9 @@ class ReactivePlanner:
         A, b = stack_rows(*blocks)
         return self._step.solve(StepProblem(q, target, ctx.lb, ctx.ub, u0, fr, A, b, self.margin))
 
-    def _lookahead(self, q, target, ctx: StepContext, fr: FieldRowValue, blocks: list[Rows], u) -> tuple[np.ndarray, int]:
+    def _lookahead(
+        self, q, target, ctx: StepContext, fr: FieldRowValue, blocks: list[Rows], u
+    ) -> tuple[np.ndarray, int]:
         """QP solvers, ``lookahead > 0``: add the field row re-linearised at the tentative next configuration
         while it falls short (module docstring), at most ``lookahead`` times; the step and the extra iterations.
         These rows are not relaxed with the link rows (``row_conflict``): a contradicting one ends the loop."""
@@ -450,8 +493,9 @@ class ReactivePlanner:
         the (field row, rows) lowered."""
         if not np.isfinite(fr.need):
             return u0, False, "relaxation failed", 0, (fr, rows)
-        delta = joint_shortfall(np.vstack([ctx.dt * fr.grad[None], rows[0]]), np.concatenate([[fr.need], rows[1]]),
-                                ctx.lb, ctx.ub)
+        delta = joint_shortfall(
+            np.vstack([ctx.dt * fr.grad[None], rows[0]]), np.concatenate([[fr.need], rows[1]]), ctx.lb, ctx.ub
+        )
         if delta is None:
             return u0, False, "relaxation failed", 0, (fr, rows)
         fr2 = FieldRowValue(fr.c, fr.need - delta - SLACK, fr.grad)
@@ -508,7 +552,12 @@ class ReactivePlanner:
         self._step.reset()
 
     def drive_leg(
-        self, state: RunState, target: np.ndarray, stop: np.ndarray, *, budget: float | None = None,
+        self,
+        state: RunState,
+        target: np.ndarray,
+        stop: np.ndarray,
+        *,
+        budget: float | None = None,
         watch_stuck: bool = False,
     ) -> Leg:
         """One leg (``planners.leg``): step from ``state.path[-1]`` towards ``target`` (7,) rad, appending every
@@ -532,7 +581,9 @@ class ReactivePlanner:
             if d <= o.goal_tol:
                 return Leg(LegEnd.STOP)
             if ev.deadline is not None and time.perf_counter() > ev.deadline:
-                return Leg(LegEnd.FAILED, Failure(PlanStatus.TIMEOUT, f"timeout after {o.time_limit_s:g} s ({k} steps)"))
+                return Leg(
+                    LegEnd.FAILED, Failure(PlanStatus.TIMEOUT, f"timeout after {o.time_limit_s:g} s ({k} steps)")
+                )
             if k == k0:  # the leg's own tests start after its first step; the stuck window starts here
                 best, best_k = d, k
             elif np.linalg.norm(q - target) <= o.goal_tol:
@@ -545,10 +596,13 @@ class ReactivePlanner:
                 elif k - best_k >= o.stuck_window:
                     if self._join(st, stop, d):
                         return Leg(LegEnd.STOP)
-                    return Leg(LegEnd.STUCK, Failure(
-                        PlanStatus.STUCK,
-                        f"stuck: no progress towards the goal in {o.stuck_window} steps (local minimum), {d:.3g} rad away",
-                    ))
+                    return Leg(
+                        LegEnd.STUCK,
+                        Failure(
+                            PlanStatus.STUCK,
+                            f"stuck: no progress towards the goal in {o.stuck_window} steps (local minimum), {d:.3g} rad away",
+                        ),
+                    )
             # One field call: with per-link values the field row is the minimising group's, the others link rows.
             sample = read_field(ev, q, self.link_rows)
             if sample is None:
@@ -561,11 +615,18 @@ class ReactivePlanner:
                 return Leg(LegEnd.FAILED, _field_failure(ev, k, o.time_limit_s))
             if not ok or not np.all(np.isfinite(u)):
                 if ev.deadline is not None and time.perf_counter() > ev.deadline:
-                    return Leg(LegEnd.FAILED, Failure(
-                        PlanStatus.TIMEOUT, f"timeout after {o.time_limit_s:g} s ({k} steps; {self.solver}: {st.status})"
-                    ))
+                    return Leg(
+                        LegEnd.FAILED,
+                        Failure(
+                            PlanStatus.TIMEOUT,
+                            f"timeout after {o.time_limit_s:g} s ({k} steps; {self.solver}: {st.status})",
+                        ),
+                    )
                 if safety is None and o.escapes == 0:
-                    return Leg(LegEnd.FAILED, Failure(PlanStatus.SOLVER_FAILED, f"{self.solver} failed in step {k}: {st.status}"))
+                    return Leg(
+                        LegEnd.FAILED,
+                        Failure(PlanStatus.SOLVER_FAILED, f"{self.solver} failed in step {k}: {st.status}"),
+                    )
                 if safety is None:
                     # With escapes (the field preset) a failed step (OSQP's iteration cap, QRQP's false success
                     # on a nearly degenerate step) is a zero step: the stuck test and the escapes take over.
@@ -618,7 +679,10 @@ class ReactivePlanner:
         safety = None
         if o.safety:
             safety = SafetyFilter(
-                oracle, margin=o.safety_margin, activation=o.safety_activation, max_rows=SAFETY_ROWS,
+                oracle,
+                margin=o.safety_margin,
+                activation=o.safety_activation,
+                max_rows=SAFETY_ROWS,
                 check_every=every,
             )
         fwd = RunState(path=[start.copy()], rng=np.random.default_rng(o.seed), goal=goal, safety=safety, guard=safety)
@@ -671,7 +735,9 @@ class ReactivePlanner:
         self._step.n_shortcut = 0
         split0 = _solver_split(self._step)
         if o.shortcut and not o.field_guard and oracle is None:
-            raise ValueError("shortcut=True checks the shortcuts with Drake: pass oracle=DrakeOracle.for_problem(problem)")
+            raise ValueError(
+                "shortcut=True checks the shortcuts with Drake: pass oracle=DrakeOracle.for_problem(problem)"
+            )
         every = o.safety_check_every if o.safety else 1
         try:
             fwd, safety, failure, path, shortcut, lazy_ok = self._run(start, goal, oracle, every)
@@ -713,9 +779,12 @@ class ReactivePlanner:
             res.extra["failed_steps"] = fwd.n_failed_steps
         if o.field_guard and isinstance(fwd.guard, FieldGuard):
             res.extra.update(
-                guard_checks=fwd.guard.n_checks, guard_refused=fwd.guard.n_refused,
-                guard_halvings=fwd.guard.n_halvings, guard_uncertified=fwd.guard.n_uncertified,
-                guard_samples=fwd.guard.n_samples, n_joins=fwd.n_joins,
+                guard_checks=fwd.guard.n_checks,
+                guard_refused=fwd.guard.n_refused,
+                guard_halvings=fwd.guard.n_halvings,
+                guard_uncertified=fwd.guard.n_uncertified,
+                guard_samples=fwd.guard.n_samples,
+                n_joins=fwd.n_joins,
             )
         if safety is not None:
             res.extra.update(
