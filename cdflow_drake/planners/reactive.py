@@ -107,60 +107,96 @@ ROBUST_DT = 0.08
 bound): with every step's segment checked a coarser step is safe, and a plan takes a quarter of the steps
 (docs/design.md, "The robust preset")."""
 
-REACTIVE_PRESETS: dict[str, dict] = {
+STEPS: dict[str, dict] = {
     "paper": {},
-    "field": {
-        "escapes": 5,
-        "escape_growth": 1.0,
-        "connect": 4,
-        "max_steps": 4000,
-        "lookahead": 2,
-        "margin": FIELD_MARGIN,
-        "u_max": 1.0,
-        "row_conflict": "relax",
-    },
-    "field-robust": {
-        "field_guard": True,
-        "escapes": 5,
-        "escape_growth": 1.0,
-        "connect": 72,
-        "plain_drives": 2,
-        "max_steps": 24000,
-        "dt": ROBUST_DT,
-        "shortcut": True,
-        "join_radius": 0.2,
-        "lookahead": 2,
-        "margin": FIELD_MARGIN,
-        "row_conflict": "relax",
-    },
-    "robust": {
-        "safety": True,
-        "escapes": 5,
-        "escape_growth": 1.0,
-        "connect": 72,
-        "plain_drives": 2,
-        "max_steps": 24000,
-        "dt": ROBUST_DT,
-        "shortcut": True,
-        "safety_check_every": 4,
-        "join_radius": 0.2,
-    },
+    "slow": {"u_max": 1.0},
+    "coarse": {"dt": ROBUST_DT},
 }
-"""Named option sets (why each is set so: docs/design.md, "The robust preset" and "The field preset"):
+"""The control step (``dt``, ``u_max``): ``paper`` 0.02 s at 2 rad/s per joint (0.04 rad per step); ``slow`` half
+the velocity bound (0.02 rad per step); ``coarse`` a 0.08 s step (``ROBUST_DT``) at the same velocity bound, for
+a planner whose steps are segment-checked."""
+
+STRATEGIES: dict[str, dict] = {
+    "paper": {},
+    "escapes-connect": {"escapes": 5, "escape_growth": 1.0, "connect": 4, "max_steps": 4000},
+    "connect-first": {"escapes": 5, "escape_growth": 1.0, "connect": 72, "plain_drives": 2, "max_steps": 24000},
+}
+"""The drives and their step budget: ``paper`` one drive of 300 steps; ``escapes-connect`` up to 5 random escapes
+of growing length per drive and up to 4 connect rounds, 4000 steps for all drives together;
+``connect-first`` the connect at the first stuck (the forward drive and the drive from the goal make no
+escapes, ``plain_drives=2``), the later of its 72 rounds with their escapes, 24000 steps."""
+
+GUARDS: dict[str, dict] = {
+    "paper": {},
+    "drake-filter": {"safety": True, "safety_check_every": 4},
+    "field-guard": {"field_guard": True},
+}
+"""What checks a step while planning: ``paper`` nothing (the field rows alone); ``drake-filter`` Drake's safety
+filter (``planners.safety``), every 4th of the judge's samples of a step while driving and all of them on the
+final path; ``field-guard`` the field's own Lipschitz-certified segment check (``planners.field_guard``), no
+Drake query until the judge's check."""
+
+REFINES: dict[str, dict] = {
+    "paper": {},
+    "shortcut-join": {"shortcut": True, "join_radius": 0.2},
+}
+"""Refinements a segment check accepts (the field's guard under ``field_guard``, else Drake's dense check of the
+oracle passed to ``plan``): ``paper`` none; ``shortcut-join`` greedy shortcuts of a path that reached the goal
+and, for a leg stuck within 0.2 rad of its aim, the straight segment to the aim (a join needs the Drake filter
+or the field's guard)."""
+
+FIELD_ROWS: dict[str, dict] = {
+    "paper": {},
+    "learned-field": {"lookahead": 2, "margin": FIELD_MARGIN, "row_conflict": "relax"},
+}
+"""The field's rows in a step: ``paper`` one linearisation at ``q_k``, the ``DEFAULT_MARGIN`` and, on a conflict
+with the link rows, the field row alone; ``learned-field`` up to two lookahead rows, the margins of
+``FIELD_MARGIN`` and conflicting rows relaxed together (``planners.relax``)."""
+
+OPTION_GROUPS: dict[str, dict[str, dict]] = {
+    "guard": GUARDS,
+    "strategy": STRATEGIES,
+    "step": STEPS,
+    "refine": REFINES,
+    "rows": FIELD_ROWS,
+}
+"""The option groups a preset chooses from, by ``compose``'s keyword."""
+
+
+def compose(
+    *, guard: str = "paper", strategy: str = "paper", step: str = "paper", refine: str = "paper", rows: str = "paper"
+) -> dict:
+    """The options of one named choice per option group (``GUARDS``, ``STRATEGIES``, ``STEPS``, ``REFINES``,
+    ``FIELD_ROWS``; ``paper``: the group's defaults, no options), merged into a new dict."""
+    chosen = {"guard": guard, "strategy": strategy, "step": step, "refine": refine, "rows": rows}
+    out: dict = {}
+    for group, name in chosen.items():
+        options = OPTION_GROUPS[group]
+        if name not in options:
+            raise ValueError(f"unknown {group} {name!r}; valid: {', '.join(options)}")
+        out.update(options[name])
+    return out
+
+
+REACTIVE_PRESETS: dict[str, dict] = {
+    "paper": compose(),
+    "field": compose(strategy="escapes-connect", step="slow", rows="learned-field"),
+    "field-robust": compose(
+        guard="field-guard", strategy="connect-first", step="coarse", refine="shortcut-join", rows="learned-field"
+    ),
+    "robust": compose(guard="drake-filter", strategy="connect-first", step="coarse", refine="shortcut-join"),
+}
+"""Named option sets, each a choice per option group (``compose``; why each is set so: docs/design.md, "The
+robust preset" and "The field preset"):
 
 - ``paper``: the defaults, the paper's planner: the field alone, one drive, 300 steps.
 - ``field``: the field still the only collision constraint (no Drake geometry until the judge's check), with the
-  random escapes and the connect, two lookahead rows, the margin of ``FIELD_MARGIN``, half the velocity bound
-  (1 rad/s: 0.02 rad per joint and step) and conflicting link rows relaxed together (``row_conflict``).
-- ``robust``: the Drake safety filter, the escapes and the connect, 24000 steps for all drives together, a
-  0.08 s step (``ROBUST_DT``) and the Drake-checked shortcut of the path (``shortcut``). The connect comes first:
-  the forward drive and the drive from the goal make no escapes (``plain_drives=2``), the later of the 72
-  connect rounds have theirs. The filter checks every 4th of the judge's samples of a step while driving and the
-  final path's steps at all of them (``safety_check_every``), and a leg stuck within 0.2 rad of its aim joins it
-  by a straight, Drake-checked segment (``join_radius``).
-- ``field-robust``: the robust preset's drives, step, shortcut and join with the field's own segment check
-  (``field_guard``) in the Drake filter's place, and the field preset's lookahead rows, margin and relaxed
-  link rows: no Drake query until the judge's check."""
+  random escapes and the connect, the ``slow`` step and the ``learned-field`` rows.
+- ``robust``: the Drake safety filter, the connect first and then the escapes, the ``coarse`` step, and the
+  Drake-checked shortcut of the path and joins of stuck legs (``shortcut-join``).
+- ``field-robust``: the robust preset's drives, step, shortcut and joins with the field's own segment check
+  (``field_guard``) in the Drake filter's place, and the field preset's rows: no Drake query until the judge's
+  check."""
 
 
 def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> Failure:
@@ -207,57 +243,25 @@ def _weight_matrix(w, name: str) -> np.ndarray:
 class ReactiveOptions:
     """Options of the reactive planner (units: rad, s).
 
-    Attributes:
+    The fields are flat (``plan(..., **options)``, ``benchmarks.mbm --opt KEY=VALUE``); they are documented in
+    the option groups the presets choose from (``compose``), then the solver's and the run's.
+
+    Step (``STEPS``):
         dt: integration step, s.
         u_max: joint velocity bound(s), rad/s (scalar or (7,)); Panda's datasheet allows 2.175-2.61 rad/s.
         Q: goal weight (scalar, (7,) diagonal or (7, 7)); default the CDF authors' diagonal.
         R: velocity weight (scalar, (7,) or (7, 7)).
+        limits: joint limits (``JointLimits`` or a name, default ``MBM``).
+
+    Field rows (``FIELD_ROWS``):
         margin: constraint margin in field units (None: 0.01 m for ``sdf``, 0.02 rad otherwise; a mapping
             {units: value} picks by the field's units, as the ``field`` preset's ``FIELD_MARGIN``).
         goal_relax_radius: the margin shrinks linearly to 0 within this joint distance of the goal, rad.
-        goal_tol: goal tolerance on ``||q - q_goal||``, rad.
-        max_steps: step cap.
-        stuck_window, stuck_tol: stop when the best distance to the goal has not improved by ``stuck_tol``
-            in ``stuck_window`` steps.
-        limits: joint limits (``JointLimits`` or a name, default ``MBM``).
-        time_limit_s: wall-time limit of one ``plan`` call (None: none).
-        ipopt_hessian: IPOPT's Hessian, ``limited-memory`` or ``exact`` (field curvature dropped).
-        ipopt_shortcut: skip IPOPT's nonlinear solve where it cannot change the answer: the field row is
-            inactive at the linearised step and the true constraint holds there (one field call instead of
-            IPOPT's ~9; ``extra["n_ipopt_shortcut"]`` counts them). False: always solve (the reference).
-        lookahead: QP solvers only; 0 = the single linearisation of docs/design.md, "The reactive step (paper preset)". k > 0: after solving, evaluate the
-            field at the tentative next configuration and, if it falls short of the margin (the minimum
-            switched to another obstacle or link), add that linearisation as a second row and re-solve, up
-            to k times (one extra field call per step, reused by the next step).
-        escapes: when stuck (a local minimum), head for a random waypoint instead of failing, at most this
-            many times per drive (the run from the start, and each ``connect`` round) (Barraquand and Latombe's randomized path planner; 0 = off, the paper's planner).
-            The waypoint is ``escape_radius`` rad away, the best by field value of ``ESCAPE_CANDIDATES`` (8) random
-            directions; it is followed (same constraints) for at most ``escape_steps`` steps, then the goal
-            again with a fresh stuck window. ``escape_growth`` g: the i-th escape of a drive (i = 0, 1, ...)
-            goes ``(1 + g i)`` times as far and may take as many times the steps (random walks of growing
-            length, as in the randomized path planner). ``seed`` seeds the directions.
-        connect: when the run from the start is stuck (after its escapes), drive from the goal to the start
-            (the reverse problem), then alternately from one path's end to the other path's nearest node, at
-            most ``connect`` drives, until they meet (a greedy bidirectional connect, as RRT-Connect's, with two
-            paths instead of trees); the path is then the start's run up to the meeting node followed by the
-            goal's run reversed. 0 = off. All drives share ``max_steps``.
-        plain_drives: with ``connect``, the first this many drives (the run from the start, then the connect's
-            rounds in order) make no escapes, so that the connect starts at the first stuck and the escapes come
-            in the later rounds (0: every drive has its escapes).
-        safety: add the Drake safety filter (``planners.safety``): exact-geometry rows near contact and
-            backtracking of colliding steps, so the executed path is collision-free by construction. Needs a
-            ``DrakeOracle`` passed to ``plan``. Off by default (the paper's setting: the field alone).
-        safety_margin, safety_activation: the filter's exact clearance margin and activation distance, m
-            (``SAFETY_ROWS`` closest pairs at most, at ``q_k`` and again at the tentative ``q_{k+1}``).
-        safety_check_every: while driving, the filter checks every this-many-th of the judge's samples of a step
-            (and its end); the control steps left in the final path (after the shortcut) are then checked at every
-            sample, and if one collides the whole plan is made again with every sample checked
-            (``extra["safety_replanned"]``; its time counts). 1 = every sample while driving (the reference).
-        join_radius: with a segment check (the safety filter or ``field_guard``): a leg that is stuck within
-            this distance of its aim (rad) ends with the straight segment to the aim, cut into steps of at most
-            ``u_max dt`` per joint, when the check passes those steps at every one of the judge's samples
-            (``extra["n_joins"]`` counts them). For a learned field that reads below its margin next to a goal
-            in a tight spot, where the margin row holds the robot back. 0 = off (the paper and field presets).
+        lookahead: QP solvers only; 0 = the single linearisation of docs/design.md, "The reactive step (paper
+            preset)". k > 0: after solving, evaluate the field at the tentative next configuration and, if it
+            falls short of the margin (the minimum switched to another obstacle or link), add that
+            linearisation as a second row and re-solve, up to k times (one extra field call per step, reused by
+            the next step).
         link_rows: one linearised row per link group besides the scene minimum's (``c_j(q_k) + grad c_j .
             u dt >= m_k`` for each group j within ``link_activation`` of the margin), so that another link
             cannot enter an obstacle while the minimum switches. None: on when the field has per-link values
@@ -270,13 +274,38 @@ class ReactiveOptions:
             link rows are dropped if the relaxed step still fails. ``extra["link_rows_relaxed"]`` and
             ``extra["link_rows_dropped"]`` count the steps. The ``field`` and ``field-robust`` presets relax
             (docs/planners.md, "Conflicting field rows").
-        shortcut: after a drive that reached the goal, shorten the path by greedy shortcuts
-            (``planners.refine.shortcut_steps``, as OMPL simplifies its paths), each cut into steps of at most the
-            step bound (``u_max dt`` per joint), so that the result is still a sequence of admissible steps, and
-            accepted only if those steps pass Drake's dense check at the samples the judge takes of them. Needs
-            the ``DrakeOracle`` passed to ``plan``; the time counts in
-            the plan time (``extra["shortcut_time_s"]``, ``extra["length_before_shortcut_rad"]``). Drake geometry:
-            never in a field-alone preset.
+
+    Strategy (``STRATEGIES``):
+        max_steps: step cap, all drives together.
+        stuck_window, stuck_tol: stop when the best distance to the goal has not improved by ``stuck_tol``
+            in ``stuck_window`` steps.
+        escapes: when stuck (a local minimum), head for a random waypoint instead of failing, at most this
+            many times per drive (the run from the start, and each ``connect`` round) (Barraquand and Latombe's
+            randomized path planner; 0 = off, the paper's planner). The waypoint is ``escape_radius`` rad away,
+            the best by field value of ``ESCAPE_CANDIDATES`` (8) random directions; it is followed (same
+            constraints) for at most ``escape_steps`` steps, then the goal again with a fresh stuck window.
+            ``escape_growth`` g: the i-th escape of a drive (i = 0, 1, ...) goes ``(1 + g i)`` times as far and
+            may take as many times the steps (random walks of growing length, as in the randomized path
+            planner). ``seed`` seeds the directions.
+        connect: when the run from the start is stuck (after its escapes), drive from the goal to the start
+            (the reverse problem), then alternately from one path's end to the other path's nearest node, at
+            most ``connect`` drives, until they meet (a greedy bidirectional connect, as RRT-Connect's, with two
+            paths instead of trees); the path is then the start's run up to the meeting node followed by the
+            goal's run reversed. 0 = off. All drives share ``max_steps``.
+        plain_drives: with ``connect``, the first this many drives (the run from the start, then the connect's
+            rounds in order) make no escapes, so that the connect starts at the first stuck and the escapes come
+            in the later rounds (0: every drive has its escapes).
+
+    Guard (``GUARDS``):
+        safety: add the Drake safety filter (``planners.safety``): exact-geometry rows near contact and
+            backtracking of colliding steps, so the executed path is collision-free by construction. Needs a
+            ``DrakeOracle`` passed to ``plan``. Off by default (the paper's setting: the field alone).
+        safety_margin, safety_activation: the filter's exact clearance margin and activation distance, m
+            (``SAFETY_ROWS`` closest pairs at most, at ``q_k`` and again at the tentative ``q_{k+1}``).
+        safety_check_every: while driving, the filter checks every this-many-th of the judge's samples of a step
+            (and its end); the control steps left in the final path (after the shortcut) are then checked at every
+            sample, and if one collides the whole plan is made again with every sample checked
+            (``extra["safety_replanned"]``; its time counts). 1 = every sample while driving (the reference).
         field_guard: the field's own segment check (``planners.field_guard.FieldGuard``) in the Drake filter's
             place, the field still the only collision constraint: each step is halved until the field along
             it, certified by its Lipschitz bound, stays at the guard's requirement (``guard_fraction`` of the step
@@ -286,8 +315,32 @@ class ReactiveOptions:
         guard_fraction: the guard's requirement as a fraction of the step margin (in (0, 1]).
         lipschitz: the field's Lipschitz bound for the guard's certificate, field units per rad (None:
             ``LIPSCHITZ`` by units; a mapping {units: value} picks by the field's units).
+
+    Refine (``REFINES``):
+        shortcut: after a drive that reached the goal, shorten the path by greedy shortcuts
+            (``planners.refine.shortcut_steps``, as OMPL simplifies its paths), each cut into steps of at most the
+            step bound (``u_max dt`` per joint), so that the result is still a sequence of admissible steps, and
+            accepted only if those steps pass the segment check at the samples the judge takes of them: the
+            field's guard under ``field_guard``, else Drake's dense check (needs the ``DrakeOracle`` passed to
+            ``plan``). The time counts in the plan time (``extra["shortcut_time_s"]``,
+            ``extra["length_before_shortcut_rad"]``).
+        join_radius: with a segment check (the safety filter or ``field_guard``): a leg that is stuck within
+            this distance of its aim (rad) ends with the straight segment to the aim, cut into steps of at most
+            ``u_max dt`` per joint, when the check passes those steps at every one of the judge's samples
+            (``extra["n_joins"]`` counts them). For a learned field that reads below its margin next to a goal
+            in a tight spot, where the margin row holds the robot back. 0 = off (the paper and field presets).
+
+    Solver:
+        ipopt_hessian: IPOPT's Hessian, ``limited-memory`` or ``exact`` (field curvature dropped).
+        ipopt_shortcut: skip IPOPT's nonlinear solve where it cannot change the answer: the field row is
+            inactive at the linearised step and the true constraint holds there (one field call instead of
+            IPOPT's ~9; ``extra["n_ipopt_shortcut"]`` counts them). False: always solve (the reference).
         solver_options: extra CasADi options for the QP (``conic``) or NLP (``nlpsol``) solver; for a qpsolvers
             backend, keyword options of its solver (e.g. ``{"eps_abs": 1e-8}`` for qp-proxqp).
+
+    Run:
+        goal_tol: goal tolerance on ``||q - q_goal||``, rad.
+        time_limit_s: wall-time limit of one ``plan`` call (None: none).
     """
 
     dt: float = 0.02
