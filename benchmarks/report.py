@@ -53,7 +53,7 @@ from cdflow_drake.fields.registry import weights_of
 from cdflow_drake.planners.registry import DEFAULT_PRESET, get_planner, planner_names, preset_planners
 from cdflow_drake.provenance import head_commit
 
-RENDER_MODULES = ("benchmarks.report", "benchmarks.tables", "benchmarks.plots", "benchmarks.peers")
+RENDER_MODULES = ("benchmarks.report", "benchmarks.tables", "benchmarks.plots", "benchmarks.peers", "cdflow_drake.metrics")
 """The report's own modules (what ``run.json``'s ``modules`` may list of them is not compared): it recomputes the
 tables and plots with them, so their changes cannot make a run stale."""
 WEIGHTS_DIR = Path(shipped_weights.__file__).resolve().parent
@@ -766,7 +766,8 @@ def run_section(run: Run, png_dir: Path, out: Path, used: set[str]) -> str:
 
 def exact_md(run: Run) -> str:
     """``benchmarks.button_exact``'s table: per placement category, the exact CDF beside the learned fields' first step."""
-    from benchmarks.button_exact import format_cell, summarise
+    from benchmarks.button_exact import format_cell
+    from cdflow_drake.metrics import exact_reference_stats as summarise
 
     cfg = run.config
     fields = [f for f in cfg.get("fields", []) if run.rows and f"{f}_start" in run.rows[0]]
