@@ -287,10 +287,16 @@ def result_row(unit: dict, solver: str, res) -> dict:
     )
 
 
+TIMING_KEYS: tuple[str, ...] = ("duration_s", "peak_velocity", "peak_acceleration", "within_dynamic_limits")
+"""``PlanResult``'s time-parameterisation numbers, in ``extras.jsonl`` where they were computed."""
+
+
 def result_extras(res) -> dict:
     """A run's diagnostics beyond the result keys (for ``extras.jsonl``): the time split, solver iterations and
     status, field calls, the executed path's length ``length_rad`` (the sum of its segments' joint-space norms,
-    rad; None without a path) and the planner's ``extra`` (e.g. trajopt's seed time, exact rounds)."""
+    rad; None without a path), the planner's ``extra`` (e.g. trajopt's seed time, exact rounds) and, where the path
+    was time-parameterised (``--opt timing=True``), ``duration_s``, ``peak_velocity``, ``peak_acceleration`` and
+    ``within_dynamic_limits`` (``PlanResult.trajectory``)."""
     path = getattr(res, "path", None)
     length = None
     if path is not None and len(path) > 1:
@@ -306,6 +312,7 @@ def result_extras(res) -> dict:
         "n_field_configs": int(res.n_field_configs),
         "solver_status": res.solver_status,
         **res.extra,
+        **{k: getattr(res, k) for k in TIMING_KEYS if getattr(res, k, None) is not None},
     }
 
 

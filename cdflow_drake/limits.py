@@ -5,6 +5,11 @@ respect: its MoveIt model allowed joint 4 slightly past the datasheet's upper bo
 +0.0166 rad, the datasheet stops at -0.0698 rad). MBM's robowflex URDF is not available here, so ``MBM``
 widens only joint 4's upper bound, to +0.0175 rad, the smallest round bound that holds every visible
 start, goal and reference waypoint; all other joints equal the datasheet's.
+
+``VELOCITY_LIMITS`` and ``ACCELERATION_LIMITS`` are the datasheet's joint velocity and acceleration limits, the ones
+``cdflow_drake.timing`` time-parameterises a path within (``JERK_LIMITS``: for reference; TOPP-RA's profiles have
+piecewise-constant path acceleration and do not bound jerk). Source: Franka Control Interface documentation,
+"Robot and interface specifications", limits in joint space (frankaemika.github.io/docs/control_parameters.html).
 """
 
 from __future__ import annotations
@@ -43,6 +48,15 @@ DATASHEET = JointLimits(
 )
 MBM = JointLimits("mbm", DATASHEET.lower.copy(), DATASHEET.upper.copy())
 MBM.upper[3] = 0.0175
+
+VELOCITY_LIMITS = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
+"""Joint velocity limits, rad/s (Franka datasheet)."""
+ACCELERATION_LIMITS = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
+"""Joint acceleration limits, rad/s^2 (Franka datasheet)."""
+JERK_LIMITS = np.array([7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0])
+"""Joint jerk limits, rad/s^3 (Franka datasheet; not enforced by ``cdflow_drake.timing``)."""
+for _a in (VELOCITY_LIMITS, ACCELERATION_LIMITS, JERK_LIMITS):
+    _a.flags.writeable = False
 
 LIMITS = {"datasheet": DATASHEET, "mbm": MBM}
 

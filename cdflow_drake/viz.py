@@ -9,6 +9,8 @@ matplotlib's painter's sort orders robot and obstacle faces together.
 ``replay_plan`` animates the path in Drake's Meshcat: the Panda diagram (``build_panda``, the oracle's
 geometry) gets a ``MeshcatVisualizer`` on the proximity (collision) geometry, the path is published as a
 recording (play it with the Animation controls in the browser), and the end-effector trace is drawn as a line.
+A time-parameterised plan (``PlanResult.trajectory``: within the Panda's datasheet velocity and acceleration
+limits) is recorded at its own times, so the animation plays in real time; the command line replays that one.
 The robot's colour is the ("phong", "diffuse") property of its geometries, which the visualizer puts into
 each mesh's material (a Meshcat "color" property on the link paths does not survive a browser connecting
 later: Meshcat replays a node's properties before its children's objects). The camera looks at the arm's
@@ -17,7 +19,7 @@ reach along the path (``frame_camera``). Meshcat serves on localhost only.
 Command line (plans a problem, then writes a PNG and/or starts a replay)::
 
     python -m cdflow_drake.viz --set table_pick --index 4 --field sdf --solver osqp --png docs/plan_table_pick.png
-    python -m cdflow_drake.viz --set box --index 1 --meshcat          # prints the URL, keeps serving
+    python -m cdflow_drake.viz --set box --index 1 --meshcat          # prints the URL, keeps serving (real time)
 """
 
 from __future__ import annotations
@@ -364,7 +366,8 @@ class Replay:
         url: the browser address.
         duration_s: length of the recorded animation, seconds.
         n_frames: animation frames recorded.
-        times: (K,) time of each waypoint in the animation, seconds.
+        times: (K,) time of each waypoint in the animation, seconds (a timed trajectory: of each frame).
+        timed: the animation plays a time-parameterised trajectory at its own times (real time).
     """
 
     meshcat: object
@@ -372,6 +375,7 @@ class Replay:
     duration_s: float
     n_frames: int
     times: np.ndarray
+    timed: bool = False
 
 
 def waypoint_times(path, speed: float = 1.0) -> np.ndarray:
@@ -442,6 +446,12 @@ def _paint_robot(system, rgba: tuple[float, float, float, float]) -> None:
         sg.AssignRole(source, gid, props, RoleAssign.kReplace)
 
 
+def _trajectory_of(path):
+    """The Drake trajectory of ``path`` when it is one (a ``timing.TimedPath`` or a Drake ``Trajectory``), else None."""
+    traj = getattr(path, "trajectory", path)
+    return traj if hasattr(traj, "vector_values") and hasattr(traj, "end_time") else None
+
+
 def replay_plan(
     problem,
     path,
@@ -459,13 +469,16 @@ def replay_plan(
 
     Args:
         problem: an MBM ``Problem``.
-        path: (K, 7) joint path, rad.
+        path: (K, 7) joint path, rad (played with the fastest joint at ``speed``), or a time-parameterised one: a
+            ``timing.TimedPath`` (``PlanResult.trajectory``) or a Drake ``Trajectory`` of the 7 joints, played at
+            its own times, in real time.
         meshcat: a ``Meshcat`` (default: ``start_meshcat()``, localhost).
         system: a ``PandaSystem`` of the scene not yet used in another diagram (default:
             ``build_panda(problem.obstacles, finger_opening=problem's)``, the geometry ``DrakeOracle`` uses).
             Its robot geometries get ``robot_color`` as their ("phong", "diffuse") proximity property.
-        speed: the fastest joint's speed in the animation, rad/s.
-        fps: animation frames per second (the path is interpolated linearly between waypoints).
+        speed: the fastest joint's speed in the animation, rad/s (a (K, 7) path only).
+        fps: animation frames per second (a (K, 7) path is interpolated linearly between waypoints; a trajectory
+            is sampled at the frames' times).
         prefix: Meshcat path under which everything is drawn (deleted first).
         show_trace: draw the end-effector trace as a red line and start/goal markers.
         robot_color: RGB or RGBA (each in [0, 1]) of the robot's geometry; obstacles keep the grey default.
@@ -481,7 +494,16 @@ def replay_plan(
 
     from .robot import build_panda
 
-    P = _as_path(path)
+    traj = _trajectory_of(path)
+    if traj is not None:
+        if not fps > 0:
+            raise ValueError(f"fps must be positive, got {fps}")
+        t0, t1 = float(traj.start_time()), float(traj.end_time())
+        n = max(2, int(np.ceil((t1 - t0) * fps)) + 1)
+        t_timed = np.linspace(t0, t1, n)
+        P = _as_path(np.asarray(traj.vector_values(t_timed)).T)
+    else:
+        P = _as_path(path)
     rgba = _rgba(robot_color)
     if camera is None:
         camera = frame_camera(P)
@@ -504,11 +526,15 @@ def replay_plan(
     plant = system.plant
     plant_context = plant.GetMyContextFromRoot(context)
 
-    times = waypoint_times(P, speed)
-    duration = float(times[-1])
-    n_frames = max(2, int(np.ceil(duration * fps)) + 1) if len(P) > 1 else 1
-    t_frames = np.linspace(0.0, duration, n_frames) if len(P) > 1 else np.zeros(1)
-    Q = np.stack([np.interp(t_frames, times, P[:, j]) for j in range(7)], axis=1) if len(P) > 1 else P
+    if traj is not None:  # the trajectory's own times: real time
+        t_frames = times = t_timed - t_timed[0]
+        duration, Q = float(times[-1]), P
+    else:
+        times = waypoint_times(P, speed)
+        duration = float(times[-1])
+        n_frames = max(2, int(np.ceil(duration * fps)) + 1) if len(P) > 1 else 1
+        t_frames = np.linspace(0.0, duration, n_frames) if len(P) > 1 else np.zeros(1)
+        Q = np.stack([np.interp(t_frames, times, P[:, j]) for j in range(7)], axis=1) if len(P) > 1 else P
 
     plant.SetPositions(plant_context, system.model, P[0])
     diagram.ForcedPublish(context)  # loads the geometry
@@ -530,7 +556,7 @@ def replay_plan(
         for name, p, rgba in (("start", tcp[0], Rgba(0.25, 0.45, 0.85, 1)), ("goal", goal_tcp, Rgba(0.1, 0.1, 0.1, 1))):
             meshcat.SetObject(f"{prefix}/markers/{name}", Sphere(0.015), rgba)
             meshcat.SetTransform(f"{prefix}/markers/{name}", RigidTransform(p))
-    return Replay(meshcat, meshcat.web_url(), duration, len(t_frames), times)
+    return Replay(meshcat, meshcat.web_url(), duration, len(t_frames), times, traj is not None)
 
 
 # ------------------------------------------------------------------------------------------- CLI
@@ -548,12 +574,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=4, help="robot poses drawn in the picture (default 4)")
     ap.add_argument("--meshcat", action="store_true", help="replay in Meshcat and keep serving until Ctrl-C")
     ap.add_argument("--port", type=int, default=None, help="Meshcat port (default: first free from 7000)")
+    ap.add_argument(
+        "--untimed",
+        action="store_true",
+        help="replay the path with its fastest joint at 1 rad/s instead of the time-parameterised trajectory "
+        "(the Panda's datasheet velocity and acceleration limits, in real time)",
+    )
     args = ap.parse_args(argv)
 
     import motionbenchmaker_data as mbm
 
     set_name = args.set if args.set in mbm.list_sets() else f"{args.set}_panda"
     problem = mbm.load_problem(set_name, args.index)
+    res = None
     if args.reference:
         if problem.path is None:
             ap.error(f"{problem.name} has no reference path")
@@ -573,7 +606,19 @@ def main(argv: list[str] | None = None) -> int:
         )
         print(f"wrote {out} ({out.stat().st_size / 1024:.0f} kB)")
     if args.meshcat:
-        rep = replay_plan(problem, path, start_meshcat(args.port))
+        shown = path
+        if not args.untimed:
+            from .limits import MBM
+            from .oracle import DrakeOracle
+            from .timing import time_parameterize
+
+            oracle = DrakeOracle.for_problem(problem, limits=MBM)
+            shown = time_parameterize(path, oracle=oracle) if res is None else res.trajectory(oracle)
+            print(
+                f"trajectory: {shown.duration_s:.2f} s, peak velocity {shown.peak_velocity:.2f} and acceleration "
+                f"{shown.peak_acceleration:.2f} of the limits ({shown.method}, {shown.n_stops} stops)"
+            )
+        rep = replay_plan(problem, shown, start_meshcat(args.port))
         print(f"Meshcat: {rep.url} (animation {rep.duration_s:.1f} s; press play in 'Animation'); Ctrl-C to stop")
         try:
             while True:

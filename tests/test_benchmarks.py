@@ -51,7 +51,7 @@ def _lines(path: Path) -> list[dict]:
         (["--opt", "dt=fast"], "--opt dt='fast': expected float"),
         (["--opt", "max_steps=2.5"], "expected int"),
         (["--preset", "fast"], "valid presets: paper, field, field-robust, robust"),
-        (["--planner", "trajopt", "--preset", "field"], "valid presets for trajopt: paper, robust"),
+        (["--planner", "trajopt", "--preset", "field"], "valid presets for trajopt: paper, field-robust, robust"),
         (["--weights", "cdflow"], "use cdf=PATH, cdflow=PATH or LABEL=PATH"),
         (["--weights", "sdf=/no/such/cdflow.pt"], "'sdf' is a built-in field; use cdf=, cdflow= or a new label"),
         (["--weights", "cdflow=/no/such/cdflow.pt"], "no such file"),

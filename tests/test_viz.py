@@ -172,3 +172,22 @@ def test_replay_plan_headless(problem, short_path):
     # a second replay into the same server replaces the first
     viz.replay_plan(problem, short_path[:2], meshcat, show_trace=False)
     assert not meshcat.HasPath("cdflow/trace")
+
+
+def test_replay_plan_plays_a_timed_trajectory_in_real_time(problem, short_path):
+    from cdflow_drake.robot import build_panda
+    from cdflow_drake.timing import time_parameterize
+
+    try:
+        meshcat = viz.start_meshcat()
+    except Exception as exc:  # no free port / sockets not allowed
+        pytest.skip(f"Meshcat could not start: {type(exc).__name__}: {exc}")
+    timed = time_parameterize(short_path)  # a straight line: the closed-form rest-to-rest profile
+    system = build_panda(problem.obstacles, finger_opening=float(problem.start_fingers[0]))
+    replay = viz.replay_plan(problem, timed, meshcat, system=system, fps=20)
+    assert replay.timed
+    np.testing.assert_allclose(replay.duration_s, timed.duration_s)  # real time: the trajectory's own duration
+    assert replay.n_frames == int(np.ceil(timed.duration_s * 20)) + 1
+    np.testing.assert_allclose(np.diff(replay.times), timed.duration_s / (replay.n_frames - 1))
+    replay2 = viz.replay_plan(problem, timed.trajectory, meshcat, fps=20)  # the Drake trajectory itself
+    np.testing.assert_allclose(replay2.duration_s, timed.duration_s)

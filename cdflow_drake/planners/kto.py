@@ -76,6 +76,9 @@ class KtoOptions:
             and re-solve from that solution, up to this many times within the time limit (0: one solve, the plain
             straight-line-guess KTO).
         refine_samples: the most constraints one refinement round adds.
+        timing: time-parameterise a successful path after the judge's check (``PlanResult.trajectory``: the
+            Panda's datasheet velocity and acceleration limits, corner blends checked by Drake); not in the plan
+            time. Off by default.
         solver_options: extra IPOPT options (name -> value).
     """
 
@@ -94,6 +97,7 @@ class KtoOptions:
     max_iter: int = 1000
     refine_rounds: int = 3
     refine_samples: int = 12
+    timing: bool = False
     solver_options: dict = field(default_factory=dict)
 
     @classmethod
@@ -303,7 +307,7 @@ class KtoPlanner:
         )
         if failure is not None:
             return res
-        res = verify(res, self.oracle, self.limits)
+        res = verify(res, self.oracle, self.limits, timing=o.timing)
         if not res.success and "wall time" in status.lower():
             res.failure_reason = f"timeout after {o.time_limit_s:g} s (ipopt: {status}); {res.failure_reason}"
             res.status = PlanStatus.TIMEOUT

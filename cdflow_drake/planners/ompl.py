@@ -86,6 +86,9 @@ class OmplOptions:
         goal_tol: goal tolerance on ``||path[-1] - goal||`` (the path ends at the goal itself; a goal outside
             the joint limits is clipped into them, and the tolerance judges that), rad.
         limits: joint limits of the state space (``JointLimits`` or a name; default ``MBM``).
+        timing: time-parameterise a successful path after the judge's check (``PlanResult.trajectory``: the
+            Panda's datasheet velocity and acceleration limits, corner blends checked by Drake); not in the plan
+            time. Off by default.
     """
 
     time_limit_s: float | None = 60.0
@@ -94,6 +97,7 @@ class OmplOptions:
     seed: int = 1
     goal_tol: float = 0.01
     limits: JointLimits | str = MBM
+    timing: bool = False
 
     @classmethod
     def names(cls) -> tuple[str, ...]:
@@ -335,7 +339,7 @@ class OmplPlanner:
         )
         if failure is not None:
             return res
-        return verify(res, self.oracle, self.limits)
+        return verify(res, self.oracle, self.limits, timing=self.opt.timing)
 
 
 def plan_ompl(problem_or_start_goal, planner: str = "ompl-rrtconnect", field=None, oracle=None, **options) -> PlanResult:

@@ -261,6 +261,10 @@ class ReactiveOptions:
         guard_fraction: the guard's requirement as a fraction of the step margin (in (0, 1]).
         lipschitz: the field's Lipschitz bound for the guard's certificate, field units per rad (None:
             ``LIPSCHITZ`` by units; a mapping {units: value} picks by the field's units).
+        timing: time-parameterise a successful path after the judge's check (``PlanResult.trajectory``: the
+            Panda's datasheet velocity and acceleration limits, corner blends checked by Drake), filling
+            ``duration_s``, ``peak_velocity``, ``peak_acceleration`` and ``within_dynamic_limits``; not counted in
+            the plan time. Off by default.
         solver_options: extra CasADi options for the QP (``conic``) or NLP (``nlpsol``) solver; for a qpsolvers
             backend, keyword options of its solver (e.g. ``{"eps_abs": 1e-8}`` for qp-proxqp).
     """
@@ -299,6 +303,7 @@ class ReactiveOptions:
     field_guard: bool = False
     guard_fraction: float = 0.5
     lipschitz: float | dict | None = None
+    timing: bool = False
     solver_options: dict = field(default_factory=dict)
 
     @classmethod
@@ -734,4 +739,4 @@ class ReactivePlanner:
                     f"step cap of {o.max_steps} reached, {res.track_error_rad:.3g} rad from the goal",
                 )
             res.failure_reason, res.status = failure.reason, failure.status
-        return verify(res, oracle, self.limits)
+        return verify(res, oracle, self.limits, timing=o.timing)

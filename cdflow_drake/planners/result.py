@@ -57,6 +57,10 @@ class PlanResult:
         verified_by: ``"drake"``, ``"field"`` (``FieldOracle``, analytic test fields) or None.
         n_relaxed: reactive steps whose constraint was relaxed because one step could not reach the margin.
         status: how the run ended (``PlanStatus``), set where that is decided (the planner, or ``verify``).
+        duration_s, peak_velocity, peak_acceleration, within_dynamic_limits: the path time-parameterised within
+            the Panda's datasheet joint velocity and acceleration limits (``trajectory``): its duration (s), the
+            largest ``|qdot_j| / vel_j`` and ``|qddot_j| / acc_j`` on its samples, and whether both are <= 1 (the
+            check's verdict); None until ``trajectory`` runs (``verify(..., timing=True)`` runs it on a success).
     """
 
     success: bool
@@ -86,6 +90,10 @@ class PlanResult:
     n_relaxed: int = 0
     extra: dict = field(default_factory=dict)
     status: PlanStatus | None = None
+    duration_s: float | None = None
+    peak_velocity: float | None = None
+    peak_acceleration: float | None = None
+    within_dynamic_limits: bool | None = None
 
     @classmethod
     def unverified(
@@ -119,6 +127,33 @@ class PlanResult:
             other_time_s=plan_time_s - field_time_s - solver_time_s,
             **attrs,
         )
+
+    def trajectory(self, oracle=None, vel_limits=None, acc_limits=None, **kwargs):
+        """The path as an executable trajectory: ``cdflow_drake.timing.time_parameterize`` of ``path`` within
+        ``vel_limits`` (rad/s) and ``acc_limits`` (rad/s^2) (None: the Panda datasheet's), corner blends checked
+        by ``oracle`` (a ``DrakeOracle`` of the problem; without one, or with a ``FieldOracle``, every corner is a
+        stop and the trajectory runs the path exactly). The straight parts are taken as judged when the dense
+        check with Drake passed. Sets ``duration_s``, ``peak_velocity``, ``peak_acceleration``,
+        ``within_dynamic_limits`` and ``extra["timing"]`` (the other numbers of ``TimedPath.summary``); returns
+        the ``TimedPath`` (``.trajectory`` is the Drake ``Trajectory``). ``kwargs``: ``time_parameterize``'s."""
+        from ..limits import ACCELERATION_LIMITS, VELOCITY_LIMITS
+        from ..timing import time_parameterize
+
+        drake = oracle if hasattr(oracle, "in_collision") else None
+        judged = self.collision_free if self.verified_by == "drake" else None
+        tp = time_parameterize(
+            self.path,
+            VELOCITY_LIMITS if vel_limits is None else vel_limits,
+            ACCELERATION_LIMITS if acc_limits is None else acc_limits,
+            drake,
+            polyline_free=judged,
+            **kwargs,
+        )
+        self.duration_s, self.peak_velocity = tp.duration_s, tp.peak_velocity
+        self.peak_acceleration, self.within_dynamic_limits = tp.peak_acceleration, tp.within_dynamic_limits
+        main = ("duration_s", "peak_velocity", "peak_acceleration", "within_dynamic_limits")
+        self.extra["timing"] = {k: v for k, v in tp.summary().items() if k not in main}
+        return tp
 
     def to_dict(self, with_path: bool = False) -> dict:
         """A JSON-friendly dict (the path as nested lists only when ``with_path``)."""
@@ -168,9 +203,17 @@ def check_own_oracle(own, given) -> None:
         raise ValueError("this planner checks with the oracle it was built with; pass that one (or None)")
 
 
-def verify(result: PlanResult, oracle, limits: JointLimits, max_step: float = DENSE_STEP_RAD) -> PlanResult:
+TIMING_ERRORS: tuple[type[BaseException], ...] = (RuntimeError, ValueError)
+"""What time parameterisation may raise for a path it cannot time (Drake's C++ errors reach Python as these)."""
+
+
+def verify(
+    result: PlanResult, oracle, limits: JointLimits, max_step: float = DENSE_STEP_RAD, timing: bool = False
+) -> PlanResult:
     """Fill in the dense check of ``result.path`` with ``oracle`` (None: unchecked), the success flag and the
-    status (a failure the planner decided keeps its own status)."""
+    status (a failure the planner decided keeps its own status). With ``timing``, a success is then
+    time-parameterised (``PlanResult.trajectory`` with ``oracle``; its wall time in ``extra["timing"]``, not in
+    ``check_time_s``); an error there is ``extra["timing_error"]``, never the end of a benchmark."""
     t0 = time.perf_counter()
     result.within_limits = bool(np.all(limits.contains(result.path, tol=1e-6)))
     if oracle is not None:
@@ -203,4 +246,9 @@ def verify(result: PlanResult, oracle, limits: JointLimits, max_step: float = DE
             result.status = PlanStatus.COLLIDES
         if result.solver_status and result.extra.get("solver_ok") is False:
             result.failure_reason += f" [solver: {result.solver_status}]"
+    if timing and result.success:
+        try:
+            result.trajectory(oracle)
+        except TIMING_ERRORS as exc:
+            result.extra["timing_error"] = f"{type(exc).__name__}: {exc}"
     return result

@@ -30,6 +30,17 @@ Robust mode (``TRAJOPT_PRESETS["robust"]``, off by default; every piece is also 
 - ``trust_radius``: a trust region around the last knots that passed the check (TrajOpt's accept/shrink
   loop); with a verified seed the returned path always passes the dense check, which still judges it.
 
+Field-alone mode (``TRAJOPT_PRESETS["field-robust"]``, the default preset of ``benchmarks.mbm``):
+``init_path="field-reactive"`` seeds the knots with the path of the field-alone reactive planner
+(``REACTIVE_PRESETS["field-robust"]``: its steps, joins and shortcuts certified by the field's ``FieldGuard``; no
+Drake query), its corners on knots where they fit (``knots_on_polyline``), else the path resampled by arc length.
+The knots are then optimised with the field as the only collision constraint, the margins following the seed's
+own (``_seed_margins``: relaxed near start and goal by the knots' distance to them, down to the field's value
+there where that is below 0). The optimised knot path is kept only if it is shorter than the seed's path, its
+sharpest corner is no sharper (``sharpest_turn_rad``) and the seed planner's ``FieldGuard`` certifies every
+segment of it; otherwise the plan is the seed's path itself (``extra["kept_seed"]`` and ``extra["seed_kept_because"]``). So
+the result is never longer or rougher than its seed, and Drake's first word on it is the judge's.
+
 The loop is a small state machine (``_Phase``: SOLVE -> CHECK -> SOLVE ... -> DONE) over its state (``_Loop``).
 """
 
@@ -46,7 +57,8 @@ import numpy as np
 from ..constraints.casadi import FieldCallback
 from ..constraints.evaluator import FieldDeadlineError, FieldEvaluator, as_evaluator
 from ..limits import MBM, JointLimits, get_limits
-from .reactive import REACTIVE_PRESETS, ReactiveOptions, ReactivePlanner, resolve_margin
+from .field_guard import DIP_FRACTION, FieldGuard
+from .reactive import FIELD_MARGIN, REACTIVE_PRESETS, ReactiveOptions, ReactivePlanner, resolve_margin
 from .refine import ExactClearance, colliding_samples, knots_on_polyline, resample_path, shortcut_path
 from .registry import resolve_options
 from .result import PlanResult, verify
@@ -61,15 +73,28 @@ from .solvers import (
 )
 from .status import Failure, PlanStatus
 
-INIT_PATHS: tuple[str, ...] = ("line", "reactive")
+INIT_PATHS: tuple[str, ...] = ("line", "reactive", "field-reactive")
 
 TRAJOPT_PRESETS: dict[str, dict] = {
     "paper": {},
+    "field-robust": {
+        "init_path": "field-reactive",
+        "margin": FIELD_MARGIN,
+        "between": 3,
+        "link_rows": False,
+        "w_acc": 1.0,
+        "tol_du": 1e-2,
+        "max_iter": 15,
+    },
     "robust": {"init_path": "reactive", "exact_rounds": 4, "tol_du": 1e-2, "max_iter": 20, "trust_radius": 0.1},
 }
 """Named option sets, the same names as ``REACTIVE_PRESETS``: ``paper`` = the defaults (straight-line start,
-the field alone); ``robust`` = knots from the shortcut robust reactive path, up to 4 more solves with exact
-rows where the dense check collides, a 0.1 rad trust region, a stationarity tolerance of 1e-2 and 20
+the field alone); ``field-robust`` = knots from the field-alone reactive planner's path (``REACTIVE_PRESETS
+["field-robust"]``), the field as the only collision constraint at that planner's margin (``FIELD_MARGIN``) at
+the knots and 3 points inside each segment, the scene minimum's row only (no per-link rows: the guard certifies
+the minimum), a smoothness weight of 1, a stationarity tolerance of 1e-2 and 15 iterations, the optimised path
+kept only where it beats the seed (module docstring, "Field-alone mode"); ``robust`` = knots from the shortcut robust reactive path, up to 4 more solves
+with exact rows where the dense check collides, a 0.1 rad trust region, a stationarity tolerance of 1e-2 and 20
 iterations per solve."""
 
 ANYTIME_FRACTION = 0.9
@@ -90,7 +115,8 @@ class TrajoptOptions:
     Attributes:
         n_knots: knots including start and goal.
         between: constraint samples inside each segment (1: midpoints).
-        margin: constraint margin in field units (None: 0.01 m for ``sdf``, 0.02 rad otherwise).
+        margin: constraint margin in field units (None: 0.01 m for ``sdf``, 0.02 rad otherwise; a mapping {units:
+            value} picks by the field's units, as ``FIELD_MARGIN``).
         goal_relax_radius: the margin shrinks linearly to 0 within this distance of start and goal, rad.
         w_len, w_acc: weights of the squared-length and squared-second-difference costs.
         goal_tol: goal tolerance, rad (the path ends at the goal clipped into the limits).
@@ -101,9 +127,11 @@ class TrajoptOptions:
             dropped: Gauss-Newton-like, 4x fewer iterations than L-BFGS here) or ``limited-memory``.
         sqp_hessian: ``exact`` (cost curvature only; convex QPs) or ``limited-memory`` (BFGS).
         init: (N, 7) initial knots (None: ``init_path``).
-        init_path: the initial knots when ``init`` is None: ``line`` (the straight line) or ``reactive`` (the
+        init_path: the initial knots when ``init`` is None: ``line`` (the straight line), ``reactive`` (the
             robust reactive planner's path with the same field; a verified one shortcut by Drake with its
-            vertices as knots, else resampled by arc length; needs a ``DrakeOracle``).
+            vertices as knots, else resampled by arc length; needs a ``DrakeOracle``) or ``field-reactive`` (the
+            field-alone reactive planner's path, no Drake query; the result is the optimised path only where it
+            beats that seed, else the seed's path: module docstring, "Field-alone mode").
         seed_solver: the reactive seed's solver (the default seed planner's; a ``seed_planner`` passed to the
             constructor has its own).
         seed_cache: a dict the caller keeps for the plans of one problem (the benchmark keeps one per problem and
@@ -128,12 +156,16 @@ class TrajoptOptions:
         link_rows: one field row per link group at every sample (``c_k(q) >= margin`` for each group k), so
             that the rows stay smooth where the scene minimum switches from one link to another. None
             (default): on for fields with per-link values (``SceneField.has_per_link``), off otherwise.
+        timing: time-parameterise a successful path after the judge's check (``PlanResult.trajectory``: the
+            Panda's datasheet velocity and acceleration limits, corner blends checked by Drake), filling
+            ``duration_s``, ``peak_velocity``, ``peak_acceleration`` and ``within_dynamic_limits``; not counted in
+            the plan time. Off by default (about 0.1-0.5 s per plan).
         solver_options: extra CasADi ``nlpsol`` options.
     """
 
     n_knots: int = 24
     between: int = 1
-    margin: float | None = None
+    margin: float | dict | None = None
     goal_relax_radius: float = 0.2
     w_len: float = 1.0
     w_acc: float = 0.0
@@ -152,6 +184,7 @@ class TrajoptOptions:
     tol_du: float | None = None
     trust_radius: float | None = None
     link_rows: bool | None = None
+    timing: bool = False
     solver_options: dict = field(default_factory=dict)
 
     @classmethod
@@ -164,6 +197,32 @@ def _length(path: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
 
 
+def corner_angles(path: np.ndarray) -> np.ndarray:
+    """(C,) the turning angle at each corner of the (K, 7) polyline ``path``, rad: the angle between the incoming
+    and outgoing directions (repeated and collinear points are no corners, so it does not depend on how a segment
+    is cut into steps)."""
+    from ..timing import corners
+
+    V = corners(path)
+    if len(V) < 3:
+        return np.zeros(0)
+    d = np.diff(V, axis=0)
+    u = d / np.linalg.norm(d, axis=1, keepdims=True)
+    return np.arccos(np.clip(np.einsum("ij,ij->i", u[1:], u[:-1]), -1.0, 1.0))
+
+
+def turning_rad(path: np.ndarray) -> float:
+    """Total turning angle of the (K, 7) polyline ``path``, rad (``corner_angles`` summed; a straight line has 0)."""
+    return float(corner_angles(path).sum())
+
+
+def sharpest_turn_rad(path: np.ndarray) -> float:
+    """The largest turning angle at a corner of the (K, 7) polyline ``path``, rad: the roughness the field-alone
+    mode compares (a sharp corner is where an executed trajectory must slow down most; 0 for a straight line)."""
+    a = corner_angles(path)
+    return float(a.max()) if len(a) else 0.0
+
+
 @dataclass
 class _Seed:
     result: PlanResult  # the reactive run
@@ -172,6 +231,9 @@ class _Seed:
     time_s: float  # the reactive run, the shortcut and the knots' check
     n_vertices: int  # vertices of the shortcut path (0: not shortcut)
     reused: bool = False
+    path: np.ndarray | None = None  # field-reactive: the seed's path, the plan when the optimised one is not better
+    guard: FieldGuard | None = None  # field-reactive: the certificate the optimised path must pass
+    on_path: bool = False  # field-reactive: the knots lie on the seed's path with every corner a knot
 
 
 class _Phase(Enum):
@@ -191,6 +253,8 @@ class _Loop:
     m_exact: np.ndarray  # (k,) their margins
     radius: float | None  # the trust region, rad per joint (None: none)
     trust: bool
+    m_field: np.ndarray | None = None  # (M,) the field rows' margins (None: ``TrajoptPlanner.margins``)
+    fixed: np.ndarray | None = None  # (N-2,) bool: interior knots held where they start (None: none)
     rnd: int = 0
     accepted: int = 0
     status: str = ""
@@ -214,9 +278,11 @@ class _Solve:
 
 
 def default_seed_planner(field, o: TrajoptOptions) -> ReactivePlanner:
-    """The robust reactive planner (``REACTIVE_PRESETS["robust"]``) with ``field`` (its own evaluator),
-    ``o.seed_solver``, ``o.limits`` and ``o.time_limit_s``: the seed of ``init_path="reactive"``."""
-    opts = ReactiveOptions(**{**REACTIVE_PRESETS["robust"], "limits": o.limits, "time_limit_s": o.time_limit_s})
+    """The reactive planner that seeds ``o.init_path`` with ``field`` (its own evaluator), ``o.seed_solver``,
+    ``o.limits`` and ``o.time_limit_s``: ``REACTIVE_PRESETS["robust"]`` (the Drake safety filter) for ``reactive``,
+    ``REACTIVE_PRESETS["field-robust"]`` (the field alone) for ``field-reactive``."""
+    preset = REACTIVE_PRESETS["field-robust" if o.init_path == "field-reactive" else "robust"]
+    opts = ReactiveOptions(**{**preset, "limits": o.limits, "time_limit_s": o.time_limit_s})
     return ReactivePlanner(FieldEvaluator(field), o.seed_solver, opts)
 
 
@@ -330,6 +396,10 @@ class TrajoptPlanner:
                 extra.setdefault("ipopt.acceptable_iter", 3)  # a nonsmooth field's error hovers, never settles
                 extra.setdefault("ipopt.constr_viol_tol", 1e-6)
             extra.setdefault("ipopt.max_iter", o.max_iter)
+            if o.init_path == "field-reactive":  # start at the seed and stay near it: a small barrier, no push
+                extra.setdefault("ipopt.mu_init", 1e-4)
+                extra.setdefault("ipopt.bound_push", 1e-6)
+                extra.setdefault("ipopt.bound_frac", 1e-6)
             if o.time_limit_s is not None:
                 extra.setdefault("ipopt.max_wall_time", float(o.time_limit_s))
             h = o.ipopt_hessian
@@ -385,6 +455,11 @@ class TrajoptPlanner:
             return dataclasses.replace(cache[key], reused=True)
         if self._seed_planner is None:
             self._seed_planner = default_seed_planner(self.evaluator.field, o)
+        if o.init_path == "field-reactive":
+            seed = self._field_seed(start, goal)
+            if cache is not None:
+                cache[key] = seed
+            return seed
         t0 = time.perf_counter()
         res = self._seed_planner.plan(start, goal, oracle=oracle)
         goal_c = self.limits.clip(goal)
@@ -406,6 +481,120 @@ class TrajoptPlanner:
             cache[key] = seed
         return seed
 
+    def _field_seed(self, start: np.ndarray, goal: np.ndarray) -> _Seed:
+        """The field-alone seed (``init_path="field-reactive"``): the seed planner's run without an oracle (no Drake
+        query), its corners as knots (``knots_on_polyline``; resampled by arc length when there are more than
+        ``n_knots``), and the ``FieldGuard`` the optimised path must pass (the seed planner's margin, fraction,
+        Lipschitz bound and goal relaxation)."""
+        from ..timing import corners
+
+        o = self.opt
+        t0 = time.perf_counter()
+        sp = self._seed_planner
+        res = sp.plan(start, goal, oracle=None)
+        goal_c = self.limits.clip(goal)
+        path, on_path = None, False
+        if res.reached_goal:  # the knots end where the seed ends (within goal_tol of the goal)
+            path = res.path
+            poly = corners(res.path)
+            n_vertices = len(poly)
+            on_path = n_vertices <= o.n_knots
+            knots = knots_on_polyline(poly, o.n_knots) if on_path else resample_path(poly, o.n_knots)
+        else:  # no path to the goal: its end, then straight to the goal
+            n_vertices = 0
+            knots = resample_path(np.vstack([start, res.path[1:], goal_c]), o.n_knots)
+        guard = None
+        if path is not None:
+            so = getattr(sp, "opt", None)
+            ev = self.evaluator
+            vg, _ = ev(goal_c[None])
+            floor = min(0.0, float(vg[0])) if ev.error is None and np.isfinite(vg[0]) else 0.0
+            guard = FieldGuard(
+                ev,
+                float(getattr(sp, "margin", self.margin)),
+                float(getattr(so, "guard_fraction", 0.5)),
+                float(getattr(sp, "lipschitz", 1.0)),
+                float(getattr(so, "goal_relax_radius", o.goal_relax_radius)),
+                goal_c,
+                floor,
+            )
+        return _Seed(res, knots, False, time.perf_counter() - t0, n_vertices, path=path, guard=guard, on_path=on_path)
+
+    def _end_required(self, q: np.ndarray, end: np.ndarray, c_end: float, full: float) -> np.ndarray:
+        """(B,) ``s full + (1 - s) min(0, c_end)``, ``s = min(1, ||q - end|| / goal_relax_radius)``: a requirement
+        relaxed near ``end`` (field value ``c_end`` there) as the reactive rows relax theirs near the goal."""
+        s = np.minimum(1.0, np.linalg.norm(np.atleast_2d(q) - end, axis=1) / self.opt.goal_relax_radius)
+        return s * full + (1.0 - s) * min(0.0, c_end)
+
+    def _seed_margins(self, knots: np.ndarray, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """(M,) field-row margins at the samples of the (N, 7) initial ``knots`` of a field-alone seed: the full
+        margin relaxed near both ends (``_end_required``, by each sample's distance to start and goal), capped at
+        what the knots have (``min(m, C(sample))``): knots on the seed's path are feasible, and the optimiser never
+        asks the field for more than the seed has, nor lets it fall below that."""
+        X = self.sample_weights @ knots
+        vals, _ = self.evaluator(np.vstack([start[None], goal[None], X]))
+        vals = np.where(np.isfinite(vals), vals, -np.inf)
+        m = np.minimum(
+            self._end_required(X, start, float(vals[0]), self.margin),
+            self._end_required(X, goal, float(vals[1]), self.margin),
+        )
+        return np.minimum(m, vals[2:])
+
+    def _fixed_ends(self, knots: np.ndarray, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """(N-2,) bool: the interior ``knots`` (N, 7) within ``goal_relax_radius`` of start or goal, which a field-alone
+        seed's optimisation holds on the seed's path: there the margins relax and a learned field is least sure (a
+        goal it puts inside), and consecutive knots on the seed's path (every corner a knot) span pieces of its
+        certified segments."""
+        X = knots[1:-1]
+        r = self.opt.goal_relax_radius
+        return (np.linalg.norm(X - start, axis=1) < r) | (np.linalg.norm(X - goal, axis=1) < r)
+
+    def _start_required(self, q: np.ndarray, start: np.ndarray, guard: FieldGuard) -> np.ndarray:
+        """The guard's requirement relaxed near ``start`` as it is near the goal (the guard itself relaxes near the
+        goal only): (B,)."""
+        v, _ = guard.evaluator(start[None])
+        c = float(v[0]) if np.isfinite(v[0]) else 0.0
+        return self._end_required(q, start, c, guard.fraction * guard.margin)
+
+    def _segment_floor(self, knots: np.ndarray, guard: FieldGuard) -> np.ndarray:
+        """(N-1,) for each segment of the (N, 7) initial ``knots``: the least field value at its samples (its ends
+        and the ``between`` points) less the guard's dip allowance (``DIP_FRACTION`` of its margin), the
+        requirement above which the optimised segment is certified at least as well as the seed's stretch it
+        starts from (the seed's own steps may dip by that much below the guard's requirement)."""
+        N, b = len(knots), self.opt.between
+        v, _ = self.evaluator(np.vstack([knots, self.sample_weights[N - 2 :] @ knots]))
+        v = np.where(np.isfinite(v), v, -np.inf)
+        ends = np.minimum(v[: N - 1], v[1:N])
+        inner = v[N:].reshape(N - 1, b).min(axis=1) if b else np.full(N - 1, np.inf)
+        return np.minimum(ends, inner) - DIP_FRACTION * guard.margin
+
+    def _better_than_seed(
+        self, path: np.ndarray, seed: _Seed, start: np.ndarray, fixed: np.ndarray, floor: np.ndarray
+    ) -> str | None:
+        """Why the optimised knot ``path`` (N, 7) does not beat the field-alone ``seed``'s path (None: it does):
+        not shorter, a sharper corner (``sharpest_turn_rad``), or a segment that the seed's ``FieldGuard`` does not certify
+        (its requirement also relaxed near the start, ``_start_required``: as a cap per segment, the larger of its
+        ends' values, which bounds it along the segment, and at most the segment's ``floor``, ``_segment_floor``).
+        A segment between two held knots (``fixed``, (N-2,); the ends count as held) of knots on the seed's path
+        is a piece of one of the seed's segments and needs no certificate of its own."""
+        L, L0 = _length(path), _length(seed.path)
+        if not L < L0 - 1e-9:
+            return f"not shorter ({L:.4g} rad vs the seed's {L0:.4g})"
+        T, T0 = sharpest_turn_rad(path), sharpest_turn_rad(seed.path)
+        if T > T0 + 1e-9:
+            return f"a sharper corner ({T:.4g} rad vs the seed's {T0:.4g})"
+        g = seed.guard
+        held = np.concatenate([[True], fixed, [True]])
+        todo = ~(held[:-1] & held[1:]) if seed.on_path else np.ones(len(path) - 1, dtype=bool)
+        a, b = path[:-1][todo], path[1:][todo]
+        cap = np.maximum(self._start_required(a, start, g), self._start_required(b, start, g))
+        g.n_checks += 1
+        cap = np.minimum(cap, floor[todo])
+        if len(a) and not np.all(g.certified(a, b, cap=cap) >= 1.0):
+            g.n_refused += 1
+            return "not certified by the field guard"
+        return None
+
     def cost(self, X: np.ndarray, start: np.ndarray, goal: np.ndarray) -> float:
         """The objective at the (N-2, 7) interior knots ``X`` (rad^2)."""
         d1 = np.diff(np.vstack([start, X, goal]), axis=0)
@@ -423,6 +612,7 @@ class TrajoptPlanner:
         m_exact: np.ndarray,
         radius: float | None = None,
         m_field: np.ndarray | None = None,
+        fixed: np.ndarray | None = None,
     ) -> _Solve:
         """One solver run from the (N-2, 7) knots ``X0`` with the exact rows ``W_exact`` (k, N), margins (k,),
         the knots within ``radius`` (rad per joint) of ``X0`` (None: the joint limits only), and the field rows'
@@ -444,6 +634,8 @@ class TrajoptPlanner:
         ubx = np.tile(self.limits.upper, (self.n_int, 1))
         if radius is not None:
             lbx, ubx = np.maximum(lbx, X0 - radius), np.minimum(ubx, X0 + radius)
+        if fixed is not None and fixed.any():  # these knots stay where they are
+            lbx[fixed] = ubx[fixed] = self.limits.clip(X0[fixed])
         out = _Solve(X=X0.copy())
         t0 = time.perf_counter()
         try:
@@ -492,7 +684,7 @@ class TrajoptPlanner:
     def _solve_phase(self, loop: _Loop, start, goal) -> tuple[_Phase, _Solve | None]:
         """One solve from the loop's knots; the next phase and the solve."""
         o = self.opt
-        m_field = None
+        m_field = loop.m_field
         if loop.trust:  # never ask the field for more than the verified knots have: they are feasible
             v, _ = self._callback.values(self.sample_weights @ np.vstack([start, loop.X, goal]))
             if self.evaluator.timed_out:  # the deadline passed before this round: the accepted knots stand
@@ -503,9 +695,9 @@ class TrajoptPlanner:
                     PlanStatus.FIELD_ERROR, f"field {self.evaluator.name!r} failed: {self.evaluator.error}"
                 )
                 return _Phase.DONE, None
-            m = self.margins(start, goal)
+            m = self.margins(start, goal) if loop.m_field is None else loop.m_field
             m_field = np.minimum(m if v.ndim == 1 else m[:, None], v)
-        s = self._solve(loop.X, start, goal, loop.W_exact, loop.m_exact, loop.radius, m_field)
+        s = self._solve(loop.X, start, goal, loop.W_exact, loop.m_exact, loop.radius, m_field, loop.fixed)
         loop.iterations += s.iterations
         loop.solver_time += s.time_s
         loop.status, loop.failure, loop.solver_ok, loop.rounds = s.status, s.failure, s.ok, loop.rnd
@@ -576,9 +768,10 @@ class TrajoptPlanner:
         extra: dict = {"n_samples": self.n_samples, "n_link_rows": self.n_link_rows}
         seed_time = seed_field_time = 0.0
         init_free = False
+        seed = None
         if o.init is not None:
             init = np.asarray(o.init, dtype=np.float64).reshape(o.n_knots, 7)
-        elif o.init_path == "reactive":
+        elif o.init_path in ("reactive", "field-reactive"):
             seed = self._seed(start, goal_in, oracle)
             seed_time, seed_field_time, init = seed.time_s, seed.result.field_time_s, seed.knots
             init_free = seed.knots_free
@@ -591,6 +784,10 @@ class TrajoptPlanner:
                 seed_shortcut_vertices=seed.n_vertices,
                 seed_knots_free=seed.knots_free,
             )
+            if seed.path is not None:
+                extra["seed_length_rad"] = _length(seed.path)
+                seed = dataclasses.replace(seed, guard=dataclasses.replace(seed.guard, evaluator=self.evaluator))
+                goal = seed.path[-1].copy()  # the knots end where the seed ends (within goal_tol of the goal)
         else:
             init = np.linspace(start, goal, o.n_knots)
         # A reused seed ran before this call: its time counts here as if it had run now.
@@ -609,6 +806,8 @@ class TrajoptPlanner:
             m_exact=np.zeros(0),
             radius=o.trust_radius if trust else None,
             trust=trust,
+            m_field=None if seed is None or seed.path is None else self._seed_margins(init, start, goal),
+            fixed=None if seed is None or seed.path is None else self._fixed_ends(init, start, goal),
         )
         try:
             phase, s = _Phase.SOLVE, None
@@ -627,9 +826,20 @@ class TrajoptPlanner:
                 ev.soft_fail = False
         X, W_exact, status, failure, solver_time = loop.X, loop.W_exact, loop.status, loop.failure, loop.solver_time
         iterations, solver_ok, rounds, history = loop.iterations, loop.solver_ok, loop.rounds, loop.history
+        path = np.vstack([start, self.limits.clip(X), goal])
+        if seed is not None and seed.path is not None:  # a field-alone seed: the optimised path only if it beats it
+            why = f"optimiser failed: {failure.reason}" if failure is not None else None
+            why = why or self._better_than_seed(path, seed, start, loop.fixed, self._segment_floor(init, seed.guard))
+            extra.update(
+                kept_seed=why is not None,
+                optimised_length_rad=_length(path),
+                optimised_sharpest_turn_rad=sharpest_turn_rad(path),
+            )
+            if why is not None:
+                extra["seed_kept_because"] = why
+                path, failure = seed.path, None
         field_time = sum(ev.time_s for ev in evs)
         plan_time = spent_before + (time.perf_counter() - t_start)
-        path = np.vstack([start, self.limits.clip(X), goal])
         extra.update(solver_ok=solver_ok, exact_rounds_used=rounds, n_exact_rows=len(W_exact), rounds=history)
         extra.update(init_length_rad=_length(init), length_rad=_length(path))
         if self.exact_evaluator is not None:
@@ -656,4 +866,4 @@ class TrajoptPlanner:
         if failure is None and not res.reached_goal:
             res.failure_reason = f"goal outside the joint limits: {res.track_error_rad:.3g} rad from the clipped goal"
             res.status = PlanStatus.GOAL_NOT_REACHED
-        return verify(res, oracle, self.limits)
+        return verify(res, oracle, self.limits, timing=o.timing)
