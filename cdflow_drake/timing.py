@@ -82,6 +82,13 @@ CHECK_DT_S = 2e-3
 CHECK_SUBDIVISIONS = 16
 """Samples of the limit check in every interval between two breaks of a time scaling (TOPP-RA's grid)."""
 
+STRETCH_MARGIN = 1e-4
+"""A piece that exceeds a limit by the factor k is slowed down by ``k (1 + STRETCH_MARGIN)``: the samples of the
+slower piece fall elsewhere, and a peak between the old ones must not tip it over again."""
+
+STRETCH_TRIES = 5
+"""Slow-downs of one piece at most (one is the rule)."""
+
 LIMIT_TOL = 1e-6
 """Relative tolerance of the limit check (``|qdot| <= (1 + LIMIT_TOL) vel_limits``, the same for acceleration)."""
 
@@ -386,13 +393,13 @@ def _timed_piece(V: np.ndarray, a: np.ndarray, vel, acc, grid_step: float, check
         a[:] = 0.0
         return [_segment_trajectory(p, q, vel, acc) for p, q in itertools.pairwise(V)], len(grid)
     traj = PathParameterizedTrajectory(curve, s)
-    for _ in range(3):  # the constraints hold at the grid points: slow down by what the samples exceed
+    for _ in range(STRETCH_TRIES):  # the constraints hold at the grid points: slow down by what the samples exceed
         pv, pa = _peaks(traj, vel, acc, check_dt, s.get_segment_times())
         k = max(pv, np.sqrt(pa))
         if k <= 1.0:
             break
         s = s.Clone()
-        s.ScaleTime(k * (1.0 + 1e-9))
+        s.ScaleTime(k * (1.0 + STRETCH_MARGIN))
         traj = PathParameterizedTrajectory(curve, s)
     return [traj], len(grid)
 

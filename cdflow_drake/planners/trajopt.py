@@ -779,7 +779,7 @@ class TrajoptPlanner:
                 seed_time_s=seed_time,
                 seed_reused=seed.reused,
                 seed_steps=seed.result.steps,
-                seed_success=seed.result.success,
+                seed_success=seed.result.success if seed.guard is None else None,  # a field-alone seed: not judged
                 seed_failure=seed.result.failure_reason,
                 seed_shortcut_vertices=seed.n_vertices,
                 seed_knots_free=seed.knots_free,
