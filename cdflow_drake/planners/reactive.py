@@ -341,6 +341,10 @@ class ReactiveOptions:
     Run:
         goal_tol: goal tolerance on ``||q - q_goal||``, rad.
         time_limit_s: wall-time limit of one ``plan`` call (None: none).
+        timing: time-parameterise a successful path after the judge's check (``PlanResult.trajectory``: the
+            Panda's datasheet velocity and acceleration limits, corner blends checked by Drake), filling
+            ``duration_s``, ``peak_velocity``, ``peak_acceleration`` and ``within_dynamic_limits``; not counted in
+            the plan time. Off by default.
     """
 
     dt: float = 0.02
@@ -377,6 +381,7 @@ class ReactiveOptions:
     field_guard: bool = False
     guard_fraction: float = 0.5
     lipschitz: float | dict | None = None
+    timing: bool = False
     solver_options: dict = field(default_factory=dict)
 
     @classmethod
@@ -856,4 +861,4 @@ class ReactivePlanner:
                     f"step cap of {o.max_steps} reached, {res.track_error_rad:.3g} rad from the goal",
                 )
             res.failure_reason, res.status = failure.reason, failure.status
-        return verify(res, oracle, self.limits)
+        return verify(res, oracle, self.limits, timing=o.timing)
