@@ -50,6 +50,15 @@ EXPECTED_REACTIVE = {
 EXPECTED_TRAJOPT = {
     "paper": {},
     "robust": {"init_path": "reactive", "exact_rounds": 4, "tol_du": 1e-2, "max_iter": 20, "trust_radius": 0.1},
+    "field-robust": {
+        "init_path": "field-reactive",
+        "margin": FIELD_MARGIN,
+        "between": 3,
+        "link_rows": False,
+        "w_acc": 1.0,
+        "tol_du": 0.01,
+        "max_iter": 15,
+    },
 }
 
 
