@@ -32,7 +32,6 @@ the setup in full); this command runs it for every field and placement and write
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import sys
 import time
 from pathlib import Path
@@ -52,13 +51,12 @@ from benchmarks.common import (
 )
 from benchmarks.runner import (
     EXECUTORS,
-    ResultLog,
     check_config,
+    finish_run_json,
     import_ray,
     load_config,
     run_and_log,
     update_run_json,
-    write_json_atomic,
 )
 from cdflow_drake.button import (
     HOME_Q,
@@ -71,6 +69,7 @@ from cdflow_drake.button import (
     run_trial,
 )
 from cdflow_drake.provenance import run_metadata
+from cdflow_drake.result_log import ResultLog
 
 DEFAULT_FIELDS = ("sdf-ee", "cdf", "cdflow", "cdflow-mc")
 ZERO_LEVELS = ("field", "0")
@@ -372,18 +371,9 @@ def _main(args, argv) -> int:
     )
     status = run_and_log(units, "benchmarks.button", log, n_lines, args, failure_rows, "button", "trials")
     rows = [r for r in log.rows.values() if r["field"] in fields and r["trial"] < args.trials]
-    meta["end_time"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-    meta["wall_s"] = round(time.perf_counter() - t_run, 3)
-    meta["status"] = status
-    meta["summary"] = {"trials": len(rows), "successes": sum(bool(r["success"]) for r in rows)}
-    history = []
-    try:
-        import json
-
-        history = json.loads((out / "run.json").read_text()).get("history", [])
-    except (OSError, ValueError):
-        pass
-    write_json_atomic(out / "run.json", {**meta, "config": config, "history": history})
+    finish_run_json(
+        out, meta, config, t_run, status, {"trials": len(rows), "successes": sum(bool(r["success"]) for r in rows)}
+    )
     report(rows, out, args.quiet, config)
     return 0 if status == "complete" else 130
 

@@ -35,7 +35,7 @@ import numpy as np
 from benchmarks import tables
 from benchmarks.button import write_placements
 from benchmarks.common import UsageError, add_output_options, add_weights_option, run_cli, use_weights
-from benchmarks.runner import ResultLog, check_config, update_run_json, write_json_atomic
+from benchmarks.runner import check_config, update_run_json
 from cdflow_drake import source_hashes
 from cdflow_drake.button import (
     BUTTON_RADIUS,
@@ -48,6 +48,7 @@ from cdflow_drake.button import (
     run_trial,
 )
 from cdflow_drake.provenance import run_metadata
+from cdflow_drake.result_log import ResultLog, write_json_atomic
 
 TRUNCATION = 1.0
 """rad: the learned fields' labels are clipped here (``sampling.zero_set.ZeroSetConfig.truncate``)."""

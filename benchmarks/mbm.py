@@ -64,18 +64,18 @@ from benchmarks.common import (
 from benchmarks.runner import (
     EXECUTORS,
     EXTRA_KEY,
-    ResultLog,
     check_config,
     error_extras,
+    finish_run_json,
     load_config,
     run_and_log,
     update_run_json,
-    write_json_atomic,
 )
 from cdflow_drake.fields.base import DEFAULT_DENSITY
 from cdflow_drake.planners import registry
 from cdflow_drake.planners.registry import DEFAULT_PRESET
 from cdflow_drake.provenance import run_metadata
+from cdflow_drake.result_log import ResultLog
 from motionbenchmaker_data import parse_indices
 
 EXTRAS_FILE = "extras.jsonl"
@@ -808,26 +808,13 @@ def _main(args, argv) -> int:
         units, "benchmarks.mbm", log, n_lines, args, failure_rows, "mbm", "lines", extras=out / EXTRAS_FILE
     )
     rows = selected_rows(list(log.rows.values()), problems, planners, fields, solvers)
-    meta["end_time"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-    meta["wall_s"] = round(time.perf_counter() - t_run, 3)
-    meta["status"] = status
-    meta["summary"] = {"lines": len(rows), "successes": sum(bool(r["success"]) for r in rows)}
-    _rewrite_run_json(out, meta, config)
+    finish_run_json(
+        out, meta, config, t_run, status, {"lines": len(rows), "successes": sum(bool(r["success"]) for r in rows)}
+    )
     report(rows, out, args.quiet)
     print(f"results: {out / 'results.jsonl'} (run.json, tables and plots beside it)\n"
           f"report:  python -m benchmarks.report {out} --out docs/results.md")
     return 0 if status == "complete" else 130
-
-
-def _rewrite_run_json(out: Path, meta: dict, config: dict) -> None:
-    import json
-
-    path = out / "run.json"
-    try:
-        history = json.loads(path.read_text()).get("history", [])
-    except (OSError, ValueError):
-        history = []
-    write_json_atomic(path, {**meta, "config": config, "history": history})
 
 
 if __name__ == "__main__":

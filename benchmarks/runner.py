@@ -1,8 +1,7 @@
 """The benchmark runner shared by ``benchmarks.mbm`` and ``benchmarks.button``.
 
-- ``ResultLog``: an append-only JSON-lines file of results, one line per key. Every line is written with one
-  ``write``, then flushed and fsync'ed, so a SIGKILL loses at most the work in flight. ``load`` tolerates a
-  truncated last line (it is cut off before appending) and skips (and counts) unreadable or duplicate lines.
+- Results: every row goes to a ``cdflow_drake.result_log.ResultLog`` (append-only JSON lines, one per key,
+  fsync'ed, resumable).
 - Executors: ``process`` (a local ``ProcessPoolExecutor``, spawn start method) and ``ray`` (``ray.remote``
   tasks on a local or existing Ray cluster). ``execute`` keeps at most ``max_in_flight`` tasks outstanding and
   hands each task's rows to a callback as soon as that task ends, so finished work is written at once.
@@ -19,8 +18,8 @@
 from __future__ import annotations
 
 import contextlib
+import datetime as _dt
 import json
-import math
 import os
 import sys
 import threading
@@ -31,168 +30,9 @@ from pathlib import Path
 from typing import Any
 
 from cdflow_drake import source_hashes
+from cdflow_drake.result_log import ResultLog, clean_json, json_line, write_json_atomic
 
 EXECUTORS = ("process", "ray")
-
-
-# ----------------------------------------------------------------------------------------------- JSON lines
-def clean_json(value: Any) -> Any:
-    """``value`` with non-finite floats as None and numpy scalars/arrays as Python types (strict JSON)."""
-    if isinstance(value, dict):
-        return {str(k): clean_json(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [clean_json(v) for v in value]
-    if hasattr(value, "tolist") and not isinstance(value, str | bytes):  # numpy scalar or array
-        return clean_json(value.tolist())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
-class ResultLog:
-    """An append-only results file keyed by ``key_fields``.
-
-    Args:
-        path: the ``.jsonl`` file.
-        key_fields: the fields that identify a line (e.g. set, index, solver, field, planner).
-        required: fields a line must have to count (default ``key_fields``).
-    """
-
-    def __init__(self, path: Path, key_fields: Sequence[str], required: Sequence[str] | None = None) -> None:
-        self.path = Path(path)
-        self.key_fields = tuple(key_fields)
-        self.required = tuple(required or key_fields)
-        self.rows: dict[tuple, dict] = {}
-        self.n_bad = 0
-        self.n_duplicates = 0
-        self.truncated_bytes = 0
-        self._fh = None
-
-    def key(self, row: dict) -> tuple:
-        return tuple(row[k] for k in self.key_fields)
-
-    def _valid(self, row) -> bool:
-        return isinstance(row, dict) and all(k in row for k in self.required)
-
-    def load(self) -> dict[tuple, dict]:
-        """Read the existing lines (if any); cut off a truncated last line. Returns key -> row."""
-        self.rows = {}
-        if not self.path.exists():
-            return self.rows
-        data = self.path.read_bytes()
-        end = data.rfind(b"\n") + 1  # bytes up to and including the last newline
-        tail = data[end:]
-        lines = data[:end].split(b"\n")[:-1]
-        if tail.strip():
-            # A last line without its newline: a write cut short (or, rarely, complete but for the newline).
-            try:
-                row = json.loads(tail)
-            except ValueError:
-                row = None
-            if self._valid(row):
-                lines.append(tail)
-                with open(self.path, "ab") as f:
-                    f.write(b"\n")
-                    f.flush()
-                    os.fsync(f.fileno())
-            else:
-                self.truncated_bytes = len(tail)
-                with open(self.path, "r+b") as f:
-                    f.truncate(end)
-                    f.flush()
-                    os.fsync(f.fileno())
-        elif tail:
-            with open(self.path, "r+b") as f:  # stray whitespace after the last newline
-                f.truncate(end)
-        for raw in lines:
-            if not raw.strip():
-                continue
-            try:
-                row = json.loads(raw)
-            except ValueError:
-                self.n_bad += 1
-                continue
-            if not self._valid(row):
-                self.n_bad += 1
-                continue
-            k = self.key(row)
-            if k in self.rows:
-                self.n_duplicates += 1
-                continue
-            self.rows[k] = row
-        return self.rows
-
-    def __contains__(self, key: tuple) -> bool:
-        return key in self.rows
-
-    def open(self) -> ResultLog:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "a", encoding="utf-8")
-        return self
-
-    def write(self, row: dict) -> bool:
-        """Append ``row`` (durably). A key already present is not written again (returns False)."""
-        k = self.key(row)
-        if k in self.rows:
-            self.n_duplicates += 1
-            return False
-        line = self._line(row)
-        if self._fh is None:
-            self.open()
-        self._fh.write(line)
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
-        self.rows[k] = row
-        return True
-
-    def remove(self, keys: Iterable[tuple], backup: Path | None = None) -> list[dict]:
-        """Take the lines with ``keys`` out of the file, appending them to ``backup`` first (if given); the
-        file is rewritten via a temporary file and a rename. Returns the removed rows (file order)."""
-        drop = set(keys) & set(self.rows)
-        if not drop:
-            return []
-        removed = [r for k, r in self.rows.items() if k in drop]
-        self.close()
-        if backup is not None:
-            with open(backup, "a", encoding="utf-8") as f:
-                f.writelines(self._line(r) for r in removed)
-                f.flush()
-                os.fsync(f.fileno())
-        self.rows = {k: r for k, r in self.rows.items() if k not in drop}
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.writelines(self._line(r) for r in self.rows.values())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
-        return removed
-
-    @staticmethod
-    def _line(row: dict) -> str:
-        return json.dumps(clean_json(row), allow_nan=False, separators=(", ", ": ")) + "\n"
-
-    def close(self) -> None:
-        if self._fh is not None:
-            self._fh.close()
-            self._fh = None
-
-    def __enter__(self) -> ResultLog:
-        return self.open()
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    """Write ``obj`` as JSON to ``path`` via a temporary file and a rename (never a half-written file)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(clean_json(obj), f, indent=2)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 # ----------------------------------------------------------------------------------------------- run.json
@@ -217,6 +57,21 @@ def update_run_json(out: Path, meta: dict, config: dict) -> dict:
     doc = {**meta, "config": config, "history": history}
     write_json_atomic(path, doc)
     return doc
+
+
+def finish_run_json(out: Path, meta: dict, config: dict, t_run: float, status: str, summary: dict) -> None:
+    """Rewrite ``run.json`` at the end of an invocation: ``meta`` with its end time, wall time (since ``t_run``, a
+    ``time.perf_counter()``), ``status`` and ``summary``, the config, and the earlier invocations as they are."""
+    meta["end_time"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    meta["wall_s"] = round(time.perf_counter() - t_run, 3)
+    meta["status"] = status
+    meta["summary"] = summary
+    path = Path(out) / "run.json"
+    try:
+        history = json.loads(path.read_text()).get("history", [])
+    except (OSError, ValueError):
+        history = []
+    write_json_atomic(path, {**meta, "config": config, "history": history})
 
 
 def load_config(out: Path) -> dict:
@@ -653,7 +508,7 @@ def run_and_log(
             modules.update(r.pop(MODULES_KEY, None) or {})
             extra = r.pop(EXTRA_KEY, None)
             if log.write(r) and extras_fh is not None and extra is not None:
-                extras_fh.write(ResultLog._line({**{k: r[k] for k in log.key_fields}, **extra}))
+                extras_fh.write(json_line({**{k: r[k] for k in log.key_fields}, **extra}))
                 extras_fh.flush()
         if modules:
             source_hashes.add_to_run(modules)

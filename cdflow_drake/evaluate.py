@@ -226,37 +226,27 @@ def mbm_check(fields: dict, sets: list[str], problems: list[int], n_perturb: int
 
     Args:
         fields: label -> ``make(scene) -> SceneField``.
-        log: a JSON-lines file of per-(problem, field) counts, appended (and fsync'ed) as each problem finishes;
-            the problems it already holds for every label are not run again (resume).
+        log: a JSON-lines file of per-(problem, field) counts (a ``ResultLog``), appended (and fsync'ed) as each
+            field of a problem finishes; the problems it already holds for every label are not run again (resume).
 
     Returns per label: ``colliding`` (robot vs scene, Drake), ``free_at_margin`` (share of the colliding
     configurations with C >= ``margin``: the planner would accept them), ``sign_agreement`` ((C > 0) equals
     Drake's free), ``false_alarm_1cm`` (share of the configurations with >= 1 cm clearance the field calls
     closer than the margin), and the same per set under ``by_set``.
     """
-    import os
-
     from tqdm import tqdm
 
     import motionbenchmaker_data as mbm
 
     from .fields import Scene
     from .oracle import DrakeOracle
+    from .result_log import ResultLog
 
-    counts: dict[tuple[str, int, str], dict] = {}
-    if log is not None and log.is_file():
-        text = log.read_text()
-        if text and not text.endswith("\n"):  # cut off the last line of a killed run: that problem runs again
-            text = text[: text.rfind("\n") + 1]
-            log.write_text(text)
-        for line in text.splitlines():
-            try:
-                r = json.loads(line)
-            except json.JSONDecodeError:  # a damaged line: that problem runs again
-                continue
-            counts[(r["set"], r["index"], r["field"])] = r
+    keys = ("n", "col", "miss", "agree", "clear", "alarm")
+    # a damaged line or one cut off by a killed run is left out: that problem runs again
+    rlog = None if log is None else ResultLog(log, ("set", "index", "field"), ("set", "index", "field", *keys))
+    counts: dict[tuple[str, int, str], dict] = {} if rlog is None else dict(rlog.load())
     units = [(s, i) for s in sets for i in problems if any((s, i, f) not in counts for f in fields)]
-    fh = open(log, "a") if log is not None else None
     try:
         for set_name, index in tqdm(units, desc="mbm check", unit="problem", disable=not progress):
             problem = mbm.load_problem(set_name, index)
@@ -272,16 +262,11 @@ def mbm_check(fields: dict, sets: list[str], problems: list[int], n_perturb: int
                      "miss": int((C[col] >= margin).sum()), "agree": int(((C > 0) == ~col).sum()),
                      "clear": int(clear.sum()), "alarm": int((C[clear] < margin).sum())}
                 counts[(set_name, index, label)] = r
-                if fh is not None:
-                    fh.write(json.dumps(r) + "\n")
-            if fh is not None:
-                fh.flush()
-                os.fsync(fh.fileno())
+                if rlog is not None:
+                    rlog.write(r)
     finally:
-        if fh is not None:
-            fh.close()
-
-    keys = ("n", "col", "miss", "agree", "clear", "alarm")
+        if rlog is not None:
+            rlog.close()
 
     def summary(rows):
         a = {k: sum(r[k] for r in rows) for k in keys}

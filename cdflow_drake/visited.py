@@ -16,8 +16,9 @@ that Drake finds closest (link1..link6, then link7 + hand + fingers), and per ba
 the field's value on those configurations (median, 95th percentile, and the 95th percentile per group: the
 margin that a planner would need to keep 95 % of them out).
 
-Written to ``--out``: ``visited.jsonl`` (one line per problem and field: the counts; appended and fsync'ed
-as each problem finishes, so ``--resume`` runs only the missing problems), ``configurations/SET-INDEX.npz``
+Written to ``--out``: ``visited.jsonl`` (one line per problem and field: the counts; a ``result_log.ResultLog``,
+each line fsync'ed as it is written, so a rerun into the same ``--out`` runs only the missing lines),
+``configurations/SET-INDEX.npz``
 (the visited configurations ``q`` (N, 7) rad, Drake's ``distance`` (N,) m capped at 5 cm, the closest link
 ``group`` (N,), the plan's ``success``: data where planners go), ``visited.json`` (the summary) and
 ``visited.md`` (its tables).
@@ -28,7 +29,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -43,6 +43,10 @@ MARGINS = {"rad": 0.02, "m": 0.01}
 """The margin a planner keeps, per field unit (the reactive planner's default margin)."""
 CAP_M = 0.05
 """Drake distances are queried up to this (m); farther ones read as this."""
+LOG_KEY = ("set", "index", "field")
+"""What identifies a line of ``visited.jsonl`` (a ``cdflow_drake.result_log.ResultLog``)."""
+COUNT_KEYS = ("n", "col", "free", "free_margin", "agree", "groups", "bands", "col_values", "col_groups")
+"""The keys of ``counts``: with the plan's ``success`` and the field's ``margin``, the rest of a line."""
 
 
 def body_group(body: str) -> int:
@@ -187,23 +191,6 @@ def markdown(summary: dict, plan_field: str, preset: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _read_log(path: Path) -> dict[tuple[str, int, str], dict]:
-    rows: dict[tuple[str, int, str], dict] = {}
-    if not path.is_file():
-        return rows
-    text = path.read_text()
-    if text and not text.endswith("\n"):  # a killed run's last line: that problem runs again
-        text = text[: text.rfind("\n") + 1]
-        path.write_text(text)
-    for line in text.splitlines():
-        try:
-            r = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        rows[(r["set"], r["index"], r["field"])] = r
-    return rows
-
-
 def run(
     sets: list[str],
     problems: list[int],
@@ -230,15 +217,16 @@ def run(
     from .oracle import DrakeOracle
     from .planners import plan
     from .planners.reactive import REACTIVE_PRESETS
+    from .result_log import ResultLog
 
     if preset not in REACTIVE_PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(REACTIVE_PRESETS)}")
     out.mkdir(parents=True, exist_ok=True)
     (out / "configurations").mkdir(exist_ok=True)
-    log_path = out / "visited.jsonl"
-    done = _read_log(log_path)
+    log = ResultLog(out / "visited.jsonl", LOG_KEY, (*LOG_KEY, "success", "margin", *COUNT_KEYS))
+    done = log.load()  # a last line cut short by a killed run is dropped: that problem runs again
     units = [(s, i) for s in sets for i in problems if any((s, i, f) not in done for f in fields)]
-    with open(log_path, "a") as log:
+    with log:
         for set_name, index in tqdm(units, desc="visited", unit="problem", disable=not progress):
             problem = mbm.load_problem(set_name, index)
             scene = Scene.from_problem(problem)
@@ -277,11 +265,8 @@ def run(
                     "margin": margin,
                     **counts(field.evaluate(q).value, dist, group, margin),
                 }
-                done[(set_name, index, name)] = row
-                log.write(json.dumps(row) + "\n")
-            log.flush()
-            os.fsync(log.fileno())
-    rows = [done[(s, i, f)] for s in sets for i in problems for f in fields]
+                log.write(row)
+    rows = [log.rows[(s, i, f)] for s in sets for i in problems for f in fields]
     return {
         "problems": len(sets) * len(problems),
         "successes": sum(r["success"] for r in rows if r["field"] == fields[0]),

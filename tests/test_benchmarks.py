@@ -16,9 +16,10 @@ import pytest
 import motionbenchmaker_data as mbm_data
 from benchmarks import mbm, tables
 from benchmarks.common import choose_names
-from benchmarks.runner import ProcessExecutor, ResultLog, SerialExecutor, execute, probe_task
+from benchmarks.runner import ProcessExecutor, SerialExecutor, execute, probe_task
 from cdflow_drake.fields.base import DEFAULT_DENSITY
 from cdflow_drake.planners.status import PlanStatus, row_status, status_from_reason
+from cdflow_drake.result_log import ResultLog
 
 ROOT = Path(__file__).resolve().parent.parent
 EASY = ("table_pick_panda", 1)  # the reactive planner with sdf/osqp and drake-kto both solve it quickly
