@@ -39,7 +39,6 @@ the tables of an existing ``results.jsonl`` without running anything.
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import datetime as _dt
 import sys
@@ -118,69 +117,32 @@ def resolve_sets(values: list[str] | None, available: list[str]) -> list[str]:
     return choose_names(values, available, "set", available, alias=lambda part: f"{part}_panda")
 
 
-def planner_options_class(planner: str) -> type:
-    """The options dataclass of ``planner`` (from the registry; imports the planner's module)."""
-    return registry.get_planner(planner).options_class()
-
-
-def planner_option_names(planner: str) -> tuple[str, ...]:
-    return registry.option_names(planner_options_class(planner))
-
-
-_TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
-_TYPES = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,), "tuple": (tuple, list), "dict": (dict,)}
-
-
-def coerce_option(cls: type, key: str, value):
-    """``value`` checked against the annotation of ``cls.key`` (bools also from true/false/yes/no/on/off/1/0).
-
-    Raises ``UsageError`` naming the expected type. Annotations with other types (e.g. ``JointLimits | str``)
-    accept those as given.
-    """
-    ann = {f.name: str(f.type) for f in dataclasses.fields(cls)}[key]
-    kinds = [t.strip() for t in ann.split("|")]
-    if kinds == ["bool"]:
-        if isinstance(value, bool):
-            return value
-        text = str(value).strip().lower()
-        if text in _TRUE + _FALSE:
-            return text in _TRUE
-        raise UsageError(f"--opt {key}={value!r}: expected a bool (True or False)")
-    if value is None and "None" in kinds:
-        return None
-    if any(k not in _TYPES and k != "None" for k in kinds):
-        return value  # a type this check does not know (e.g. JointLimits): left to the planner
-    allowed = tuple(t for k in kinds if k in _TYPES for t in _TYPES[k])
-    if (isinstance(value, bool) and bool not in allowed) or not isinstance(value, allowed):
-        raise UsageError(f"--opt {key}={value!r}: expected {ann}")
-    return value
-
-
 def parse_options(items: list[str] | None, planners: list[str]) -> dict[str, dict]:
-    """``--opt KEY=VALUE`` (repeatable; ``PLANNER.KEY=VALUE`` for one planner) -> planner -> options."""
+    """``--opt KEY=VALUE`` (repeatable; ``PLANNER.KEY=VALUE`` for one planner) -> planner -> options, typed by
+    ``registry.coerce_options``."""
     out: dict[str, dict] = {p: {} for p in planners}
+    names = {p: registry.get_planner(p).option_names() for p in planners} if items else {}
     for item in items or []:
         if "=" not in item:
             raise UsageError(f"bad --opt {item!r}: use KEY=VALUE, e.g. --opt dt=0.02 or --opt reactive.margin=0.03")
         key, raw = item.split("=", 1)
         key = key.strip()
-        try:
-            value = ast.literal_eval(raw)
-        except (ValueError, SyntaxError):
-            value = raw
         only = None
         if "." in key:
             only, key = key.split(".", 1)
             if only not in planners:
                 raise UsageError(f"--opt {item!r}: planner {only!r} is not selected ({', '.join(planners)})")
-        targets = [p for p in planners if (only is None or p == only) and key in planner_option_names(p)]
+        targets = [p for p in planners if (only is None or p == only) and key in names[p]]
         if key in ("time_limit_s",):
             raise UsageError("use --limit-time for the per-problem time limit")
         if not targets:
-            valid = sorted({n for p in planners for n in planner_option_names(p)} - {"time_limit_s"})
+            valid = sorted({n for p in planners for n in names[p]} - {"time_limit_s"})
             raise UsageError(f"unknown option {key!r} for planner(s) {', '.join(planners)}; valid: {', '.join(valid)}")
         for p in targets:
-            out[p][key] = coerce_option(planner_options_class(p), key, value)
+            try:
+                out[p].update(registry.coerce_options(p, {key: raw}))
+            except ValueError as exc:
+                raise UsageError(f"--opt {exc}") from None
     return out
 
 
@@ -209,7 +171,7 @@ def retry_config_diffs(old: dict, new: dict) -> tuple[list[str], list[str]]:
     old_opts, new_opts = old.get("options", {}) or {}, new.get("options", {}) or {}
     raisable = registry.raisable_options()
     for planner in sorted(set(old_opts) | set(new_opts)):
-        defaults = {f.name: f.default for f in dataclasses.fields(planner_options_class(planner))}
+        defaults = {f.name: f.default for f in dataclasses.fields(registry.get_planner(planner).options_class())}
         a_opts, b_opts = old_opts.get(planner, {}), new_opts.get(planner, {})
         for key in sorted(set(a_opts) | set(b_opts)):
             a, b = a_opts.get(key, defaults.get(key)), b_opts.get(key, defaults.get(key))
@@ -376,9 +338,7 @@ def run_unit(unit: dict) -> list[dict]:
 def shared_options(planner: str) -> dict:
     """What the solvers of one unit (one problem, one field) share: a planner with a ``seed_cache`` option
     (trajopt) gets one fresh dict, so its seed run is made once for all of them and each plan reports its time."""
-    from cdflow_drake.planners.registry import get_planner, option_names
-
-    return {"seed_cache": {}} if "seed_cache" in option_names(get_planner(planner).options_class()) else {}
+    return {"seed_cache": {}} if "seed_cache" in registry.get_planner(planner).option_names() else {}
 
 
 # ----------------------------------------------------------------------------------------------- main

@@ -81,6 +81,18 @@ def test_opt_values_are_typed():
     }
 
 
+def test_the_registry_types_option_values():
+    """``registry.coerce_options`` (what ``--opt`` uses): strings read as literals, checked against the dataclass."""
+    from cdflow_drake.planners import registry
+
+    opts = registry.coerce_options("reactive", {"dt": "0.05", "safety": "yes", "margin": None, "max_steps": 9})
+    assert opts == {"dt": 0.05, "safety": True, "margin": None, "max_steps": 9}
+    with pytest.raises(ValueError, match=r"^dt='fast': expected float"):
+        registry.coerce_options("reactive", {"dt": "fast"})
+    with pytest.raises(ValueError, match=r"unknown reactive option\(s\) \['warp'\]; valid: "):
+        registry.coerce_options("reactive", {"warp": 9})
+
+
 def test_plot_message_says_why_there_is_no_plot():
     from benchmarks.common import plot_message
 

@@ -17,6 +17,7 @@ its tables, ``benchmarks.peers`` and ``benchmarks.report`` then take it, as they
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import importlib
 import importlib.util
@@ -29,15 +30,15 @@ SOLVERS: tuple[str, ...] = solver_names()
 """Every registered solver of the field planners (``planners.backends``): CasADi's IPOPT (NLP) and QP solvers,
 then the qpsolvers step backends (``qp-daqp``, ...; whether or not their packages are installed here)."""
 QP_SOLVERS: tuple[str, ...] = solver_names("qp")
-
-DEFAULT_PRESET = "field-robust"
-"""The preset ``benchmarks.mbm`` runs without ``--preset`` (the reactive planner's ``REACTIVE_PRESETS`` entry: the
-field as the only collision constraint); a planner without it runs its ``paper`` preset."""
 """The linearised-step (QP) solvers, CasADi's and qpsolvers'."""
 CASADI_SOLVERS: tuple[str, ...] = solver_names(group="casadi")
 """CasADi's solvers: the paper's Table II solvers (``--solver all``), the ones trajectory optimisation takes."""
 QPSOLVERS_SOLVERS: tuple[str, ...] = solver_names(group="qpsolvers")
 """The step QP through qpsolvers (``pip install -e '.[qp]'``; ``--solver qpsolvers``): reactive steps only."""
+
+DEFAULT_PRESET = "field-robust"
+"""The preset ``benchmarks.mbm`` runs without ``--preset`` (the reactive planner's ``REACTIVE_PRESETS`` entry: the
+field as the only collision constraint); a planner without it runs its ``paper`` preset."""
 
 
 class Planner(Protocol):
@@ -111,21 +112,28 @@ class PlannerSpec:
     def preset_names(self) -> tuple[str, ...]:
         return tuple(self._attr(self.presets)) if self.presets else ()
 
+    def option_names(self) -> tuple[str, ...]:
+        """The names of its options (imports the planner's module)."""
+        return option_names(self.options_class())
+
     def check_available(self) -> None:
         """Raise ``ImportError`` (with what to install) if the planner cannot run here."""
         self.load()
         if self.check:
             self._attr(self.check)()
 
-    def make_options(self, options: dict | None = None):
-        """The options dataclass from ``options`` (name -> value): the one place unknown names are refused
-        (a ``ValueError`` listing the valid ones). Values are checked by the planner when it is built."""
-        cls = self.options_class()
-        valid = option_names(cls)
-        bad = sorted(set(options or {}) - set(valid))
+    def check_option_names(self, names) -> None:
+        """Refuse names that are not options of this planner (a ``ValueError`` listing the valid ones)."""
+        valid = self.option_names()
+        bad = sorted(set(names) - set(valid))
         if bad:
             raise ValueError(f"unknown {self.name} option(s) {bad}; valid: {', '.join(valid)}")
-        return cls(**(options or {}))
+
+    def make_options(self, options: dict | None = None):
+        """The options dataclass from ``options`` (name -> value); unknown names are refused
+        (``check_option_names``). Values are checked by the planner when it is built."""
+        self.check_option_names(options or {})
+        return self.options_class()(**(options or {}))
 
     def describe_options(self) -> str:
         """``name=default`` of every option (for ``--help``; imports the planner's module)."""
@@ -190,6 +198,53 @@ def check_solver_name(name: str) -> str:
 
 def option_names(cls: type) -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(cls))
+
+
+_TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
+_TYPES = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,), "tuple": (tuple, list), "dict": (dict,)}
+
+
+def coerce_option(cls: type, key: str, value):
+    """``value`` checked against the annotation of ``cls.key`` (bools also from true/false/yes/no/on/off/1/0).
+
+    Raises ``ValueError`` naming the expected type (``KEY=VALUE: expected ...``). Annotations with other types
+    (e.g. ``JointLimits | str``) accept those as given.
+    """
+    ann = {f.name: str(f.type) for f in dataclasses.fields(cls)}[key]
+    kinds = [t.strip() for t in ann.split("|")]
+    if kinds == ["bool"]:
+        if isinstance(value, bool):
+            return value
+        text = str(value).strip().lower()
+        if text in _TRUE + _FALSE:
+            return text in _TRUE
+        raise ValueError(f"{key}={value!r}: expected a bool (True or False)")
+    if value is None and "None" in kinds:
+        return None
+    if any(k not in _TYPES and k != "None" for k in kinds):
+        return value  # a type this check does not know (e.g. JointLimits): left to the planner
+    allowed = tuple(t for k in kinds if k in _TYPES for t in _TYPES[k])
+    if (isinstance(value, bool) and bool not in allowed) or not isinstance(value, allowed):
+        raise ValueError(f"{key}={value!r}: expected {ann}")
+    return value
+
+
+def coerce_options(planner: str, options: dict) -> dict:
+    """``options`` (name -> value) typed for ``planner``: a string is read as a Python literal where it is one
+    (``coerce_options("reactive", {"dt": "0.05"})`` gives ``{"dt": 0.05}``; ``"None"``, ``"(2, 2)"``), then every
+    value is checked by ``coerce_option``. An unknown name raises ``ValueError`` listing the valid ones."""
+    spec = get_planner(planner)
+    spec.check_option_names(options)
+    cls = spec.options_class()
+    out = {}
+    for key, value in options.items():
+        if isinstance(value, str):
+            try:
+                value = ast.literal_eval(value)
+            except (ValueError, SyntaxError):
+                pass  # a plain string
+        out[key] = coerce_option(cls, key, value)
+    return out
 
 
 def fieldless_columns() -> dict[str, tuple[str, str]]:
