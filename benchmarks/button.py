@@ -45,6 +45,7 @@ from benchmarks.common import (
     add_output_options,
     choose_names,
     plot_message,
+    preflight_fields,
     run_cli,
     use_weights,
     warm_up,
@@ -323,13 +324,7 @@ def _main(args, argv) -> int:
             raise UsageError(f"--resume with settings that differ from the run in {out}: " + "; ".join(diffs))
     done = log.load()
     if any((f, t) not in done for f in fields for t in range(args.trials)):
-        from cdflow_drake.fields import make_field
-
-        for f in fields:
-            try:
-                make_field(f, button_scene(np.array([0.5, 0.0, 0.4]), args.button_points))
-            except Exception as exc:
-                raise UsageError(f"field {f!r} is not available: {type(exc).__name__}: {exc}") from None
+        preflight_fields(fields, button_scene(np.array([0.5, 0.0, 0.4]), args.button_points))
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     placements = generate_placements(args.trials, args.seed)

@@ -28,6 +28,18 @@ class UsageError(ValueError):
     """A bad command line (reported with the valid choices, exit code 2)."""
 
 
+def preflight_fields(names, scene) -> None:
+    """Build each field of ``names`` once on ``scene`` before any work starts; a field that cannot be built (e.g. a
+    learned one before its weights exist) raises ``UsageError``."""
+    from cdflow_drake.fields import make_field
+
+    for name in names:
+        try:
+            make_field(name, scene)
+        except Exception as exc:
+            raise UsageError(f"field {name!r} is not available: {type(exc).__name__}: {exc}") from None
+
+
 def choose_names(
     values: list[str] | None,
     valid: tuple[str, ...] | list[str],

@@ -56,6 +56,7 @@ from benchmarks.common import (
     add_output_options,
     choose_names,
     plot_message,
+    preflight_fields,
     run_cli,
     use_weights,
     warm_up,
@@ -74,7 +75,7 @@ from cdflow_drake.fields.base import DEFAULT_DENSITY
 from cdflow_drake.planners import registry
 from cdflow_drake.planners.registry import DEFAULT_PRESET
 from cdflow_drake.provenance import run_metadata
-from cdflow_drake.result_log import ResultLog
+from cdflow_drake.result_log import ResultLog, latest_lines
 from motionbenchmaker_data import parse_indices
 
 EXTRAS_FILE = "extras.jsonl"
@@ -417,18 +418,6 @@ def choose_solvers(values: list[str] | None) -> list[str]:
     return solvers
 
 
-def preflight_fields(fields: list[str], problem, density: float, seed: int) -> None:
-    """Build each field once on ``problem``'s scene; a field that cannot be built raises ``UsageError``."""
-    from cdflow_drake.fields import Scene, make_field
-
-    scene = Scene.from_problem(problem, density=density, seed=seed)
-    for name in fields:
-        try:
-            make_field(name, scene)
-        except Exception as exc:
-            raise UsageError(f"field {name!r} is not available: {type(exc).__name__}: {exc}") from None
-
-
 def selected_rows(rows, problems, planners, fields, solvers) -> list[dict]:
     ps = set(problems)
     fieldless = registry.fieldless_columns()
@@ -441,60 +430,24 @@ def selected_rows(rows, problems, planners, fields, solvers) -> list[dict]:
     return out
 
 
-def load_statuses(path: Path) -> dict[tuple, str]:
-    """The ``status`` of each line in an ``extras.jsonl`` (key fields -> status; the last line of a key counts).
-    Lines without a ``status`` are left out."""
-    import json
-
-    out: dict[tuple, str] = {}
-    try:
-        lines = Path(path).read_text(encoding="utf-8").splitlines()
-    except OSError:
-        return out
-    for line in lines:
-        try:
-            d = json.loads(line)
-            key = tuple(d[k] for k in KEY_FIELDS)
-        except (ValueError, KeyError, TypeError):
-            continue
-        if d.get("status"):
-            out[key] = d["status"]
-    return out
-
-
-def with_extra_values(rows: list[dict], extras: Path, keys: tuple[str, ...]) -> list[dict]:
+def with_extras(rows: list[dict], extras: Path, keys: tuple[str, ...]) -> list[dict]:
     """``rows`` with the values of ``keys`` recorded in ``extras`` (copies; the last line of a key counts; a
     missing value is None)."""
-    import json
-
-    found: dict[tuple, dict] = {}
-    try:
-        lines = Path(extras).read_text(encoding="utf-8").splitlines()
-    except OSError:
-        lines = []
-    for line in lines:
-        try:
-            d = json.loads(line)
-            found[tuple(d[k] for k in KEY_FIELDS)] = {k: d.get(k) for k in keys}
-        except (ValueError, KeyError, TypeError):
-            continue
-    empty = dict.fromkeys(keys)
-    return [{**r, **found.get(tuple(r[f] for f in KEY_FIELDS), empty)} for r in rows]
-
-
-def with_statuses(rows: list[dict], extras: Path) -> list[dict]:
-    """``rows`` with the ``status`` recorded in ``extras`` (copies; rows without one are left as they are)."""
-    statuses = load_statuses(extras)
-    return [{**r, "status": statuses[k]} if (k := tuple(r[f] for f in KEY_FIELDS)) in statuses else r for r in rows]
+    found = latest_lines(extras, KEY_FIELDS)
+    out = []
+    for r in rows:
+        extra = found.get(tuple(r[f] for f in KEY_FIELDS), {})
+        out.append({**r, **{k: extra.get(k) for k in keys}})
+    return out
 
 
 def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
     """Print Table II and the per-set breakdown; save table2.csv, per_set.csv, summary.csv in ``out``."""
-    rows = with_statuses(rows, out / EXTRAS_FILE)
+    rows = with_extras(rows, out / EXTRAS_FILE, ("status", "solver_time_s"))
     text, t2 = tables.table2(rows)
     otext, oc = tables.outcomes(rows)
     ptext, ps = tables.per_set(rows)
-    stext, st = tables.step_times(with_extra_values(rows, out / EXTRAS_FILE, ("solver_time_s",)))
+    stext, st = tables.step_times(rows)
     tables.write_csv(out / "table2.csv", t2)
     tables.write_csv(out / "outcomes.csv", oc)
     tables.write_csv(out / "per_set.csv", ps)
@@ -719,12 +672,9 @@ def _main(args, argv) -> int:
     if units:
         field_units = [u for u in units if u["planner"] not in fieldless]
         if field_units:
-            preflight_fields(
-                sorted({u["field"] for u in field_units}),
-                mbm.load_problem(field_units[0]["set"], field_units[0]["index"]),
-                args.density,
-                args.seed,
-            )
+            first = field_units[0]
+            scene = _scene(first["set"], first["index"], args.density, args.seed)
+            preflight_fields(sorted({u["field"] for u in field_units}), scene)
         for name in dict.fromkeys(u["planner"] for u in units if u["planner"] in fieldless):
             try:
                 registry.get_planner(name).check_available()

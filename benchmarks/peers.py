@@ -16,12 +16,12 @@ successes shows "–".
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from cdflow_drake.planners.registry import planner_names, preset_planners
+from cdflow_drake.result_log import latest_lines
 
 KEY = ("set", "index", "solver", "field", "planner")
 COLUMNS = ("Runs", "Preset", "Planner", "Field", "Solver", "Succ. %", "Median time s", "p95 time s",
@@ -30,19 +30,8 @@ COLUMNS = ("Runs", "Preset", "Planner", "Field", "Solver", "Succ. %", "Median ti
 
 def read_lengths(folder: Path) -> dict[tuple, float]:
     """``length_rad`` per result key from a run's ``extras.jsonl`` (the last line of a key counts); {} if none."""
-    path = Path(folder) / "extras.jsonl"
-    out: dict[tuple, float] = {}
-    if not path.is_file():
-        return out
-    with open(path, encoding="utf-8") as fh:
-        for line in fh:
-            try:
-                d = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut off by a killed run
-            if isinstance(d, dict) and all(k in d for k in KEY) and d.get("length_rad") is not None:
-                out[tuple(d[k] for k in KEY)] = float(d["length_rad"])
-    return out
+    lines = latest_lines(Path(folder) / "extras.jsonl", KEY)
+    return {k: float(d["length_rad"]) for k, d in lines.items() if d.get("length_rad") is not None}
 
 
 def _groups(runs, preset_of) -> dict[tuple, list[dict]]:

@@ -4,8 +4,9 @@
 ``benchmarks.button``'s ``trials.jsonl``, ``evaluate --mbm``'s per-problem counts, ``visited.jsonl``): every line is
 written with one ``write``, then flushed and fsync'ed, so a SIGKILL loses at most the work in flight; ``load``
 reads the lines back on resume, tolerates a truncated last line (it is cut off before appending) and skips (and
-counts) unreadable or duplicate lines, the first line of a key being the one that counts. ``write_json_atomic``
-writes a JSON file via a temporary file and a rename. Both write strict JSON (``clean_json``).
+counts) unreadable or duplicate lines, the first line of a key being the one that counts. ``latest_lines`` reads
+a file of diagnostics where the last line of a key counts instead. ``write_json_atomic`` writes a JSON file via a
+temporary file and a rename. Both writers write strict JSON (``clean_json``).
 """
 
 from __future__ import annotations
@@ -164,6 +165,24 @@ class ResultLog:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def latest_lines(path: Path, key_fields: Sequence[str]) -> dict[tuple, dict]:
+    """A JSON-lines file where a later line of a key replaces an earlier one (diagnostics such as
+    ``benchmarks.mbm``'s ``extras.jsonl``): key -> the last line of that key. Lines that do not parse (e.g. one cut
+    off by a killed run) or lack a key field are skipped; a missing file gives {}."""
+    out: dict[tuple, dict] = {}
+    try:
+        lines = Path(path).read_text(encoding="utf-8").splitlines()
+    except OSError:
+        return out
+    for line in lines:
+        try:
+            row = json.loads(line)
+            out[tuple(row[k] for k in key_fields)] = row
+        except (ValueError, KeyError, TypeError):
+            continue
+    return out
 
 
 def write_json_atomic(path: Path, obj: Any) -> None:

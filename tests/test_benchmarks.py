@@ -324,7 +324,7 @@ def test_tables_count_errors_by_status(tmp_path):
     (tmp_path / mbm.EXTRAS_FILE).write_text(
         json.dumps({**key, "status": "succeeded"}) + "\n" + json.dumps({**key, "status": "error"}) + "\n"
     )
-    merged = mbm.with_statuses(rows, tmp_path / mbm.EXTRAS_FILE)
+    merged = mbm.with_extras(rows, tmp_path / mbm.EXTRAS_FILE, ("status",))
     assert merged[2]["status"] == "error" and "status" not in rows[2] and tables.cell_stats(merged)["errors"] == 3
 
 
