@@ -587,9 +587,7 @@ def _main(args, argv) -> int:
     if preset not in valid_presets:
         raise UsageError(f"unknown preset {preset!r}; valid presets: {', '.join(valid_presets)}")
     for spec in with_presets:
-        own = preset
-        if args.preset is None and preset not in spec.preset_names():
-            own = "paper"  # the default preset is the reactive planner's; the others run their paper preset
+        own = registry.preset_of(spec.name, args.preset)  # without --preset: DEFAULT_PRESET or the paper preset
         if spec.name in options and own not in spec.preset_names():
             raise UsageError(
                 f"preset {own!r} is not one of {spec.name}'s; valid presets for {spec.name}: "

@@ -21,7 +21,8 @@ SHA-256 of the source of every project module the run loaded (``modules``, in th
 ``cdflow_drake.source_hashes``) and of the weights its learned fields loaded (``weights``). A module whose source
 differs now, or that is gone, makes the run stale (the report's own modules, ``RENDER_MODULES``, excepted: the
 tables are recomputed with them), and so does a weights file whose hash differs; a ``run.json`` without module or
-weights hashes cannot be checked and says so ("rerun to check staleness"). An mbm run's planner options are also
+weights hashes cannot be checked and says so ("rerun to check staleness"; these comparisons are
+``cdflow_drake.provenance.check_modules`` and ``check_weights``). An mbm run's planner options are also
 compared with today's preset of the same name. A stale run gets a ``STALE: ...`` line in the document and on
 stderr.
 
@@ -45,19 +46,15 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cdflow_drake.weights as shipped_weights
 from benchmarks import tables
 from benchmarks.common import UsageError, plot_message, run_cli
-from cdflow_drake import source_hashes
 from cdflow_drake.fields.registry import weights_of
-from cdflow_drake.planners.registry import DEFAULT_PRESET, get_planner, planner_names, preset_planners
-from cdflow_drake.provenance import head_commit
+from cdflow_drake.planners.registry import DEFAULT_PRESET, get_planner, planner_names, preset_of, preset_planners
+from cdflow_drake.provenance import check_modules, check_weights, head_commit, invocations
 
 RENDER_MODULES = ("benchmarks.report", "benchmarks.tables", "benchmarks.plots", "benchmarks.peers")
 """The report's own modules (what ``run.json``'s ``modules`` may list of them is not compared): it recomputes the
 tables and plots with them, so their changes cannot make a run stale."""
-WEIGHTS_DIR = Path(shipped_weights.__file__).resolve().parent
-"""The shipped weights (``cdflow_drake/weights/<net>.pt``) a run without ``--weights`` is compared with."""
 MARKERS = ("table2", "table1")
 OPTIONAL_MARKERS = ("peers",)
 """Filled when the file has them: ``peers`` (the planners side by side, ``benchmarks.peers``)."""
@@ -240,11 +237,6 @@ def load_run(path: Path) -> Run:
 
 
 # ----------------------------------------------------------------------------------------------- provenance
-def _invocations(meta: dict) -> list[dict]:
-    """Every invocation of a run, oldest first (``history`` then the last one)."""
-    return [*[h for h in meta.get("history", []) if isinstance(h, dict)], meta]
-
-
 def _time(s) -> _dt.datetime | None:
     try:
         return _dt.datetime.fromisoformat(str(s))
@@ -255,7 +247,7 @@ def _time(s) -> _dt.datetime | None:
 def _wall_s(meta: dict) -> float | None:
     """Wall time of every invocation, s: ``wall_s`` where recorded, else end minus start time."""
     total, known = 0.0, False
-    for inv in _invocations(meta):
+    for inv in invocations(meta):
         a, b = _time(inv.get("start_time")), _time(inv.get("end_time"))
         if isinstance(inv.get("wall_s"), (int, float)):
             total += float(inv["wall_s"])
@@ -276,7 +268,7 @@ def _duration(s: float | None) -> str:
 def _commits(meta: dict) -> list[tuple[str, bool]]:
     """(commit, dirty) of each invocation, oldest first, without repeats."""
     out: list[tuple[str, bool]] = []
-    for inv in _invocations(meta):
+    for inv in invocations(meta):
         g = inv.get("git") or {}
         c = g.get("commit")
         if c and all(c != x for x, _ in out):
@@ -351,7 +343,7 @@ def _problems_text(run: Run) -> str:
 
 
 def _dates(meta: dict) -> str:
-    invs = _invocations(meta)
+    invs = invocations(meta)
     a = next((t for t in (_time(i.get("start_time")) for i in invs) if t), None)
     b = next((t for t in (_time(i.get("end_time")) for i in reversed(invs)) if t), None)
     if a is None:
@@ -369,7 +361,7 @@ def provenance(run: Run) -> str:
         return ""  # per check file, see _check_section
     commits = _commits(meta)
     commit = ", ".join(f"`{c[:7]}`" + (" (uncommitted changes)" if d else "") for c, d in commits) or "not recorded"
-    n_inv = len(_invocations(meta))
+    n_inv = len(invocations(meta))
     parts = [
         _dates(meta),
         f"commit {commit}",
@@ -412,49 +404,6 @@ def provenance(run: Run) -> str:
 
 
 # ----------------------------------------------------------------------------------------------- staleness
-def _shown(names: list[str], n: int = 8) -> str:
-    return ", ".join(names[:n]) + (f" and {len(names) - n} more" if len(names) > n else "")
-
-
-def check_modules(run: Run) -> None:
-    """Compare the module hashes every invocation of ``run`` recorded (``run.json``'s ``modules``) with the
-    sources as they are now (``source_hashes.current_hash``): a changed or gone module makes the run stale; an
-    invocation without them cannot be checked (stale too: rerun to check)."""
-    invs = _invocations(run.meta)
-    recorded: dict[str, set[str]] = {}
-    missing = 0
-    for inv in invs:
-        mods = inv.get("modules")
-        if not isinstance(mods, dict):
-            missing += 1
-            continue
-        for name, h in mods.items():
-            if str(name) not in RENDER_MODULES:
-                recorded.setdefault(str(name), set()).add(str(h))
-    if missing == len(invs):
-        run.stale.append(("module hashes not recorded (run.json has no `modules`): rerun to check staleness",
-                          "module hashes not recorded"))
-        return
-    if missing:
-        run.stale.append((f"module hashes not recorded for {missing} of its {len(invs)} invocations (run.json's "
-                          "history): rerun to check staleness", f"module hashes not recorded for {missing} invocation(s)"))
-    changed, gone = [], []
-    for name in sorted(recorded):
-        now = source_hashes.current_hash(name)
-        if now is None:
-            gone.append(name)
-        elif recorded[name] != {now}:
-            changed.append(name)
-    if changed or gone:
-        parts = [f"{len(changed)} module(s) it loaded changed since: {_shown(changed)}"] if changed else []
-        parts += [f"{len(gone)} module(s) it loaded are gone: {_shown(gone)}"] if gone else []
-        short = [f"{len(changed)} module(s) changed"] if changed else []
-        short += [f"{len(gone)} module(s) gone"] if gone else []
-        run.stale.append(("; ".join(parts), ", ".join(short)))
-    else:
-        run.current.append(f"the {len(recorded)} project modules it loaded are unchanged")
-
-
 def _used_weights(run: Run) -> list[str]:
     """The weights the run's fields load (``fields.registry.weights_of``): networks and ``--weights`` labels."""
     if run.kind == "check":
@@ -465,53 +414,6 @@ def _used_weights(run: Run) -> list[str]:
         fields = {r["field"] for r in run.rows}
     labels = run_weights(run)
     return sorted({w for f in fields if (w := weights_of(f, labels)) is not None})
-
-
-def _recorded_weights(meta: dict, name: str) -> list[dict]:
-    """What each invocation recorded of the weights ``name`` (``{"path", "sha256"}``; an older ``run.json``'s bare
-    hash as ``{"sha256"}``); invocations that recorded none are left out."""
-    out = []
-    for inv in _invocations(meta):
-        w = inv.get("weights")
-        v = w.get(name) if isinstance(w, dict) else None
-        if isinstance(v, str):
-            v = {"sha256": v}
-        if isinstance(v, dict) and isinstance(v.get("sha256"), str):
-            out.append(v)
-    return out
-
-
-def _weights_file(run: Run, name: str) -> Path:
-    """The file the weights ``name`` are compared with: the one ``--weights NAME=PATH`` named (relative to the
-    run's working directory), else the shipped one."""
-    given = run_weights(run).get(name)
-    if given is None:
-        return WEIGHTS_DIR / f"{name}.pt"
-    p = Path(given)
-    return p if p.is_absolute() else Path(str(run.meta.get("cwd") or ".")) / p
-
-
-def check_weights(run: Run) -> None:
-    """Compare the recorded hash of each weights file the run's fields loaded with that file now: the shipped
-    ``cdflow_drake/weights/<net>.pt``, or for ``--weights NAME=PATH`` the file it named (only a record of that
-    file counts for it)."""
-    other = run_weights(run)
-    for name in _used_weights(run):
-        path = _weights_file(run, name)
-        recorded = _recorded_weights(run.meta, name)
-        if name in other:
-            recorded = [r for r in recorded if r.get("path") and Path(r["path"]).resolve() == path.resolve()]
-        what = f"{name}: weights {path} (by --weights)" if name in other else f"shipped {name}.pt"
-        if not recorded:
-            run.stale.append((f"{what}: hash not recorded: rerun to check staleness", f"{name} weights not recorded"))
-            continue
-        now = source_hashes.file_hash(path) if path.is_file() else None
-        old = [r["sha256"] for r in recorded if r["sha256"] != now]
-        if old:
-            run.stale.append((f"{what} changed: run {old[0][:12]}, now {now[:12] if now else 'missing'}",
-                              f"{path.name} changed"))
-        else:
-            run.current.append(f"{what} hash {now[:12]} unchanged")
 
 
 def _preset_diffs(run: Run) -> list[str]:
@@ -528,7 +430,7 @@ def _preset_diffs(run: Run) -> list[str]:
             continue
         spec = get_planner(planner)
         names = spec.preset_names()
-        own = preset if vals or preset in names else "paper"  # without --preset: the planner's paper preset
+        own = preset_of(planner, vals[-1] if vals else None)
         if own not in names:
             diffs.append(f"preset {preset!r} no longer exists (valid: {', '.join(names)})")
             continue
@@ -541,8 +443,8 @@ def _preset_diffs(run: Run) -> list[str]:
 
 def check_staleness(run: Run) -> None:
     """Fill ``run.stale`` (why the results may not hold for the current code, each ``(long, short)``) and
-    ``run.current`` (what was checked and holds): its modules (``check_modules``), its weights
-    (``check_weights``) and, for an mbm run, its planner options against today's presets."""
+    ``run.current`` (what was checked and holds): its modules and its weights (``provenance.check_modules``,
+    ``provenance.check_weights``) and, for an mbm run, its planner options against today's presets."""
     if run.kind == "check" and not run.meta:
         run.stale.append((
             "no commit, date or machine recorded (cdflow_drake.evaluate --mbm writes none), so it cannot be "
@@ -550,8 +452,12 @@ def check_staleness(run: Run) -> None:
             "no commit recorded",
         ))
         return
-    check_modules(run)
-    check_weights(run)
+    for stale, current in (
+        check_modules(run.meta, RENDER_MODULES),
+        check_weights(run.meta, _used_weights(run), run_weights(run)),
+    ):
+        run.stale += stale
+        run.current += current
     if run.kind == "mbm":
         run.stale.extend((d, d) for d in _preset_diffs(run))
 

@@ -3,6 +3,10 @@
 Versions, git commit, machine, command line and start time of an invocation; the path and SHA-256 of the weights
 each learned field loads (``weights_metadata``); and the source hashes of the project modules loaded
 (``modules``: ``source_hashes``; the runner adds the modules its workers load as their results come in).
+
+Staleness: ``check_modules`` and ``check_weights`` compare what every invocation of a run recorded (``history``
+included: ``invocations``) with the code and the weights files as they are now (what ``benchmarks.report`` marks
+stale).
 """
 
 from __future__ import annotations
@@ -112,3 +116,115 @@ def weights_metadata() -> dict:
         p = Path(path)
         out[label] = {"net": net, "path": path, "sha256": source_hashes.file_hash(p)} if p.is_file() else None
     return out
+
+
+# ----------------------------------------------------------------------------------------------- staleness
+def invocations(meta: dict) -> list[dict]:
+    """Every invocation in a run's record (``run.json``), oldest first: its ``history``, then the record itself."""
+    return [*[h for h in meta.get("history", []) if isinstance(h, dict)], meta]
+
+
+def _shown(names: list[str], n: int = 8) -> str:
+    return ", ".join(names[:n]) + (f" and {len(names) - n} more" if len(names) > n else "")
+
+
+def check_modules(meta: dict, ignore: Sequence[str] = ()) -> tuple[list[tuple[str, str]], list[str]]:
+    """Compare the module hashes every invocation of a run recorded (``modules``) with the sources as they are now
+    (``source_hashes.current_hash``), the modules named in ``ignore`` excepted.
+
+    Returns ``(stale, current)``: why the results may not hold for the current code, each ``(long, short)`` (a
+    changed or gone module; an invocation without hashes cannot be checked, so it is stale too: rerun to check),
+    and what was checked and holds.
+    """
+    invs = invocations(meta)
+    recorded: dict[str, set[str]] = {}
+    missing = 0
+    for inv in invs:
+        mods = inv.get("modules")
+        if not isinstance(mods, dict):
+            missing += 1
+            continue
+        for name, h in mods.items():
+            if str(name) not in ignore:
+                recorded.setdefault(str(name), set()).add(str(h))
+    if missing == len(invs):
+        return [
+            (
+                "module hashes not recorded (run.json has no `modules`): rerun to check staleness",
+                "module hashes not recorded",
+            )
+        ], []
+    stale: list[tuple[str, str]] = []
+    if missing:
+        stale.append(
+            (
+                f"module hashes not recorded for {missing} of its {len(invs)} invocations (run.json's "
+                "history): rerun to check staleness",
+                f"module hashes not recorded for {missing} invocation(s)",
+            )
+        )
+    changed, gone = [], []
+    for name in sorted(recorded):
+        now = source_hashes.current_hash(name)
+        if now is None:
+            gone.append(name)
+        elif recorded[name] != {now}:
+            changed.append(name)
+    if not (changed or gone):
+        return stale, [f"the {len(recorded)} project modules it loaded are unchanged"]
+    parts = [f"{len(changed)} module(s) it loaded changed since: {_shown(changed)}"] if changed else []
+    parts += [f"{len(gone)} module(s) it loaded are gone: {_shown(gone)}"] if gone else []
+    short = [f"{len(changed)} module(s) changed"] if changed else []
+    short += [f"{len(gone)} module(s) gone"] if gone else []
+    return [*stale, ("; ".join(parts), ", ".join(short))], []
+
+
+def _recorded_weights(meta: dict, name: str) -> list[dict]:
+    """What each invocation recorded of the weights ``name`` (``{"path", "sha256"}``; an older ``run.json``'s bare
+    hash as ``{"sha256"}``); invocations that recorded none are left out."""
+    out = []
+    for inv in invocations(meta):
+        w = inv.get("weights")
+        v = w.get(name) if isinstance(w, dict) else None
+        if isinstance(v, str):
+            v = {"sha256": v}
+        if isinstance(v, dict) and isinstance(v.get("sha256"), str):
+            out.append(v)
+    return out
+
+
+def check_weights(
+    meta: dict, names: Sequence[str], given: dict[str, str] | None = None
+) -> tuple[list[tuple[str, str]], list[str]]:
+    """Compare the recorded hash of each weights file ``names`` (networks and ``--weights`` labels) with that file
+    now: the shipped ``cdflow_drake/weights/<name>.pt``, or for a name in ``given`` (``--weights NAME=PATH``, a path
+    relative to the run's ``cwd``) the file it named, for which only a record of that file counts.
+
+    Returns ``(stale, current)`` as ``check_modules`` does.
+    """
+    from .fields.learned import WEIGHTS_DIR
+
+    given = given or {}
+    stale, current = [], []
+    for name in names:
+        if name in given:
+            path = Path(given[name])
+            path = path if path.is_absolute() else Path(str(meta.get("cwd") or ".")) / path
+        else:
+            path = WEIGHTS_DIR / f"{name}.pt"
+        recorded = _recorded_weights(meta, name)
+        if name in given:
+            recorded = [r for r in recorded if r.get("path") and Path(r["path"]).resolve() == path.resolve()]
+        what = f"{name}: weights {path} (by --weights)" if name in given else f"shipped {name}.pt"
+        if not recorded:
+            stale.append((f"{what}: hash not recorded: rerun to check staleness", f"{name} weights not recorded"))
+            continue
+        now = source_hashes.file_hash(path) if path.is_file() else None
+        old = [r["sha256"] for r in recorded if r["sha256"] != now]
+        if old:
+            stale.append(
+                (f"{what} changed: run {old[0][:12]}, now {now[:12] if now else 'missing'}", f"{path.name} changed")
+            )
+        else:
+            current.append(f"{what} hash {now[:12]} unchanged")
+    return stale, current

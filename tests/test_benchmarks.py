@@ -93,6 +93,15 @@ def test_the_registry_types_option_values():
         registry.coerce_options("reactive", {"warp": 9})
 
 
+def test_the_preset_a_planner_runs():
+    """``registry.preset_of`` (mbm's --preset and the report's preset check): the one given, else the default
+    preset where the planner has it, else its paper preset."""
+    from cdflow_drake.planners import registry
+
+    assert registry.preset_of("reactive", None) == registry.DEFAULT_PRESET
+    assert registry.preset_of("trajopt", None) == "paper" and registry.preset_of("trajopt", "robust") == "robust"
+
+
 def test_plot_message_says_why_there_is_no_plot():
     from benchmarks.common import plot_message
 

@@ -257,6 +257,14 @@ def preset_planners() -> tuple[str, ...]:
     return tuple(n for n, s in _REGISTRY.items() if s.presets)
 
 
+def preset_of(planner: str, preset: str | None) -> str:
+    """The preset ``planner`` runs for ``--preset preset``: ``preset`` itself; without one (None),
+    ``DEFAULT_PRESET`` where the planner has it, else its ``paper`` preset."""
+    if preset is not None:
+        return preset
+    return DEFAULT_PRESET if DEFAULT_PRESET in get_planner(planner).preset_names() else "paper"
+
+
 def raisable_options() -> dict[str, tuple[str, ...]]:
     """Planner -> its budgets that ``--retry-failed`` may raise (planners that have some)."""
     return {n: s.raisable for n, s in _REGISTRY.items() if s.raisable}
