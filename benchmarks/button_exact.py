@@ -18,76 +18,30 @@ For each button placement of ``benchmarks.button`` (same ``--seed``, same placem
 
 ``exact.jsonl`` (one line per trial, resumable), ``table.csv`` and the printed table: per category, the share of
 placements with ``d*`` beyond 1 rad (the learned fields' label truncation, ``ZeroSetConfig.truncate``) and beyond
-the step cap, the exact CDF's success and steps, and the learned fields' one-step successes.
+the step cap, the exact CDF's success and steps, and the learned fields' one-step successes. A line is
+``cdflow_drake.button.exact_trial``'s row, the table ``cdflow_drake.button.exact.summarise``'s.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 from benchmarks import tables
 from benchmarks.button import write_placements
 from benchmarks.common import UsageError, add_output_options, add_weights_option, run_cli, use_weights
 from benchmarks.runner import check_config, update_run_json
 from cdflow_drake import source_hashes
-from cdflow_drake.button import (
-    BUTTON_RADIUS,
-    CATEGORIES,
-    HOME_Q,
-    button_scene,
-    exact_projection,
-    generate_placements,
-    robot_alone,
-    run_trial,
-)
+from cdflow_drake.button import BUTTON_RADIUS, EXACT_KEYS, exact_trial, generate_placements
+from cdflow_drake.button.exact import summarise
 from cdflow_drake.provenance import run_metadata
 from cdflow_drake.result_log import ResultLog, write_json_atomic
 
-TRUNCATION = 1.0
-"""rad: the learned fields' labels are clipped here (``sampling.zero_set.ZeroSetConfig.truncate``)."""
-KEYS = ("trial", "category", "d_exact", "contact_mm_exact", "self_collision_exact", "time_s")
-
-
-def run_placement(robot, placement: dict, fields: list[str], args) -> dict:
-    from cdflow_drake.fields import make_field
-    from cdflow_drake.oracle import DrakeOracle
-
-    t0 = time.perf_counter()
-    scene = button_scene(np.asarray(placement["center"]), args.button_points)
-    oracle = DrakeOracle(scene.obstacles)
-    alone = robot_alone()
-    d, qs = exact_projection(robot, HOME_Q, np.asarray(scene.points), args.n_global, args.seed)
-    row = {"trial": int(placement["trial"]), "category": placement["category"], "d_exact": d}
-    if qs is None:
-        row.update(contact_mm_exact=None, self_collision_exact=None)
-    else:
-        row["contact_mm_exact"] = 1000.0 * float(oracle.min_distance(qs, max_distance=1.0).distance[0])
-        row["self_collision_exact"] = bool(alone.in_collision(qs)[0])
-    row["time_s"] = time.perf_counter() - t0
-    for name in fields:  # benchmarks.button's trial cut at one step: its projection, its Drake contact check
-        field = make_field(name, scene)
-        one = run_trial(
-            field,
-            oracle,
-            alone,
-            HOME_Q,
-            contact_tol=args.contact_tol,
-            time_limit=math.inf,
-            max_steps=1,
-            max_step=args.max_step,
-            zero_level=field.zero_level,
-        )
-        row[f"{name}_start"] = one["final_field_value"]
-        row[f"{name}_step1_mm"] = 1000.0 * one["contact_distance_m"]
-        row[f"{name}_step1_contact"] = bool(one["success"])
-    return row
+KEYS = EXACT_KEYS
+"""The keys every line of ``exact.jsonl`` has (``cdflow_drake.button.exact_trial``'s rows)."""
 
 
 def format_cell(x) -> str:
@@ -95,42 +49,6 @@ def format_cell(x) -> str:
     if x is None:
         return "–"
     return f"{x:.2f}" if isinstance(x, float) else str(x)
-
-
-def exact_success(row: dict, contact_tol: float) -> bool:
-    return bool(
-        row["contact_mm_exact"] is not None
-        and row["contact_mm_exact"] <= 1000.0 * contact_tol
-        and not row["self_collision_exact"]
-    )
-
-
-def summarise(rows: list[dict], fields: list[str], contact_tol: float, max_step: float) -> list[dict]:
-    """One row per category and one for all: the shares and means of the module doc."""
-    out = []
-    for cat in (*CATEGORIES, "all"):
-        rs = [r for r in rows if cat == "all" or r["category"] == cat]
-        if not rs:
-            continue
-        d = np.array([r["d_exact"] if r["d_exact"] is not None else np.nan for r in rs], dtype=np.float64)
-        ok = [exact_success(r, contact_tol) for r in rs]
-        steps = [math.ceil(r["d_exact"] / max_step) for r, s in zip(rs, ok, strict=True) if s]
-        line = {
-            "category": cat,
-            "n": len(rs),
-            "median d* rad": float(np.nanmedian(d)) if np.isfinite(d).any() else None,
-            "d* > 1 rad %": 100.0 * float(np.mean(d > TRUNCATION)),
-            f"d* > {max_step:g} rad %": 100.0 * float(np.mean(d > max_step)),
-            "exact succ. %": 100.0 * float(np.mean(ok)),
-            "exact steps (cap)": float(np.mean(steps)) if steps else None,
-            "exact steps (no cap)": 1.0 if steps else None,
-        }
-        for name in fields:
-            v = np.array([r[f"{name}_start"] for r in rs], dtype=np.float64)
-            line[f"{name} C(start) median rad"] = float(np.median(v))
-            line[f"{name} one-step succ. %"] = 100.0 * float(np.mean([r[f"{name}_step1_contact"] for r in rs]))
-        out.append(line)
-    return out
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -203,7 +121,10 @@ def _main(args, argv) -> int:
         todo = [p for p in placements if (int(p["trial"]),) not in done]
         with log.open():
             for p in tqdm(todo, desc="exact CDF", disable=args.no_progress):
-                log.write(run_placement(robot, p, args.fields, args))
+                row = exact_trial(
+                    robot, p, args.fields, args.button_points, args.n_global, args.seed, args.contact_tol, args.max_step
+                )
+                log.write(row)
         done = log.load()
         doc = json.loads((out / "run.json").read_text())
         doc["wall_s"] = round(time.perf_counter() - t_run, 3)

@@ -672,7 +672,8 @@ def run_section(run: Run, png_dir: Path, out: Path, used: set[str]) -> str:
 
 def exact_md(run: Run) -> str:
     """``benchmarks.button_exact``'s table: per placement category, the exact CDF beside the learned fields' first step."""
-    from benchmarks.button_exact import format_cell, summarise
+    from benchmarks.button_exact import format_cell
+    from cdflow_drake.button.exact import summarise
 
     cfg = run.config
     fields = [f for f in cfg.get("fields", []) if run.rows and f"{f}_start" in run.rows[0]]

@@ -5,14 +5,16 @@
 - ``projection``: one trial (``run_trial``: project the Panda's ready pose ``HOME_Q`` onto the button with a field
   until Drake reports contact), its step rules (``search_step``), the self-distance correction
   (``self_safe_step``) and sample-and-verify (``touching_sample``);
-- ``exact``: where the exact CDF's projection lands (``exact_projection``: Algorithm 1 from the start).
+- ``exact``: where the exact CDF's projection lands (``exact_projection``: Algorithm 1 from the start;
+  ``exact_trial``: one placement, judged by Drake, beside the learned fields' first step; ``exact.summarise``:
+  such rows per placement category).
 
 The command line, its result rows and Table I are ``benchmarks.button`` and ``benchmarks.button_exact``.
 """
 
 from __future__ import annotations
 
-from .exact import exact_projection
+from .exact import EXACT_KEYS, exact_projection, exact_trial
 from .placements import (
     ARM_BODIES,
     BUTTON_RADIUS,
@@ -44,6 +46,7 @@ __all__ = [
     "BUTTON_RADIUS",
     "CATEGORIES",
     "EE_BODIES",
+    "EXACT_KEYS",
     "HOME_Q",
     "PROPORTIONS",
     "SEARCH_SCALES",
@@ -54,6 +57,7 @@ __all__ = [
     "Witness",
     "button_scene",
     "exact_projection",
+    "exact_trial",
     "fibonacci_sphere",
     "generate_placements",
     "in_region",

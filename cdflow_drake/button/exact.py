@@ -3,13 +3,25 @@
 An exact CDF has a unit gradient pointing from the nearest contact configuration ``q*``, so the Newton projection
 (``projection.run_trial``) goes straight to ``q*``: in one step, or in ``ceil(d* / max_step)`` steps under a step
 cap (every point of the segment to ``q*`` has ``q*`` as a nearest contact).
+
+``exact_trial`` measures one placement (the exact CDF's ``q*`` judged by Drake, beside one Newton step of learned
+fields) and ``summarise`` tabulates such rows per placement category (``benchmarks.button_exact`` is the command).
 """
 
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Sequence
 
 import numpy as np
+
+from .placements import CATEGORIES, HOME_Q, button_scene
+
+TRUNCATION = 1.0
+"""rad: the learned fields' labels are clipped here (``sampling.zero_set.ZeroSetConfig.truncate``)."""
+EXACT_KEYS = ("trial", "category", "d_exact", "contact_mm_exact", "self_collision_exact", "time_s")
+"""The keys of every ``exact_trial`` row (the learned fields add theirs)."""
 
 
 def exact_projection(robot, q0: np.ndarray, points: np.ndarray, n_global: int = 4, seed: int = 0):
@@ -32,3 +44,98 @@ def exact_projection(robot, q0: np.ndarray, points: np.ndarray, n_global: int = 
     i = int(np.nanargmin(r.d_min))
     d = np.where(r.mask[i], np.linalg.norm(r.qp[i] - q[i], axis=1), np.inf)
     return float(r.d_min[i]), r.qp[i][int(np.argmin(d))].copy()
+
+
+def exact_trial(
+    robot,
+    placement: dict,
+    fields: Sequence[str] = (),
+    n_points: int = 32,
+    n_global: int = 4,
+    seed: int = 0,
+    contact_tol: float = 0.005,
+    max_step: float = 1.5,
+) -> dict:
+    """One placement from ``HOME_Q``: the exact CDF (``exact_projection`` over the button's ``n_points`` surface
+    points) and, for each learned field of ``fields``, its first step.
+
+    Drake judges ``q*`` as it judges a trial: its distance to the button (``contact_mm_exact``, mm; contact is
+    <= ``contact_tol`` m) and self-collision. A learned field's step is ``projection.run_trial`` cut at one step
+    (its Newton projection capped at ``max_step`` rad, aimed at the field's zero level, Drake's contact check):
+    ``{name}_start`` (its value at the start, rad), ``{name}_step1_mm`` (Drake's distance to the button where the
+    step lands) and ``{name}_step1_contact`` (a one-step success). The row has ``EXACT_KEYS`` and those.
+    """
+    from cdflow_drake.fields import make_field
+    from cdflow_drake.oracle import DrakeOracle
+
+    from .projection import robot_alone, run_trial
+
+    t0 = time.perf_counter()
+    scene = button_scene(np.asarray(placement["center"]), n_points)
+    oracle = DrakeOracle(scene.obstacles)
+    alone = robot_alone()
+    d, qs = exact_projection(robot, HOME_Q, np.asarray(scene.points), n_global, seed)
+    row = {"trial": int(placement["trial"]), "category": placement["category"], "d_exact": d}
+    if qs is None:
+        row.update(contact_mm_exact=None, self_collision_exact=None)
+    else:
+        row["contact_mm_exact"] = 1000.0 * float(oracle.min_distance(qs, max_distance=1.0).distance[0])
+        row["self_collision_exact"] = bool(alone.in_collision(qs)[0])
+    row["time_s"] = time.perf_counter() - t0
+    for name in fields:
+        field = make_field(name, scene)
+        one = run_trial(
+            field,
+            oracle,
+            alone,
+            HOME_Q,
+            contact_tol=contact_tol,
+            time_limit=math.inf,
+            max_steps=1,
+            max_step=max_step,
+            zero_level=field.zero_level,
+        )
+        row[f"{name}_start"] = one["final_field_value"]
+        row[f"{name}_step1_mm"] = 1000.0 * one["contact_distance_m"]
+        row[f"{name}_step1_contact"] = bool(one["success"])
+    return row
+
+
+def exact_success(row: dict, contact_tol: float) -> bool:
+    """Whether the exact CDF's ``q*`` of an ``exact_trial`` row is a contact (within ``contact_tol`` m) free of
+    self-collision."""
+    return bool(
+        row["contact_mm_exact"] is not None
+        and row["contact_mm_exact"] <= 1000.0 * contact_tol
+        and not row["self_collision_exact"]
+    )
+
+
+def summarise(rows: list[dict], fields: list[str], contact_tol: float, max_step: float) -> list[dict]:
+    """``exact_trial`` rows per placement category, then over all: the median ``d*``, the share of placements with
+    ``d*`` beyond ``TRUNCATION`` and beyond the step cap ``max_step``, the exact CDF's success and steps (with and
+    without the cap), and per learned field of ``fields`` its median value at the start and its one-step successes."""
+    out = []
+    for cat in (*CATEGORIES, "all"):
+        rs = [r for r in rows if cat == "all" or r["category"] == cat]
+        if not rs:
+            continue
+        d = np.array([r["d_exact"] if r["d_exact"] is not None else np.nan for r in rs], dtype=np.float64)
+        ok = [exact_success(r, contact_tol) for r in rs]
+        steps = [math.ceil(r["d_exact"] / max_step) for r, s in zip(rs, ok, strict=True) if s]
+        line = {
+            "category": cat,
+            "n": len(rs),
+            "median d* rad": float(np.nanmedian(d)) if np.isfinite(d).any() else None,
+            "d* > 1 rad %": 100.0 * float(np.mean(d > TRUNCATION)),
+            f"d* > {max_step:g} rad %": 100.0 * float(np.mean(d > max_step)),
+            "exact succ. %": 100.0 * float(np.mean(ok)),
+            "exact steps (cap)": float(np.mean(steps)) if steps else None,
+            "exact steps (no cap)": 1.0 if steps else None,
+        }
+        for name in fields:
+            v = np.array([r[f"{name}_start"] for r in rs], dtype=np.float64)
+            line[f"{name} C(start) median rad"] = float(np.median(v))
+            line[f"{name} one-step succ. %"] = 100.0 * float(np.mean([r[f"{name}_step1_contact"] for r in rs]))
+        out.append(line)
+    return out
