@@ -52,7 +52,8 @@ from benchmarks.common import (
 )
 from benchmarks.runner import (
     EXECUTORS,
-    check_config,
+    check_executor,
+    check_resume,
     finish_run_json,
     import_ray,
     load_config,
@@ -270,8 +271,7 @@ def _main(args, argv) -> int:
     fields = _choose_fields(args.fields)
     if args.step not in STEP_RULES:
         raise UsageError(f"unknown step rule {args.step!r}; valid: {', '.join(STEP_RULES)}")
-    if args.executor not in EXECUTORS:
-        raise UsageError(f"unknown executor {args.executor!r}; valid executors: {', '.join(EXECUTORS)}")
+    check_executor(args.executor)
     if args.executor == "ray":
         import_ray()  # a missing ray is a usage error before anything is written
     for name, v in (("--trials", args.trials), ("--max-steps", args.max_steps), ("--chunk", args.chunk - 1)):
@@ -309,19 +309,8 @@ def _main(args, argv) -> int:
         "zero_level": args.zero_level,
     }
     config = {"seed": args.seed, "proportions": list(PROPORTIONS), "trials": args.trials, **options}
-    if results.exists() and not args.resume:
-        if not args.overwrite:
-            raise UsageError(f"{results} exists: pass --resume to continue that run or --overwrite to start over")
-        results.unlink()
-    if args.resume and results.exists():
-        diffs = check_config(
-            out,
-            config,
-            ("seed", "trials", "proportions", *options),
-            {"verify_samples": False, "mc_samples": None, "zero_level": "0"},
-        )
-        if diffs:
-            raise UsageError(f"--resume with settings that differ from the run in {out}: " + "; ".join(diffs))
+    defaults = {"verify_samples": False, "mc_samples": None, "zero_level": "0"}  # options added after the first runs
+    check_resume(results, args, config, ("seed", "trials", "proportions", *options), defaults)
     done = log.load()
     if any((f, t) not in done for f in fields for t in range(args.trials)):
         preflight_fields(fields, button_scene(np.array([0.5, 0.0, 0.4]), args.button_points))

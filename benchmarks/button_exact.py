@@ -33,7 +33,7 @@ from pathlib import Path
 from benchmarks import tables
 from benchmarks.button import write_placements
 from benchmarks.common import UsageError, add_output_options, add_weights_option, run_cli, use_weights
-from benchmarks.runner import check_config, update_run_json
+from benchmarks.runner import check_resume, update_run_json
 from cdflow_drake import source_hashes
 from cdflow_drake.button import BUTTON_RADIUS, EXACT_KEYS, exact_trial, generate_placements
 from cdflow_drake.button.exact import summarise
@@ -96,18 +96,11 @@ def _main(args, argv) -> int:
     torch.set_num_threads(1)
     out: Path = args.out
     path = out / "exact.jsonl"
-    if path.exists() and not (args.resume or args.report):
-        if not args.overwrite:
-            raise UsageError(f"{path} exists: pass --resume to continue that run or --overwrite to start over")
-        path.unlink()
     config = {
         k: getattr(args, k)
         for k in ("seed", "trials", "fields", "button_points", "n_global", "contact_tol", "max_step")
     }
-    if args.resume and path.exists():
-        diffs = check_config(out, config, tuple(config))
-        if diffs:
-            raise UsageError(f"--resume with settings that differ from the run in {out}: " + "; ".join(diffs))
+    check_resume(path, args, config, tuple(config))
     log = ResultLog(path, ("trial",), KEYS)
     done = log.load()
     if not args.report:

@@ -65,6 +65,8 @@ from benchmarks.runner import (
     EXECUTORS,
     EXTRA_KEY,
     check_config,
+    check_executor,
+    check_resume,
     error_extras,
     finish_run_json,
     load_config,
@@ -567,8 +569,7 @@ def _main(args, argv) -> int:
     fields = choose_names(args.field, field_names(), "field", DEFAULT_FIELDS)
     planners = choose_names(args.planner, registry.planner_names(), "planner", ("reactive",))
     fieldless = registry.fieldless_columns()
-    if args.executor not in EXECUTORS:
-        raise UsageError(f"unknown executor {args.executor!r}; valid executors: {', '.join(EXECUTORS)}")
+    check_executor(args.executor)
     sets = resolve_sets(args.sets, mbm.list_sets())
     problems: list[tuple[str, int]] = []
     for s in sets:
@@ -613,13 +614,9 @@ def _main(args, argv) -> int:
         "limit_time": limit_time,
         "options": {p: o for p, o in options.items() if o},
     }
-    if results.exists() and not args.resume:
-        if not args.overwrite:
-            raise UsageError(f"{results} exists: pass --resume to continue that run or --overwrite to start over")
-        results.unlink()
-        (out / EXTRAS_FILE).unlink(missing_ok=True)
-    raised: list[str] = []
     retry = args.retry_failed is not None
+    check_resume(results, args, config, () if retry else ("density", "seed", "options"), also=[out / EXTRAS_FILE])
+    raised: list[str] = []
     if retry and not (args.resume and results.exists()):
         raise UsageError(
             f"--retry-failed reruns the failed lines of an existing run: pass --resume and the --out of one (no {results})"
@@ -633,9 +630,6 @@ def _main(args, argv) -> int:
                     f"{raisable_text()} or --limit-time): " + "; ".join(diffs)
                 )
         else:
-            diffs = check_config(out, config, ("density", "seed", "options"))
-            if diffs:
-                raise UsageError(f"--resume with settings that differ from the run in {out}: " + "; ".join(diffs))
             warn = check_config(out, config, ("limit_time",))
             if warn:
                 print(f"warning: {warn[0]} (lines already written keep their limit)", file=sys.stderr)

@@ -29,6 +29,7 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from benchmarks.common import UsageError
 from cdflow_drake import source_hashes
 from cdflow_drake.result_log import ResultLog, clean_json, json_line, write_json_atomic
 
@@ -99,6 +100,34 @@ def check_config(out: Path, config: dict, strict_keys: Iterable[str], defaults: 
     return diffs
 
 
+def check_resume(
+    results: Path,
+    args,
+    config: dict,
+    strict_keys: Sequence[str],
+    defaults: dict | None = None,
+    also: Sequence[Path] = (),
+) -> None:
+    """``--resume`` / ``--overwrite`` for a run's results file: an existing one without ``--resume`` (or
+    ``--report``) is deleted, with ``also``, under ``--overwrite`` and refused otherwise; with ``--resume``, settings
+    (``strict_keys`` of ``config``, ``check_config``) that differ from the run's are refused (``UsageError``)."""
+    if results.exists() and not (args.resume or args.report):
+        if not args.overwrite:
+            raise UsageError(f"{results} exists: pass --resume to continue that run or --overwrite to start over")
+        for path in (results, *also):
+            path.unlink(missing_ok=True)
+    if args.resume and results.exists():
+        diffs = check_config(args.out, config, strict_keys, defaults)
+        if diffs:
+            raise UsageError(f"--resume with settings that differ from the run in {args.out}: " + "; ".join(diffs))
+
+
+def check_executor(name: str) -> None:
+    """An executor name that is not one of ``EXECUTORS``: a ``UsageError`` listing them."""
+    if name not in EXECUTORS:
+        raise UsageError(f"unknown executor {name!r}; valid executors: {', '.join(EXECUTORS)}")
+
+
 # ----------------------------------------------------------------------------------------------- workers
 _SETUP_DONE = False
 
@@ -134,10 +163,6 @@ def _set_torch_threads(threads: int) -> None:
         torch.set_num_threads(threads)
 
 
-def _process_init(threads: int, parent_pid: int) -> None:
-    worker_setup(threads, parent_pid)
-
-
 def _ray_call(fn: Callable, task: Any, threads: int) -> Any:
     worker_setup(threads)
     _set_torch_threads(threads)
@@ -167,7 +192,7 @@ class ProcessExecutor:
         self._pool = ProcessPoolExecutor(
             max_workers=self.workers,
             mp_context=mp.get_context("spawn"),
-            initializer=_process_init,
+            initializer=worker_setup,
             initargs=(self.threads, os.getpid()),
         )
         self.generation += 1
@@ -227,8 +252,6 @@ RAY_MISSING = "the ray executor needs ray: pip install -e '.[ray]'"
 
 def import_ray():
     """The ``ray`` module; without it a ``UsageError`` (exit code 2) saying how to install the ``ray`` extra."""
-    from benchmarks.common import UsageError
-
     try:
         import ray
     except ImportError as exc:
