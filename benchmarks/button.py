@@ -76,6 +76,8 @@ from cdflow_drake.result_log import ResultLog
 DEFAULT_FIELDS = ("sdf-ee", "cdf", "cdflow", "cdflow-mc")
 ZERO_LEVELS = ("field", "0")
 """``--zero-level``: the field's calibrated zero level, or 0."""
+KEY_FIELDS = ("field", "trial")
+"""What identifies a line of ``trials.jsonl``."""
 TRIAL_KEYS = (
     "field",
     "trial",
@@ -287,7 +289,7 @@ def _main(args, argv) -> int:
         )
     out: Path = args.out
     results = out / "trials.jsonl"
-    log = ResultLog(results, ("field", "trial"), TRIAL_KEYS)
+    log = ResultLog(results, KEY_FIELDS, TRIAL_KEYS)
     if args.report:
         if not results.exists():
             raise UsageError(f"no results at {results}")

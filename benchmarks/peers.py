@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.mbm import KEY_FIELDS as KEY
 from cdflow_drake.planners.registry import planner_names, preset_planners
 from cdflow_drake.result_log import latest_lines
 
-KEY = ("set", "index", "solver", "field", "planner")
 COLUMNS = ("Runs", "Preset", "Planner", "Field", "Solver", "Succ. %", "Median time s", "p95 time s",
            "Median length rad")
 

@@ -59,9 +59,6 @@ MARKERS = ("table2", "table1")
 OPTIONAL_MARKERS = ("peers",)
 """Filled when the file has them: ``peers`` (the planners side by side, ``benchmarks.peers``)."""
 
-MBM_KEYS = ("set", "index", "solver", "field", "planner")
-BUTTON_KEYS = ("field", "trial")
-
 
 class ReportError(UsageError):
     """Bad report input (exit code 2, the message names the file and the fix)."""
@@ -185,8 +182,8 @@ def _read_check(path: Path) -> dict:
 
 def load_run(path: Path) -> Run:
     """Read a result folder (or an ``evaluate --mbm`` JSON file) and detect its kind; ``ReportError`` if bad."""
-    from benchmarks.button import TRIAL_KEYS
-    from benchmarks.mbm import RESULT_KEYS
+    from benchmarks import button, mbm
+    from cdflow_drake.button import EXACT_KEYS
 
     path = Path(path)
     if not path.exists():
@@ -200,40 +197,31 @@ def load_run(path: Path) -> Run:
             )
         meta = doc.get("meta")
         return Run(path, "check", [{"file": path, "doc": doc}], meta if isinstance(meta, dict) else {})
-    if (path / "results.jsonl").is_file():
-        meta = _read_run_json(path, "results.jsonl", "benchmarks.mbm")
-        hint = _rerun_hint(path, meta, "benchmarks.mbm")
-        rows, dup = read_jsonl(path / "results.jsonl", RESULT_KEYS, MBM_KEYS, hint)
-        run = Run(path, "mbm", rows, meta)
-    elif (path / "exact.jsonl").is_file():
-        from benchmarks.button_exact import KEYS as EXACT_KEYS
-
-        meta = _read_run_json(path, "exact.jsonl", "benchmarks.button_exact")
-        hint = _rerun_hint(path, meta, "benchmarks.button_exact")
-        rows, dup = read_jsonl(path / "exact.jsonl", EXACT_KEYS, ("trial",), hint)
-        run = Run(path, "exact", rows, meta)
-    elif (path / "trials.jsonl").is_file():
-        meta = _read_run_json(path, "trials.jsonl", "benchmarks.button")
-        hint = _rerun_hint(path, meta, "benchmarks.button")
-        rows, dup = read_jsonl(path / "trials.jsonl", TRIAL_KEYS, BUTTON_KEYS, hint)
-        run = Run(path, "button", rows, meta)
-    else:
-        checks = []
-        for f in sorted(path.glob("*.json")):
-            doc = _read_check(f)
-            if _is_check(doc):
-                checks.append({"file": f, "doc": doc})
-        if not checks:
-            found = ", ".join(sorted(p.name for p in path.iterdir())[:8]) or "nothing"
-            raise ReportError(
-                f"{path}: no results.jsonl (benchmarks.mbm), trials.jsonl (benchmarks.button) or "
-                f"`cdflow_drake.evaluate --mbm` JSON in it (found: {found}); pass the --out folder of a finished run"
-            )
-        meta = checks[0]["doc"].get("meta")  # run metadata; a file without it gets {} (check_staleness says so)
-        return Run(path, "check", checks, meta if isinstance(meta, dict) else {})
-    if dup:
-        run.notes.append(f"{dup} duplicate line(s) ignored (the first of each key counts, as in benchmarks.runner)")
-    return run
+    for lines_file, kind, module, required, keys in (
+        ("results.jsonl", "mbm", "benchmarks.mbm", mbm.RESULT_KEYS, mbm.KEY_FIELDS),
+        ("exact.jsonl", "exact", "benchmarks.button_exact", EXACT_KEYS, ("trial",)),
+        ("trials.jsonl", "button", "benchmarks.button", button.TRIAL_KEYS, button.KEY_FIELDS),
+    ):
+        if (path / lines_file).is_file():
+            meta = _read_run_json(path, lines_file, module)
+            rows, dup = read_jsonl(path / lines_file, required, keys, _rerun_hint(path, meta, module))
+            run = Run(path, kind, rows, meta)
+            if dup:
+                run.notes.append(f"{dup} duplicate line(s) ignored (the first of each key counts, as on --resume)")
+            return run
+    checks = []
+    for f in sorted(path.glob("*.json")):
+        doc = _read_check(f)
+        if _is_check(doc):
+            checks.append({"file": f, "doc": doc})
+    if not checks:
+        found = ", ".join(sorted(p.name for p in path.iterdir())[:8]) or "nothing"
+        raise ReportError(
+            f"{path}: no results.jsonl (benchmarks.mbm), trials.jsonl (benchmarks.button) or "
+            f"`cdflow_drake.evaluate --mbm` JSON in it (found: {found}); pass the --out folder of a finished run"
+        )
+    meta = checks[0]["doc"].get("meta")  # run metadata; a file without it gets {} (check_staleness says so)
+    return Run(path, "check", checks, meta if isinstance(meta, dict) else {})
 
 
 # ----------------------------------------------------------------------------------------------- provenance
@@ -303,7 +291,8 @@ def _flag_values(argv: list[str], flag: str) -> list[str]:
 
 
 def run_preset(run: Run) -> str:
-    """The ``--preset`` of an mbm run (``paper`` when not given), with ``+opt`` when ``--opt`` changed options."""
+    """The ``--preset`` of an mbm run (``DEFAULT_PRESET`` when not given), with `` + --opt`` when ``--opt`` changed
+    options."""
     vals = _flag_values(run.argv, "--preset")
     preset = vals[-1] if vals else DEFAULT_PRESET
     return preset + (" + --opt" if _flag_values(run.argv, "--opt") else "")
@@ -321,16 +310,10 @@ def run_weights(run: Run) -> dict[str, str]:
     return out
 
 
-def _fields(run: Run) -> list[str]:
-    return tables._order({r["field"] for r in run.rows}, tables.FIELD_ORDER)
-
-
-def _solvers(run: Run) -> list[str]:
-    return tables._order({r["solver"] for r in run.rows}, tables.SOLVER_ORDER)
-
-
-def _planners(run: Run) -> list[str]:
-    return tables._order({r["planner"] for r in run.rows}, tables.PLANNER_ORDER)
+def _ordered(rows: list[dict], column: str) -> list[str]:
+    """The values of ``column`` (``field``, ``solver`` or ``planner``) in ``rows``, in the tables' order."""
+    order = {"field": tables.FIELD_ORDER, "solver": tables.SOLVER_ORDER, "planner": tables.PLANNER_ORDER}[column]
+    return tables._order({r[column] for r in rows}, order)
 
 
 def _problems_text(run: Run) -> str:
@@ -373,9 +356,9 @@ def provenance(run: Run) -> str:
         parts += [
             _problems_text(run),
             f"preset {run_preset(run)}",
-            f"planner {', '.join(_planners(run))}",
-            f"fields {', '.join(_fields(run))}",
-            f"solvers {', '.join(_solvers(run))}",
+            f"planner {', '.join(_ordered(run.rows, 'planner'))}",
+            f"fields {', '.join(_ordered(run.rows, 'field'))}",
+            f"solvers {', '.join(_ordered(run.rows, 'solver'))}",
         ]
         if cfg.get("density") is not None:
             parts.append(f"{cfg['density']:g} points/m²")
@@ -423,7 +406,7 @@ def _preset_diffs(run: Run) -> list[str]:
     preset = vals[-1] if vals else DEFAULT_PRESET
     overridden = {o.split("=", 1)[0].split(".")[-1] for o in _flag_values(run.argv, "--opt")}
     opts = run.config.get("options") or {}
-    used = set(_planners(run))
+    used = set(_ordered(run.rows, "planner"))
     diffs = []
     for planner in preset_planners():
         if planner not in used:
@@ -519,10 +502,10 @@ def per_set_md(rows: list[dict]) -> str:
     _, long = tables.per_set(rows)
     cell = {(r["set"], r["planner"], r["solver"], r["field"]): r for r in long}
     blocks = []
-    for planner in tables._order({r["planner"] for r in rows}, tables.PLANNER_ORDER):
+    for planner in _ordered(rows, "planner"):
         mine = [r for r in rows if r["planner"] == planner]
-        fields = tables._order({r["field"] for r in mine}, tables.FIELD_ORDER)
-        solvers = tables._order({r["solver"] for r in mine}, tables.SOLVER_ORDER)
+        fields = _ordered(mine, "field")
+        solvers = _ordered(mine, "solver")
         sols = " / ".join(tables.SOLVER_LABEL.get(s, s) for s in solvers)
         header = ["Set", "Problems", *[f"{tables.FIELD_LABEL.get(f, f)} ({sols})" for f in fields]]
         body = []
@@ -541,13 +524,13 @@ def table2_md(rows: list[dict]) -> str:
     """Table II of one run's rows in the paper's layout (rows: solvers; per field Succ. %, Track. rad, Opt Steps)."""
     _, csv_rows = tables.table2(rows)
     csv_rows = _label_solvers(csv_rows)
-    fields = tables._order({r["field"] for r in rows}, tables.FIELD_ORDER)
+    fields = _ordered(rows, "field")
     return _wide_md(csv_rows, fields, TABLE2_MD, _lead(rows)) + _cell_counts_note(csv_rows, fields)
 
 
 def outcomes_md(rows: list[dict]) -> str:
     _, csv_rows = tables.outcomes(rows)
-    fields = tables._order({r["field"] for r in rows}, tables.FIELD_ORDER)
+    fields = _ordered(rows, "field")
     return _wide_md(_label_solvers(csv_rows), fields, OUTCOMES_MD, _lead(rows))
 
 
@@ -591,7 +574,8 @@ def _png(run: Run, png_dir: Path, out: Path, used: set[str]) -> str:
     used.add(stem)
     if run.kind == "mbm":
         _, ps = tables.per_set(run.rows)
-        n_problems = {p: len({(r["set"], r["index"]) for r in run.rows if r["planner"] == p}) for p in _planners(run)}
+        planners = _ordered(run.rows, "planner")
+        n_problems = {p: len({(r["set"], r["index"]) for r in run.rows if r["planner"] == p}) for p in planners}
         png = plots.save_table2_plot(tables.summary(run.rows), ps, n_problems, png_dir / f"{stem}-table2.png")
     else:
         _, t1, _, cat = tables.table1(run.rows)
@@ -755,6 +739,8 @@ def _short_provenance(run: Run, details: str) -> str:
 def headline_table2(runs: list[Run], details: str = "docs/results.md") -> tuple[str | None, list[str]]:
     """The README's Table II: rows = (preset, planner, solver), one column group per field; a line per preset
     (its problems, runs and fields; the provenance is in ``details``, never in the README)."""
+    from benchmarks.mbm import KEY_FIELDS
+
     chosen, notes = _headline_runs(runs, "mbm")
     if not chosen:
         return None, notes
@@ -762,14 +748,14 @@ def headline_table2(runs: list[Run], details: str = "docs/results.md") -> tuple[
     for r in chosen:
         by_preset.setdefault(run_preset(r), []).append(r)
     presets = sorted(by_preset, key=lambda p: (p != DEFAULT_PRESET, p))
-    fields = tables._order({row["field"] for r in chosen for row in r.rows}, tables.FIELD_ORDER)
+    fields = _ordered([row for r in chosen for row in r.rows], "field")
     multi_planner = len({row["planner"] for r in chosen for row in r.rows}) > 1
     csv_all, lines = [], []
     for preset in presets:
         seen: dict[tuple, dict] = {}
         for r in by_preset[preset]:
             for row in r.rows:
-                key = tuple(row[k] for k in MBM_KEYS)
+                key = tuple(row[k] for k in KEY_FIELDS)
                 if key in seen:
                     notes.append(f"{preset}: {key} in more than one run; the first given counts")
                     continue
@@ -779,7 +765,7 @@ def headline_table2(runs: list[Run], details: str = "docs/results.md") -> tuple[
         for c in _label_solvers(csv_rows):
             csv_all.append({**c, "preset": preset})
         n = len({(row["set"], row["index"]) for row in rows})
-        names = ", ".join(tables._order({row["field"] for row in rows}, tables.FIELD_ORDER))
+        names = ", ".join(_ordered(rows, "field"))
         lines.append(f"- `{preset}`: {n} problems, {len(rows)} runs, fields {names} (provenance: {details})")
     lead = [("Preset", "preset"), *([("Planner", "planner")] if multi_planner else []), ("Solver", "solver_label")]
     text = _wide_md(csv_all, fields, TABLE2_MD, lead) + "\n\n" + "\n".join(lines)
@@ -824,15 +810,22 @@ def fill_markers(text: str, blocks: dict[str, str], path: Path) -> str:
     return text
 
 
-def update_readme(path: Path, runs: list[Run], out: Path, peer_runs: list[Run] | None = None) -> list[str]:
-    """Fill the README's marker blocks from ``runs`` (linking the document ``out``); returns the notes (blocks
-    left as they were, runs left out)."""
+def read_readme(path: Path) -> str:
+    """The text of the ``--readme`` file, as it is (newlines too), once it is known to have the ``MARKERS``
+    (``marker_span``); ``ReportError`` if it is missing or lacks one."""
     if not path.is_file():
         raise ReportError(f"--readme {path}: no such file")
     with open(path, encoding="utf-8", newline="") as fh:
         text = fh.read()
     for name in MARKERS:
         marker_span(text, name, path)
+    return text
+
+
+def update_readme(path: Path, runs: list[Run], out: Path, peer_runs: list[Run] | None = None) -> list[str]:
+    """Fill the README's marker blocks from ``runs`` (linking the document ``out``); returns the notes (blocks
+    left as they were, runs left out)."""
+    text = read_readme(path)
     rel = Path(os.path.relpath(Path(out).resolve(), path.resolve().parent)).as_posix()
     details = f"[{rel}]({rel})"
     made = {"table2": headline_table2(runs, details), "table1": headline_table1(runs, details)}
@@ -885,11 +878,7 @@ def _main(args, argv) -> int:
     runs = [load_run(p) for p in args.runs]
     peer_runs = None if args.peers is None else [load_run(p) for p in args.peers]
     if args.readme is not None:
-        if not args.readme.is_file():
-            raise ReportError(f"--readme {args.readme}: no such file")
-        text = args.readme.read_text(encoding="utf-8")
-        for name in MARKERS:
-            marker_span(text, name, args.readme)
+        read_readme(args.readme)  # a bad --readme is refused before anything is written
     shown = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
     command = " ".join(["python -m benchmarks.report", *(shlex.quote(a) for a in shown)])
     head = head_commit()
