@@ -338,10 +338,9 @@ def _dates(meta: dict) -> str:
 
 
 def provenance(run: Run) -> str:
-    """One line: date, commit, machine, command, wall time, problems/trials and the run's choices."""
+    """One line: date, commit, machine, command, wall time, problems/trials and the run's choices (an mbm, button
+    or exact run; a check's provenance is per file, ``_check_section``)."""
     meta = run.meta
-    if run.kind == "check":
-        return ""  # per check file, see _check_section
     commits = _commits(meta)
     commit = ", ".join(f"`{c[:7]}`" + (" (uncommitted changes)" if d else "") for c, d in commits) or "not recorded"
     n_inv = len(invocations(meta))
