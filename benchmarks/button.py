@@ -70,6 +70,7 @@ from cdflow_drake.button import (
     robot_alone,
     run_trial,
 )
+from cdflow_drake.fields import field_names
 from cdflow_drake.provenance import run_metadata
 from cdflow_drake.result_log import ResultLog
 
@@ -150,12 +151,6 @@ def run_unit(unit: dict) -> list[dict]:
 
 
 # ----------------------------------------------------------------------------------------------- main
-def _choose_fields(values: list[str] | None) -> list[str]:
-    from cdflow_drake.fields import field_names
-
-    return choose_names(values, field_names(), "field", DEFAULT_FIELDS)
-
-
 def write_placements(path: Path, placements: list[dict]) -> None:
     rows = []
     for p in placements:
@@ -270,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
 def _main(args, argv) -> int:
     t_run = time.perf_counter()
     use_weights(args.weights)
-    fields = _choose_fields(args.fields)
+    fields = choose_names(args.fields, field_names(), "field", DEFAULT_FIELDS)  # --weights labels too
     if args.step not in STEP_RULES:
         raise UsageError(f"unknown step rule {args.step!r}; valid: {', '.join(STEP_RULES)}")
     check_executor(args.executor)

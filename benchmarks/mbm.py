@@ -73,6 +73,7 @@ from benchmarks.runner import (
     run_and_log,
     update_run_json,
 )
+from cdflow_drake.fields import field_names
 from cdflow_drake.fields.base import DEFAULT_DENSITY
 from cdflow_drake.planners import registry
 from cdflow_drake.planners.registry import DEFAULT_PRESET
@@ -108,13 +109,6 @@ DEFAULT_FIELDS: tuple[str, ...] = ("none", "sdf", "cdf", "cdflow")
 
 
 # ----------------------------------------------------------------------------------------------- names
-def field_names() -> tuple[str, ...]:
-    """The built-in fields and the labels ``--weights LABEL=PATH`` registered."""
-    from cdflow_drake.fields import field_names as names
-
-    return names()
-
-
 def resolve_sets(values: list[str] | None, available: list[str]) -> list[str]:
     """Set names; ``box`` is accepted for ``box_panda``. Unknown names: a ``UsageError`` listing the valid ones."""
     return choose_names(values, available, "set", available, alias=lambda part: f"{part}_panda")

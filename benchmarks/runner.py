@@ -1,7 +1,7 @@
 """The benchmark runner shared by ``benchmarks.mbm`` and ``benchmarks.button``.
 
 - Results: every row goes to a ``cdflow_drake.result_log.ResultLog`` (append-only JSON lines, one per key,
-  fsync'ed, resumable).
+  fsync'ed, resumable); ``check_resume`` is the commands' ``--resume``/``--overwrite`` rule.
 - Executors: ``process`` (a local ``ProcessPoolExecutor``, spawn start method) and ``ray`` (``ray.remote``
   tasks on a local or existing Ray cluster). ``execute`` keeps at most ``max_in_flight`` tasks outstanding and
   hands each task's rows to a callback as soon as that task ends, so finished work is written at once.
@@ -11,7 +11,7 @@
   the tasks it took down with it are not blamed. Workers exit by themselves when the main process dies (a
   watchdog thread polls the parent pid), so a SIGKILL of the run leaves no orphans.
 - Provenance: ``update_run_json`` writes ``run.json`` (``cdflow_drake.provenance.run_metadata`` on top, earlier
-  invocations under ``history``). ``run_and_log``'s workers send the project modules they loaded (their source
+  invocations under ``history``) and ``finish_run_json`` rewrites it at the end. ``run_and_log``'s workers send the project modules they loaded (their source
   hashes, ``cdflow_drake.source_hashes``) with their results, and these are added to the run's ``modules``.
 """
 
