@@ -32,7 +32,6 @@ the setup in full); this command runs it for every field and placement and write
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import sys
 import time
 from pathlib import Path
@@ -46,19 +45,20 @@ from benchmarks.common import (
     add_output_options,
     choose_names,
     plot_message,
+    preflight_fields,
     run_cli,
     use_weights,
     warm_up,
 )
 from benchmarks.runner import (
     EXECUTORS,
-    ResultLog,
-    check_config,
+    check_executor,
+    check_resume,
+    finish_run_json,
     import_ray,
     load_config,
     run_and_log,
     update_run_json,
-    write_json_atomic,
 )
 from cdflow_drake.button import (
     HOME_Q,
@@ -70,11 +70,15 @@ from cdflow_drake.button import (
     robot_alone,
     run_trial,
 )
+from cdflow_drake.fields import field_names
 from cdflow_drake.provenance import run_metadata
+from cdflow_drake.result_log import ResultLog
 
 DEFAULT_FIELDS = ("sdf-ee", "cdf", "cdflow", "cdflow-mc")
 ZERO_LEVELS = ("field", "0")
 """``--zero-level``: the field's calibrated zero level, or 0."""
+KEY_FIELDS = ("field", "trial")
+"""What identifies a line of ``trials.jsonl``."""
 TRIAL_KEYS = (
     "field",
     "trial",
@@ -147,12 +151,6 @@ def run_unit(unit: dict) -> list[dict]:
 
 
 # ----------------------------------------------------------------------------------------------- main
-def _choose_fields(values: list[str] | None) -> list[str]:
-    from cdflow_drake.fields import field_names
-
-    return choose_names(values, field_names(), "field", DEFAULT_FIELDS)
-
-
 def write_placements(path: Path, placements: list[dict]) -> None:
     rows = []
     for p in placements:
@@ -267,11 +265,10 @@ def main(argv: list[str] | None = None) -> int:
 def _main(args, argv) -> int:
     t_run = time.perf_counter()
     use_weights(args.weights)
-    fields = _choose_fields(args.fields)
+    fields = choose_names(args.fields, field_names(), "field", DEFAULT_FIELDS)  # --weights labels too
     if args.step not in STEP_RULES:
         raise UsageError(f"unknown step rule {args.step!r}; valid: {', '.join(STEP_RULES)}")
-    if args.executor not in EXECUTORS:
-        raise UsageError(f"unknown executor {args.executor!r}; valid executors: {', '.join(EXECUTORS)}")
+    check_executor(args.executor)
     if args.executor == "ray":
         import_ray()  # a missing ray is a usage error before anything is written
     for name, v in (("--trials", args.trials), ("--max-steps", args.max_steps), ("--chunk", args.chunk - 1)):
@@ -287,7 +284,7 @@ def _main(args, argv) -> int:
         )
     out: Path = args.out
     results = out / "trials.jsonl"
-    log = ResultLog(results, ("field", "trial"), TRIAL_KEYS)
+    log = ResultLog(results, KEY_FIELDS, TRIAL_KEYS)
     if args.report:
         if not results.exists():
             raise UsageError(f"no results at {results}")
@@ -309,28 +306,11 @@ def _main(args, argv) -> int:
         "zero_level": args.zero_level,
     }
     config = {"seed": args.seed, "proportions": list(PROPORTIONS), "trials": args.trials, **options}
-    if results.exists() and not args.resume:
-        if not args.overwrite:
-            raise UsageError(f"{results} exists: pass --resume to continue that run or --overwrite to start over")
-        results.unlink()
-    if args.resume and results.exists():
-        diffs = check_config(
-            out,
-            config,
-            ("seed", "trials", "proportions", *options),
-            {"verify_samples": False, "mc_samples": None, "zero_level": "0"},
-        )
-        if diffs:
-            raise UsageError(f"--resume with settings that differ from the run in {out}: " + "; ".join(diffs))
+    defaults = {"verify_samples": False, "mc_samples": None, "zero_level": "0"}  # options added after the first runs
+    check_resume(results, args, config, ("seed", "trials", "proportions", *options), defaults)
     done = log.load()
     if any((f, t) not in done for f in fields for t in range(args.trials)):
-        from cdflow_drake.fields import make_field
-
-        for f in fields:
-            try:
-                make_field(f, button_scene(np.array([0.5, 0.0, 0.4]), args.button_points))
-            except Exception as exc:
-                raise UsageError(f"field {f!r} is not available: {type(exc).__name__}: {exc}") from None
+        preflight_fields(fields, button_scene(np.array([0.5, 0.0, 0.4]), args.button_points))
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     placements = generate_placements(args.trials, args.seed)
@@ -372,18 +352,9 @@ def _main(args, argv) -> int:
     )
     status = run_and_log(units, "benchmarks.button", log, n_lines, args, failure_rows, "button", "trials")
     rows = [r for r in log.rows.values() if r["field"] in fields and r["trial"] < args.trials]
-    meta["end_time"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-    meta["wall_s"] = round(time.perf_counter() - t_run, 3)
-    meta["status"] = status
-    meta["summary"] = {"trials": len(rows), "successes": sum(bool(r["success"]) for r in rows)}
-    history = []
-    try:
-        import json
-
-        history = json.loads((out / "run.json").read_text()).get("history", [])
-    except (OSError, ValueError):
-        pass
-    write_json_atomic(out / "run.json", {**meta, "config": config, "history": history})
+    finish_run_json(
+        out, meta, config, t_run, status, {"trials": len(rows), "successes": sum(bool(r["success"]) for r in rows)}
+    )
     report(rows, out, args.quiet, config)
     return 0 if status == "complete" else 130
 

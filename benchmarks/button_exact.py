@@ -16,76 +16,32 @@ For each button placement of ``benchmarks.button`` (same ``--seed``, same placem
   head reads where the start is far from contact) and where their first Newton step lands (Drake's distance to the
   button there, and whether it is a contact: a one-step success).
 
-``exact.jsonl`` (one line per trial, resumable), ``table.csv`` and the printed table
-(``cdflow_drake.metrics.exact_reference_stats``): per category, the share of placements with ``d*`` beyond 1 rad
-(the learned fields' label truncation, ``ZeroSetConfig.truncate``) and beyond the step cap, the exact CDF's
-success and steps, and the learned fields' one-step successes.
+``exact.jsonl`` (one line per trial, resumable), ``table.csv`` and the printed table: per category, the share of
+placements with ``d*`` beyond 1 rad (the learned fields' label truncation, ``ZeroSetConfig.truncate``) and beyond
+the step cap, the exact CDF's success and steps, and the learned fields' one-step successes. A line is
+``cdflow_drake.button.exact_trial``'s row, the table ``cdflow_drake.metrics.exact_reference_stats``'s.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from benchmarks import tables
 from benchmarks.button import write_placements
 from benchmarks.common import UsageError, add_output_options, add_weights_option, run_cli, use_weights
-from benchmarks.runner import ResultLog, check_config, update_run_json, write_json_atomic
+from benchmarks.runner import check_resume, update_run_json
 from cdflow_drake import source_hashes
-from cdflow_drake.button import (
-    BUTTON_RADIUS,
-    HOME_Q,
-    button_scene,
-    exact_projection,
-    generate_placements,
-    robot_alone,
-    run_trial,
-)
+from cdflow_drake.button import BUTTON_RADIUS, EXACT_KEYS, exact_trial, generate_placements
 from cdflow_drake.metrics import exact_reference_stats
 from cdflow_drake.provenance import run_metadata
+from cdflow_drake.result_log import ResultLog, write_json_atomic
 
-KEYS = ("trial", "category", "d_exact", "contact_mm_exact", "self_collision_exact", "time_s")
-
-
-def run_placement(robot, placement: dict, fields: list[str], args) -> dict:
-    from cdflow_drake.fields import make_field
-    from cdflow_drake.oracle import DrakeOracle
-
-    t0 = time.perf_counter()
-    scene = button_scene(np.asarray(placement["center"]), args.button_points)
-    oracle = DrakeOracle(scene.obstacles)
-    alone = robot_alone()
-    d, qs = exact_projection(robot, HOME_Q, np.asarray(scene.points), args.n_global, args.seed)
-    row = {"trial": int(placement["trial"]), "category": placement["category"], "d_exact": d}
-    if qs is None:
-        row.update(contact_mm_exact=None, self_collision_exact=None)
-    else:
-        row["contact_mm_exact"] = 1000.0 * float(oracle.min_distance(qs, max_distance=1.0).distance[0])
-        row["self_collision_exact"] = bool(alone.in_collision(qs)[0])
-    row["time_s"] = time.perf_counter() - t0
-    for name in fields:  # benchmarks.button's trial cut at one step: its projection, its Drake contact check
-        field = make_field(name, scene)
-        one = run_trial(
-            field,
-            oracle,
-            alone,
-            HOME_Q,
-            contact_tol=args.contact_tol,
-            time_limit=math.inf,
-            max_steps=1,
-            max_step=args.max_step,
-            zero_level=field.zero_level,
-        )
-        row[f"{name}_start"] = one["final_field_value"]
-        row[f"{name}_step1_mm"] = 1000.0 * one["contact_distance_m"]
-        row[f"{name}_step1_contact"] = bool(one["success"])
-    return row
+KEYS = EXACT_KEYS
+"""The keys every line of ``exact.jsonl`` has (``cdflow_drake.button.exact_trial``'s rows)."""
 
 
 def format_cell(x) -> str:
@@ -140,18 +96,11 @@ def _main(args, argv) -> int:
     torch.set_num_threads(1)
     out: Path = args.out
     path = out / "exact.jsonl"
-    if path.exists() and not (args.resume or args.report):
-        if not args.overwrite:
-            raise UsageError(f"{path} exists: pass --resume to continue that run or --overwrite to start over")
-        path.unlink()
     config = {
         k: getattr(args, k)
         for k in ("seed", "trials", "fields", "button_points", "n_global", "contact_tol", "max_step")
     }
-    if args.resume and path.exists():
-        diffs = check_config(out, config, tuple(config))
-        if diffs:
-            raise UsageError(f"--resume with settings that differ from the run in {out}: " + "; ".join(diffs))
+    check_resume(path, args, config, tuple(config))
     log = ResultLog(path, ("trial",), KEYS)
     done = log.load()
     if not args.report:
@@ -165,7 +114,10 @@ def _main(args, argv) -> int:
         todo = [p for p in placements if (int(p["trial"]),) not in done]
         with log.open():
             for p in tqdm(todo, desc="exact CDF", disable=args.no_progress):
-                log.write(run_placement(robot, p, args.fields, args))
+                row = exact_trial(
+                    robot, p, args.fields, args.button_points, args.n_global, args.seed, args.contact_tol, args.max_step
+                )
+                log.write(row)
         done = log.load()
         doc = json.loads((out / "run.json").read_text())
         doc["wall_s"] = round(time.perf_counter() - t_run, 3)

@@ -39,7 +39,6 @@ the tables of an existing ``results.jsonl`` without running anything.
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import datetime as _dt
 import sys
@@ -57,6 +56,7 @@ from benchmarks.common import (
     add_output_options,
     choose_names,
     plot_message,
+    preflight_fields,
     run_cli,
     use_weights,
     warm_up,
@@ -64,18 +64,21 @@ from benchmarks.common import (
 from benchmarks.runner import (
     EXECUTORS,
     EXTRA_KEY,
-    ResultLog,
     check_config,
+    check_executor,
+    check_resume,
     error_extras,
+    finish_run_json,
     load_config,
     run_and_log,
     update_run_json,
-    write_json_atomic,
 )
+from cdflow_drake.fields import field_names
 from cdflow_drake.fields.base import DEFAULT_DENSITY
 from cdflow_drake.planners import registry
 from cdflow_drake.planners.registry import DEFAULT_PRESET
 from cdflow_drake.provenance import run_metadata
+from cdflow_drake.result_log import ResultLog, latest_lines
 from motionbenchmaker_data import parse_indices
 
 EXTRAS_FILE = "extras.jsonl"
@@ -106,81 +109,37 @@ DEFAULT_FIELDS: tuple[str, ...] = ("none", "sdf", "cdf", "cdflow")
 
 
 # ----------------------------------------------------------------------------------------------- names
-def field_names() -> tuple[str, ...]:
-    """The built-in fields and the labels ``--weights LABEL=PATH`` registered."""
-    from cdflow_drake.fields import field_names as names
-
-    return names()
-
-
 def resolve_sets(values: list[str] | None, available: list[str]) -> list[str]:
     """Set names; ``box`` is accepted for ``box_panda``. Unknown names: a ``UsageError`` listing the valid ones."""
     return choose_names(values, available, "set", available, alias=lambda part: f"{part}_panda")
 
 
-def planner_options_class(planner: str) -> type:
-    """The options dataclass of ``planner`` (from the registry; imports the planner's module)."""
-    return registry.get_planner(planner).options_class()
-
-
-def planner_option_names(planner: str) -> tuple[str, ...]:
-    return registry.option_names(planner_options_class(planner))
-
-
-_TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
-_TYPES = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,), "tuple": (tuple, list), "dict": (dict,)}
-
-
-def coerce_option(cls: type, key: str, value):
-    """``value`` checked against the annotation of ``cls.key`` (bools also from true/false/yes/no/on/off/1/0).
-
-    Raises ``UsageError`` naming the expected type. Annotations with other types (e.g. ``JointLimits | str``)
-    accept those as given.
-    """
-    ann = {f.name: str(f.type) for f in dataclasses.fields(cls)}[key]
-    kinds = [t.strip() for t in ann.split("|")]
-    if kinds == ["bool"]:
-        if isinstance(value, bool):
-            return value
-        text = str(value).strip().lower()
-        if text in _TRUE + _FALSE:
-            return text in _TRUE
-        raise UsageError(f"--opt {key}={value!r}: expected a bool (True or False)")
-    if value is None and "None" in kinds:
-        return None
-    if any(k not in _TYPES and k != "None" for k in kinds):
-        return value  # a type this check does not know (e.g. JointLimits): left to the planner
-    allowed = tuple(t for k in kinds if k in _TYPES for t in _TYPES[k])
-    if (isinstance(value, bool) and bool not in allowed) or not isinstance(value, allowed):
-        raise UsageError(f"--opt {key}={value!r}: expected {ann}")
-    return value
-
-
 def parse_options(items: list[str] | None, planners: list[str]) -> dict[str, dict]:
-    """``--opt KEY=VALUE`` (repeatable; ``PLANNER.KEY=VALUE`` for one planner) -> planner -> options."""
+    """``--opt KEY=VALUE`` (repeatable; ``PLANNER.KEY=VALUE`` for one planner) -> planner -> options, typed by
+    ``registry.coerce_options``."""
     out: dict[str, dict] = {p: {} for p in planners}
+    names = {p: registry.get_planner(p).option_names() for p in planners} if items else {}
     for item in items or []:
         if "=" not in item:
             raise UsageError(f"bad --opt {item!r}: use KEY=VALUE, e.g. --opt dt=0.02 or --opt reactive.margin=0.03")
         key, raw = item.split("=", 1)
         key = key.strip()
-        try:
-            value = ast.literal_eval(raw)
-        except (ValueError, SyntaxError):
-            value = raw
         only = None
         if "." in key:
             only, key = key.split(".", 1)
             if only not in planners:
                 raise UsageError(f"--opt {item!r}: planner {only!r} is not selected ({', '.join(planners)})")
-        targets = [p for p in planners if (only is None or p == only) and key in planner_option_names(p)]
+        targets = [p for p in planners if (only is None or p == only) and key in names[p]]
         if key in ("time_limit_s",):
             raise UsageError("use --limit-time for the per-problem time limit")
         if not targets:
-            valid = sorted({n for p in planners for n in planner_option_names(p)} - {"time_limit_s"})
+            valid = sorted({n for p in planners for n in names[p]} - {"time_limit_s"})
             raise UsageError(f"unknown option {key!r} for planner(s) {', '.join(planners)}; valid: {', '.join(valid)}")
         for p in targets:
-            out[p][key] = coerce_option(planner_options_class(p), key, value)
+            try:
+                out[p].update(registry.coerce_options(p, {key: raw}))
+            except ValueError as exc:
+                raise UsageError(f"--opt {exc}") from None
     return out
 
 
@@ -209,7 +168,7 @@ def retry_config_diffs(old: dict, new: dict) -> tuple[list[str], list[str]]:
     old_opts, new_opts = old.get("options", {}) or {}, new.get("options", {}) or {}
     raisable = registry.raisable_options()
     for planner in sorted(set(old_opts) | set(new_opts)):
-        defaults = {f.name: f.default for f in dataclasses.fields(planner_options_class(planner))}
+        defaults = {f.name: f.default for f in dataclasses.fields(registry.get_planner(planner).options_class())}
         a_opts, b_opts = old_opts.get(planner, {}), new_opts.get(planner, {})
         for key in sorted(set(a_opts) | set(b_opts)):
             a, b = a_opts.get(key, defaults.get(key)), b_opts.get(key, defaults.get(key))
@@ -383,9 +342,7 @@ def run_unit(unit: dict) -> list[dict]:
 def shared_options(planner: str) -> dict:
     """What the solvers of one unit (one problem, one field) share: a planner with a ``seed_cache`` option
     (trajopt) gets one fresh dict, so its seed run is made once for all of them and each plan reports its time."""
-    from cdflow_drake.planners.registry import get_planner, option_names
-
-    return {"seed_cache": {}} if "seed_cache" in option_names(get_planner(planner).options_class()) else {}
+    return {"seed_cache": {}} if "seed_cache" in registry.get_planner(planner).option_names() else {}
 
 
 # ----------------------------------------------------------------------------------------------- main
@@ -464,18 +421,6 @@ def choose_solvers(values: list[str] | None) -> list[str]:
     return solvers
 
 
-def preflight_fields(fields: list[str], problem, density: float, seed: int) -> None:
-    """Build each field once on ``problem``'s scene; a field that cannot be built raises ``UsageError``."""
-    from cdflow_drake.fields import Scene, make_field
-
-    scene = Scene.from_problem(problem, density=density, seed=seed)
-    for name in fields:
-        try:
-            make_field(name, scene)
-        except Exception as exc:
-            raise UsageError(f"field {name!r} is not available: {type(exc).__name__}: {exc}") from None
-
-
 def selected_rows(rows, problems, planners, fields, solvers) -> list[dict]:
     ps = set(problems)
     fieldless = registry.fieldless_columns()
@@ -488,60 +433,24 @@ def selected_rows(rows, problems, planners, fields, solvers) -> list[dict]:
     return out
 
 
-def load_statuses(path: Path) -> dict[tuple, str]:
-    """The ``status`` of each line in an ``extras.jsonl`` (key fields -> status; the last line of a key counts).
-    Lines without a ``status`` are left out."""
-    import json
-
-    out: dict[tuple, str] = {}
-    try:
-        lines = Path(path).read_text(encoding="utf-8").splitlines()
-    except OSError:
-        return out
-    for line in lines:
-        try:
-            d = json.loads(line)
-            key = tuple(d[k] for k in KEY_FIELDS)
-        except (ValueError, KeyError, TypeError):
-            continue
-        if d.get("status"):
-            out[key] = d["status"]
-    return out
-
-
-def with_extra_values(rows: list[dict], extras: Path, keys: tuple[str, ...]) -> list[dict]:
+def with_extras(rows: list[dict], extras: Path, keys: tuple[str, ...]) -> list[dict]:
     """``rows`` with the values of ``keys`` recorded in ``extras`` (copies; the last line of a key counts; a
     missing value is None)."""
-    import json
-
-    found: dict[tuple, dict] = {}
-    try:
-        lines = Path(extras).read_text(encoding="utf-8").splitlines()
-    except OSError:
-        lines = []
-    for line in lines:
-        try:
-            d = json.loads(line)
-            found[tuple(d[k] for k in KEY_FIELDS)] = {k: d.get(k) for k in keys}
-        except (ValueError, KeyError, TypeError):
-            continue
-    empty = dict.fromkeys(keys)
-    return [{**r, **found.get(tuple(r[f] for f in KEY_FIELDS), empty)} for r in rows]
-
-
-def with_statuses(rows: list[dict], extras: Path) -> list[dict]:
-    """``rows`` with the ``status`` recorded in ``extras`` (copies; rows without one are left as they are)."""
-    statuses = load_statuses(extras)
-    return [{**r, "status": statuses[k]} if (k := tuple(r[f] for f in KEY_FIELDS)) in statuses else r for r in rows]
+    found = latest_lines(extras, KEY_FIELDS)
+    out = []
+    for r in rows:
+        extra = found.get(tuple(r[f] for f in KEY_FIELDS), {})
+        out.append({**r, **{k: extra.get(k) for k in keys}})
+    return out
 
 
 def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
     """Print Table II and the per-set breakdown; save table2.csv, per_set.csv, summary.csv in ``out``."""
-    rows = with_statuses(rows, out / EXTRAS_FILE)
+    rows = with_extras(rows, out / EXTRAS_FILE, ("status", "solver_time_s"))
     text, t2 = tables.table2(rows)
     otext, oc = tables.outcomes(rows)
     ptext, ps = tables.per_set(rows)
-    stext, st = tables.step_times(with_extra_values(rows, out / EXTRAS_FILE, ("solver_time_s",)))
+    stext, st = tables.step_times(rows)
     tables.write_csv(out / "table2.csv", t2)
     tables.write_csv(out / "outcomes.csv", oc)
     tables.write_csv(out / "per_set.csv", ps)
@@ -661,8 +570,7 @@ def _main(args, argv) -> int:
     fields = choose_names(args.field, field_names(), "field", DEFAULT_FIELDS)
     planners = choose_names(args.planner, registry.planner_names(), "planner", ("reactive",))
     fieldless = registry.fieldless_columns()
-    if args.executor not in EXECUTORS:
-        raise UsageError(f"unknown executor {args.executor!r}; valid executors: {', '.join(EXECUTORS)}")
+    check_executor(args.executor)
     sets = resolve_sets(args.sets, mbm.list_sets())
     problems: list[tuple[str, int]] = []
     for s in sets:
@@ -681,9 +589,7 @@ def _main(args, argv) -> int:
     if preset not in valid_presets:
         raise UsageError(f"unknown preset {preset!r}; valid presets: {', '.join(valid_presets)}")
     for spec in with_presets:
-        own = preset
-        if args.preset is None and preset not in spec.preset_names():
-            own = "paper"  # the default preset is the reactive planner's; the others run their paper preset
+        own = registry.preset_of(spec.name, args.preset)  # without --preset: DEFAULT_PRESET or the paper preset
         if spec.name in options and own not in spec.preset_names():
             raise UsageError(
                 f"preset {own!r} is not one of {spec.name}'s; valid presets for {spec.name}: "
@@ -709,13 +615,9 @@ def _main(args, argv) -> int:
         "limit_time": limit_time,
         "options": {p: o for p, o in options.items() if o},
     }
-    if results.exists() and not args.resume:
-        if not args.overwrite:
-            raise UsageError(f"{results} exists: pass --resume to continue that run or --overwrite to start over")
-        results.unlink()
-        (out / EXTRAS_FILE).unlink(missing_ok=True)
-    raised: list[str] = []
     retry = args.retry_failed is not None
+    check_resume(results, args, config, () if retry else ("density", "seed", "options"), also=[out / EXTRAS_FILE])
+    raised: list[str] = []
     if retry and not (args.resume and results.exists()):
         raise UsageError(
             f"--retry-failed reruns the failed lines of an existing run: pass --resume and the --out of one (no {results})"
@@ -729,9 +631,6 @@ def _main(args, argv) -> int:
                     f"{raisable_text()} or --limit-time): " + "; ".join(diffs)
                 )
         else:
-            diffs = check_config(out, config, ("density", "seed", "options"))
-            if diffs:
-                raise UsageError(f"--resume with settings that differ from the run in {out}: " + "; ".join(diffs))
             warn = check_config(out, config, ("limit_time",))
             if warn:
                 print(f"warning: {warn[0]} (lines already written keep their limit)", file=sys.stderr)
@@ -766,12 +665,9 @@ def _main(args, argv) -> int:
     if units:
         field_units = [u for u in units if u["planner"] not in fieldless]
         if field_units:
-            preflight_fields(
-                sorted({u["field"] for u in field_units}),
-                mbm.load_problem(field_units[0]["set"], field_units[0]["index"]),
-                args.density,
-                args.seed,
-            )
+            first = field_units[0]
+            scene = _scene(first["set"], first["index"], args.density, args.seed)
+            preflight_fields(sorted({u["field"] for u in field_units}), scene)
         for name in dict.fromkeys(u["planner"] for u in units if u["planner"] in fieldless):
             try:
                 registry.get_planner(name).check_available()
@@ -815,26 +711,13 @@ def _main(args, argv) -> int:
         units, "benchmarks.mbm", log, n_lines, args, failure_rows, "mbm", "lines", extras=out / EXTRAS_FILE
     )
     rows = selected_rows(list(log.rows.values()), problems, planners, fields, solvers)
-    meta["end_time"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-    meta["wall_s"] = round(time.perf_counter() - t_run, 3)
-    meta["status"] = status
-    meta["summary"] = {"lines": len(rows), "successes": sum(bool(r["success"]) for r in rows)}
-    _rewrite_run_json(out, meta, config)
+    finish_run_json(
+        out, meta, config, t_run, status, {"lines": len(rows), "successes": sum(bool(r["success"]) for r in rows)}
+    )
     report(rows, out, args.quiet)
     print(f"results: {out / 'results.jsonl'} (run.json, tables and plots beside it)\n"
           f"report:  python -m benchmarks.report {out} --out docs/results.md")
     return 0 if status == "complete" else 130
-
-
-def _rewrite_run_json(out: Path, meta: dict, config: dict) -> None:
-    import json
-
-    path = out / "run.json"
-    try:
-        history = json.loads(path.read_text()).get("history", [])
-    except (OSError, ValueError):
-        history = []
-    write_json_atomic(path, {**meta, "config": config, "history": history})
 
 
 if __name__ == "__main__":

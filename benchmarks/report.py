@@ -21,7 +21,8 @@ SHA-256 of the source of every project module the run loaded (``modules``, in th
 ``cdflow_drake.source_hashes``) and of the weights its learned fields loaded (``weights``). A module whose source
 differs now, or that is gone, makes the run stale (the report's own modules, ``RENDER_MODULES``, excepted: the
 tables are recomputed with them), and so does a weights file whose hash differs; a ``run.json`` without module or
-weights hashes cannot be checked and says so ("rerun to check staleness"). An mbm run's planner options are also
+weights hashes cannot be checked and says so ("rerun to check staleness"; these comparisons are
+``cdflow_drake.provenance.check_modules`` and ``check_weights``). An mbm run's planner options are also
 compared with today's preset of the same name. A stale run gets a ``STALE: ...`` line in the document and on
 stderr.
 
@@ -45,25 +46,18 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cdflow_drake.weights as shipped_weights
 from benchmarks import tables
 from benchmarks.common import UsageError, plot_message, run_cli
-from cdflow_drake import source_hashes
 from cdflow_drake.fields.registry import weights_of
-from cdflow_drake.planners.registry import DEFAULT_PRESET, get_planner, planner_names, preset_planners
-from cdflow_drake.provenance import head_commit
+from cdflow_drake.planners.registry import DEFAULT_PRESET, get_planner, planner_names, preset_of, preset_planners
+from cdflow_drake.provenance import check_modules, check_weights, head_commit, invocations
 
 RENDER_MODULES = ("benchmarks.report", "benchmarks.tables", "benchmarks.plots", "benchmarks.peers", "cdflow_drake.metrics")
 """The report's own modules (what ``run.json``'s ``modules`` may list of them is not compared): it recomputes the
 tables and plots with them, so their changes cannot make a run stale."""
-WEIGHTS_DIR = Path(shipped_weights.__file__).resolve().parent
-"""The shipped weights (``cdflow_drake/weights/<net>.pt``) a run without ``--weights`` is compared with."""
 MARKERS = ("table2", "table1")
 OPTIONAL_MARKERS = ("peers",)
 """Filled when the file has them: ``peers`` (the planners side by side, ``benchmarks.peers``)."""
-
-MBM_KEYS = ("set", "index", "solver", "field", "planner")
-BUTTON_KEYS = ("field", "trial")
 
 
 class ReportError(UsageError):
@@ -188,8 +182,8 @@ def _read_check(path: Path) -> dict:
 
 def load_run(path: Path) -> Run:
     """Read a result folder (or an ``evaluate --mbm`` JSON file) and detect its kind; ``ReportError`` if bad."""
-    from benchmarks.button import TRIAL_KEYS
-    from benchmarks.mbm import RESULT_KEYS
+    from benchmarks import button, mbm
+    from cdflow_drake.button import EXACT_KEYS
 
     path = Path(path)
     if not path.exists():
@@ -203,48 +197,34 @@ def load_run(path: Path) -> Run:
             )
         meta = doc.get("meta")
         return Run(path, "check", [{"file": path, "doc": doc}], meta if isinstance(meta, dict) else {})
-    if (path / "results.jsonl").is_file():
-        meta = _read_run_json(path, "results.jsonl", "benchmarks.mbm")
-        hint = _rerun_hint(path, meta, "benchmarks.mbm")
-        rows, dup = read_jsonl(path / "results.jsonl", RESULT_KEYS, MBM_KEYS, hint)
-        run = Run(path, "mbm", rows, meta)
-    elif (path / "exact.jsonl").is_file():
-        from benchmarks.button_exact import KEYS as EXACT_KEYS
-
-        meta = _read_run_json(path, "exact.jsonl", "benchmarks.button_exact")
-        hint = _rerun_hint(path, meta, "benchmarks.button_exact")
-        rows, dup = read_jsonl(path / "exact.jsonl", EXACT_KEYS, ("trial",), hint)
-        run = Run(path, "exact", rows, meta)
-    elif (path / "trials.jsonl").is_file():
-        meta = _read_run_json(path, "trials.jsonl", "benchmarks.button")
-        hint = _rerun_hint(path, meta, "benchmarks.button")
-        rows, dup = read_jsonl(path / "trials.jsonl", TRIAL_KEYS, BUTTON_KEYS, hint)
-        run = Run(path, "button", rows, meta)
-    else:
-        checks = []
-        for f in sorted(path.glob("*.json")):
-            doc = _read_check(f)
-            if _is_check(doc):
-                checks.append({"file": f, "doc": doc})
-        if not checks:
-            found = ", ".join(sorted(p.name for p in path.iterdir())[:8]) or "nothing"
-            raise ReportError(
-                f"{path}: no results.jsonl (benchmarks.mbm), trials.jsonl (benchmarks.button) or "
-                f"`cdflow_drake.evaluate --mbm` JSON in it (found: {found}); pass the --out folder of a finished run"
-            )
-        meta = checks[0]["doc"].get("meta")  # run metadata; a file without it gets {} (check_staleness says so)
-        return Run(path, "check", checks, meta if isinstance(meta, dict) else {})
-    if dup:
-        run.notes.append(f"{dup} duplicate line(s) ignored (the first of each key counts, as in benchmarks.runner)")
-    return run
+    for lines_file, kind, module, required, keys in (
+        ("results.jsonl", "mbm", "benchmarks.mbm", mbm.RESULT_KEYS, mbm.KEY_FIELDS),
+        ("exact.jsonl", "exact", "benchmarks.button_exact", EXACT_KEYS, ("trial",)),
+        ("trials.jsonl", "button", "benchmarks.button", button.TRIAL_KEYS, button.KEY_FIELDS),
+    ):
+        if (path / lines_file).is_file():
+            meta = _read_run_json(path, lines_file, module)
+            rows, dup = read_jsonl(path / lines_file, required, keys, _rerun_hint(path, meta, module))
+            run = Run(path, kind, rows, meta)
+            if dup:
+                run.notes.append(f"{dup} duplicate line(s) ignored (the first of each key counts, as on --resume)")
+            return run
+    checks = []
+    for f in sorted(path.glob("*.json")):
+        doc = _read_check(f)
+        if _is_check(doc):
+            checks.append({"file": f, "doc": doc})
+    if not checks:
+        found = ", ".join(sorted(p.name for p in path.iterdir())[:8]) or "nothing"
+        raise ReportError(
+            f"{path}: no results.jsonl (benchmarks.mbm), trials.jsonl (benchmarks.button) or "
+            f"`cdflow_drake.evaluate --mbm` JSON in it (found: {found}); pass the --out folder of a finished run"
+        )
+    meta = checks[0]["doc"].get("meta")  # run metadata; a file without it gets {} (check_staleness says so)
+    return Run(path, "check", checks, meta if isinstance(meta, dict) else {})
 
 
 # ----------------------------------------------------------------------------------------------- provenance
-def _invocations(meta: dict) -> list[dict]:
-    """Every invocation of a run, oldest first (``history`` then the last one)."""
-    return [*[h for h in meta.get("history", []) if isinstance(h, dict)], meta]
-
-
 def _time(s) -> _dt.datetime | None:
     try:
         return _dt.datetime.fromisoformat(str(s))
@@ -255,7 +235,7 @@ def _time(s) -> _dt.datetime | None:
 def _wall_s(meta: dict) -> float | None:
     """Wall time of every invocation, s: ``wall_s`` where recorded, else end minus start time."""
     total, known = 0.0, False
-    for inv in _invocations(meta):
+    for inv in invocations(meta):
         a, b = _time(inv.get("start_time")), _time(inv.get("end_time"))
         if isinstance(inv.get("wall_s"), (int, float)):
             total += float(inv["wall_s"])
@@ -276,7 +256,7 @@ def _duration(s: float | None) -> str:
 def _commits(meta: dict) -> list[tuple[str, bool]]:
     """(commit, dirty) of each invocation, oldest first, without repeats."""
     out: list[tuple[str, bool]] = []
-    for inv in _invocations(meta):
+    for inv in invocations(meta):
         g = inv.get("git") or {}
         c = g.get("commit")
         if c and all(c != x for x, _ in out):
@@ -311,7 +291,8 @@ def _flag_values(argv: list[str], flag: str) -> list[str]:
 
 
 def run_preset(run: Run) -> str:
-    """The ``--preset`` of an mbm run (``paper`` when not given), with ``+opt`` when ``--opt`` changed options."""
+    """The ``--preset`` of an mbm run (``DEFAULT_PRESET`` when not given), with `` + --opt`` when ``--opt`` changed
+    options."""
     vals = _flag_values(run.argv, "--preset")
     preset = vals[-1] if vals else DEFAULT_PRESET
     return preset + (" + --opt" if _flag_values(run.argv, "--opt") else "")
@@ -329,16 +310,10 @@ def run_weights(run: Run) -> dict[str, str]:
     return out
 
 
-def _fields(run: Run) -> list[str]:
-    return tables._order({r["field"] for r in run.rows}, tables.FIELD_ORDER)
-
-
-def _solvers(run: Run) -> list[str]:
-    return tables._order({r["solver"] for r in run.rows}, tables.SOLVER_ORDER)
-
-
-def _planners(run: Run) -> list[str]:
-    return tables._order({r["planner"] for r in run.rows}, tables.PLANNER_ORDER)
+def _ordered(rows: list[dict], column: str) -> list[str]:
+    """The values of ``column`` (``field``, ``solver`` or ``planner``) in ``rows``, in the tables' order."""
+    order = {"field": tables.FIELD_ORDER, "solver": tables.SOLVER_ORDER, "planner": tables.PLANNER_ORDER}[column]
+    return tables._order({r[column] for r in rows}, order)
 
 
 def _problems_text(run: Run) -> str:
@@ -351,7 +326,7 @@ def _problems_text(run: Run) -> str:
 
 
 def _dates(meta: dict) -> str:
-    invs = _invocations(meta)
+    invs = invocations(meta)
     a = next((t for t in (_time(i.get("start_time")) for i in invs) if t), None)
     b = next((t for t in (_time(i.get("end_time")) for i in reversed(invs)) if t), None)
     if a is None:
@@ -363,13 +338,12 @@ def _dates(meta: dict) -> str:
 
 
 def provenance(run: Run) -> str:
-    """One line: date, commit, machine, command, wall time, problems/trials and the run's choices."""
+    """One line: date, commit, machine, command, wall time, problems/trials and the run's choices (an mbm, button
+    or exact run; a check's provenance is per file, ``_check_section``)."""
     meta = run.meta
-    if run.kind == "check":
-        return ""  # per check file, see _check_section
     commits = _commits(meta)
     commit = ", ".join(f"`{c[:7]}`" + (" (uncommitted changes)" if d else "") for c, d in commits) or "not recorded"
-    n_inv = len(_invocations(meta))
+    n_inv = len(invocations(meta))
     parts = [
         _dates(meta),
         f"commit {commit}",
@@ -381,9 +355,9 @@ def provenance(run: Run) -> str:
         parts += [
             _problems_text(run),
             f"preset {run_preset(run)}",
-            f"planner {', '.join(_planners(run))}",
-            f"fields {', '.join(_fields(run))}",
-            f"solvers {', '.join(_solvers(run))}",
+            f"planner {', '.join(_ordered(run.rows, 'planner'))}",
+            f"fields {', '.join(_ordered(run.rows, 'field'))}",
+            f"solvers {', '.join(_ordered(run.rows, 'solver'))}",
         ]
         if cfg.get("density") is not None:
             parts.append(f"{cfg['density']:g} points/m²")
@@ -412,49 +386,6 @@ def provenance(run: Run) -> str:
 
 
 # ----------------------------------------------------------------------------------------------- staleness
-def _shown(names: list[str], n: int = 8) -> str:
-    return ", ".join(names[:n]) + (f" and {len(names) - n} more" if len(names) > n else "")
-
-
-def check_modules(run: Run) -> None:
-    """Compare the module hashes every invocation of ``run`` recorded (``run.json``'s ``modules``) with the
-    sources as they are now (``source_hashes.current_hash``): a changed or gone module makes the run stale; an
-    invocation without them cannot be checked (stale too: rerun to check)."""
-    invs = _invocations(run.meta)
-    recorded: dict[str, set[str]] = {}
-    missing = 0
-    for inv in invs:
-        mods = inv.get("modules")
-        if not isinstance(mods, dict):
-            missing += 1
-            continue
-        for name, h in mods.items():
-            if str(name) not in RENDER_MODULES:
-                recorded.setdefault(str(name), set()).add(str(h))
-    if missing == len(invs):
-        run.stale.append(("module hashes not recorded (run.json has no `modules`): rerun to check staleness",
-                          "module hashes not recorded"))
-        return
-    if missing:
-        run.stale.append((f"module hashes not recorded for {missing} of its {len(invs)} invocations (run.json's "
-                          "history): rerun to check staleness", f"module hashes not recorded for {missing} invocation(s)"))
-    changed, gone = [], []
-    for name in sorted(recorded):
-        now = source_hashes.current_hash(name)
-        if now is None:
-            gone.append(name)
-        elif recorded[name] != {now}:
-            changed.append(name)
-    if changed or gone:
-        parts = [f"{len(changed)} module(s) it loaded changed since: {_shown(changed)}"] if changed else []
-        parts += [f"{len(gone)} module(s) it loaded are gone: {_shown(gone)}"] if gone else []
-        short = [f"{len(changed)} module(s) changed"] if changed else []
-        short += [f"{len(gone)} module(s) gone"] if gone else []
-        run.stale.append(("; ".join(parts), ", ".join(short)))
-    else:
-        run.current.append(f"the {len(recorded)} project modules it loaded are unchanged")
-
-
 def _used_weights(run: Run) -> list[str]:
     """The weights the run's fields load (``fields.registry.weights_of``): networks and ``--weights`` labels."""
     if run.kind == "check":
@@ -467,53 +398,6 @@ def _used_weights(run: Run) -> list[str]:
     return sorted({w for f in fields if (w := weights_of(f, labels)) is not None})
 
 
-def _recorded_weights(meta: dict, name: str) -> list[dict]:
-    """What each invocation recorded of the weights ``name`` (``{"path", "sha256"}``; an older ``run.json``'s bare
-    hash as ``{"sha256"}``); invocations that recorded none are left out."""
-    out = []
-    for inv in _invocations(meta):
-        w = inv.get("weights")
-        v = w.get(name) if isinstance(w, dict) else None
-        if isinstance(v, str):
-            v = {"sha256": v}
-        if isinstance(v, dict) and isinstance(v.get("sha256"), str):
-            out.append(v)
-    return out
-
-
-def _weights_file(run: Run, name: str) -> Path:
-    """The file the weights ``name`` are compared with: the one ``--weights NAME=PATH`` named (relative to the
-    run's working directory), else the shipped one."""
-    given = run_weights(run).get(name)
-    if given is None:
-        return WEIGHTS_DIR / f"{name}.pt"
-    p = Path(given)
-    return p if p.is_absolute() else Path(str(run.meta.get("cwd") or ".")) / p
-
-
-def check_weights(run: Run) -> None:
-    """Compare the recorded hash of each weights file the run's fields loaded with that file now: the shipped
-    ``cdflow_drake/weights/<net>.pt``, or for ``--weights NAME=PATH`` the file it named (only a record of that
-    file counts for it)."""
-    other = run_weights(run)
-    for name in _used_weights(run):
-        path = _weights_file(run, name)
-        recorded = _recorded_weights(run.meta, name)
-        if name in other:
-            recorded = [r for r in recorded if r.get("path") and Path(r["path"]).resolve() == path.resolve()]
-        what = f"{name}: weights {path} (by --weights)" if name in other else f"shipped {name}.pt"
-        if not recorded:
-            run.stale.append((f"{what}: hash not recorded: rerun to check staleness", f"{name} weights not recorded"))
-            continue
-        now = source_hashes.file_hash(path) if path.is_file() else None
-        old = [r["sha256"] for r in recorded if r["sha256"] != now]
-        if old:
-            run.stale.append((f"{what} changed: run {old[0][:12]}, now {now[:12] if now else 'missing'}",
-                              f"{path.name} changed"))
-        else:
-            run.current.append(f"{what} hash {now[:12]} unchanged")
-
-
 def _preset_diffs(run: Run) -> list[str]:
     """Differences between the run's planner options and today's preset of the same name (every registered
     planner with presets that the run used)."""
@@ -521,14 +405,14 @@ def _preset_diffs(run: Run) -> list[str]:
     preset = vals[-1] if vals else DEFAULT_PRESET
     overridden = {o.split("=", 1)[0].split(".")[-1] for o in _flag_values(run.argv, "--opt")}
     opts = run.config.get("options") or {}
-    used = set(_planners(run))
+    used = set(_ordered(run.rows, "planner"))
     diffs = []
     for planner in preset_planners():
         if planner not in used:
             continue
         spec = get_planner(planner)
         names = spec.preset_names()
-        own = preset if vals or preset in names else "paper"  # without --preset: the planner's paper preset
+        own = preset_of(planner, vals[-1] if vals else None)
         if own not in names:
             diffs.append(f"preset {preset!r} no longer exists (valid: {', '.join(names)})")
             continue
@@ -541,8 +425,8 @@ def _preset_diffs(run: Run) -> list[str]:
 
 def check_staleness(run: Run) -> None:
     """Fill ``run.stale`` (why the results may not hold for the current code, each ``(long, short)``) and
-    ``run.current`` (what was checked and holds): its modules (``check_modules``), its weights
-    (``check_weights``) and, for an mbm run, its planner options against today's presets."""
+    ``run.current`` (what was checked and holds): its modules and its weights (``provenance.check_modules``,
+    ``provenance.check_weights``) and, for an mbm run, its planner options against today's presets."""
     if run.kind == "check" and not run.meta:
         run.stale.append((
             "no commit, date or machine recorded (cdflow_drake.evaluate --mbm writes none), so it cannot be "
@@ -550,8 +434,12 @@ def check_staleness(run: Run) -> None:
             "no commit recorded",
         ))
         return
-    check_modules(run)
-    check_weights(run)
+    for stale, current in (
+        check_modules(run.meta, RENDER_MODULES),
+        check_weights(run.meta, _used_weights(run), run_weights(run)),
+    ):
+        run.stale += stale
+        run.current += current
     if run.kind == "mbm":
         run.stale.extend((d, d) for d in _preset_diffs(run))
 
@@ -613,10 +501,10 @@ def per_set_md(rows: list[dict]) -> str:
     _, long = tables.per_set(rows)
     cell = {(r["set"], r["planner"], r["solver"], r["field"]): r for r in long}
     blocks = []
-    for planner in tables._order({r["planner"] for r in rows}, tables.PLANNER_ORDER):
+    for planner in _ordered(rows, "planner"):
         mine = [r for r in rows if r["planner"] == planner]
-        fields = tables._order({r["field"] for r in mine}, tables.FIELD_ORDER)
-        solvers = tables._order({r["solver"] for r in mine}, tables.SOLVER_ORDER)
+        fields = _ordered(mine, "field")
+        solvers = _ordered(mine, "solver")
         sols = " / ".join(tables.SOLVER_LABEL.get(s, s) for s in solvers)
         header = ["Set", "Problems", *[f"{tables.FIELD_LABEL.get(f, f)} ({sols})" for f in fields]]
         body = []
@@ -635,13 +523,13 @@ def table2_md(rows: list[dict]) -> str:
     """Table II of one run's rows in the paper's layout (rows: solvers; per field Succ. %, Track. rad, Opt Steps)."""
     _, csv_rows = tables.table2(rows)
     csv_rows = _label_solvers(csv_rows)
-    fields = tables._order({r["field"] for r in rows}, tables.FIELD_ORDER)
+    fields = _ordered(rows, "field")
     return _wide_md(csv_rows, fields, TABLE2_MD, _lead(rows)) + _cell_counts_note(csv_rows, fields)
 
 
 def outcomes_md(rows: list[dict]) -> str:
     _, csv_rows = tables.outcomes(rows)
-    fields = tables._order({r["field"] for r in rows}, tables.FIELD_ORDER)
+    fields = _ordered(rows, "field")
     return _wide_md(_label_solvers(csv_rows), fields, OUTCOMES_MD, _lead(rows))
 
 
@@ -685,7 +573,8 @@ def _png(run: Run, png_dir: Path, out: Path, used: set[str]) -> str:
     used.add(stem)
     if run.kind == "mbm":
         _, ps = tables.per_set(run.rows)
-        n_problems = {p: len({(r["set"], r["index"]) for r in run.rows if r["planner"] == p}) for p in _planners(run)}
+        planners = _ordered(run.rows, "planner")
+        n_problems = {p: len({(r["set"], r["index"]) for r in run.rows if r["planner"] == p}) for p in planners}
         png = plots.save_table2_plot(tables.summary(run.rows), ps, n_problems, png_dir / f"{stem}-table2.png")
     else:
         _, t1, _, cat = tables.table1(run.rows)
@@ -849,6 +738,8 @@ def _short_provenance(run: Run, details: str) -> str:
 def headline_table2(runs: list[Run], details: str = "docs/results.md") -> tuple[str | None, list[str]]:
     """The README's Table II: rows = (preset, planner, solver), one column group per field; a line per preset
     (its problems, runs and fields; the provenance is in ``details``, never in the README)."""
+    from benchmarks.mbm import KEY_FIELDS
+
     chosen, notes = _headline_runs(runs, "mbm")
     if not chosen:
         return None, notes
@@ -856,14 +747,14 @@ def headline_table2(runs: list[Run], details: str = "docs/results.md") -> tuple[
     for r in chosen:
         by_preset.setdefault(run_preset(r), []).append(r)
     presets = sorted(by_preset, key=lambda p: (p != DEFAULT_PRESET, p))
-    fields = tables._order({row["field"] for r in chosen for row in r.rows}, tables.FIELD_ORDER)
+    fields = _ordered([row for r in chosen for row in r.rows], "field")
     multi_planner = len({row["planner"] for r in chosen for row in r.rows}) > 1
     csv_all, lines = [], []
     for preset in presets:
         seen: dict[tuple, dict] = {}
         for r in by_preset[preset]:
             for row in r.rows:
-                key = tuple(row[k] for k in MBM_KEYS)
+                key = tuple(row[k] for k in KEY_FIELDS)
                 if key in seen:
                     notes.append(f"{preset}: {key} in more than one run; the first given counts")
                     continue
@@ -873,7 +764,7 @@ def headline_table2(runs: list[Run], details: str = "docs/results.md") -> tuple[
         for c in _label_solvers(csv_rows):
             csv_all.append({**c, "preset": preset})
         n = len({(row["set"], row["index"]) for row in rows})
-        names = ", ".join(tables._order({row["field"] for row in rows}, tables.FIELD_ORDER))
+        names = ", ".join(_ordered(rows, "field"))
         lines.append(f"- `{preset}`: {n} problems, {len(rows)} runs, fields {names} (provenance: {details})")
     lead = [("Preset", "preset"), *([("Planner", "planner")] if multi_planner else []), ("Solver", "solver_label")]
     text = _wide_md(csv_all, fields, TABLE2_MD, lead) + "\n\n" + "\n".join(lines)
@@ -918,15 +809,22 @@ def fill_markers(text: str, blocks: dict[str, str], path: Path) -> str:
     return text
 
 
-def update_readme(path: Path, runs: list[Run], out: Path, peer_runs: list[Run] | None = None) -> list[str]:
-    """Fill the README's marker blocks from ``runs`` (linking the document ``out``); returns the notes (blocks
-    left as they were, runs left out)."""
+def read_readme(path: Path) -> str:
+    """The text of the ``--readme`` file, as it is (newlines too), once it is known to have the ``MARKERS``
+    (``marker_span``); ``ReportError`` if it is missing or lacks one."""
     if not path.is_file():
         raise ReportError(f"--readme {path}: no such file")
     with open(path, encoding="utf-8", newline="") as fh:
         text = fh.read()
     for name in MARKERS:
         marker_span(text, name, path)
+    return text
+
+
+def update_readme(path: Path, runs: list[Run], out: Path, peer_runs: list[Run] | None = None) -> list[str]:
+    """Fill the README's marker blocks from ``runs`` (linking the document ``out``); returns the notes (blocks
+    left as they were, runs left out)."""
+    text = read_readme(path)
     rel = Path(os.path.relpath(Path(out).resolve(), path.resolve().parent)).as_posix()
     details = f"[{rel}]({rel})"
     made = {"table2": headline_table2(runs, details), "table1": headline_table1(runs, details)}
@@ -979,11 +877,7 @@ def _main(args, argv) -> int:
     runs = [load_run(p) for p in args.runs]
     peer_runs = None if args.peers is None else [load_run(p) for p in args.peers]
     if args.readme is not None:
-        if not args.readme.is_file():
-            raise ReportError(f"--readme {args.readme}: no such file")
-        text = args.readme.read_text(encoding="utf-8")
-        for name in MARKERS:
-            marker_span(text, name, args.readme)
+        read_readme(args.readme)  # a bad --readme is refused before anything is written
     shown = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
     command = " ".join(["python -m benchmarks.report", *(shlex.quote(a) for a in shown)])
     head = head_commit()

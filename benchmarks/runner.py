@@ -1,8 +1,7 @@
 """The benchmark runner shared by ``benchmarks.mbm`` and ``benchmarks.button``.
 
-- ``ResultLog``: an append-only JSON-lines file of results, one line per key. Every line is written with one
-  ``write``, then flushed and fsync'ed, so a SIGKILL loses at most the work in flight. ``load`` tolerates a
-  truncated last line (it is cut off before appending) and skips (and counts) unreadable or duplicate lines.
+- Results: every row goes to a ``cdflow_drake.result_log.ResultLog`` (append-only JSON lines, one per key,
+  fsync'ed, resumable); ``check_resume`` is the commands' ``--resume``/``--overwrite`` rule.
 - Executors: ``process`` (a local ``ProcessPoolExecutor``, spawn start method) and ``ray`` (``ray.remote``
   tasks on a local or existing Ray cluster). ``execute`` keeps at most ``max_in_flight`` tasks outstanding and
   hands each task's rows to a callback as soon as that task ends, so finished work is written at once.
@@ -12,15 +11,15 @@
   the tasks it took down with it are not blamed. Workers exit by themselves when the main process dies (a
   watchdog thread polls the parent pid), so a SIGKILL of the run leaves no orphans.
 - Provenance: ``update_run_json`` writes ``run.json`` (``cdflow_drake.provenance.run_metadata`` on top, earlier
-  invocations under ``history``). ``run_and_log``'s workers send the project modules they loaded (their source
+  invocations under ``history``) and ``finish_run_json`` rewrites it at the end. ``run_and_log``'s workers send the project modules they loaded (their source
   hashes, ``cdflow_drake.source_hashes``) with their results, and these are added to the run's ``modules``.
 """
 
 from __future__ import annotations
 
 import contextlib
+import datetime as _dt
 import json
-import math
 import os
 import sys
 import threading
@@ -30,169 +29,11 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from benchmarks.common import UsageError
 from cdflow_drake import source_hashes
+from cdflow_drake.result_log import ResultLog, clean_json, json_line, write_json_atomic
 
 EXECUTORS = ("process", "ray")
-
-
-# ----------------------------------------------------------------------------------------------- JSON lines
-def clean_json(value: Any) -> Any:
-    """``value`` with non-finite floats as None and numpy scalars/arrays as Python types (strict JSON)."""
-    if isinstance(value, dict):
-        return {str(k): clean_json(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [clean_json(v) for v in value]
-    if hasattr(value, "tolist") and not isinstance(value, str | bytes):  # numpy scalar or array
-        return clean_json(value.tolist())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
-class ResultLog:
-    """An append-only results file keyed by ``key_fields``.
-
-    Args:
-        path: the ``.jsonl`` file.
-        key_fields: the fields that identify a line (e.g. set, index, solver, field, planner).
-        required: fields a line must have to count (default ``key_fields``).
-    """
-
-    def __init__(self, path: Path, key_fields: Sequence[str], required: Sequence[str] | None = None) -> None:
-        self.path = Path(path)
-        self.key_fields = tuple(key_fields)
-        self.required = tuple(required or key_fields)
-        self.rows: dict[tuple, dict] = {}
-        self.n_bad = 0
-        self.n_duplicates = 0
-        self.truncated_bytes = 0
-        self._fh = None
-
-    def key(self, row: dict) -> tuple:
-        return tuple(row[k] for k in self.key_fields)
-
-    def _valid(self, row) -> bool:
-        return isinstance(row, dict) and all(k in row for k in self.required)
-
-    def load(self) -> dict[tuple, dict]:
-        """Read the existing lines (if any); cut off a truncated last line. Returns key -> row."""
-        self.rows = {}
-        if not self.path.exists():
-            return self.rows
-        data = self.path.read_bytes()
-        end = data.rfind(b"\n") + 1  # bytes up to and including the last newline
-        tail = data[end:]
-        lines = data[:end].split(b"\n")[:-1]
-        if tail.strip():
-            # A last line without its newline: a write cut short (or, rarely, complete but for the newline).
-            try:
-                row = json.loads(tail)
-            except ValueError:
-                row = None
-            if self._valid(row):
-                lines.append(tail)
-                with open(self.path, "ab") as f:
-                    f.write(b"\n")
-                    f.flush()
-                    os.fsync(f.fileno())
-            else:
-                self.truncated_bytes = len(tail)
-                with open(self.path, "r+b") as f:
-                    f.truncate(end)
-                    f.flush()
-                    os.fsync(f.fileno())
-        elif tail:
-            with open(self.path, "r+b") as f:  # stray whitespace after the last newline
-                f.truncate(end)
-        for raw in lines:
-            if not raw.strip():
-                continue
-            try:
-                row = json.loads(raw)
-            except ValueError:
-                self.n_bad += 1
-                continue
-            if not self._valid(row):
-                self.n_bad += 1
-                continue
-            k = self.key(row)
-            if k in self.rows:
-                self.n_duplicates += 1
-                continue
-            self.rows[k] = row
-        return self.rows
-
-    def __contains__(self, key: tuple) -> bool:
-        return key in self.rows
-
-    def open(self) -> ResultLog:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "a", encoding="utf-8")
-        return self
-
-    def write(self, row: dict) -> bool:
-        """Append ``row`` (durably). A key already present is not written again (returns False)."""
-        k = self.key(row)
-        if k in self.rows:
-            self.n_duplicates += 1
-            return False
-        line = self._line(row)
-        if self._fh is None:
-            self.open()
-        self._fh.write(line)
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
-        self.rows[k] = row
-        return True
-
-    def remove(self, keys: Iterable[tuple], backup: Path | None = None) -> list[dict]:
-        """Take the lines with ``keys`` out of the file, appending them to ``backup`` first (if given); the
-        file is rewritten via a temporary file and a rename. Returns the removed rows (file order)."""
-        drop = set(keys) & set(self.rows)
-        if not drop:
-            return []
-        removed = [r for k, r in self.rows.items() if k in drop]
-        self.close()
-        if backup is not None:
-            with open(backup, "a", encoding="utf-8") as f:
-                f.writelines(self._line(r) for r in removed)
-                f.flush()
-                os.fsync(f.fileno())
-        self.rows = {k: r for k, r in self.rows.items() if k not in drop}
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.writelines(self._line(r) for r in self.rows.values())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
-        return removed
-
-    @staticmethod
-    def _line(row: dict) -> str:
-        return json.dumps(clean_json(row), allow_nan=False, separators=(", ", ": ")) + "\n"
-
-    def close(self) -> None:
-        if self._fh is not None:
-            self._fh.close()
-            self._fh = None
-
-    def __enter__(self) -> ResultLog:
-        return self.open()
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    """Write ``obj`` as JSON to ``path`` via a temporary file and a rename (never a half-written file)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(clean_json(obj), f, indent=2)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 # ----------------------------------------------------------------------------------------------- run.json
@@ -219,6 +60,21 @@ def update_run_json(out: Path, meta: dict, config: dict) -> dict:
     return doc
 
 
+def finish_run_json(out: Path, meta: dict, config: dict, t_run: float, status: str, summary: dict) -> None:
+    """Rewrite ``run.json`` at the end of an invocation: ``meta`` with its end time, wall time (since ``t_run``, a
+    ``time.perf_counter()``), ``status`` and ``summary``, the config, and the earlier invocations as they are."""
+    meta["end_time"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    meta["wall_s"] = round(time.perf_counter() - t_run, 3)
+    meta["status"] = status
+    meta["summary"] = summary
+    path = Path(out) / "run.json"
+    try:
+        history = json.loads(path.read_text()).get("history", [])
+    except (OSError, ValueError):
+        history = []
+    write_json_atomic(path, {**meta, "config": config, "history": history})
+
+
 def load_config(out: Path) -> dict:
     """The ``config`` of ``out/run.json`` ({} when there is none or it cannot be read)."""
     path = Path(out) / "run.json"
@@ -242,6 +98,34 @@ def check_config(out: Path, config: dict, strict_keys: Iterable[str], defaults: 
         if k in old and clean_json(old[k]) != clean_json(config.get(k)):
             diffs.append(f"{k}: {old[k]!r} in {path}, now {config.get(k)!r}")
     return diffs
+
+
+def check_resume(
+    results: Path,
+    args,
+    config: dict,
+    strict_keys: Sequence[str],
+    defaults: dict | None = None,
+    also: Sequence[Path] = (),
+) -> None:
+    """``--resume`` / ``--overwrite`` for a run's results file: an existing one without ``--resume`` (or
+    ``--report``) is deleted, with ``also``, under ``--overwrite`` and refused otherwise; with ``--resume``, settings
+    (``strict_keys`` of ``config``, ``check_config``) that differ from the run's are refused (``UsageError``)."""
+    if results.exists() and not (args.resume or args.report):
+        if not args.overwrite:
+            raise UsageError(f"{results} exists: pass --resume to continue that run or --overwrite to start over")
+        for path in (results, *also):
+            path.unlink(missing_ok=True)
+    if args.resume and results.exists():
+        diffs = check_config(args.out, config, strict_keys, defaults)
+        if diffs:
+            raise UsageError(f"--resume with settings that differ from the run in {args.out}: " + "; ".join(diffs))
+
+
+def check_executor(name: str) -> None:
+    """An executor name that is not one of ``EXECUTORS``: a ``UsageError`` listing them."""
+    if name not in EXECUTORS:
+        raise UsageError(f"unknown executor {name!r}; valid executors: {', '.join(EXECUTORS)}")
 
 
 # ----------------------------------------------------------------------------------------------- workers
@@ -279,10 +163,6 @@ def _set_torch_threads(threads: int) -> None:
         torch.set_num_threads(threads)
 
 
-def _process_init(threads: int, parent_pid: int) -> None:
-    worker_setup(threads, parent_pid)
-
-
 def _ray_call(fn: Callable, task: Any, threads: int) -> Any:
     worker_setup(threads)
     _set_torch_threads(threads)
@@ -312,7 +192,7 @@ class ProcessExecutor:
         self._pool = ProcessPoolExecutor(
             max_workers=self.workers,
             mp_context=mp.get_context("spawn"),
-            initializer=_process_init,
+            initializer=worker_setup,
             initargs=(self.threads, os.getpid()),
         )
         self.generation += 1
@@ -372,8 +252,6 @@ RAY_MISSING = "the ray executor needs ray: pip install -e '.[ray]'"
 
 def import_ray():
     """The ``ray`` module; without it a ``UsageError`` (exit code 2) saying how to install the ``ray`` extra."""
-    from benchmarks.common import UsageError
-
     try:
         import ray
     except ImportError as exc:
@@ -653,7 +531,7 @@ def run_and_log(
             modules.update(r.pop(MODULES_KEY, None) or {})
             extra = r.pop(EXTRA_KEY, None)
             if log.write(r) and extras_fh is not None and extra is not None:
-                extras_fh.write(ResultLog._line({**{k: r[k] for k in log.key_fields}, **extra}))
+                extras_fh.write(json_line({**{k: r[k] for k in log.key_fields}, **extra}))
                 extras_fh.flush()
         if modules:
             source_hashes.add_to_run(modules)

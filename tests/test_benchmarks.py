@@ -16,10 +16,11 @@ import pytest
 import motionbenchmaker_data as mbm_data
 from benchmarks import mbm, tables
 from benchmarks.common import choose_names
-from benchmarks.runner import ProcessExecutor, ResultLog, SerialExecutor, execute, probe_task
+from benchmarks.runner import ProcessExecutor, SerialExecutor, execute, probe_task
 from cdflow_drake import metrics
 from cdflow_drake.fields.base import DEFAULT_DENSITY
 from cdflow_drake.planners.status import PlanStatus, row_status, status_from_reason
+from cdflow_drake.result_log import ResultLog
 
 ROOT = Path(__file__).resolve().parent.parent
 EASY = ("table_pick_panda", 1)  # the reactive planner with sdf/osqp and drake-kto both solve it quickly
@@ -79,6 +80,27 @@ def test_opt_values_are_typed():
         "u_max": (2, 2, 2, 2, 2, 2, 2),
         "ipopt_hessian": "exact",
     }
+
+
+def test_the_registry_types_option_values():
+    """``registry.coerce_options`` (what ``--opt`` uses): strings read as literals, checked against the dataclass."""
+    from cdflow_drake.planners import registry
+
+    opts = registry.coerce_options("reactive", {"dt": "0.05", "safety": "yes", "margin": None, "max_steps": 9})
+    assert opts == {"dt": 0.05, "safety": True, "margin": None, "max_steps": 9}
+    with pytest.raises(ValueError, match=r"^dt='fast': expected float"):
+        registry.coerce_options("reactive", {"dt": "fast"})
+    with pytest.raises(ValueError, match=r"unknown reactive option\(s\) \['warp'\]; valid: "):
+        registry.coerce_options("reactive", {"warp": 9})
+
+
+def test_the_preset_a_planner_runs():
+    """``registry.preset_of`` (mbm's --preset and the report's preset check): the one given, else the default
+    preset where the planner has it, else its paper preset."""
+    from cdflow_drake.planners import registry
+
+    assert registry.preset_of("reactive", None) == registry.DEFAULT_PRESET
+    assert registry.preset_of("trajopt", None) == "paper" and registry.preset_of("trajopt", "robust") == "robust"
 
 
 def test_plot_message_says_why_there_is_no_plot():
@@ -312,7 +334,7 @@ def test_tables_count_errors_by_status(tmp_path):
     (tmp_path / mbm.EXTRAS_FILE).write_text(
         json.dumps({**key, "status": "succeeded"}) + "\n" + json.dumps({**key, "status": "error"}) + "\n"
     )
-    merged = mbm.with_statuses(rows, tmp_path / mbm.EXTRAS_FILE)
+    merged = mbm.with_extras(rows, tmp_path / mbm.EXTRAS_FILE, ("status",))
     assert merged[2]["status"] == "error" and "status" not in rows[2] and metrics.cell_stats(merged)["errors"] == 3
 
 
