@@ -62,6 +62,12 @@ class PathCheck:
     within_limits: bool
 
 
+DENSE_STEP_RAD = 0.005
+"""Joint step (rad, per joint) between the configurations of the dense path check, the judge (docs/design.md,
+"Success and the dense check"); the Drake safety filter and the reactive shortcut check their segments at these
+same samples."""
+
+
 def densify(path: np.ndarray, max_step: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
     """Linear interpolation with at most ``max_step`` rad per joint between samples.
 

@@ -464,7 +464,7 @@ def time_parameterize(
     if not (grid_step > 0 and check_dt > 0):
         raise ValueError(f"grid_step and check_dt must be > 0, got {grid_step} and {check_dt}")
     if max_step is None:
-        from .planners.result import DENSE_STEP_RAD
+        from .oracle import DENSE_STEP_RAD
 
         max_step = DENSE_STEP_RAD
     if not max_step > 0:

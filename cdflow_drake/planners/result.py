@@ -9,15 +9,10 @@ import numpy as np
 
 from ..fields.base import SceneField
 from ..limits import JointLimits
-from ..oracle import PathCheck, densify
+from ..oracle import DENSE_STEP_RAD, PathCheck, densify
 from .status import PlanStatus
 
 __all__ = ["DENSE_STEP_RAD", "GUARD_STEP_RAD", "FieldOracle", "PlanResult", "PlanStatus", "check_own_oracle", "verify"]
-
-DENSE_STEP_RAD = 0.005
-"""Joint step (rad, per joint) between the configurations of the dense path check, the judge (docs/design.md,
-"Success and the dense check"); the Drake safety filter and the reactive shortcut check their segments at these
-same samples."""
 
 GUARD_STEP_RAD = 0.01
 """Joint step (rad) of trajopt's own Drake checks (its seed's check and the colliding-sample search of its exact
