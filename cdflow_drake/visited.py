@@ -132,62 +132,66 @@ def _band_label(lo: float, hi: float) -> str:
     return f"({mm(lo)}, {mm(hi)}] mm"
 
 
+def _table(title: str, header: list[str], rows: list[list[str]]) -> list[str]:
+    """Markdown lines: a blank line, ``title``, and the table."""
+    return ["", title, "", "| " + " | ".join(header) + " |", "|" + " --- |" * len(header)] + [
+        "| " + " | ".join(r) + " |" for r in rows
+    ]
+
+
 def markdown(summary: dict, plan_field: str, preset: str) -> str:
     """The summary as markdown tables."""
-    fields = list(summary["fields"])
-    lines = [
-        f"Visited configurations of the `{preset}` planner with `{plan_field}`: "
-        f"{summary['problems']} problems, {summary['successes']} successes.",
-        "",
-        "| field | configurations | Drake-colliding | read free (C > 0) | free at margin | sign agreement |",
-        "| --- | --- | --- | --- | --- | --- |",
-    ]
-    for f in fields:
-        s = summary["fields"][f]
-        lines.append(
-            f"| {f} | {s['configurations']} | {s['colliding']} | {100 * s['false_free']:.1f} % | "
-            f"{100 * s['false_free_at_margin']:.1f} % (margin {s['margin']:g}) | "
-            f"{100 * s['sign_agreement']:.1f} % |"
-        )
-    lines += [
-        "",
-        "The field's value on Drake-colliding configurations (median / 95th percentile, field units):",
-        "",
-        "| field | median | 95th percentile | " + " | ".join(GROUP_NAMES) + " |",
-        "| --- | --- | --- |" + " --- |" * len(GROUP_NAMES),
-    ]
+    fields = summary["fields"]
 
     def num(x) -> str:
         return "-" if x is None else f"{x:+.4f}"
 
-    for f in fields:
-        s = summary["fields"][f]
-        per = [num(s["colliding_value_q95_by_group"][n]) for n in GROUP_NAMES]
-        lines.append(
-            f"| {f} | {num(s['colliding_value_median'])} | {num(s['colliding_value_q95'])} | " + " | ".join(per) + " |"
-        )
-    lines += [
-        "",
+    bands = next(iter(fields.values()))["by_band"] if fields else []
+    lines = [
+        f"Visited configurations of the `{preset}` planner with `{plan_field}`: "
+        f"{summary['problems']} problems, {summary['successes']} successes."
+    ]
+    lines += _table(
+        "Drake-colliding visited configurations the field reads free:",
+        ["field", "configurations", "Drake-colliding", "read free (C > 0)", "free at margin", "sign agreement"],
+        [
+            [
+                f,
+                str(s["configurations"]),
+                str(s["colliding"]),
+                f"{100 * s['false_free']:.1f} %",
+                f"{100 * s['false_free_at_margin']:.1f} % (margin {s['margin']:g})",
+                f"{100 * s['sign_agreement']:.1f} %",
+            ]
+            for f, s in fields.items()
+        ],
+    )
+    lines += _table(
+        "The field's value on Drake-colliding configurations (median / 95th percentile, field units):",
+        ["field", "median", "95th percentile", *GROUP_NAMES],
+        [
+            [
+                f,
+                num(s["colliding_value_median"]),
+                num(s["colliding_value_q95"]),
+                *(num(s["colliding_value_q95_by_group"][n]) for n in GROUP_NAMES),
+            ]
+            for f, s in fields.items()
+        ],
+    )
+    lines += _table(
         "Free at the margin among Drake-colliding configurations, by the closest link group:",
-        "",
-        "| field | " + " | ".join(GROUP_NAMES) + " |",
-        "| --- |" + " --- |" * len(GROUP_NAMES),
-    ]
-    for f in fields:
-        g = summary["fields"][f]["by_group"]
-        cells = [f"{g[n]['free_at_margin']}/{g[n]['colliding']}" for n in GROUP_NAMES]
-        lines.append(f"| {f} | " + " | ".join(cells) + " |")
-    bands = summary["fields"][fields[0]]["by_band"] if fields else []
-    lines += [
-        "",
+        ["field", *GROUP_NAMES],
+        [
+            [f, *(f"{s['by_group'][n]['free_at_margin']}/{s['by_group'][n]['colliding']}" for n in GROUP_NAMES)]
+            for f, s in fields.items()
+        ],
+    )
+    lines += _table(
         "Read free (C > 0) per band of Drake's signed distance (count free / configurations):",
-        "",
-        "| field | " + " | ".join(_band_label(*b["band_m"]) for b in bands) + " |",
-        "| --- |" + " --- |" * len(bands),
-    ]
-    for f in fields:
-        cells = [f"{b['free']}/{b['n']}" for b in summary["fields"][f]["by_band"]]
-        lines.append(f"| {f} | " + " | ".join(cells) + " |")
+        ["field", *(_band_label(*b["band_m"]) for b in bands)],
+        [[f, *(f"{b['free']}/{b['n']}" for b in s["by_band"])] for f, s in fields.items()],
+    )
     return "\n".join(lines) + "\n"
 
 

@@ -34,7 +34,7 @@ def test_counts_and_summary_on_known_values():
     assert s["colliding_value_q95_by_group"]["link3"] == pytest.approx(np.quantile([-0.1, -0.2] * 2, 0.95))
     assert s["colliding_value_q95_by_group"]["link1"] is None
     text = visited.markdown({"problems": 2, "successes": 1, "fields": {"f": {**s, "margin": 0.02}}}, "f", "p")
-    assert "| f | 12 | 8 | 50.0 % | 25.0 % (margin 0.02) |" in text
+    assert "| f | 12 | 8 | 50.0 % | 25.0 % (margin 0.02) | 50.0 % |" in text
 
 
 def test_one_problem_is_judged_by_drake_and_resumed(tmp_path):
