@@ -253,15 +253,15 @@ def _duration(s: float | None) -> str:
     return f"{s:.0f} s" if s < 120 else (f"{s / 60:.1f} min" if s < 7200 else f"{s / 3600:.1f} h")
 
 
-def _commits(meta: dict) -> list[tuple[str, bool]]:
-    """(commit, dirty) of each invocation, oldest first, without repeats."""
-    out: list[tuple[str, bool]] = []
+def _commits(meta: dict, dirty: bool = False) -> str:
+    """The commit of each invocation, oldest first, without repeats, as ```abc1234``` (``dirty``: with
+    `` (uncommitted changes)`` where there were some); "" when none is recorded."""
+    out: dict[str, bool] = {}
     for inv in invocations(meta):
         g = inv.get("git") or {}
-        c = g.get("commit")
-        if c and all(c != x for x, _ in out):
-            out.append((str(c), bool(g.get("dirty"))))
-    return out
+        if g.get("commit") and str(g["commit"]) not in out:
+            out[str(g["commit"])] = bool(g.get("dirty"))
+    return ", ".join(f"`{c[:7]}`" + (" (uncommitted changes)" if d and dirty else "") for c, d in out.items())
 
 
 def _machine(meta: dict) -> str:
@@ -316,15 +316,6 @@ def _ordered(rows: list[dict], column: str) -> list[str]:
     return tables._order({r[column] for r in rows}, order)
 
 
-def _problems_text(run: Run) -> str:
-    problems = {(r["set"], r["index"]) for r in run.rows}
-    sets = sorted({s for s, _ in problems})
-    sel = run.meta.get("selection") or {}
-    spec = sel.get("problems") or "all"
-    n_sets = f"{len(sets)} set{'s' if len(sets) != 1 else ''}"
-    return f"{len(problems)} problems ({n_sets}, problems {spec}), {len(run.rows)} lines"
-
-
 def _dates(meta: dict) -> str:
     invs = invocations(meta)
     a = next((t for t in (_time(i.get("start_time")) for i in invs) if t), None)
@@ -341,8 +332,7 @@ def provenance(run: Run) -> str:
     """One line: date, commit, machine, command, wall time, problems/trials and the run's choices (an mbm, button
     or exact run; a check's provenance is per file, ``_check_section``)."""
     meta = run.meta
-    commits = _commits(meta)
-    commit = ", ".join(f"`{c[:7]}`" + (" (uncommitted changes)" if d else "") for c, d in commits) or "not recorded"
+    commit = _commits(meta, dirty=True) or "not recorded"
     n_inv = len(invocations(meta))
     parts = [
         _dates(meta),
@@ -352,8 +342,11 @@ def provenance(run: Run) -> str:
     ]
     if run.kind == "mbm":
         cfg = run.config
+        problems = {(r["set"], r["index"]) for r in run.rows}
+        n_sets = len({s for s, _ in problems})
+        spec = (run.meta.get("selection") or {}).get("problems") or "all"
         parts += [
-            _problems_text(run),
+            f"{len(problems)} problems ({n_sets} set{'s' if n_sets != 1 else ''}, problems {spec}), {len(run.rows)} lines",
             f"preset {run_preset(run)}",
             f"planner {', '.join(_ordered(run.rows, 'planner'))}",
             f"fields {', '.join(_ordered(run.rows, 'field'))}",
@@ -479,21 +472,8 @@ def _wide_md(csv_rows: list[dict], fields: list[str], columns, lead: list[tuple[
     return md_table(header, body)
 
 
-def _lead(rows: list[dict]) -> list[tuple[str, str]]:
-    return [("Planner", "planner"), ("Solver", "solver_label")] if len({r["planner"] for r in rows}) > 1 else [
-        ("Solver", "solver_label")
-    ]
-
-
 def _label_solvers(csv_rows: list[dict]) -> list[dict]:
     return [{**r, "solver_label": tables.SOLVER_LABEL.get(r["solver"], r["solver"])} for r in csv_rows]
-
-
-def _cell_counts_note(csv_rows: list[dict], fields: list[str]) -> str:
-    ns = {r.get(f"{f}_n") for r in csv_rows for f in fields} - {None}
-    if len(ns) > 1:
-        return f"\n\n(Cells have different numbers of runs, {min(ns)}..{max(ns)}: the run is incomplete.)"
-    return ""
 
 
 def per_set_md(rows: list[dict]) -> str:
@@ -519,18 +499,18 @@ def per_set_md(rows: list[dict]) -> str:
     return "\n\n".join(blocks)
 
 
-def table2_md(rows: list[dict]) -> str:
-    """Table II of one run's rows in the paper's layout (rows: solvers; per field Succ. %, Track. rad, Opt Steps)."""
-    _, csv_rows = tables.table2(rows)
+def run_table_md(rows: list[dict], outcomes: bool = False) -> str:
+    """Table II of one run's rows in the paper's layout (rows: (planner,) solver; per field Succ. %, Track. rad, Opt
+    Steps; a note when its cells have different numbers of runs), or, with ``outcomes``, ``tables.outcomes``."""
+    _, csv_rows = (tables.outcomes if outcomes else tables.table2)(rows)
     csv_rows = _label_solvers(csv_rows)
     fields = _ordered(rows, "field")
-    return _wide_md(csv_rows, fields, TABLE2_MD, _lead(rows)) + _cell_counts_note(csv_rows, fields)
-
-
-def outcomes_md(rows: list[dict]) -> str:
-    _, csv_rows = tables.outcomes(rows)
-    fields = _ordered(rows, "field")
-    return _wide_md(_label_solvers(csv_rows), fields, OUTCOMES_MD, _lead(rows))
+    lead = [("Planner", "planner")] * (len({r["planner"] for r in rows}) > 1) + [("Solver", "solver_label")]
+    text = _wide_md(csv_rows, fields, OUTCOMES_MD if outcomes else TABLE2_MD, lead)
+    ns = {r.get(f"{f}_n") for r in csv_rows for f in fields} - {None}
+    if not outcomes and len(ns) > 1:
+        text += f"\n\n(Cells have different numbers of runs, {min(ns)}..{max(ns)}: the run is incomplete.)"
+    return text
 
 
 def table1_md(rows: list[dict], settings: str = "", label_suffix: str = "") -> tuple[str, str]:
@@ -587,13 +567,11 @@ def _png(run: Run, png_dir: Path, out: Path, used: set[str]) -> str:
 
 def _check_command(args: dict) -> str:
     parts = ["python -m cdflow_drake.evaluate --mbm"]
-    for key, flag in (("sets", "--sets"), ("problems", "--problems"), ("perturb", "--perturb"), ("sigma", "--sigma"),
-                      ("density", "--density"), ("sampling", "--sampling"), ("fields", "--fields"), ("weights", "--weights"),
-                      ("out", "--out")):
+    for key in ("sets", "problems", "perturb", "sigma", "density", "sampling", "fields", "weights", "out"):
         v = args.get(key)
         if v is None or v == []:
             continue
-        parts.append(f"{flag} {' '.join(map(str, v)) if isinstance(v, list) else v}")
+        parts.append(f"--{key} {' '.join(map(str, v)) if isinstance(v, list) else v}")
     return " ".join(parts)
 
 
@@ -607,9 +585,8 @@ def _check_section(item: dict) -> str:
     sets = list(first.get("by_set", {}))
     meta = item["doc"].get("meta") if isinstance(item["doc"].get("meta"), dict) else None
     if meta:  # else the file's own date stands in, and commit and machine are unknown
-        commits = _commits(meta)
-        recorded = [_dates(meta), "commit " + (", ".join(f"`{c[:7]}`" for c, _ in commits) or "not recorded"),
-                    _machine(meta), f"wall {_duration(_wall_s(meta))}"]
+        recorded = [_dates(meta), f"commit {_commits(meta) or 'not recorded'}", _machine(meta),
+                    f"wall {_duration(_wall_s(meta))}"]
     else:
         recorded = [f"file date {mtime} (no date recorded)", "commit not recorded", "machine not recorded"]
     prov = " · ".join(
@@ -637,8 +614,8 @@ def run_section(run: Run, png_dir: Path, out: Path, used: set[str]) -> str:
     parts.append(("**" + staleness_line(run) + "**") if run.stale else staleness_line(run))
     parts += [f"Note: {n}" for n in run.notes]
     if run.kind == "mbm":
-        parts += [table2_md(run.rows), "Outcomes (Reached: final configuration within the goal tolerance; Free: the "
-                  "executed path collision-free under Drake's dense check; success needs both):", outcomes_md(run.rows),
+        parts += [run_table_md(run.rows), "Outcomes (Reached: final configuration within the goal tolerance; Free: the "
+                  "executed path collision-free under Drake's dense check; success needs both):", run_table_md(run.rows, outcomes=True),
                   per_set_md(run.rows), _png(run, png_dir, out, used)]
     elif run.kind == "button":
         from benchmarks.button import describe_options
@@ -693,10 +670,7 @@ def peers_section(runs: list[Run], heading: bool = True) -> str | None:
     field-less planner beside another planner."""
     from benchmarks import peers
 
-    made = peers.side_by_side(runs, run_preset)
-    if made is None:
-        return None
-    n, rows = made
+    n, rows = peers.side_by_side(runs, run_preset) or (0, [])
     if not rows:
         return None
     mbm_runs = [r for r in runs if r.kind == "mbm"]
@@ -729,7 +703,7 @@ def _headline_runs(runs: list[Run], kind: str) -> tuple[list[Run], list[str]]:
 
 
 def _short_provenance(run: Run, details: str) -> str:
-    commits = ", ".join(f"`{c[:7]}`" for c, _ in _commits(run.meta)) or "commit not recorded"
+    commits = _commits(run.meta) or "commit not recorded"
     mark = f" **{staleness_line(run, short=True)}** (details: {details})" if run.stale else ""
     wall = _duration(_wall_s(run.meta))
     return f"`{run.path}`, {_dates(run.meta)}, commit {commits}, {_machine(run.meta)}, {wall}{mark}"
