@@ -445,28 +445,18 @@ def with_extras(rows: list[dict], extras: Path, keys: tuple[str, ...]) -> list[d
 
 
 def report(rows: list[dict], out: Path, quiet: bool = False) -> None:
-    """Print Table II and the per-set breakdown; save table2.csv, per_set.csv, summary.csv in ``out``."""
+    """Print Table II, the outcomes, the step times and the per-set breakdown; save them and every aggregate as
+    table2.csv, outcomes.csv, step_times.csv, per_set.csv and summary.csv in ``out``, and plot them (table2.png)."""
     rows = with_extras(rows, out / EXTRAS_FILE, ("status", "solver_time_s"))
-    text, t2 = tables.table2(rows)
-    otext, oc = tables.outcomes(rows)
-    ptext, ps = tables.per_set(rows)
-    stext, st = tables.step_times(rows)
-    tables.write_csv(out / "table2.csv", t2)
-    tables.write_csv(out / "outcomes.csv", oc)
-    tables.write_csv(out / "per_set.csv", ps)
-    tables.write_csv(out / "step_times.csv", st)
+    made = {name: getattr(tables, name)(rows) for name in ("table2", "outcomes", "step_times", "per_set")}
     summ = tables.summary(rows)
-    tables.write_csv(out / "summary.csv", summ)
+    csvs = {**{name: csv_rows for name, (_, csv_rows) in made.items()}, "summary": summ}
+    for name, csv_rows in csvs.items():
+        tables.write_csv(out / f"{name}.csv", csv_rows)
     if not quiet:
-        print(text)
-        print()
-        print(otext)
-        print()
-        print(stext)
-        print()
-        print(ptext)
-        print(f"\nCSV: {out / 'table2.csv'}, {out / 'outcomes.csv'}, {out / 'step_times.csv'}, {out / 'per_set.csv'}, "
-              f"{out / 'summary.csv'}")
+        print("\n\n".join(text for text, _ in made.values()))
+        print("\nCSV: " + ", ".join(str(out / f"{name}.csv") for name in csvs))
+    ps = made["per_set"][1]
     n_problems = {
         p: len({(r["set"], r["index"]) for r in rows if r["planner"] == p}) for p in {r["planner"] for r in rows}
     }

@@ -42,21 +42,21 @@ HISTORY_KEYS = ("start_time", "end_time", "command", "git", "machine", "versions
 and modules, as the lines each one wrote were made by its code."""
 
 
+def read_run_json(out: Path) -> dict:
+    """The ``run.json`` in ``out`` ({} when there is none or it cannot be read as a JSON object)."""
+    try:
+        doc = json.loads((Path(out) / "run.json").read_text())
+    except (ValueError, OSError):
+        return {}
+    return doc if isinstance(doc, dict) else {}
+
+
 def update_run_json(out: Path, meta: dict, config: dict) -> dict:
     """Write ``run.json``: this invocation's metadata on top, the config, and the earlier invocations."""
-    path = Path(out) / "run.json"
-    history: list = []
-    if path.exists():
-        try:
-            old = json.loads(path.read_text())
-            history = [
-                *old.get("history", []),
-                {k: old.get(k) for k in HISTORY_KEYS},
-            ]
-        except (ValueError, OSError):
-            history = []
+    old = read_run_json(out)
+    history = [*old.get("history", []), {k: old.get(k) for k in HISTORY_KEYS}] if old else []
     doc = {**meta, "config": config, "history": history}
-    write_json_atomic(path, doc)
+    write_json_atomic(Path(out) / "run.json", doc)
     return doc
 
 
@@ -67,21 +67,13 @@ def finish_run_json(out: Path, meta: dict, config: dict, t_run: float, status: s
     meta["wall_s"] = round(time.perf_counter() - t_run, 3)
     meta["status"] = status
     meta["summary"] = summary
-    path = Path(out) / "run.json"
-    try:
-        history = json.loads(path.read_text()).get("history", [])
-    except (OSError, ValueError):
-        history = []
-    write_json_atomic(path, {**meta, "config": config, "history": history})
+    history = read_run_json(out).get("history", [])
+    write_json_atomic(Path(out) / "run.json", {**meta, "config": config, "history": history})
 
 
 def load_config(out: Path) -> dict:
     """The ``config`` of ``out/run.json`` ({} when there is none or it cannot be read)."""
-    path = Path(out) / "run.json"
-    try:
-        return json.loads(path.read_text()).get("config", {}) or {}
-    except (ValueError, OSError):
-        return {}
+    return read_run_json(out).get("config", {}) or {}
 
 
 def check_config(out: Path, config: dict, strict_keys: Iterable[str], defaults: dict | None = None) -> list[str]:
@@ -476,16 +468,13 @@ def reporting_modules(fn: Callable[[Any], list[dict]], token: str, task: Any) ->
     return rows
 
 
-def add_modules(path: Path, modules: dict[str, str]) -> None:
-    """Add ``modules`` (name -> sha256) to the ``modules`` of the ``run.json`` at ``path`` (if there is one) as
+def add_modules(out: Path, modules: dict[str, str]) -> None:
+    """Add ``modules`` (name -> sha256) to the ``modules`` of the ``run.json`` in ``out`` (if there is one) as
     they come in, so that a run killed before its end still records the code its lines came from."""
-    try:
-        doc = json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return
-    if isinstance(doc, dict) and isinstance(doc.get("modules"), dict):
+    doc = read_run_json(out)
+    if isinstance(doc.get("modules"), dict):
         doc["modules"] = {**modules, **doc["modules"]}
-        write_json_atomic(path, doc)
+        write_json_atomic(Path(out) / "run.json", doc)
 
 
 def run_and_log(
@@ -535,7 +524,7 @@ def run_and_log(
                 extras_fh.flush()
         if modules:
             source_hashes.add_to_run(modules)
-            add_modules(log.path.parent / "run.json", modules)
+            add_modules(log.path.parent, modules)
         counts["n"] += len(rows)
         counts["ok"] += sum(bool(r["success"]) for r in rows)
         bar.update(len(rows))
