@@ -100,7 +100,9 @@ def test_the_preset_a_planner_runs():
     from cdflow_drake.planners import registry
 
     assert registry.preset_of("reactive", None) == registry.DEFAULT_PRESET
-    assert registry.preset_of("trajopt", None) == "paper" and registry.preset_of("trajopt", "robust") == "robust"
+    assert registry.preset_of("trajopt", None) == registry.DEFAULT_PRESET  # trajopt has the field-robust preset
+    assert registry.preset_of("trajopt", "robust") == "robust"
+    assert registry.preset_of("drake-kto", None) == "paper"  # a planner without the default preset runs its paper one
 
 
 def test_plot_message_says_why_there_is_no_plot():
