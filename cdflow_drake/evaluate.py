@@ -375,9 +375,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m cdflow_drake.evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=Path("data/default"), help="Algorithm 1 shards (the grid data)")
-    ap.add_argument("--pool", type=Path, default=None,
-                    help="a zero-set pool (sampling.pool): held-out per-band metrics of per-link networks and the "
-                         "whole-robot check of every network, on its test chunks")
+    ap.add_argument("--pool", type=Path, nargs="+", default=None,
+                    help="zero-set pools (sampling.pool): held-out per-band metrics of per-link networks and the "
+                         "whole-robot check of every network, on their test chunks joined")
     ap.add_argument("--mbm", action="store_true", help="judge the fields by Drake on MBM configurations")
     ap.add_argument("--sets", nargs="+", default=None, help="MBM sets (--mbm; default all)")
     ap.add_argument("--problems", default="1-80", help="MBM problem indices, e.g. 1-80 or 1,5,9 (--mbm)")
@@ -438,13 +438,14 @@ def main(argv: list[str] | None = None) -> int:
                 meta.update(end_time=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                             wall_s=time.perf_counter() - t_run)
                 args.out.write_text(json.dumps({"args": vars(args) | {"out": str(args.out), "data": str(args.data),
-                                                                    "pool": str(args.pool)}, "meta": meta,
+                                                                    "pool": str(args.pool) if args.pool is None else " ".join(map(str, args.pool))}, "meta": meta,
                                                 "results": res}, indent=1, default=str))
                 args.out.with_suffix(".md").write_text(mbm_markdown(res))
                 print(f"wrote {args.out} and {args.out.with_suffix('.md')}")
             return 0
         if args.pool:
-            held = load_pool_tensors(args.pool, "test")
+            parts = [load_pool_tensors(d, "test") for d in args.pool]
+            held = {k: torch.cat([h[k] for h in parts]) for k in parts[0] if all(k in h for h in parts)}
             rows = {}
             for label, path in {**{f: None for f in (args.fields or ["cdf", "cdflow"])}, **weights}.items():
                 base = label if label in ("cdf", "cdflow") else weights_kind(path)

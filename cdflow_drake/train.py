@@ -102,6 +102,14 @@ def get_preset(name: str) -> TrainPreset:
         raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}") from None
 
 
+def _concat(parts: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """Pools' tensors joined row-wise (one pool: itself)."""
+    if len(parts) == 1:
+        return parts[0]
+    keys = set(parts[0]).intersection(*parts[1:])
+    return {k: torch.cat([p[k] for p in parts]) for k in parts[0] if k in keys}
+
+
 def _take(data, idx):
     return {k: v[idx] for k, v in data.items()} if isinstance(data, dict) else data[idx]
 
@@ -173,7 +181,7 @@ def _plot(rows: list[dict], path: Path) -> None:
 
 def train(
     field: str,
-    data_dir: Path,
+    data_dir: Path | list[Path],
     out: Path,
     preset: TrainPreset,
     seed: int = 0,
@@ -183,12 +191,19 @@ def train(
 ) -> Path | None:
     """Train ``field`` on the dataset in ``data_dir``; returns the path of the final weights.
 
+    Link presets take a list of pools too: their train (and test) splits are concatenated and batches drawn
+    uniformly from all of them, so each pool's share of a batch is its share of the pairs.
+
     ``stop_after``: stop (checkpointed, returning None) once this step is reached, as an interruption would.
     """
     torch.set_num_threads(preset.threads)
     out.mkdir(parents=True, exist_ok=True)
+    dirs = [Path(d) for d in data_dir] if isinstance(data_dir, (list, tuple)) else [Path(data_dir)]
+    if len(dirs) > 1 and preset.data != "link":
+        raise ValueError(f"preset data {preset.data!r} reads one dataset; several (--data A B) need a link preset")
+    data_dir = dirs[0]
     if preset.data == "link":
-        data, held = load_pool_tensors(data_dir, "train"), load_pool_tensors(data_dir, "test")
+        data, held = (_concat([load_pool_tensors(d, split) for d in dirs]) for split in ("train", "test"))
     else:
         data = prepare_targets(load_batch(data_dir, "train"), preset)
         held = load_batch(data_dir, "test")
@@ -246,7 +261,8 @@ def train(
     from .evaluate import evaluate_network, evaluate_pool
 
     metrics = evaluate_pool(net, held) if preset.data == "link" else evaluate_network(net, held, field)
-    manifest = json.loads((Path(data_dir) / "manifest.json").read_text())
+    manifests = [json.loads((d / "manifest.json").read_text()) for d in dirs]
+    keep = ("preset", "seed", "config", "sizes", "statistics", "versions", "wall_seconds_runs", "bank")
     card = {
         "field": field,
         "weights_format": WEIGHTS_FORMAT,
@@ -258,9 +274,10 @@ def train(
         "n_parameters": net.n_parameters(),
         "train_wall_s": wall,
         "train_threads": preset.threads,
-        "data_dir": str(data_dir),
-        "data_manifest": {k: manifest.get(k) for k in ("preset", "seed", "config", "sizes", "statistics", "versions",
-                                                       "wall_seconds_runs")},
+        "data_dir": " ".join(str(d) for d in dirs),
+        "data_manifest": {k: manifests[0].get(k) for k in keep if k in manifests[0]},
+        **({"extra_data_manifests": {str(d): {k: m.get(k) for k in keep if k in m}
+                                     for d, m in zip(dirs[1:], manifests[1:])}} if len(dirs) > 1 else {}),
         "torch": torch.__version__,
         "final_losses": rows[-1] if rows else None,
         "heldout_metrics": metrics,
@@ -287,7 +304,8 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--field", required=True, help=f"one of {', '.join(TRAINABLE)}")
     ap.add_argument("--preset", default="default", help=f"one of {', '.join(PRESETS)}")
-    ap.add_argument("--data", type=Path, default=Path("data/default"))
+    ap.add_argument("--data", type=Path, nargs="+", default=[Path("data/default")],
+                    help="dataset folder; link presets take several pools, drawn from in proportion to their pairs")
     ap.add_argument("--out", type=Path, default=None, help="default runs/<field>-<preset>")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--resume", action="store_true")
@@ -306,12 +324,13 @@ def main(argv: list[str] | None = None) -> int:
             preset = replace(preset, threads=args.threads)
         if args.hidden:
             preset = replace(preset, hidden=tuple(args.hidden))
-        if not (args.data / "manifest.json").is_file():
-            make = ("python -m cdflow_drake.sampling.pool" if preset.data == "link"
-                    else "python -m cdflow_drake.sampling --preset default")
-            raise FileNotFoundError(f"no dataset at {args.data}; make one with `{make} --out {args.data}`")
+        for d in args.data:
+            if not (d / "manifest.json").is_file():
+                make = ("python -m cdflow_drake.sampling.pool" if preset.data == "link"
+                        else "python -m cdflow_drake.sampling --preset default")
+                raise FileNotFoundError(f"no dataset at {d}; make one with `{make} --out {d}`")
         out = args.out or Path("runs") / f"{args.field}-{args.preset}"
-        weights = train(args.field, args.data, out, preset, seed=args.seed, resume=args.resume)
+        weights = train(args.field, args.data if len(args.data) > 1 else args.data[0], out, preset, seed=args.seed, resume=args.resume)
     except (ValueError, FileNotFoundError, FileExistsError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -157,3 +157,50 @@ def test_pool_refuses_to_resume_with_another_config(tmp_path):
     generate_pool(tmp_path, small, seed=0, workers=1, progress=False, cfg=ZeroSetConfig(link_uniform=0.0))
     with pytest.raises(ValueError, match=r"link_uniform: 0\.0 on disk, 0\.5 asked.*another --out"):
         generate_pool(tmp_path, small, seed=0, workers=1, progress=False, cfg=ZeroSetConfig(link_uniform=0.5))
+
+
+def test_bank_contacts_sit_near_the_bank_and_on_its_closest_groups(robot, tmp_path):
+    """A bank (``visited``'s configurations) moves the contacts there: jittered by ``bank_sigma``, on the bank's
+    closest group for a ``bank_closest`` share, still exact members of Z_k(p)."""
+    from cdflow_drake.sampling.zero_set import load_bank
+
+    gen = np.random.default_rng(1)
+    bq = np.clip(gen.normal(0.0, 0.5, (40, 7)), -1.5, 1.5)
+    bq[:, 3] = -1.5  # inside joint 4's range
+    np.savez(tmp_path / "set-1.npz", q=bq, group=np.full(40, 6))  # visited's 0-based group 6 = link7 + hand
+    q, g = load_bank(tmp_path)
+    assert q.shape == (40, 7) and set(g) == {7}
+    cfg = ZeroSetConfig(bank=str(tmp_path), bank_sigma=0.02, bank_closest=1.0)
+    q0, p, group, _ = sample_zero_set(robot, 300, np.random.default_rng(2), cfg)
+    assert len(q0) > 200 and set(np.unique(group)) == {7}
+    near = np.min(np.linalg.norm(q0[:, None, :] - bq[None], axis=2), axis=1)
+    assert np.median(near) < 0.1  # 7 joints x 0.02 rad jitter: ~0.05 rad; uniform draws lie > 2 rad away
+    s, _ = _group_eval(robot, torch.as_tensor(q0), torch.as_tensor(p), torch.as_tensor(group), "hull")
+    assert s.abs().max() < 1e-7
+    half = sample_zero_set(robot, 600, np.random.default_rng(3), ZeroSetConfig(bank=str(tmp_path)))[2]
+    assert 0.45 < (half == 7).mean() < 0.7  # half on the closest group, the rest uniform over 7 groups
+    with pytest.raises(FileNotFoundError, match="configuration bank"):
+        load_bank(tmp_path / "nowhere")
+
+
+def test_bank_pool_records_its_bank_and_trains_beside_a_uniform_pool(tmp_path):
+    """``--bank`` pools: near-contact pairs only, the bank's hash in the manifest; training reads two pools."""
+    import json
+    from dataclasses import replace
+
+    from cdflow_drake.sampling.pool import PoolPreset, main
+    from cdflow_drake.train import PRESETS, train
+
+    np.savez(tmp_path / "bank.npz", q=np.random.default_rng(0).uniform(-1.0, 1.0, (30, 7)) - [0, 0, 0, 1.5, 0, 0, 0])
+    assert main(["--out", str(tmp_path / "bank"), "--preset", "tiny", "--train", "300", "--test", "200",
+                 "--bank", str(tmp_path / "bank.npz"), "--workers", "1"]) == 0
+    m = json.loads((tmp_path / "bank" / "manifest.json").read_text())
+    assert m["bank"]["configurations"] == 30 and len(m["bank"]["sha256"]) == 64
+    assert m["statistics"]["train"]["kinds"]["far"] == 0
+    assert main(["--out", str(tmp_path / "x"), "--bank", str(tmp_path / "none.npz")]) == 2
+    generate_pool(tmp_path / "uniform", PoolPreset(train=300, test=200, chunk=300), workers=1, progress=False)
+    preset = replace(PRESETS["link"], steps=4, batch_size=64, checkpoint_every=2, hidden=(8, 8))
+    train("cdflow", [tmp_path / "uniform", tmp_path / "bank"], tmp_path / "run", preset, progress=False)
+    card = json.loads((tmp_path / "run" / "cdflow.json").read_text())
+    assert card["data_dir"] == f"{tmp_path / 'uniform'} {tmp_path / 'bank'}"
+    assert card["extra_data_manifests"][str(tmp_path / "bank")]["bank"]["sha256"] == m["bank"]["sha256"]

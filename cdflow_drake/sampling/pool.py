@@ -7,6 +7,11 @@ Layout of ``OUT``::
     chunks/test_NNNN.npz       held-out chunks: other seeds, so fresh configurations and continuous points
 
 A rerun skips the chunks already written (resume); chunks are written atomically.
+
+``--bank DIR`` draws the contacts' configurations from a bank of configurations where planners go (for example
+``python -m cdflow_drake.visited --out DIR``'s visited configurations) instead of uniformly in the joint limits,
+and makes near-contact pairs only (``zero_set.BANK_MIX``); the manifest records the bank's size and SHA-256.
+Training reads such a pool beside a uniform one (``python -m cdflow_drake.train --data data/link2 data/bank``).
 """
 
 from __future__ import annotations
@@ -73,7 +78,9 @@ def generate_pool(out: str | Path, preset: PoolPreset, seed: int = 0, workers: i
     out = Path(out)
     if (out / "manifest.json").is_file():
         old = json.loads((out / "manifest.json").read_text())
-        have = {"link_uniform": 0.0, **old.get("config", {})}  # a manifest without link_uniform: drawn by area
+        # a manifest without link_uniform: drawn by area; without bank: uniform configurations
+        have = {"link_uniform": 0.0, "bank": "", "bank_sigma": ZeroSetConfig.bank_sigma,
+                "bank_closest": ZeroSetConfig.bank_closest, **old.get("config", {})}
         want = config_dict(cfg)
         differ = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
         if differ or old.get("seed") != seed:
@@ -104,6 +111,7 @@ def generate_pool(out: str | Path, preset: PoolPreset, seed: int = 0, workers: i
         "sizes": {"train": preset.train, "test": preset.test, "chunk": preset.chunk},
         "seed": seed,
         "config": config_dict(cfg),
+        **({"bank": bank_summary(cfg.bank)} if cfg.bank else {}),
         "geometry_hash": _robot().geometry_hash(),
         "versions": package_versions(),
         "statistics": stats,
@@ -114,6 +122,22 @@ def generate_pool(out: str | Path, preset: PoolPreset, seed: int = 0, workers: i
     tmp.write_text(json.dumps(manifest, indent=2))
     os.replace(tmp, out / "manifest.json")
     return manifest
+
+
+def bank_summary(path: str | Path) -> dict:
+    """What a pool's configuration bank was: its path, size and the SHA-256 of its files (sorted by name)."""
+    import hashlib
+
+    from .zero_set import load_bank
+
+    q, g = load_bank(path)
+    p = Path(path)
+    files = (sorted(p.glob("*.npz")) or sorted(p.glob("configurations/*.npz"))) if p.is_dir() else [p]
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.read_bytes())
+    return {"path": str(path), "configurations": len(q), "files": len(files), "sha256": h.hexdigest(),
+            "groups": [int((g == k).sum()) for k in range(8)]}
 
 
 def load_pool(out: str | Path, split: str = "train") -> dict[str, np.ndarray]:
@@ -148,16 +172,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--link-uniform", type=float, default=ZeroSetConfig.link_uniform,
                     help="share of contacts whose link is drawn uniformly within its group, the rest by surface "
                          f"area (default {ZeroSetConfig.link_uniform}; 0: by area only)")
+    ap.add_argument("--bank", default="",
+                    help="draw the contacts' configurations from this bank (an .npz of q (N, 7), or a folder of "
+                         "them such as `python -m cdflow_drake.visited --out DIR`'s), near-contact pairs only")
+    ap.add_argument("--test", type=int, default=None, help="override the preset's held-out pairs")
     a = ap.parse_args(argv)
     if not 0.0 <= a.link_uniform <= 1.0:
         ap.error(f"--link-uniform must be in [0, 1], got {a.link_uniform}")
     preset = POOL_PRESETS[a.preset]
     if a.train:
         preset = replace(preset, train=a.train)
+    if a.test:
+        preset = replace(preset, test=a.test)
     cfg = ZeroSetConfig(link_uniform=a.link_uniform)
     try:
+        if a.bank:
+            from .zero_set import BANK_MIX, load_bank
+
+            load_bank(a.bank)
+            cfg = replace(cfg, bank=str(a.bank), mix=BANK_MIX)
         m = generate_pool(a.out, preset, seed=a.seed, workers=a.workers, cfg=cfg, name=a.preset)
-    except ValueError as exc:
+    except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(json.dumps({"statistics": m["statistics"], "wall_seconds": m["wall_seconds_runs"]}, indent=1))

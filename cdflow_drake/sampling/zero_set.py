@@ -26,6 +26,7 @@ the point's azimuth (the joint-1 symmetry).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -56,6 +57,41 @@ class ZeroSetConfig:
     base_margin: float = 0.01
     geometry: str = "hull"  # Drake's robot collision geometry
     link_uniform: float = 0.5  # share of contacts whose link is drawn uniformly in its group (the rest by area)
+    bank: str = ""  # configurations where planners go (``load_bank``): contacts are drawn there, not uniformly
+    bank_sigma: float = 0.05  # rad: Gaussian jitter of a bank configuration
+    bank_closest: float = 0.5  # share of bank contacts on the group Drake found closest there (the rest: uniform)
+
+
+BANK_MIX = (0.4, 0.25, 0.35, 0.0)
+"""``mix`` of a pool drawn from a bank: near-contact pairs only (``far`` pairs are uniform in q, not the bank's)."""
+
+_BANKS: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def load_bank(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Configurations ``q`` (N, 7) rad and the closest link group (N,) in 1..7, 0 where unknown, of a bank.
+
+    ``path`` is an ``.npz`` file or a folder of them (``cdflow_drake.visited``'s ``configurations/``, or a folder
+    holding it) with arrays ``q`` and optionally ``group`` (0-based, as ``visited.GROUP_NAMES``; -1: none).
+    """
+    key = str(path)
+    if key not in _BANKS:
+        path = Path(path)
+        files = (sorted(path.glob("*.npz")) or sorted(path.glob("configurations/*.npz"))) if path.is_dir() else [path]
+        if not files or not all(f.is_file() for f in files):
+            raise FileNotFoundError(f"no configuration bank at {path}: give an .npz with an array 'q' (N, 7), or a "
+                                    "folder of them such as `python -m cdflow_drake.visited --out DIR`'s")
+        qs, gs = [], []
+        for f in files:
+            d = np.load(f)
+            q = np.asarray(d["q"], dtype=np.float64).reshape(-1, 7)
+            qs.append(q)
+            gs.append(np.asarray(d["group"], dtype=np.int64) + 1 if "group" in d else np.zeros(len(q), np.int64))
+        q, g = np.concatenate(qs), np.concatenate(gs)
+        if not len(q) or not np.isfinite(q).all():
+            raise ValueError(f"the configuration bank at {path} is empty or holds non-finite values")
+        _BANKS[key] = (q, np.clip(g, 0, N_GROUPS))
+    return _BANKS[key]
 
 
 def _area_sampler(robot, geometry: str):
@@ -150,6 +186,9 @@ def project(robot, q, p, group, cfg: ZeroSetConfig = ZeroSetConfig(), x0=None):
 def sample_zero_set(robot, n: int, gen: np.random.Generator, cfg: ZeroSetConfig = ZeroSetConfig()):
     """``n`` contacts (q0 (n, 7), p (n, 3), group (n,) in 1..7, C-space normal (n, 7)); base points dropped.
 
+    ``q0`` is uniform in the joint limits, or with ``cfg.bank`` a bank configuration with Gaussian jitter
+    ``cfg.bank_sigma`` (clipped to the limits), its group the bank's closest one for a share ``cfg.bank_closest``.
+
     Groups are drawn uniformly; within a group a link uniformly for a share ``cfg.link_uniform`` of the contacts
     and by its surface area for the rest, then a point uniformly on its surface. By area alone the fingers (6 %
     of the hand group's area, and where most contacts of a reaching hand are) got so few pairs that the head
@@ -157,8 +196,16 @@ def sample_zero_set(robot, n: int, gen: np.random.Generator, cfg: ZeroSetConfig 
     """
     glinks = link_groups(robot)[1:]
     areas = _area_sampler(robot, cfg.geometry)
-    q0 = MBM.sample(n, gen)
-    group = gen.integers(1, N_GROUPS + 1, n)
+    if cfg.bank:
+        bq, bg = load_bank(cfg.bank)
+        i = gen.integers(0, len(bq), n)
+        q0 = MBM.clip(bq[i] + cfg.bank_sigma * gen.normal(size=(n, 7)))
+        group = gen.integers(1, N_GROUPS + 1, n)
+        closest = (gen.uniform(size=n) < cfg.bank_closest) & (bg[i] > 0)
+        group[closest] = bg[i][closest]
+    else:
+        q0 = MBM.sample(n, gen)
+        group = gen.integers(1, N_GROUPS + 1, n)
     link = np.empty(n, dtype=np.int64)
     for k in range(1, N_GROUPS + 1):
         rows = np.nonzero(group == k)[0]
