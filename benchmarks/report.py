@@ -50,7 +50,18 @@ from benchmarks import tables
 from benchmarks.common import UsageError, plot_message, run_cli
 from cdflow_drake.fields.registry import weights_of
 from cdflow_drake.planners.registry import DEFAULT_PRESET, get_planner, planner_names, preset_of, preset_planners
-from cdflow_drake.provenance import check_modules, check_weights, head_commit, invocations
+from cdflow_drake.provenance import (
+    check_modules,
+    check_weights,
+    commits_text,
+    dates_text,
+    duration_text,
+    head_commit,
+    invocations,
+    machine_text,
+    wall_seconds,
+)
+from cdflow_drake.result_log import read_strict
 
 RENDER_MODULES = ("benchmarks.report", "benchmarks.tables", "benchmarks.plots", "benchmarks.peers", "cdflow_drake.metrics")
 """The report's own modules (what ``run.json``'s ``modules`` may list of them is not compared): it recomputes the
@@ -105,44 +116,6 @@ def _rerun_hint(path: Path, meta: dict, module: str) -> str:
     if cmd:
         return f"rerun its command: `{cmd}`"
     return f"rerun it with `python -m {module} ... --out {path} --resume` (the run's own options)"
-
-
-def read_jsonl(path: Path, required: tuple[str, ...], keys: tuple[str, ...], hint: str) -> tuple[list[dict], int]:
-    """The lines of a results file, strictly: (rows, number of duplicate keys dropped, the first kept).
-
-    Raises ``ReportError`` for an empty file, a line that is not JSON (a truncated last line included) and a
-    line without the ``required`` keys; ``hint`` says how to repair the run.
-    """
-    data = path.read_bytes()
-    if not data.strip():
-        raise ReportError(f"{path} is empty: the run wrote no result lines; {hint}")
-    rows: dict[tuple, dict] = {}
-    duplicates = 0
-    lines = data.split(b"\n")
-    for n, raw in enumerate(lines, 1):
-        if not raw.strip():
-            continue
-        try:
-            row = json.loads(raw)
-        except ValueError:
-            last = n == len(lines) or not any(x.strip() for x in lines[n:])
-            what = "is truncated (the run was stopped mid-write)" if last else "is not valid JSON"
-            raise ReportError(
-                f"{path} line {n} {what}: {raw[:60].decode('utf-8', 'replace')!r}...; {hint} "
-                "(--resume cuts off a truncated last line and reruns it)"
-            ) from None
-        if not isinstance(row, dict) or any(k not in row for k in required):
-            missing = [k for k in required if not isinstance(row, dict) or k not in row]
-            raise ReportError(
-                f"{path} line {n} lacks the key(s) {', '.join(missing)} (expected: {', '.join(required)}); "
-                f"the file is not a complete result log of this version: {hint}"
-            )
-        key = tuple(row[k] for k in keys)
-        if key in rows:
-            duplicates += 1
-            continue
-        rows[key] = row
-    return list(rows.values()), duplicates
 
 
 def _read_run_json(path: Path, lines_file: str, module: str) -> dict:
@@ -204,7 +177,10 @@ def load_run(path: Path) -> Run:
     ):
         if (path / lines_file).is_file():
             meta = _read_run_json(path, lines_file, module)
-            rows, dup = read_jsonl(path / lines_file, required, keys, _rerun_hint(path, meta, module))
+            try:
+                rows, dup = read_strict(path / lines_file, required, keys, _rerun_hint(path, meta, module))
+            except ValueError as exc:
+                raise ReportError(str(exc)) from None
             run = Run(path, kind, rows, meta)
             if dup:
                 run.notes.append(f"{dup} duplicate line(s) ignored (the first of each key counts, as on --resume)")
@@ -225,57 +201,6 @@ def load_run(path: Path) -> Run:
 
 
 # ----------------------------------------------------------------------------------------------- provenance
-def _time(s) -> _dt.datetime | None:
-    try:
-        return _dt.datetime.fromisoformat(str(s))
-    except ValueError:
-        return None
-
-
-def _wall_s(meta: dict) -> float | None:
-    """Wall time of every invocation, s: ``wall_s`` where recorded, else end minus start time."""
-    total, known = 0.0, False
-    for inv in invocations(meta):
-        a, b = _time(inv.get("start_time")), _time(inv.get("end_time"))
-        if isinstance(inv.get("wall_s"), (int, float)):
-            total += float(inv["wall_s"])
-        elif a and b:
-            total += (b - a).total_seconds()
-        else:
-            continue
-        known = True
-    return total if known else None
-
-
-def _duration(s: float | None) -> str:
-    if s is None:
-        return "wall time not recorded"
-    return f"{s:.0f} s" if s < 120 else (f"{s / 60:.1f} min" if s < 7200 else f"{s / 3600:.1f} h")
-
-
-def _commits(meta: dict, dirty: bool = False) -> str:
-    """The commit of each invocation, oldest first, without repeats, as ```abc1234``` (``dirty``: with
-    `` (uncommitted changes)`` where there were some); "" when none is recorded."""
-    out: dict[str, bool] = {}
-    for inv in invocations(meta):
-        g = inv.get("git") or {}
-        if g.get("commit") and str(g["commit"]) not in out:
-            out[str(g["commit"])] = bool(g.get("dirty"))
-    return ", ".join(f"`{c[:7]}`" + (" (uncommitted changes)" if d and dirty else "") for c, d in out.items())
-
-
-def _machine(meta: dict) -> str:
-    m = meta.get("machine") or {}
-    if not m:
-        return "machine not recorded"
-    parts = [str(m.get("cpu_model") or "cpu?")]
-    if m.get("affinity_cores") or m.get("cores"):
-        parts.append(f"{m.get('affinity_cores') or m.get('cores')} cores")
-    if m.get("memory_gb"):
-        parts.append(f"{m['memory_gb']:g} GB")
-    return ", ".join(parts) + (f" ({m['hostname']})" if m.get("hostname") else "")
-
-
 def _flag_values(argv: list[str], flag: str) -> list[str]:
     """The values after ``flag`` (``--flag a b``, ``--flag=a``; repeated flags add up)."""
     out: list[str] = []
@@ -316,29 +241,17 @@ def _ordered(rows: list[dict], column: str) -> list[str]:
     return tables._order({r[column] for r in rows}, order)
 
 
-def _dates(meta: dict) -> str:
-    invs = invocations(meta)
-    a = next((t for t in (_time(i.get("start_time")) for i in invs) if t), None)
-    b = next((t for t in (_time(i.get("end_time")) for i in reversed(invs)) if t), None)
-    if a is None:
-        return "date not recorded"
-    text = a.strftime("%Y-%m-%d %H:%M")
-    if b is not None and b.strftime("%Y-%m-%d %H:%M") != text:
-        text += "–" + (b.strftime("%H:%M") if b.date() == a.date() else b.strftime("%Y-%m-%d %H:%M"))
-    return text + " UTC"
-
-
 def provenance(run: Run) -> str:
     """One line: date, commit, machine, command, wall time, problems/trials and the run's choices (an mbm, button
     or exact run; a check's provenance is per file, ``_check_section``)."""
     meta = run.meta
-    commit = _commits(meta, dirty=True) or "not recorded"
+    commit = commits_text(meta, dirty=True) or "not recorded"
     n_inv = len(invocations(meta))
     parts = [
-        _dates(meta),
+        dates_text(meta),
         f"commit {commit}",
-        _machine(meta),
-        f"wall {_duration(_wall_s(meta))}" + (f" over {n_inv} invocations" if n_inv > 1 else ""),
+        machine_text(meta),
+        f"wall {duration_text(wall_seconds(meta))}" + (f" over {n_inv} invocations" if n_inv > 1 else ""),
     ]
     if run.kind == "mbm":
         cfg = run.config
@@ -585,8 +498,8 @@ def _check_section(item: dict) -> str:
     sets = list(first.get("by_set", {}))
     meta = item["doc"].get("meta") if isinstance(item["doc"].get("meta"), dict) else None
     if meta:  # else the file's own date stands in, and commit and machine are unknown
-        recorded = [_dates(meta), f"commit {_commits(meta) or 'not recorded'}", _machine(meta),
-                    f"wall {_duration(_wall_s(meta))}"]
+        recorded = [dates_text(meta), f"commit {commits_text(meta) or 'not recorded'}", machine_text(meta),
+                    f"wall {duration_text(wall_seconds(meta))}"]
     else:
         recorded = [f"file date {mtime} (no date recorded)", "commit not recorded", "machine not recorded"]
     prov = " · ".join(
@@ -703,10 +616,10 @@ def _headline_runs(runs: list[Run], kind: str) -> tuple[list[Run], list[str]]:
 
 
 def _short_provenance(run: Run, details: str) -> str:
-    commits = _commits(run.meta) or "commit not recorded"
+    commits = commits_text(run.meta) or "commit not recorded"
     mark = f" **{staleness_line(run, short=True)}** (details: {details})" if run.stale else ""
-    wall = _duration(_wall_s(run.meta))
-    return f"`{run.path}`, {_dates(run.meta)}, commit {commits}, {_machine(run.meta)}, {wall}{mark}"
+    wall = duration_text(wall_seconds(run.meta))
+    return f"`{run.path}`, {dates_text(run.meta)}, commit {commits}, {machine_text(run.meta)}, {wall}{mark}"
 
 
 def headline_table2(runs: list[Run], details: str = "docs/results.md") -> tuple[str | None, list[str]]:

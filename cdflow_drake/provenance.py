@@ -228,3 +228,71 @@ def check_weights(
         else:
             current.append(f"{what} hash {now[:12]} unchanged")
     return stale, current
+
+
+# ----------------------------------------------------------------------------------------------- reading
+def parse_time(s) -> _dt.datetime | None:
+    """An ISO time stamp of ``run_metadata`` as a datetime (None if it is not one)."""
+    try:
+        return _dt.datetime.fromisoformat(str(s))
+    except ValueError:
+        return None
+
+
+def wall_seconds(meta: dict) -> float | None:
+    """Wall time of every invocation, s: ``wall_s`` where recorded, else end minus start time."""
+    total, known = 0.0, False
+    for inv in invocations(meta):
+        a, b = parse_time(inv.get("start_time")), parse_time(inv.get("end_time"))
+        if isinstance(inv.get("wall_s"), (int, float)):
+            total += float(inv["wall_s"])
+        elif a and b:
+            total += (b - a).total_seconds()
+        else:
+            continue
+        known = True
+    return total if known else None
+
+
+def duration_text(s: float | None) -> str:
+    """Seconds as ``"42 s"``, ``"3.5 min"`` or ``"2.1 h"``."""
+    if s is None:
+        return "wall time not recorded"
+    return f"{s:.0f} s" if s < 120 else (f"{s / 60:.1f} min" if s < 7200 else f"{s / 3600:.1f} h")
+
+
+def commits_text(meta: dict, dirty: bool = False) -> str:
+    """The commit of each invocation, oldest first, without repeats, as ```abc1234``` (``dirty``: with
+    `` (uncommitted changes)`` where there were some); "" when none is recorded."""
+    out: dict[str, bool] = {}
+    for inv in invocations(meta):
+        g = inv.get("git") or {}
+        if g.get("commit") and str(g["commit"]) not in out:
+            out[str(g["commit"])] = bool(g.get("dirty"))
+    return ", ".join(f"`{c[:7]}`" + (" (uncommitted changes)" if d and dirty else "") for c, d in out.items())
+
+
+def machine_text(meta: dict) -> str:
+    """The recorded machine in words: CPU, cores, memory, host."""
+    m = meta.get("machine") or {}
+    if not m:
+        return "machine not recorded"
+    parts = [str(m.get("cpu_model") or "cpu?")]
+    if m.get("affinity_cores") or m.get("cores"):
+        parts.append(f"{m.get('affinity_cores') or m.get('cores')} cores")
+    if m.get("memory_gb"):
+        parts.append(f"{m['memory_gb']:g} GB")
+    return ", ".join(parts) + (f" ({m['hostname']})" if m.get("hostname") else "")
+
+
+def dates_text(meta: dict) -> str:
+    """From the first invocation's start to the last one's end, UTC."""
+    invs = invocations(meta)
+    a = next((t for t in (parse_time(i.get("start_time")) for i in invs) if t), None)
+    b = next((t for t in (parse_time(i.get("end_time")) for i in reversed(invs)) if t), None)
+    if a is None:
+        return "date not recorded"
+    text = a.strftime("%Y-%m-%d %H:%M")
+    if b is not None and b.strftime("%Y-%m-%d %H:%M") != text:
+        text += "–" + (b.strftime("%H:%M") if b.date() == a.date() else b.strftime("%Y-%m-%d %H:%M"))
+    return text + " UTC"

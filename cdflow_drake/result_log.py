@@ -6,7 +6,8 @@ written with one ``write``, then flushed and fsync'ed, so a SIGKILL loses at mos
 reads the lines back on resume, tolerates a truncated last line (it is cut off before appending) and skips (and
 counts) unreadable or duplicate lines, the first line of a key being the one that counts. ``latest_lines`` reads
 a file of diagnostics where the last line of a key counts instead. ``write_json_atomic`` writes a JSON file via a
-temporary file and a rename. Both writers write strict JSON (``clean_json``).
+temporary file and a rename. Both writers write strict JSON (``clean_json``). ``read_strict`` reads a finished
+log for a report: any bad line is an error naming the file, the line and the repair.
 """
 
 from __future__ import annotations
@@ -195,3 +196,41 @@ def write_json_atomic(path: Path, obj: Any) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def read_strict(path: Path, required: tuple[str, ...], keys: tuple[str, ...], hint: str) -> tuple[list[dict], int]:
+    """The lines of a results file, strictly: (rows, number of duplicate keys dropped, the first kept).
+
+    Raises ``ValueError`` for an empty file, a line that is not JSON (a truncated last line included) and a
+    line without the ``required`` keys; ``hint`` says how to repair the run.
+    """
+    data = path.read_bytes()
+    if not data.strip():
+        raise ValueError(f"{path} is empty: the run wrote no result lines; {hint}")
+    rows: dict[tuple, dict] = {}
+    duplicates = 0
+    lines = data.split(b"\n")
+    for n, raw in enumerate(lines, 1):
+        if not raw.strip():
+            continue
+        try:
+            row = json.loads(raw)
+        except ValueError:
+            last = n == len(lines) or not any(x.strip() for x in lines[n:])
+            what = "is truncated (the run was stopped mid-write)" if last else "is not valid JSON"
+            raise ValueError(
+                f"{path} line {n} {what}: {raw[:60].decode('utf-8', 'replace')!r}...; {hint} "
+                "(--resume cuts off a truncated last line and reruns it)"
+            ) from None
+        if not isinstance(row, dict) or any(k not in row for k in required):
+            missing = [k for k in required if not isinstance(row, dict) or k not in row]
+            raise ValueError(
+                f"{path} line {n} lacks the key(s) {', '.join(missing)} (expected: {', '.join(required)}); "
+                f"the file is not a complete result log of this version: {hint}"
+            )
+        key = tuple(row[k] for k in keys)
+        if key in rows:
+            duplicates += 1
+            continue
+        rows[key] = row
+    return list(rows.values()), duplicates
