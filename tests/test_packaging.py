@@ -197,3 +197,10 @@ def test_research_is_not_installed_and_has_no_console_script():
     assert not any(fnmatch.fnmatch(name, pattern) for name in ("research", "research.tools") for pattern in include)
     assert not [v for v in project["project"]["scripts"].values() if v.startswith("research")]
     assert (ROOT / "research" / "tools" / "__init__.py").is_file()
+
+
+def test_benchmarks_hold_only_the_commands():
+    """``benchmarks/`` is the commands a user runs and their shared parts (<= 3,000 lines); the library is elsewhere."""
+    root = Path(__file__).resolve().parents[1] / "benchmarks"
+    n = sum(len(p.read_text().splitlines()) for p in root.glob("*.py"))
+    assert n <= 3000, f"benchmarks/ has {n} lines: move library code into cdflow_drake"
