@@ -88,38 +88,14 @@ def run_cli(ap, argv, body, errors: tuple[type[BaseException], ...] = ()) -> int
 
 
 def use_weights(items) -> dict[str, str]:
-    """Point the learned fields (this process and its workers) at other weights.
+    """``cdflow_drake.fields.use_weights`` (other weights for this process and its workers), bad items as a
+    ``UsageError``."""
+    from cdflow_drake.fields.registry import use_weights as use
 
-    ``NET=PATH`` (NET ``cdf`` or ``cdflow``) replaces the shipped weights of that field; ``LABEL=PATH`` with any
-    other name adds a field ``LABEL`` with those weights (``cdflow_drake.fields.register_weights``), so that old
-    and new weights run side by side: ``--field cdflow cdflow-old --weights cdflow-old=OLD/cdflow.pt``.
-    Returns {name: resolved path}.
-    """
-    import os
-    from pathlib import Path
-
-    from cdflow_drake.fields import FIELD_NAMES, register_weights
-    from cdflow_drake.fields.learned import WEIGHTS_ENV
-
-    chosen = {}
-    for item in items or ():
-        net, sep, path = str(item).partition("=")
-        if not sep or not net or not path:
-            raise UsageError(f"bad --weights {item!r}: use cdf=PATH, cdflow=PATH or LABEL=PATH (a new field name)")
-        if net in FIELD_NAMES and net not in WEIGHTS_ENV:
-            raise UsageError(f"bad --weights {item!r}: {net!r} is a built-in field; use cdf=, cdflow= or a new label")
-        if not Path(path).is_file():
-            raise UsageError(f"--weights {item}: no such file (a training run writes OUT/cdflow.pt or OUT/cdf.pt)")
-        chosen[net] = str(Path(path).resolve())
-    for net, path in chosen.items():
-        if net in WEIGHTS_ENV:
-            os.environ[WEIGHTS_ENV[net]] = path
-        else:
-            try:
-                register_weights(net, path)
-            except (ValueError, OSError) as e:
-                raise UsageError(f"--weights {net}={path}: {e}") from None
-    return chosen
+    try:
+        return use(items)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
 def add_weights_option(ap) -> None:

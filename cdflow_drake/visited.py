@@ -304,6 +304,9 @@ def make_parser() -> argparse.ArgumentParser:
     ap.add_argument("--step", type=float, default=0.01, help="densification of the executed path, rad")
     ap.add_argument("--limit-time", type=float, default=60.0, help="wall-time limit per plan, s (default 60)")
     ap.add_argument("--out", type=Path, default=Path("results/visited"), help="output folder")
+    ap.add_argument("--weights", nargs="+", default=[], metavar="NET=PATH",
+                    help="other weights than the shipped ones (cdflow=PATH), or LABEL=PATH: a field named LABEL with "
+                         "those weights beside the shipped ones, to plan with or judge (e.g. cdflow-new=RUN/cdflow.pt)")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 
@@ -311,10 +314,11 @@ def make_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     import motionbenchmaker_data as mbm
 
-    from .fields.registry import check_field_name
+    from .fields.registry import check_field_name, use_weights
 
     args = make_parser().parse_args(argv)
     try:
+        use_weights(args.weights)
         for name in [args.plan_field, *args.fields]:
             check_field_name(name)
         sets = (

@@ -16,8 +16,8 @@ import pytest
 import motionbenchmaker_data as mbm_data
 from benchmarks import mbm, tables
 from benchmarks.common import choose_names
-from cdflow_drake.executors import ProcessExecutor, SerialExecutor, execute, probe_task
 from cdflow_drake import metrics
+from cdflow_drake.executors import ProcessExecutor, SerialExecutor, execute, probe_task
 from cdflow_drake.fields.base import DEFAULT_DENSITY
 from cdflow_drake.planners.status import PlanStatus, row_status, status_from_reason
 from cdflow_drake.result_log import ResultLog

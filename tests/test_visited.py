@@ -63,3 +63,19 @@ def test_one_problem_is_judged_by_drake_and_resumed(tmp_path):
 def test_unknown_preset_is_refused(tmp_path):
     with pytest.raises(ValueError, match=r"unknown preset 'fast'.*field-robust"):
         visited.run(["box_panda"], [1], ["cdflow"], tmp_path, preset="fast", progress=False)
+
+
+def test_weights_labels_put_two_weights_files_side_by_side(tmp_path, monkeypatch, capsys):
+    """``--weights LABEL=PATH`` adds a field judged beside the shipped one: the same file reads the same values."""
+    from cdflow_drake.fields.learned import weights_path
+    from cdflow_drake.fields.registry import LABELLED_WEIGHTS_ENV
+
+    monkeypatch.setenv(LABELLED_WEIGHTS_ENV, "{}")  # restored afterwards: the label does not leak
+    out = tmp_path / "v"
+    args = ["--sets", "box", "--problems", "1", "--fields", "cdflow", "cdflow-copy", "--out", str(out),
+            "--weights", f"cdflow-copy={weights_path('cdflow')}", "--no-progress"]
+    assert visited.main(args) == 0
+    f = json.loads((out / "visited.json").read_text())["fields"]
+    assert f["cdflow-copy"] == f["cdflow"] and f["cdflow"]["configurations"] > 10
+    assert visited.main([*args[:-3], "--weights", "cdflow-copy=nowhere.pt"]) == 2
+    assert "no such file" in capsys.readouterr().err

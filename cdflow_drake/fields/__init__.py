@@ -12,6 +12,7 @@ from .registry import (
     labelled_weights,
     make_field,
     register_weights,
+    use_weights,
     weights_of,
 )
 
@@ -30,5 +31,6 @@ __all__ = [
     "check_q",
     "make_field",
     "register_weights",
+    "use_weights",
     "weights_of",
 ]

@@ -148,3 +148,34 @@ def make_field(name: str, scene: Scene, **kwargs) -> SceneField:
     field = make_learned_field(net, scene, weights=path, **kwargs)
     field.name = name
     return field
+
+
+def use_weights(items) -> dict[str, str]:
+    """Point the learned fields (this process and its workers) at other weights.
+
+    ``NET=PATH`` (NET ``cdf`` or ``cdflow``) replaces the shipped weights of that field; ``LABEL=PATH`` with any
+    other name adds a field ``LABEL`` with those weights (``cdflow_drake.fields.register_weights``), so that old
+    and new weights run side by side: ``--field cdflow cdflow-old --weights cdflow-old=OLD/cdflow.pt``.
+    Returns {name: resolved path}.
+    """
+    from .learned import WEIGHTS_ENV
+
+    chosen = {}
+    for item in items or ():
+        net, sep, path = str(item).partition("=")
+        if not sep or not net or not path:
+            raise ValueError(f"bad --weights {item!r}: use cdf=PATH, cdflow=PATH or LABEL=PATH (a new field name)")
+        if net in FIELD_NAMES and net not in WEIGHTS_ENV:
+            raise ValueError(f"bad --weights {item!r}: {net!r} is a built-in field; use cdf=, cdflow= or a new label")
+        if not Path(path).is_file():
+            raise ValueError(f"--weights {item}: no such file (a training run writes OUT/cdflow.pt or OUT/cdf.pt)")
+        chosen[net] = str(Path(path).resolve())
+    for net, path in chosen.items():
+        if net in WEIGHTS_ENV:
+            os.environ[WEIGHTS_ENV[net]] = path
+        else:
+            try:
+                register_weights(net, path)
+            except (ValueError, OSError) as e:
+                raise ValueError(f"--weights {net}={path}: {e}") from None
+    return chosen
