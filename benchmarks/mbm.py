@@ -606,12 +606,12 @@ def _main(args, argv) -> int:
         "options": {p: o for p, o in options.items() if o},
     }
     retry = args.retry_failed is not None
-    check_resume(results, args, config, () if retry else ("density", "seed", "options"), also=[out / EXTRAS_FILE])
-    raised: list[str] = []
-    if retry and not (args.resume and results.exists()):
+    if retry and not (args.resume and results.exists()):  # before --overwrite could delete anything
         raise UsageError(
             f"--retry-failed reruns the failed lines of an existing run: pass --resume and the --out of one (no {results})"
         )
+    check_resume(results, args, config, () if retry else ("density", "seed", "options"), also=[out / EXTRAS_FILE])
+    raised: list[str] = []
     if args.resume and results.exists():
         if retry:
             raised, diffs = retry_config_diffs(load_config(out), config)

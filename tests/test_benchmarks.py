@@ -641,6 +641,8 @@ def test_retry_failed_refuses_settings_that_could_change_a_success(tmp_path, cap
     assert needle in capsys.readouterr().err
     assert mbm.main([*args, "--retry-failed"]) == 2  # without --resume
     assert "pass --resume" in capsys.readouterr().err
+    assert mbm.main([*args, "--retry-failed", "--overwrite"]) == 2  # refused before --overwrite deletes anything
+    assert "pass --resume" in capsys.readouterr().err and (out / "results.jsonl").is_file()
 
 
 def test_retry_config_diffs():
