@@ -14,9 +14,7 @@ Each name is imported on first use (PEP 562), so ``import cdflow_drake`` loads n
 submodule paths (``cdflow_drake.fields``, ``.planners``, ``.oracle``, ...) hold the same objects.
 """
 
-from __future__ import annotations
-
-from .lazy import lazy_exports
+from . import lazy as _lazy
 
 _EXPORTS: dict[str, str] = {
     "Scene": "cdflow_drake.fields.base",
@@ -38,4 +36,4 @@ _EXPORTS: dict[str, str] = {
 __all__ = sorted(_EXPORTS)
 
 
-__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
+__getattr__, __dir__ = _lazy.lazy_exports(__name__, _EXPORTS, hidden=("lazy", "_lazy"))

@@ -8,11 +8,11 @@ from collections.abc import Callable
 
 
 def lazy_exports(
-    module_name: str, exports: dict[str, str], package: str | None = None
+    module_name: str, exports: dict[str, str], package: str | None = None, hidden: tuple[str, ...] = ()
 ) -> tuple[Callable[[str], object], Callable[[], list[str]]]:
     """The ``__getattr__`` and ``__dir__`` of module ``module_name``: name -> the module ``exports[name]`` that
     holds it (relative to ``package`` when given), imported when the name is first asked for and then kept in the
-    module's namespace."""
+    module's namespace. ``__dir__`` lists the exports and the module's other names but ``hidden`` ones."""
 
     def __getattr__(name: str) -> object:
         target = exports.get(name)
@@ -23,6 +23,6 @@ def lazy_exports(
         return value
 
     def __dir__() -> list[str]:
-        return sorted(set(vars(sys.modules[module_name])) | set(exports))
+        return sorted((set(vars(sys.modules[module_name])) | set(exports)) - set(hidden))
 
     return __getattr__, __dir__

@@ -84,6 +84,8 @@ def test_import_is_light_and_exports_the_documented_names():
         REACTIVE_PRESETS, TRAJOPT_PRESETS, add_field_constraint)
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         cd.nope  # noqa: B018
+    public = {n for n in dir(cd) if not n.startswith("_")}
+    assert DOCUMENTED <= public and not public & {"annotations", "lazy", "lazy_exports"}  # no import machinery
 
 
 def test_point_cloud_of_the_problems_points_gives_the_same_field(ref_scene, ref_field, qs):
