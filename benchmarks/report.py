@@ -43,7 +43,7 @@ import json
 import os
 import shlex
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from benchmarks import tables
@@ -601,17 +601,23 @@ def peers_section(runs: list[Run], heading: bool = True) -> str | None:
 
 # ----------------------------------------------------------------------------------------------- README
 def _headline_runs(runs: list[Run], kind: str) -> tuple[list[Run], list[str]]:
-    """The runs of ``kind`` that measure the shipped code (no ``--weights``), and notes on those left out."""
+    """The runs of ``kind`` that measure the shipped code, and notes on what is left out: a run whose ``--weights``
+    replace a shipped field's (``cdflow=PATH``) entirely, the rows of labelled weights (``cdflow-old=PATH``)."""
+    from cdflow_drake.fields.registry import LEARNED_WEIGHTS
+
     chosen, left = [], []
     for r in runs:
         if r.kind != kind:
             continue
         w = run_weights(r)
-        if w:
-            other = ", ".join(f"{k}={v}" for k, v in w.items())
+        other = ", ".join(f"{k}={v}" for k, v in w.items())
+        if any(k in LEARNED_WEIGHTS or k in LEARNED_WEIGHTS.values() for k in w):
             left.append(f"`{r.path}` left out: other weights than the shipped ones ({other})")
-        else:
-            chosen.append(r)
+            continue
+        if w:
+            left.append(f"`{r.path}`: the rows of {', '.join(sorted(w))} left out (other weights: {other})")
+            r = replace(r, rows=[row for row in r.rows if row.get("field") not in w])
+        chosen.append(r)
     return chosen, left
 
 

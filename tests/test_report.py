@@ -350,3 +350,15 @@ def test_planners_side_by_side_with_ompl(mbm_run, tmp_path):
     assert "Planners side by side" in md and _table_rows(md, "ompl-tiny") and "## ompl-tiny:" not in md
     modules = json.loads((ompl_run / "run.json").read_text())["modules"]
     assert {"cdflow_drake.planners.ompl", "cdflow_drake.oracle"} <= set(modules)
+
+
+def test_headline_keeps_the_shipped_rows_of_a_run_with_labelled_weights():
+    """``--weights cdflow-old=OLD`` adds a field beside the shipped ones: the headline keeps the shipped rows and
+    leaves the label's out; ``--weights cdflow=NEW`` replaces the shipped field: the whole run is left out."""
+    rows = [{"field": f, "set": "box_panda", "index": 1} for f in ("none", "cdflow", "cdflow-old")]
+    side = report.Run(Path("results/side"), "mbm", rows, {"command": "python -m benchmarks.mbm --weights cdflow-old=O.pt"})
+    repl = report.Run(Path("results/repl"), "mbm", rows[:2], {"command": "python -m benchmarks.mbm --weights cdflow=N.pt"})
+    chosen, notes = report._headline_runs([side, repl], "mbm")
+    assert [r.path.name for r in chosen] == ["side"] and [x["field"] for x in chosen[0].rows] == ["none", "cdflow"]
+    assert "rows of cdflow-old left out" in notes[0] and "`results/repl` left out" in notes[1]
+    assert len(side.rows) == 3  # the run itself is not changed
