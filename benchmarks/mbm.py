@@ -28,6 +28,8 @@ solver on it. ``--planner drake-kto`` (Drake's KinematicTrajectoryOptimization o
 ompl-rrtconnect ompl-bitstar ompl-aorrtc`` (OMPL's RRTConnect, BIT* and AORRTC with Drake's exact geometry as the
 collision checker,
 ``cdflow_drake.planners.ompl``; need ``pip install -e '.[peers]'``): ``field="exact"``, ``solver="ompl"``.
+``--planner field-kto`` is the same KTO with the field as its only collision constraint
+(``cdflow_drake.planners.field_kto``): one line per field, solver ``ipopt`` only.
 
 Failures never end the run: an exception inside a problem becomes a line whose ``failure_reason`` starts with
 ``error:`` (its ``extras.jsonl`` line: ``status`` ``error`` and where it was raised); every line's ``status`` (a

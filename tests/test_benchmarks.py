@@ -42,7 +42,7 @@ def _lines(path: Path) -> list[dict]:
     [
         (["--solver", "gurobi"], "valid solvers: ipopt, qrqp, osqp, qpoases"),
         (["--field", "nerf"], "valid fields: sdf, sdf-ee, cdf, cdflow, cdflow-mc"),
-        (["--planner", "rrt"], "valid planners: reactive, trajopt, drake-kto"),
+        (["--planner", "rrt"], "valid planners: reactive, trajopt, field-kto, drake-kto"),
         (["--sets", "attic"], "valid sets: bookshelf_small_panda"),
         (["--executor", "dask"], "valid executors: process, ray"),
         (["--problems", "1-x"], "bad --problems"),

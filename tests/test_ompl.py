@@ -59,7 +59,7 @@ def test_the_registry_lists_the_ompl_planners():
     assert tuple(p for p in PEER_PLANNERS if registry.get_planner(p).module == ".ompl") == tuple(OMPL_PLANNERS)
     assert all(registry.fieldless_columns()[p] == (OMPL_FIELD, OMPL_SOLVER) for p in OMPL_PLANNERS)
     assert set(OMPL_PLANNERS) <= set(metrics.PLANNER_ORDER)
-    with pytest.raises(ValueError, match="valid planners: reactive, trajopt, drake-kto, ompl-rrtconnect, ompl-bitstar, ompl-aorrtc"):
+    with pytest.raises(ValueError, match="valid planners: reactive, trajopt, field-kto, drake-kto, ompl-rrtconnect, ompl-bitstar, ompl-aorrtc"):
         check_planner_name("rrt")
 
 

@@ -21,6 +21,7 @@ from cdflow_drake.planners import (
     PlanStatus,
     ReactivePlanner,
     TrajoptPlanner,
+    get_planner,
     plan,
 )
 from cdflow_drake.planners.backends.base import FieldRowValue, StepProblem
@@ -166,8 +167,10 @@ class BrokenField(JointSpaceBallField):
         return super()._evaluate(q, per_point)
 
 
-@pytest.mark.parametrize("planner", PLANNERS)
-@pytest.mark.parametrize("solver", ["ipopt", "osqp"])
+@pytest.mark.parametrize(
+    ("planner", "solver"),
+    [(p, s) for s in ("ipopt", "osqp") for p in PLANNERS if s in get_planner(p).solvers],  # field-kto: ipopt only
+)
 def test_field_exception_gives_a_failed_result(planner, solver):
     r = plan((START, GOAL), BrokenField(), solver=solver, planner=planner, oracle=False)
     assert isinstance(r, PlanResult) and not r.success

@@ -4,7 +4,7 @@ and their exact-geometry peers.
 ``plan(problem_or_start_goal, field, solver=..., planner=...) -> PlanResult``; solvers: ``SOLVERS``
 (CasADi's ``CASADI_SOLVERS``: ipopt, qrqp, osqp, qpoases; the qpsolvers step backends ``QPSOLVERS_SOLVERS``:
 qp-daqp, qp-proxqp, ...); planners (``planners.registry``, the one list): ``PLANNERS`` (reactive,
-trajopt), and the field-less peers ``PEER_PLANNERS`` (drake-kto, ompl-rrtconnect, ompl-bitstar, ompl-aorrtc:
+trajopt, field-kto: Drake's KinematicTrajectoryOptimization with the field as its constraint), and the field-less peers ``PEER_PLANNERS`` (drake-kto, ompl-rrtconnect, ompl-bitstar, ompl-aorrtc:
 Drake's exact geometry, ``field=None``); ``ALL_PLANNERS`` is both. ``PlanResult.status`` is a ``PlanStatus``. The reactive planner's drive strategies,
 ``Escapes`` and ``Connect``, wrap its legs (``ReactivePlanner.drive_leg``, ``planners.leg``).
 
@@ -40,6 +40,8 @@ _EXPORTS: dict[str, str] = {
     "PlanResult": "result",
     "verify": "result",
     "PlanStatus": "status",
+    "FieldKtoOptions": "field_kto",
+    "FieldKtoPlanner": "field_kto",
     "KtoOptions": "kto",
     "KtoPlanner": "kto",
     "plan_kto": "kto",

@@ -21,6 +21,9 @@ Bound near the ends: MBM goals can be 0.3 mm from an obstacle, so a fixed lower 
 the last samples infeasible. ``b(s) = e + (margin_m - e) * min(1, d_s / relax_s)``, where ``d_s`` is the
 distance (in s) to the nearer end and ``e`` half that end's clearance (capped at ``margin_m``).
 
+``planners.field_kto`` (``field-kto``) is this program with a scene field as its only collision constraint (the
+methods of ``KtoPlanner`` that reach the constraint are its hooks).
+
 Benchmark columns: ``field = "exact"`` (no learned or sampled field; Drake's geometry) and
 ``solver = "ipopt"``. ``steps`` are IPOPT iterations, summed over the solves (read from IPOPT's output file), ``field_time_s``
 is 0 (the distance queries run inside the solver and are not separated), ``plan_time_s`` the solve.
@@ -54,27 +57,27 @@ KTO_PLANNER = "drake-kto"
 
 
 @dataclass
-class KtoOptions:
-    """Options of the drake-kto planner (units: m, rad, s).
+class KtoSplineOptions:
+    """The options drake-kto and field-kto share: the spline, its bounds, the solver and the refinement (units:
+    rad, s). The collision bound is each planner's own (``KtoOptions.margin_m``, m; field-kto's ``margin``, field
+    units).
 
     Attributes:
         num_control_points: B-spline control points (start and goal included).
         spline_order: B-spline order (4: cubic).
-        n_collision_samples: interior values of s where the minimum-distance constraint is imposed (evenly
-            spaced; the dense check afterwards looks between them too).
-        margin_m: lower bound on the minimum signed distance (robot vs scene and robot vs itself), m.
-        influence_distance_offset: Drake's influence distance above the bound, m.
-        relax_s: the bound ramps down towards half the endpoint clearance within this s of each end.
+        n_collision_samples: interior values of s where the collision constraint is imposed (evenly spaced; the
+            dense check afterwards looks between them too).
+        relax_s: the bound ramps down towards its value at the end within this s of each end.
         max_velocity: joint velocity bound (rad/s; the path is scaled to its duration).
         min_duration, max_duration: duration bounds, s.
         goal_tol: goal tolerance on ``||q(1) - goal||``, rad.
         limits: joint limits (``JointLimits`` or a name; default ``MBM``). A goal outside them is clipped.
         time_limit_s: IPOPT's ``max_wall_time`` (None: none).
         max_iter: IPOPT's ``max_iter`` (per solve).
-        refine_rounds: after a solve whose sampled spline collides (Drake, samples <= 0.01 rad apart), add
-            constraints where it collides (``refine_samples`` at most: the ends and middle of each colliding run)
-            and re-solve from that solution, up to this many times within the time limit (0: one solve, the plain
-            straight-line-guess KTO).
+        refine_rounds: after a solve whose sampled spline (samples <= 0.01 rad apart) collides, add constraints
+            where it does (``refine_samples`` at most: the ends and middle of each colliding run) and re-solve from
+            that solution, up to this many times within the time limit (0: one solve, the plain straight-line-guess
+            KTO).
         refine_samples: the most constraints one refinement round adds.
         timing: time-parameterise a successful path after the judge's check (``PlanResult.trajectory``: the
             Panda's datasheet velocity and acceleration limits, corner blends checked by Drake); not in the plan
@@ -85,8 +88,6 @@ class KtoOptions:
     num_control_points: int = 10
     spline_order: int = 4
     n_collision_samples: int = 25
-    margin_m: float = 0.002
-    influence_distance_offset: float = 0.01
     relax_s: float = 0.1
     max_velocity: float = 2.0
     min_duration: float = 0.1
@@ -103,6 +104,20 @@ class KtoOptions:
     @classmethod
     def names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls))
+
+
+@dataclass
+class KtoOptions(KtoSplineOptions):
+    """Options of the drake-kto planner (units: m, rad, s): ``KtoSplineOptions`` and Drake's distance bound.
+
+    Attributes:
+        margin_m: lower bound on the minimum signed distance (robot vs scene and robot vs itself), m; "collides"
+            for the refinement is Drake's ``in_collision`` on the sampled spline.
+        influence_distance_offset: Drake's influence distance above the bound, m.
+    """
+
+    margin_m: float = 0.002
+    influence_distance_offset: float = 0.01
 
 
 _ITER_RE = re.compile(r"Number of Iterations\.*:\s*(\d+)")
@@ -136,6 +151,11 @@ def sample_spline(traj, max_step: float = DENSE_STEP_RAD, n0: int = 100) -> np.n
 class KtoPlanner:
     """Drake ``KinematicTrajectoryOptimization`` on an oracle's exact geometry.
 
+    The collision constraint is reached through a few methods that field-kto (``planners.field_kto``) replaces
+    with the field's: ``_end_relief`` (the bound at the two ends), ``_add_collision`` (constraints at given s),
+    ``_colliding`` (the dense samples a refinement round constrains), ``_judge`` (the oracle ``verify`` uses)
+    and the run hooks ``_begin`` / ``_interrupted`` / ``_end`` / ``_columns``.
+
     Args:
         oracle: the problem's ``DrakeOracle`` (its plant and scene graph are used by the constraint, and its
             ``check_path`` judges the result).
@@ -146,11 +166,13 @@ class KtoPlanner:
 
     def __init__(self, oracle, options: KtoOptions | None = None, **kwargs) -> None:
         o = self.opt = resolve_options(KTO_PLANNER, options, kwargs)
-        if o.num_control_points < o.spline_order or o.n_collision_samples < 0 or o.margin_m < 0:
-            raise ValueError("num_control_points must be >= spline_order, n_collision_samples and margin_m >= 0")
-        if o.influence_distance_offset <= 0 or o.relax_s <= 0:
-            raise ValueError("influence_distance_offset and relax_s must be > 0")
+        self._check_spline_options()
+        if o.margin_m < 0:
+            raise ValueError("margin_m must be >= 0")
+        if o.influence_distance_offset <= 0:
+            raise ValueError("influence_distance_offset must be > 0")
         self.oracle = oracle
+        self.margin = float(o.margin_m)
         self.limits = get_limits(o.limits)
         self.system = oracle.system
         # The constraint evaluates on its own context (the oracle's is used by check_path).
@@ -158,11 +180,19 @@ class KtoPlanner:
         self._plant_context = self.system.plant.GetMyMutableContextFromRoot(self._context)
         self._constraints: dict[float, object] = {}
 
+    def _check_spline_options(self) -> None:
+        o = self.opt
+        if o.num_control_points < o.spline_order or o.n_collision_samples < 0:
+            raise ValueError("num_control_points must be >= spline_order and n_collision_samples >= 0")
+        if o.relax_s <= 0:
+            raise ValueError("relax_s must be > 0")
+
     @classmethod
     def create(cls, name: str, field, solver: str, oracle, options: KtoOptions) -> KtoPlanner:
         """The ``Planner`` protocol's constructor (no field; ``oracle``: the exact geometry and the judge)."""
         return cls(oracle, options)
 
+    # ------------------------------------------------------------------ the collision constraint (drake-kto's)
     def _constraint(self, bound: float):
         from pydrake.multibody.inverse_kinematics import MinimumDistanceLowerBoundConstraint
 
@@ -181,16 +211,56 @@ class KtoPlanner:
         e = 0.5 * np.clip(d, 0.0, o.margin_m)
         return float(e[0]), float(e[1])
 
+    def _add_collision(self, kto, s: np.ndarray, b: np.ndarray) -> None:
+        """Constrain the path at the values ``s`` with the lower bounds ``b``."""
+        for si, bi in zip(s, b, strict=True):
+            kto.AddPathPositionConstraint(self._constraint(bi), float(si))
+
+    def _colliding(self, path: np.ndarray, e_ends: tuple[float, float]) -> np.ndarray:
+        """Indices of the (K, 7) dense samples (evenly spaced in s) that a refinement round constrains."""
+        return np.flatnonzero(self.oracle.in_collision(path))
+
+    def _judge(self, oracle):
+        """The oracle that judges the result (drake-kto: its own)."""
+        check_own_oracle(self.oracle, oracle)
+        return self.oracle
+
+    # ------------------------------------------------------------------ run hooks (nothing to do for drake-kto)
+    def _begin(self, t_start: float) -> None:
+        """Before the run (``t_start``: its ``time.perf_counter()``)."""
+
+    def _interrupted(self) -> tuple[PlanStatus, str] | None:
+        """After a solve: (status, reason) if the run must stop there (its solution is not used), else None."""
+        return None
+
+    def _end(self) -> None:
+        """After the run (also after a failure)."""
+
+    def _columns(self) -> dict:
+        """``PlanResult`` attributes of the run beside the planner's: ``field_name`` and the field's statistics."""
+        return {"field_name": KTO_FIELD}
+
+    def _solver_time_less_field(self, solve_time: float) -> float:
+        """The solve time less the field time inside the solves (drake-kto: no field)."""
+        return solve_time
+
+    def _ipopt_defaults(self) -> dict:
+        """IPOPT options under ``solver_options`` (which override them; drake-kto: none, IPOPT's own defaults)."""
+        return {}
+
+    # ------------------------------------------------------------------ the bound and the solve
     def _bound_at(self, s: float, e0: float, e1: float) -> float:
         o = self.opt
         e = e0 if s <= 0.5 else e1
-        return e + (o.margin_m - e) * min(1.0, min(s, 1.0 - s) / o.relax_s)
+        return e + (self.margin - e) * min(1.0, min(s, 1.0 - s) / o.relax_s)
+
+    def _samples(self, e_ends: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+        s = np.linspace(0.0, 1.0, self.opt.n_collision_samples + 2)[1:-1]
+        return s, np.array([self._bound_at(float(x), *e_ends) for x in s])
 
     def bounds(self, start: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(s_i, b_i): the interior collision samples and their distance lower bounds (m)."""
-        s = np.linspace(0.0, 1.0, self.opt.n_collision_samples + 2)[1:-1]
-        e0, e1 = self._end_relief(start, goal)
-        return s, np.array([self._bound_at(float(x), e0, e1) for x in s])
+        """(s_i, b_i): the interior collision samples and their lower bounds (m; field-kto: field units)."""
+        return self._samples(self._end_relief(start, goal))
 
     def _solve(self, prog, time_limit: float | None):
         """One IPOPT solve: (result, iterations, wall time)."""
@@ -203,7 +273,7 @@ class KtoPlanner:
         opts.SetOption(sid, "max_iter", int(o.max_iter))
         if time_limit is not None:
             opts.SetOption(sid, "max_wall_time", max(0.1, float(time_limit)))
-        for k, v in o.solver_options.items():
+        for k, v in {**self._ipopt_defaults(), **o.solver_options}.items():
             opts.SetOption(sid, str(k), v)
         fd, log = tempfile.mkstemp(prefix="kto_ipopt_", suffix=".txt")
         os.close(fd)
@@ -219,13 +289,30 @@ class KtoPlanner:
             os.unlink(log)
         return result, int(m.group(1)) if m else 0, dt
 
-    def plan(self, start: np.ndarray, goal: np.ndarray, oracle=None) -> PlanResult:
-        """Optimise a path from ``start`` to ``goal`` ((7,) rad) and judge it with the oracle's dense check
-        (``oracle``: None or this planner's own)."""
-        check_own_oracle(self.oracle, oracle)
+    def _program(self, start: np.ndarray, goal: np.ndarray):
+        """The KTO without its collision constraint: costs, bounds, the ends, the straight-line guess."""
         from pydrake.planning import KinematicTrajectoryOptimization
         from pydrake.trajectories import BsplineTrajectory
 
+        o = self.opt
+        kto = KinematicTrajectoryOptimization(7, o.num_control_points, o.spline_order, 1.0)
+        kto.AddDurationCost(1.0)
+        kto.AddPathLengthCost(1.0)
+        kto.AddPositionBounds(self.limits.lower, self.limits.upper)
+        kto.AddVelocityBounds(-o.max_velocity * np.ones(7), o.max_velocity * np.ones(7))
+        kto.AddDurationConstraint(o.min_duration, o.max_duration)
+        kto.AddPathPositionConstraint(start, start, 0.0)
+        kto.AddPathPositionConstraint(goal, goal, 1.0)
+        kto.AddPathVelocityConstraint(np.zeros(7), np.zeros(7), 0.0)
+        kto.AddPathVelocityConstraint(np.zeros(7), np.zeros(7), 1.0)
+        cps = np.linspace(start, goal, kto.num_control_points()).T  # (7, N) straight line
+        kto.SetInitialGuess(BsplineTrajectory(kto.basis(), cps))
+        return kto
+
+    def plan(self, start: np.ndarray, goal: np.ndarray, oracle=None) -> PlanResult:
+        """Optimise a path from ``start`` to ``goal`` ((7,) rad) and judge it with the oracle's dense check
+        (``oracle``: None or this planner's own)."""
+        judge = self._judge(oracle)
         o = self.opt
         start = np.asarray(start, dtype=np.float64).reshape(7)
         goal_in = np.asarray(goal, dtype=np.float64).reshape(7)
@@ -239,31 +326,34 @@ class KtoPlanner:
         solve_time = 0.0
         n_refined = 0
         failed_as = None
+        late_stop = None  # a refinement round's interruption: the solution before it stands
+        self._begin(t_start)
         try:
-            kto = KinematicTrajectoryOptimization(7, o.num_control_points, o.spline_order, 1.0)
-            prog = kto.get_mutable_prog()
-            kto.AddDurationCost(1.0)
-            kto.AddPathLengthCost(1.0)
-            kto.AddPositionBounds(self.limits.lower, self.limits.upper)
-            kto.AddVelocityBounds(-o.max_velocity * np.ones(7), o.max_velocity * np.ones(7))
-            kto.AddDurationConstraint(o.min_duration, o.max_duration)
-            kto.AddPathPositionConstraint(start, start, 0.0)
-            kto.AddPathPositionConstraint(goal, goal, 1.0)
-            kto.AddPathVelocityConstraint(np.zeros(7), np.zeros(7), 0.0)
-            kto.AddPathVelocityConstraint(np.zeros(7), np.zeros(7), 1.0)
-            for s, b in zip(*self.bounds(start, goal)):
-                kto.AddPathPositionConstraint(self._constraint(b), float(s))
-            cps = np.linspace(start, goal, kto.num_control_points()).T  # (7, N) straight line
-            kto.SetInitialGuess(BsplineTrajectory(kto.basis(), cps))
             e_ends = self._end_relief(start, goal)
+            stop = self._interrupted()
+            if stop is not None:
+                failed_as, failure = stop
+                raise _Stop
+            kto = self._program(start, goal)
+            prog = kto.get_mutable_prog()
+            if self.opt.n_collision_samples > 0:
+                self._add_collision(kto, *self._samples(e_ends))
             rounds = 0
             while True:
                 remaining = None if o.time_limit_s is None else o.time_limit_s - (time.perf_counter() - t_start)
                 result, its, dt = self._solve(prog, remaining)
                 iterations += its
                 solve_time += dt
-                solver_ok = bool(result.is_success())
                 status = result.get_solver_details().ConvertStatusToString()
+                stop = self._interrupted()
+                if stop is not None:  # the last solution (if any) stands; a first solve's failure ends the run
+                    if rounds == 0:
+                        failed_as, failure = stop
+                        path = np.stack([start, start])
+                    else:
+                        late_stop = stop
+                    break
+                solver_ok = bool(result.is_success())
                 traj = kto.ReconstructTrajectory(result)
                 path = sample_spline(traj)
                 if not np.all(np.isfinite(path)):
@@ -276,42 +366,57 @@ class KtoPlanner:
                 remaining = None if o.time_limit_s is None else o.time_limit_s - (time.perf_counter() - t_start)
                 if remaining is not None and remaining < 0.5:
                     break
-                bad = np.flatnonzero(self.oracle.in_collision(path))
+                bad = self._colliding(path, e_ends)
                 if len(bad) == 0:
                     break
                 # Refinement: constrain the spline where its samples collide, re-solve from the last solution.
                 rounds += 1
-                for s_new in _refine_points(bad, len(path), o.refine_samples):
-                    kto.AddPathPositionConstraint(self._constraint(self._bound_at(s_new, *e_ends)), float(s_new))
+                s_new = np.array(_refine_points(bad, len(path), o.refine_samples))
+                if len(s_new):
+                    self._add_collision(kto, s_new, np.array([self._bound_at(float(x), *e_ends) for x in s_new]))
                 kto.SetInitialGuess(traj)
             n_refined = rounds
+        except _Stop:
+            pass
         except DRAKE_ERRORS as exc:  # Drake's failure ends this run, never the benchmark
-            failure = f"drake-kto raised {type(exc).__name__}: {exc}"
+            failure = f"{self.planner_name} raised {type(exc).__name__}: {exc}"
             failed_as = PlanStatus.SOLVER_FAILED
+        finally:
+            self._end()
         plan_time = time.perf_counter() - t_start
+        cols = self._columns()
         res = PlanResult.unverified(
             path,
             goal_in,
             o.goal_tol,
             plan_time_s=plan_time,
-            solver_time_s=solve_time,
+            solver_time_s=self._solver_time_less_field(solve_time),
             steps=iterations,
             iterations=iterations,
             failure_reason=failure,
             status=failed_as,
-            planner=KTO_PLANNER,
+            planner=self.planner_name,
             solver=KTO_SOLVER,
-            field_name=KTO_FIELD,
             solver_status=status,
             extra={"solver_ok": solver_ok, "refine_rounds": n_refined},
+            **cols,
         )
         if failure is not None:
             return res
-        res = verify(res, self.oracle, self.limits, timing=o.timing)
-        if not res.success and "wall time" in status.lower():
+        res = verify(res, judge, self.limits, timing=o.timing)
+        if res.success:
+            return res
+        if late_stop is not None:  # the refinement round that would have mended it was cut short
+            res.status = late_stop[0]
+            res.failure_reason = f"{late_stop[1]} in refinement round {n_refined}; {res.failure_reason}"
+        elif "wall time" in status.lower():
             res.failure_reason = f"timeout after {o.time_limit_s:g} s (ipopt: {status}); {res.failure_reason}"
             res.status = PlanStatus.TIMEOUT
         return res
+
+
+class _Stop(Exception):
+    """Ends a run before its first solve (``KtoPlanner._interrupted`` said so)."""
 
 
 def plan_kto(problem_or_start_goal, oracle=None, **options) -> PlanResult:

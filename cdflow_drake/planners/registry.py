@@ -282,6 +282,11 @@ register(PlannerSpec(
     solvers=CASADI_SOLVERS, presets="TRAJOPT_PRESETS",
 ))
 register(PlannerSpec(
+    "field-kto", ".field_kto", "FieldKtoPlanner", "FieldKtoOptions",
+    "Drake's KinematicTrajectoryOptimization with the field as its only collision constraint",
+    solvers=("ipopt",),
+))
+register(PlannerSpec(
     "drake-kto", ".kto", "KtoPlanner", "KtoOptions",
     "Drake's KinematicTrajectoryOptimization on the exact geometry (no field)",
     takes_field=False, solvers=("ipopt",), field_column="exact",
