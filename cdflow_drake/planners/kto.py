@@ -230,7 +230,9 @@ class KtoPlanner:
         """Before the run (``t_start``: its ``time.perf_counter()``)."""
 
     def _interrupted(self) -> tuple[PlanStatus, str] | None:
-        """After a solve: (status, reason) if the run must stop there (its solution is not used), else None."""
+        """Before the first solve and after each: (status, reason) if the run must stop there, else None. After a
+        solve, a ``TIMEOUT`` still judges that solve's iterate (as IPOPT's own wall-time stop does); any other
+        status discards it (the previous solve's path, if any, is judged)."""
         return None
 
     def _end(self) -> None:
@@ -326,7 +328,7 @@ class KtoPlanner:
         solve_time = 0.0
         n_refined = 0
         failed_as = None
-        late_stop = None  # a refinement round's interruption: the solution before it stands
+        late_stop = None  # (status, reason) of a solve cut short whose run still judges a path
         self._begin(t_start)
         try:
             e_ends = self._end_relief(start, goal)
@@ -346,7 +348,8 @@ class KtoPlanner:
                 solve_time += dt
                 status = result.get_solver_details().ConvertStatusToString()
                 stop = self._interrupted()
-                if stop is not None:  # the last solution (if any) stands; a first solve's failure ends the run
+                if stop is not None and stop[0] is not PlanStatus.TIMEOUT:
+                    # A failure that makes this solve's iterate untrustworthy: the last solution (if any) stands.
                     if rounds == 0:
                         failed_as, failure = stop
                         path = np.stack([start, start])
@@ -357,9 +360,12 @@ class KtoPlanner:
                 traj = kto.ReconstructTrajectory(result)
                 path = sample_spline(traj)
                 if not np.all(np.isfinite(path)):
-                    failure = f"ipopt returned a non-finite trajectory ({status})"
-                    failed_as = PlanStatus.SOLVER_FAILED
+                    failure = f"ipopt returned a non-finite trajectory ({status})" if stop is None else stop[1]
+                    failed_as = PlanStatus.SOLVER_FAILED if stop is None else stop[0]
                     path = np.stack([start, start])
+                    break
+                if stop is not None:  # the time is up: this iterate is judged, as after IPOPT's own wall-time stop
+                    late_stop = stop
                     break
                 if rounds >= o.refine_rounds or "wall time" in status.lower():
                     break
@@ -406,9 +412,10 @@ class KtoPlanner:
         res = verify(res, judge, self.limits, timing=o.timing)
         if res.success:
             return res
-        if late_stop is not None:  # the refinement round that would have mended it was cut short
+        if late_stop is not None:  # the solve (or refinement round) that might have mended it was cut short
+            where = f" in refinement round {n_refined}" if n_refined else ""
             res.status = late_stop[0]
-            res.failure_reason = f"{late_stop[1]} in refinement round {n_refined}; {res.failure_reason}"
+            res.failure_reason = f"{late_stop[1]}{where}; {res.failure_reason}"
         elif "wall time" in status.lower():
             res.failure_reason = f"timeout after {o.time_limit_s:g} s (ipopt: {status}); {res.failure_reason}"
             res.status = PlanStatus.TIMEOUT
