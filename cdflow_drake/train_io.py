@@ -48,6 +48,10 @@ def model_card_markdown(card: dict) -> str:
         f"- Parameters: {card['n_parameters']:,}; architecture: `{card['model_config']}`",
         f"- Training wall time: {card['train_wall_s'] / 60:.1f} min on {card['train_threads']} CPU threads, torch {card['torch']}",
         f"- Data: `{card['data_dir']}`, manifest {json.dumps(card['data_manifest'], default=str)[:600]}",
+        *[f"- Also trained on `{d}` ({m.get('sizes', {}).get('train')} pairs"
+          + (f"; contacts drawn from the configuration bank `{m['bank']['path']}`: {m['bank']['configurations']} "
+             f"configurations, sha256 `{m['bank']['sha256'][:12]}`" if m.get("bank") else "")
+          + f"), manifest {json.dumps(m, default=str)[:400]}" for d, m in (card.get("extra_data_manifests") or {}).items()],
         f"- Robot geometry hash: `{card['geometry_hash']}` (checked when loading)",
         *([f"- Zero level: {card['zero_level']:+.4f} rad (a low quantile of the head's held-out error on the zero "
            f"set, `SceneField.zero_level`; the button task projects onto it)"
