@@ -48,6 +48,7 @@ from pathlib import Path
 
 from benchmarks import tables
 from benchmarks.common import UsageError, plot_message, run_cli
+from cdflow_drake import metrics
 from cdflow_drake.fields.registry import weights_of
 from cdflow_drake.planners.registry import DEFAULT_PRESET, get_planner, planner_names, preset_of, preset_planners
 from cdflow_drake.provenance import (
@@ -181,6 +182,8 @@ def load_run(path: Path) -> Run:
                 rows, dup = read_strict(path / lines_file, required, keys, _rerun_hint(path, meta, module))
             except ValueError as exc:
                 raise ReportError(str(exc)) from None
+            if kind == "mbm":  # the time split lives in extras.jsonl (results.jsonl keeps its keys)
+                rows = mbm.with_extras(rows, path / mbm.EXTRAS_FILE, ("solver_time_s",))
             run = Run(path, kind, rows, meta)
             if dup:
                 run.notes.append(f"{dup} duplicate line(s) ignored (the first of each key counts, as on --resume)")
@@ -426,6 +429,28 @@ def run_table_md(rows: list[dict], outcomes: bool = False) -> str:
     return text
 
 
+def step_times_md(rows: list[dict]) -> str | None:
+    """The median solver time per step (ms) of each (planner,) solver and field (``metrics.step_time_stats``), or
+    None when the run recorded no solver times."""
+    stats = metrics.step_time_stats(rows)
+    if not stats:
+        return None
+    cell = {(s["planner"], s["solver"], s["field"]): s for s in stats}
+    fields = _ordered(rows, "field")
+    several = len({s["planner"] for s in stats}) > 1
+    header = ["Planner"] * several + ["Solver", *[f"{tables.FIELD_LABEL.get(f, f)} ms/step" for f in fields]]
+    body = []
+    for planner in _ordered(rows, "planner"):
+        for solver in _ordered([r for r in rows if r["planner"] == planner], "solver"):
+            vals = [cell.get((planner, solver, f)) for f in fields]
+            if all(v is None for v in vals):
+                continue
+            body.append([planner] * several + [tables.SOLVER_LABEL.get(solver, solver)]
+                        + ["–" if v is None else f"{v['step_ms_median']:.2f}" for v in vals])
+    return ("Step time (median over the runs of solver time / steps, ms; the field's time excluded):\n\n"
+            + md_table(header, body))
+
+
 def table1_md(rows: list[dict], settings: str = "", label_suffix: str = "") -> tuple[str, str]:
     """Table I and its per-category table as Markdown, from button trial rows."""
     _, t1, _, cat = tables.table1(rows, settings)
@@ -530,6 +555,9 @@ def run_section(run: Run, png_dir: Path, out: Path, used: set[str]) -> str:
         parts += [run_table_md(run.rows), "Outcomes (Reached: final configuration within the goal tolerance; Free: the "
                   "executed path collision-free under Drake's dense check; success needs both):", run_table_md(run.rows, outcomes=True),
                   per_set_md(run.rows), _png(run, png_dir, out, used)]
+        steps = step_times_md(run.rows)
+        if steps is not None and len({r["solver"] for r in run.rows}) > 1:
+            parts.insert(-2, steps)
     elif run.kind == "button":
         from benchmarks.button import describe_options
 

@@ -362,3 +362,22 @@ def test_headline_keeps_the_shipped_rows_of_a_run_with_labelled_weights():
     assert [r.path.name for r in chosen] == ["side"] and [x["field"] for x in chosen[0].rows] == ["none", "cdflow"]
     assert "rows of cdflow-old left out" in notes[0] and "`results/repl` left out" in notes[1]
     assert len(side.rows) == 3  # the run itself is not changed
+
+
+def test_a_run_of_several_solvers_gets_their_median_step_times(tmp_path):
+    """Two solvers in one run: the results page has each one's median solver time per step from extras.jsonl."""
+    from benchmarks import mbm
+
+    run = tmp_path / "t2-two-solvers"
+    argv = ["--preset", "paper", "--field", "none", "--solver", "osqp", "qp-daqp", "--problems", "1", "--sets",
+            "box_panda", "--workers", "0", "--out", str(run), "--no-progress", "--quiet"]
+    assert mbm.main(argv) == 0
+    out = tmp_path / "docs" / "results.md"
+    assert report.main([str(run), "--out", str(out)]) == 0
+    md = out.read_text()
+    assert "Step time (median over the runs of solver time / steps, ms" in md
+    lines = {r["solver"]: r for r in map(json.loads, (run / "results.jsonl").read_text().splitlines())}
+    extras = {r["solver"]: r for r in map(json.loads, (run / "extras.jsonl").read_text().splitlines())}
+    for solver, label in (("osqp", "OSQP"), ("qp-daqp", "DAQP (qps)")):
+        ms = 1000.0 * extras[solver]["solver_time_s"] / lines[solver]["opt_steps"]
+        assert [f"{ms:.2f}"] in [cells[1:] for cells in _table_rows(md, label) if len(cells) == 2]
