@@ -132,3 +132,23 @@ def test_refinement_is_driven_by_the_field():
     res = plan((START, GOAL), field, solver="ipopt", planner="field-kto", oracle=FieldOracle(field), **few)
     assert res.success and res.extra["refine_rounds"] >= 1, res
     assert field.evaluate(res.path).value.min() > 0.0
+
+
+def test_a_kto_iterate_with_non_finite_times_samples_as_nan_not_an_abort():
+    """A NaN duration scales the spline's knots to NaN; Drake's BsplineBasis aborts the process when such a
+    trajectory is evaluated, so sample_spline returns NaN samples (the planner's non-finite branch) instead."""
+    from pydrake.math import BsplineBasis
+    from pydrake.trajectories import BsplineTrajectory
+
+    from cdflow_drake.oracle import DENSE_STEP_RAD
+    from cdflow_drake.planners.kto import sample_spline
+
+    controls = [np.full((7, 1), float(i)) for i in range(4)]
+    bad = BsplineTrajectory(BsplineBasis(4, [np.nan] * 8), controls)
+    out = sample_spline(bad)
+    assert out.shape == (2, 7) and not np.isfinite(out).any()
+    good = BsplineTrajectory(BsplineBasis(4, [0.0] * 4 + [1.0] * 4), controls)
+    pts = sample_spline(good)
+    np.testing.assert_allclose(pts[0], 0.0)
+    np.testing.assert_allclose(pts[-1], 3.0)
+    assert np.abs(np.diff(pts, axis=0)).max() <= DENSE_STEP_RAD + 1e-12

@@ -138,8 +138,12 @@ def _refine_points(bad: np.ndarray, n: int, limit: int) -> list[float]:
 
 
 def sample_spline(traj, max_step: float = DENSE_STEP_RAD, n0: int = 100) -> np.ndarray:
-    """(K, 7) samples of a Drake trajectory, evenly spaced in time, no joint moving more than ``max_step``."""
+    """(K, 7) samples of a Drake trajectory, evenly spaced in time, no joint moving more than ``max_step``; (2, 7)
+    NaN for a trajectory whose times are not finite (a KTO iterate with a NaN duration: evaluating it would abort
+    the process in Drake's ``BsplineBasis``)."""
     t0, t1 = traj.start_time(), traj.end_time()
+    if not (np.isfinite(t0) and np.isfinite(t1)):
+        return np.full((2, traj.rows()), np.nan)
     pts = np.array([traj.value(t).ravel() for t in np.linspace(t0, t1, n0)])
     step = float(np.abs(np.diff(pts, axis=0)).max()) if len(pts) > 1 else 0.0
     if step > max_step:
