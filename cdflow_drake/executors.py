@@ -29,6 +29,10 @@ EXECUTORS = ("process", "ray")
 
 
 # ----------------------------------------------------------------------------------------------- workers
+TASK_ERRORS = (Exception, SystemExit)
+"""What a task may raise that becomes its error rows: any exception, and ``SystemExit``, which pydrake raises for a
+failed Drake assertion (``DRAKE_DEMAND``), e.g. a trajectory evaluated at NaN; it must end the task, not the run."""
+
 _SETUP_DONE = False
 
 
@@ -237,7 +241,7 @@ class SerialExecutor:
     def submit(self, fn: Callable, task: Any):
         try:
             return ("ok", fn(task))
-        except Exception as exc:
+        except TASK_ERRORS as exc:
             return ("err", exc)
 
     def wait(self, handles: list, timeout: float | None = None) -> list:
@@ -302,7 +306,7 @@ def execute(
                 except WorkerDied as exc:
                     crashed(i, task, retry, f" ({exc})")
                     continue
-                except Exception as exc:
+                except TASK_ERRORS as exc:
                     rows = on_error(task, f"error: {type(exc).__name__}: {exc}")
                 on_rows(task, rows)
             if retry and getattr(executor, "name", "") == "process":
@@ -334,7 +338,8 @@ def progress_bar(total: int, desc: str, enabled: bool = True):
 
 
 def probe_task(task: Any) -> list[dict]:
-    """A task for testing executors: ``"crash"`` kills its worker, ``"raise"`` raises, ``"slow"`` sleeps 2 s, and
+    """A task for testing executors: ``"crash"`` kills its worker, ``"raise"`` raises, ``"drake-assert"`` fails a
+    Drake assertion (a B-spline evaluated at NaN: pydrake raises ``SystemExit``), ``"slow"`` sleeps 2 s, and
     anything else is echoed."""
     if task == "slow":
         time.sleep(2.0)
@@ -342,4 +347,9 @@ def probe_task(task: Any) -> list[dict]:
         os._exit(3)
     if task == "raise":
         raise RuntimeError("probe task raised")
+    if task == "drake-assert":
+        from pydrake.math import BsplineBasis
+        from pydrake.trajectories import BsplineTrajectory
+
+        BsplineTrajectory(BsplineBasis(2, [float("nan")] * 4), [[[0.0]], [[1.0]]]).value(0.0)
     return [{"task": task, "pid": os.getpid()}]

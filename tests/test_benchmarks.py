@@ -453,6 +453,20 @@ def test_serial_executor():
     assert got[0]["task"] == "x" and got[1]["err"].startswith("error: RuntimeError")
 
 
+def test_a_failed_drake_assertion_ends_its_task_not_the_run():
+    """pydrake raises SystemExit for a failed DRAKE_DEMAND (a B-spline evaluated at NaN): in a worker it comes back
+    through the pool as that exception, and in the serial executor it is raised in this process; either way it
+    is the task's error row and the tasks after it run."""
+    got = _run_probes(["a", "drake-assert", "b"])
+    assert set(got) == {"a", "drake-assert", "b"}
+    assert got["drake-assert"][0]["error"].startswith("error: SystemExit: Failure at ")
+    assert "bspline_basis" in got["drake-assert"][0]["error"] and "error" not in got["b"][0]
+    serial: list = []
+    execute(["drake-assert", "x"], probe_task, SerialExecutor(), lambda t, r: serial.extend(r),
+            lambda t, w: [{"err": w}])
+    assert serial[0]["err"].startswith("error: SystemExit") and serial[1]["task"] == "x"
+
+
 def test_a_worker_reports_the_modules_it_loaded_once_per_run():
     """``reporting_modules``: a worker's first rows of a run carry the project modules it loaded (name -> the
     hash of its source), later rows only those it loaded since; a task without rows marks nothing as sent."""
