@@ -555,8 +555,8 @@ def run_section(run: Run, png_dir: Path, out: Path, used: set[str]) -> str:
         parts += [run_table_md(run.rows), "Outcomes (Reached: final configuration within the goal tolerance; Free: the "
                   "executed path collision-free under Drake's dense check; success needs both):", run_table_md(run.rows, outcomes=True),
                   per_set_md(run.rows), _png(run, png_dir, out, used)]
-        steps = step_times_md(run.rows)
-        if steps is not None and len({r["solver"] for r in run.rows}) > 1:
+        steps = step_times_md(run.rows) if len({r["solver"] for r in run.rows}) > 1 else None
+        if steps is not None:
             parts.insert(-2, steps)
     elif run.kind == "button":
         from benchmarks.button import describe_options
