@@ -90,3 +90,49 @@ def test_the_seed_time_counts_in_the_plan_time(ball):
     field, _ = ball
     r = plan((START, GOAL), field, "osqp", "trajopt", oracle=FieldOracle(field), **TRAJOPT_PRESETS["field-robust"])
     assert r.plan_time_s >= r.extra["seed_time_s"] > 0
+
+
+@pytest.mark.parametrize("solver", CASADI_SOLVERS)
+def test_held_knots_stay_exactly_where_they_start(solver):
+    """Held knots are parameters of the NLP (not bounds lb = ub, which make QRQP cycle): every solver returns them
+    bit for bit, and moves the others."""
+    from cdflow_drake.planners.trajopt import TrajoptPlanner
+
+    field = JointSpaceBallField([CENTER], [RADIUS])
+    tp = TrajoptPlanner(field, solver, n_knots=8, margin=0.02, max_iter=20)
+    X0 = np.linspace(START, GOAL, 8)[1:-1] + np.array([0.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0])  # bent off the line
+    fixed = np.array([True, False, False, False, False, True])
+    s = tp._solve(X0, START, GOAL, np.zeros((0, 8)), np.zeros(0), fixed=fixed)
+    assert s.failure is None, s.failure
+    np.testing.assert_array_equal(s.X[fixed], X0[fixed])
+    assert np.abs(s.X[~fixed] - X0[~fixed]).max() > 1e-2  # the free knots leave the ball
+    clearance = np.linalg.norm(s.X - CENTER, axis=1) - RADIUS
+    assert clearance.min() >= 0.02 - 1e-5  # the margin, at every knot (all farther than 0.2 rad from the ends)
+
+
+def test_a_refused_optimum_falls_back_to_a_certified_blend(ball, monkeypatch):
+    """Where the guard refuses the optimised knots, the half-way blend with the seed's knots is tried (shorter than
+    the seed by convexity) and kept if the real check passes it."""
+    from cdflow_drake.planners import trajopt
+
+    field, seed = ball
+    real = trajopt.TrajoptPlanner._better_than_seed
+    calls = []
+
+    def refuse_first(self, path, *args):
+        calls.append(path.copy())
+        return "not certified by the field guard" if len(calls) == 1 else real(self, path, *args)
+
+    monkeypatch.setattr(trajopt.TrajoptPlanner, "_better_than_seed", refuse_first)
+    r = plan((START, GOAL), field, "osqp", "trajopt", oracle=FieldOracle(field), **TRAJOPT_PRESETS["field-robust"])
+    assert r.success and not r.extra["kept_seed"], r.extra.get("seed_kept_because")
+    assert r.extra["blend"] == 0.5 and len(calls) == 2
+    np.testing.assert_allclose(r.path, calls[1])
+    assert _length(r.path) < _length(seed.path)
+    assert r.extra["length_rad"] > r.extra["optimised_length_rad"]  # between the optimum and the seed
+
+    calls.clear()
+    r0 = plan((START, GOAL), field, "osqp", "trajopt", oracle=FieldOracle(field),
+              **{**TRAJOPT_PRESETS["field-robust"], "blend_halvings": 0})
+    assert r0.extra["kept_seed"] and r0.extra["blend"] == 0.0 and len(calls) == 1
+    np.testing.assert_array_equal(r0.path, seed.path)

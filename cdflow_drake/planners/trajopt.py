@@ -38,8 +38,11 @@ The knots are then optimised with the field as the only collision constraint, th
 own (``_seed_margins``: relaxed near start and goal by the knots' distance to them, down to the field's value
 there where that is below 0). The optimised knot path is kept only if it is shorter than the seed's path, its
 sharpest corner is no sharper (``sharpest_turn_rad``) and the seed planner's ``FieldGuard`` certifies every
-segment of it; otherwise the plan is the seed's path itself (``extra["kept_seed"]`` and ``extra["seed_kept_because"]``). So
-the result is never longer or rougher than its seed, and Drake's first word on it is the judge's.
+segment of it; where it is refused, its blends with the initial knots (halfway, a quarter, ...: shorter than the
+seed, the length being convex) are tried in turn (``extra["blend"]``); otherwise the plan is the seed's path
+itself (``extra["kept_seed"]`` and ``extra["seed_kept_because"]``). So the result is never longer or rougher than
+its seed, and Drake's first word on it is the judge's. Knots held on the seed's path (near start and goal) are
+parameters of the NLP, not bounds with lb = ub.
 
 The loop is a small state machine (``_Phase``: SOLVE -> CHECK -> SOLVE ... -> DONE) over its state (``_Loop``).
 """
@@ -84,7 +87,8 @@ TRAJOPT_PRESETS: dict[str, dict] = {
         "link_rows": False,
         "w_acc": 1.0,
         "tol_du": 1e-2,
-        "max_iter": 15,
+        "max_iter": 10,
+        "n_knots": 16,
     },
     "robust": {"init_path": "reactive", "exact_rounds": 4, "tol_du": 1e-2, "max_iter": 20, "trust_radius": 0.1},
 }
@@ -92,8 +96,9 @@ TRAJOPT_PRESETS: dict[str, dict] = {
 the field alone); ``field-robust`` = knots from the field-alone reactive planner's path (``REACTIVE_PRESETS
 ["field-robust"]``), the field as the only collision constraint at that planner's margin (``FIELD_MARGIN``) at
 the knots and 3 points inside each segment, the scene minimum's row only (no per-link rows: the guard certifies
-the minimum), a smoothness weight of 1, a stationarity tolerance of 1e-2 and 15 iterations, the optimised path
-kept only where it beats the seed (module docstring, "Field-alone mode"); ``robust`` = knots from the shortcut robust reactive path, up to 4 more solves
+the minimum), 16 knots, a smoothness weight of 1, a stationarity tolerance of 1e-2 and 10 iterations, the optimised
+path (or a blend of it with the seed's knots) kept only where it beats the seed (module docstring, "Field-alone
+mode"); ``robust`` = knots from the shortcut robust reactive path, up to 4 more solves
 with exact rows where the dense check collides, a 0.1 rad trust region, a stationarity tolerance of 1e-2 and 20
 iterations per solve."""
 
@@ -160,6 +165,9 @@ class TrajoptOptions:
             Panda's datasheet velocity and acceleration limits, corner blends checked by Drake), filling
             ``duration_s``, ``peak_velocity``, ``peak_acceleration`` and ``within_dynamic_limits``; not counted in
             the plan time. Off by default (about 0.1-0.5 s per plan).
+        blend_halvings: field-alone mode: where the optimised knots do not beat the seed, the blends of the
+            initial and optimised knots at 1/2, 1/4, ... (this many) are tried in turn (``extra["blend"]``: the
+            weight of the optimised knots in the plan, 1 for the optimum itself, 0 for the seed's path); 0: none.
         solver_options: extra CasADi ``nlpsol`` options.
     """
 
@@ -185,6 +193,7 @@ class TrajoptOptions:
     trust_radius: float | None = None
     link_rows: bool | None = None
     timing: bool = False
+    blend_halvings: int = 4
     solver_options: dict = field(default_factory=dict)
 
     @classmethod
@@ -310,8 +319,8 @@ class TrajoptPlanner:
                 "(it may be the reactive seed's: seed_solver)"
             )
         o = self.opt = resolve_options(self.planner_name, options, kwargs)
-        if o.n_knots < 3 or o.between < 0:
-            raise ValueError("n_knots must be >= 3 and between >= 0")
+        if o.n_knots < 3 or o.between < 0 or o.blend_halvings < 0:
+            raise ValueError("n_knots must be >= 3, between >= 0 and blend_halvings >= 0")
         if o.init_path not in INIT_PATHS:
             raise ValueError(f"unknown init_path {o.init_path!r}; valid: {', '.join(INIT_PATHS)}")
         check_solver_name(o.seed_solver)
@@ -373,14 +382,20 @@ class TrajoptPlanner:
         N = o.n_knots
         X = ca.MX.sym("X", 7, self.n_int)
         p = ca.MX.sym("p", 7, 2)  # start, goal
-        Qall = ca.horzcat(p[:, 0], X, p[:, 1])  # (7, N)
+        # Held knots are parameters, not bounds lb = ub (an active-set QP such as QRQP cycles between the two
+        # sides of such a bound): where the mask F is 1 the knot is X0, and its variable only meets a decoupled
+        # pull to X0.
+        F = ca.MX.sym("F", 7, self.n_int)
+        X0 = ca.MX.sym("X0", 7, self.n_int)
+        Xe = F * X0 + (1 - F) * X
+        Qall = ca.horzcat(p[:, 0], Xe, p[:, 1])  # (7, N)
         samples = ca.mtimes(Qall, ca.DM(self.sample_weights.T))  # (7, M)
         d1 = Qall[:, 1:] - Qall[:, :-1]
-        f = o.w_len * ca.sumsqr(d1)
+        f = o.w_len * ca.sumsqr(d1) + ca.sumsqr(F * (X - X0))
         if o.w_acc > 0 and N >= 3:
             f += o.w_acc * ca.sumsqr(d1[:, 1:] - d1[:, :-1])
         g = [self._callback(samples)]
-        params = [ca.vec(p)]
+        params = [ca.vec(p), ca.vec(F), ca.vec(X0)]
         if k:
             Wx = ca.MX.sym("W", N, k)
             cb = FieldCallback(self.exact_evaluator, k, hessian=self._hessian_mode, name=f"exact_{k}")
@@ -408,7 +423,8 @@ class TrajoptPlanner:
                 extra.setdefault("tol_du", float(o.tol_du))
             extra.setdefault("max_iter", o.max_iter)
             h = o.sqp_hessian
-        abort = AbortCallback(7 * self.n_int, self.n_samples * self.n_link_rows + k, 14 + N * k, self._should_stop)
+        n_p = 14 + 14 * self.n_int + N * k
+        abort = AbortCallback(7 * self.n_int, self.n_samples * self.n_link_rows + k, n_p, self._should_stop)
         self._nlps[k] = (make_nlpsol(self.solver, nlp, h, extra, abort=abort), abort)
 
     def _evaluators(self) -> list[FieldEvaluator]:
@@ -595,6 +611,26 @@ class TrajoptPlanner:
             return "not certified by the field guard"
         return None
 
+    def _best_blend(
+        self, path: np.ndarray, init: np.ndarray, seed: _Seed, start: np.ndarray, fixed: np.ndarray
+    ) -> tuple[np.ndarray, float, str | None]:
+        """The optimised knots ``path`` (N, 7), or where they do not beat the ``seed`` (``_better_than_seed``) the
+        first of the blends ``(1 - a) init + a path`` for a = 1/2, 1/4, ... (``blend_halvings`` of them) that does:
+        the initial knots ``init`` (N, 7) lie on the seed's path and the length is convex, so every blend of a
+        shorter optimum is shorter than the seed; the guard then certifies a path nearer the seed's. Returns
+        the path, its ``a`` and, where no blend beats the seed, the optimised knots' reason (else None)."""
+        floor = self._segment_floor(init, seed.guard)
+        why = self._better_than_seed(path, seed, start, fixed, floor)
+        if why is None or why.startswith("not shorter"):
+            return path, 1.0, why
+        a = 1.0
+        for _ in range(self.opt.blend_halvings):
+            a *= 0.5
+            blended = (1.0 - a) * init + a * path
+            if self._better_than_seed(blended, seed, start, fixed, floor) is None:
+                return blended, a, None
+        return path, 1.0, why
+
     def cost(self, X: np.ndarray, start: np.ndarray, goal: np.ndarray) -> float:
         """The objective at the (N-2, 7) interior knots ``X`` (rad^2)."""
         d1 = np.diff(np.vstack([start, X, goal]), axis=0)
@@ -634,14 +670,16 @@ class TrajoptPlanner:
         ubx = np.tile(self.limits.upper, (self.n_int, 1))
         if radius is not None:
             lbx, ubx = np.maximum(lbx, X0 - radius), np.minimum(ubx, X0 + radius)
-        if fixed is not None and fixed.any():  # these knots stay where they are
-            lbx[fixed] = ubx[fixed] = self.limits.clip(X0[fixed])
+        held = np.zeros((self.n_int, 7))
+        if fixed is not None and fixed.any():  # these knots stay where they are (parameters of the NLP)
+            held[fixed] = 1.0
+        X0c = self.limits.clip(X0)
         out = _Solve(X=X0.copy())
         t0 = time.perf_counter()
         try:
             sol = nlp(
-                x0=self.limits.clip(X0).reshape(-1),  # column j of X = knot j: vec() is column-major
-                p=np.concatenate([start, goal, W.reshape(-1, order="F")]),
+                x0=X0c.reshape(-1),  # column j of X = knot j: vec() is column-major
+                p=np.concatenate([start, goal, held.reshape(-1), X0c.reshape(-1), W.reshape(-1, order="F")]),
                 lbx=lbx.reshape(-1),
                 ubx=ubx.reshape(-1),
                 lbg=lbg,
@@ -652,6 +690,7 @@ class TrajoptPlanner:
             out.iterations = iteration_count(stats)
             out.ok = solve_ok(stats)
             Xs = np.asarray(sol["x"], dtype=np.float64).reshape(self.n_int, 7)
+            Xs = np.where(held > 0, X0c, Xs)
             if np.all(np.isfinite(Xs)):
                 out.X = Xs
             else:
@@ -829,12 +868,11 @@ class TrajoptPlanner:
         path = np.vstack([start, self.limits.clip(X), goal])
         if seed is not None and seed.path is not None:  # a field-alone seed: the optimised path only if it beats it
             why = f"optimiser failed: {failure.reason}" if failure is not None else None
-            why = why or self._better_than_seed(path, seed, start, loop.fixed, self._segment_floor(init, seed.guard))
-            extra.update(
-                kept_seed=why is not None,
-                optimised_length_rad=_length(path),
-                optimised_sharpest_turn_rad=sharpest_turn_rad(path),
-            )
+            extra.update(optimised_length_rad=_length(path), optimised_sharpest_turn_rad=sharpest_turn_rad(path))
+            blend = 1.0
+            if why is None:
+                path, blend, why = self._best_blend(path, init, seed, start, loop.fixed)
+            extra.update(kept_seed=why is not None, blend=blend if why is None else 0.0)
             if why is not None:
                 extra["seed_kept_because"] = why
                 path, failure = seed.path, None
