@@ -57,7 +57,8 @@ EXPECTED_TRAJOPT = {
         "link_rows": False,
         "w_acc": 1.0,
         "tol_du": 0.01,
-        "max_iter": 15,
+        "max_iter": 10,
+        "n_knots": 16,
     },
 }
 
