@@ -33,6 +33,7 @@ EXPECTED_REACTIVE = {
         "lookahead": 2,
         "margin": FIELD_MARGIN,
         "row_conflict": "relax",
+        "goal_approach": 0.05,
     },
     "robust": {
         "safety": True,
@@ -80,7 +81,7 @@ def test_the_presets_hold_exactly_these_options():
 
 def test_the_reactive_presets_are_named_choices_of_option_groups():
     groups = reactive.OPTION_GROUPS
-    assert list(groups) == ["guard", "strategy", "step", "refine", "rows"]
+    assert list(groups) == ["guard", "strategy", "step", "refine", "rows", "approach"]
     names = set(ReactiveOptions.names())
     owned = {}
     for group, choices in groups.items():
@@ -91,7 +92,12 @@ def test_the_reactive_presets_are_named_choices_of_option_groups():
                 assert owned.setdefault(key, group) == group, key
     assert reactive.compose() == {} == REACTIVE_PRESETS["paper"]
     assert REACTIVE_PRESETS["field-robust"] == reactive.compose(
-        guard="field-guard", strategy="connect-first", step="coarse", refine="shortcut-join", rows="learned-field"
+        guard="field-guard",
+        strategy="connect-first",
+        step="coarse",
+        refine="shortcut-join",
+        rows="learned-field",
+        approach="hand-retreat",
     )
     assert list(REACTIVE_PRESETS["field-robust"]) == list(EXPECTED_REACTIVE["field-robust"])  # the default's order
     with pytest.raises(ValueError, match="unknown guard 'nope'; valid: paper, drake-filter, field-guard"):

@@ -39,6 +39,6 @@ def test_the_readme_quickstart_runs_and_prints_its_comments():
     # block 2: the field-robust plan succeeds in the printed number of steps; its trajectory is executable
     result, timed = ns["result"], ns["timed"]
     assert lines[2] == "True True True"
-    assert lines[3] == f"{result.steps} {result.track_error_rad} {result.failure_reason}" == "18 0.0 None"
-    assert lines[4] == "1.56 True True" and timed.within_dynamic_limits and timed.collision_free
-    np.testing.assert_allclose(timed.duration_s, 1.56, atol=5e-3)
+    assert lines[3] == f"{result.steps} {result.track_error_rad} {result.failure_reason}" == "17 0.0 None"
+    assert lines[4] == "1.71 True True" and timed.within_dynamic_limits and timed.collision_free
+    np.testing.assert_allclose(timed.duration_s, 1.71, atol=5e-3)

@@ -63,6 +63,7 @@ import numpy as np
 
 from ..constraints.evaluator import FieldDeadlineError, FieldEvaluator, as_evaluator
 from ..limits import MBM, JointLimits, get_limits
+from .approach import choose_approach
 from .backends.base import FieldRowValue, StepAnswer, StepProblem
 from .connect import Connect
 from .escapes import ESCAPE_CANDIDATES as ESCAPE_CANDIDATES
@@ -153,22 +154,37 @@ FIELD_ROWS: dict[str, dict] = {
 with the link rows, the field row alone; ``learned-field`` up to two lookahead rows, the margins of
 ``FIELD_MARGIN`` and conflicting rows relaxed together (``planners.relax``)."""
 
+APPROACHES: dict[str, dict] = {
+    "paper": {},
+    "hand-retreat": {"goal_approach": 0.05},
+}
+"""How the plan ends at its goal: ``paper`` straight at the goal; ``hand-retreat``, where the field reads the goal
+below the margin (a grasp in a tight spot), at a pre-goal 5 cm back along a direction of the hand, then the
+hand's straight motion into the goal (``planners.approach``)."""
+
 OPTION_GROUPS: dict[str, dict[str, dict]] = {
     "guard": GUARDS,
     "strategy": STRATEGIES,
     "step": STEPS,
     "refine": REFINES,
     "rows": FIELD_ROWS,
+    "approach": APPROACHES,
 }
 """The option groups a preset chooses from, by ``compose``'s keyword."""
 
 
 def compose(
-    *, guard: str = "paper", strategy: str = "paper", step: str = "paper", refine: str = "paper", rows: str = "paper"
+    *,
+    guard: str = "paper",
+    strategy: str = "paper",
+    step: str = "paper",
+    refine: str = "paper",
+    rows: str = "paper",
+    approach: str = "paper",
 ) -> dict:
     """The options of one named choice per option group (``GUARDS``, ``STRATEGIES``, ``STEPS``, ``REFINES``,
-    ``FIELD_ROWS``; ``paper``: the group's defaults, no options), merged into a new dict."""
-    chosen = {"guard": guard, "strategy": strategy, "step": step, "refine": refine, "rows": rows}
+    ``FIELD_ROWS``, ``APPROACHES``; ``paper``: the group's defaults, no options), merged into a new dict."""
+    chosen = {"guard": guard, "strategy": strategy, "step": step, "refine": refine, "rows": rows, "approach": approach}
     out: dict = {}
     for group, name in chosen.items():
         options = OPTION_GROUPS[group]
@@ -182,7 +198,12 @@ REACTIVE_PRESETS: dict[str, dict] = {
     "paper": compose(),
     "field": compose(strategy="escapes-connect", step="slow", rows="learned-field"),
     "field-robust": compose(
-        guard="field-guard", strategy="connect-first", step="coarse", refine="shortcut-join", rows="learned-field"
+        guard="field-guard",
+        strategy="connect-first",
+        step="coarse",
+        refine="shortcut-join",
+        rows="learned-field",
+        approach="hand-retreat",
     ),
     "robust": compose(guard="drake-filter", strategy="connect-first", step="coarse", refine="shortcut-join"),
 }
@@ -195,8 +216,8 @@ robust preset" and "The field preset"):
 - ``robust``: the Drake safety filter, the connect first and then the escapes, the ``coarse`` step, and the
   Drake-checked shortcut of the path and joins of stuck legs (``shortcut-join``).
 - ``field-robust``: the robust preset's drives, step, shortcut and joins with the field's own segment check
-  (``field_guard``) in the Drake filter's place, and the field preset's rows: no Drake query until the judge's
-  check."""
+  (``field_guard``) in the Drake filter's place, the field preset's rows, and the hand's straight approach of a
+  goal the field reads below the margin (``hand-retreat``): no Drake query until the judge's check."""
 
 
 def _field_failure(ev: FieldEvaluator, step: int, limit: float | None) -> Failure:
@@ -330,6 +351,16 @@ class ReactiveOptions:
             (``extra["n_joins"]`` counts them). For a learned field that reads below its margin next to a goal
             in a tight spot, where the margin row holds the robot back. 0 = off (the paper and field presets).
 
+    Approach (``APPROACHES``):
+        goal_approach: m; where the field reads the goal below the margin, the plan aims at a pre-goal this far
+            back along a direction of the hand and ends with the hand's straight motion from there into the goal
+            (``planners.approach.choose_approach``: the first of ``HAND_DIRECTIONS`` whose retreat tracks its
+            line and whose pre-goal the field reads within ``approach_tolerance`` of the best one's). The approach
+            is not checked by the field (which does not resolve it; the judge does). ``extra["approach"]`` names
+            the direction chosen. 0 = off (the paper, field and robust presets).
+        approach_tolerance: field units; how much lower than the best pre-goal's the field may read a preferred
+            direction's pre-goal.
+
     Solver:
         ipopt_hessian: IPOPT's Hessian, ``limited-memory`` or ``exact`` (field curvature dropped).
         ipopt_shortcut: skip IPOPT's nonlinear solve where it cannot change the answer: the field row is
@@ -382,6 +413,8 @@ class ReactiveOptions:
     guard_fraction: float = 0.5
     lipschitz: float | dict | None = None
     timing: bool = False
+    goal_approach: float = 0.0
+    approach_tolerance: float = 0.01
     solver_options: dict = field(default_factory=dict)
 
     @classmethod
@@ -443,6 +476,11 @@ class ReactivePlanner:
             raise ValueError(
                 f"join_radius={o.join_radius} needs a segment check of the joining steps: the Drake safety filter "
                 "(safety=True) or the field's guard (field_guard=True)"
+            )
+        if not (o.goal_approach >= 0 and o.approach_tolerance >= 0):
+            raise ValueError(
+                f"goal_approach (m, 0: off) and approach_tolerance must be >= 0, got {o.goal_approach} and "
+                f"{o.approach_tolerance}"
             )
         if o.safety and o.field_guard:
             raise ValueError(
@@ -726,6 +764,17 @@ class ReactivePlanner:
         state.n_joins += 1
         return True
 
+    def _approach(self, goal: np.ndarray):
+        """The goal's ``Approach`` (``goal_approach``), or None: off, the field reads the goal at or above the
+        margin, or no retreat tracks its line."""
+        o, ev = self.opt, self.evaluator
+        if o.goal_approach <= 0:
+            return None
+        vg, _ = ev(goal[None])
+        if ev.error is not None or not np.isfinite(vg[0]) or float(vg[0]) >= self.margin:
+            return None
+        return choose_approach(ev, goal, o.goal_approach, self.limits, o.approach_tolerance)
+
     def _run(self, start: np.ndarray, goal: np.ndarray, oracle, every: int):
         """The drives (and the shortcut) from ``start`` to the clipped ``goal``, the safety filter checking every
         ``every``-th sample of a step. Returns (the start's ``RunState``, the filter, the failure or None, the
@@ -797,14 +846,23 @@ class ReactivePlanner:
                 "shortcut=True checks the shortcuts with Drake: pass oracle=DrakeOracle.for_problem(problem)"
             )
         every = o.safety_check_every if o.safety else 1
+        approach = None
         try:
-            fwd, safety, failure, path, shortcut, lazy_ok = self._run(start, goal, oracle, every)
+            approach = self._approach(goal)
+            aim = goal if approach is None else approach.pre_goal
+            fwd, safety, failure, path, shortcut, lazy_ok = self._run(start, aim, oracle, every)
             if not lazy_ok:  # a step that the sparse checks passed collides: plan again, every sample checked
                 ev.clear_cache()  # (the field's cached answers may differ from fresh ones in the last bit)
-                fwd, safety, failure, path, shortcut, _ = self._run(start, goal, oracle, 1)
+                fwd, safety, failure, path, shortcut, _ = self._run(start, aim, oracle, 1)
+        except FieldDeadlineError:  # in the approach's field call, before any drive
+            fwd = RunState(path=[start.copy()], rng=np.random.default_rng(o.seed), goal=goal)
+            safety, shortcut = None, None
+            failure, path = Failure(PlanStatus.TIMEOUT, f"timeout after {o.time_limit_s:g} s"), start[None]
         finally:
             ev.deadline = None
             ev.soft_fail = False
+        if approach is not None and failure is None and np.linalg.norm(path[-1] - aim) <= o.goal_tol:
+            path = np.vstack([path[:-1], approach.path[::-1]])  # the hand's straight motion into the goal
         res = PlanResult.unverified(
             path,
             goal_in,
@@ -828,6 +886,8 @@ class ReactivePlanner:
             res.extra.update({k: v - split0[k] for k, v in _solver_split(self._step).items()})
         res.extra["n_ipopt_fallback"] = self._step.n_fallback
         res.extra["n_ipopt_shortcut"] = self._step.n_shortcut
+        if approach is not None:
+            res.extra["approach"] = approach.direction
         res.extra["n_escapes"] = fwd.n_escapes
         res.extra["connect_rounds"] = fwd.n_connect_rounds
         if self.link_rows:
