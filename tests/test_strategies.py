@@ -185,6 +185,34 @@ def test_connect_alternates_drives_and_joins_at_the_nearest_node():
     assert st.n_connect_rounds == 0 and len(st.path) == 11
 
 
+class RefuseEverySegment:
+    """A segment checker (the safety filter's or ``FieldGuard``'s ``segment_free``) that accepts nothing."""
+
+    def segment_free(self, q0, q1) -> bool:
+        return False
+
+
+def test_a_meeting_at_a_fixed_end_needs_no_segment_check_any_other_does():
+    """A drive that ends within goal_tol of the other path's node 0 (the goal, or the start) has reached it, as the
+    forward drive reaches the goal; a meeting at any other node needs the checker's answer (here: refused)."""
+
+    calls = []
+
+    def drive(state: RunState, aim: np.ndarray) -> Failure | None:  # the first two drives are stuck at once
+        calls.append(len(calls))
+        return Failure(PlanStatus.STUCK, "stuck: test") if len(calls) <= 2 else straight_drive(100)(state, aim)
+
+    st = new_state()
+    st.guard = RefuseEverySegment()
+    why = Connect(rounds=2).drive(drive, st, GOAL)  # round 2: from the start to the goal path's node 0, the goal
+    assert why is None and len(calls) == 3
+    assert np.linalg.norm(st.path[-1] - GOAL) <= 0.01 and np.array_equal(st.path[0], START)
+    st = new_state()
+    st.guard = RefuseEverySegment()
+    why = Connect(rounds=4).drive(straight_drive(10), st, GOAL)  # the meeting of the first test: mid-way
+    assert why.status is PlanStatus.GOAL_NOT_REACHED and why.reason == "the two ends met but the joining segment collides"
+
+
 def test_connect_makes_its_first_plain_drives_with_the_plain_drive():
     """``plain=2``: the forward drive and round 1 use ``plain_drive`` (5 steps each), the later rounds the full
     drive (10 steps each): 5 + 5 + 10 + 10 + 10 = 40 of the 50 steps in 4 rounds (stuck), 50 in 5 (joined)."""

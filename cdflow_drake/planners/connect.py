@@ -4,7 +4,8 @@ When the drive from the start is stuck, drive from the goal to the start (the re
 from one path's end to the other path's node nearest to it, at most ``rounds`` drives, until one ends within
 ``goal_tol`` of its node (as RRT-Connect, with two paths instead of trees). The path is then the start's run up
 to the meeting node followed by the goal's run reversed; with a segment checker (the Drake safety filter or the
-field's ``FieldGuard``) the joining segment must also pass its check. ``ReactivePlanner.plan`` composes it from ``ReactiveOptions`` (``connect``,
+field's ``FieldGuard``) the joining segment must also pass its check, unless the meeting node is a fixed end (the
+start or the goal), which a drive reaches within ``goal_tol`` as the forward drive reaches the goal. ``ReactivePlanner.plan`` composes it from ``ReactiveOptions`` (``connect``,
 ``seed``) around the escapes; on its own::
 
     escapes = Escapes(n=5, radius=0.5, steps=25, growth=1.0)
@@ -84,7 +85,9 @@ class Connect:
             why = drive_no(rounds)(mover, nodes[j].copy())
             fwd.k = bwd.k = mover.k
             if why is None:
-                if guard is None or guard.segment_free(mover.path[-1], nodes[j]):
+                # Node 0 is a fixed end (the start, or the goal): a drive that ends within goal_tol of it has
+                # reached it, as the forward drive reaches the goal; any other meeting needs its segment checked.
+                if guard is None or j == 0 or guard.segment_free(mover.path[-1], nodes[j]):
                     other.path = other.path[: j + 1]
                     fwd.path += bwd.path[::-1]
                     failure = None

@@ -862,7 +862,8 @@ class ReactivePlanner:
             ev.deadline = None
             ev.soft_fail = False
         if approach is not None and failure is None and np.linalg.norm(path[-1] - aim) <= o.goal_tol:
-            path = np.vstack([path[:-1], approach.path[::-1]])  # the hand's straight motion into the goal
+            tail = approach.path[::-1]  # the hand's straight motion from the pre-goal into the goal
+            path = np.vstack([path, tail[1:] if np.array_equal(path[-1], tail[0]) else tail])
         res = PlanResult.unverified(
             path,
             goal_in,
